@@ -1,0 +1,1 @@
+"""focusloop daemon and the shared contracts (protocol, FITS layout, window, model metadata)."""

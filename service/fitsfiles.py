@@ -1,0 +1,320 @@
+"""The FITS layout for frames, ramps and data sets (``fits-frames.md``).
+
+One reader and one writer, used by the simulator (data sets and ramps), the
+recorder, the replay tool, offline estimation and training. A file holds a
+2-D frame or a 3-D cube in the primary HDU, with the required keywords
+``IMAGETYP``, ``EXPTIME``, ``FILTER`` and ``PIXSCALE``, and an optional
+``FRAMES`` binary table whose columns override the header per frame.
+
+Writes are atomic (a temporary file in the same directory, then a rename),
+so a killed writer never leaves a half-written ``.fits`` behind.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+from astropy.io import fits
+
+from service.protocol import BANDS, FrameKind
+
+FITS_SUFFIXES: Final = (".fits", ".fit", ".fts", ".fits.gz")
+BACKGROUND_TYPES: Final = frozenset({"BACKGROUND", "DARK", "SKY"})
+OBJECT_TYPE: Final = "OBJECT"
+TABLE_NAME: Final = "FRAMES"
+
+
+class FitsLayoutError(ValueError):
+    """A file that does not follow ``fits-frames.md``; the message is one line."""
+
+
+@dataclass(frozen=True)
+class FileHeader:
+    """The layout's header keywords, in the project's units.
+
+    Attributes
+    ----------
+    imagetyp
+        ``OBJECT``, ``BACKGROUND``, ``DARK`` or ``SKY``.
+    exptime_s
+        Exposure time of one frame, s (``EXPTIME``).
+    band
+        ``H``, ``K`` or ``Ks`` (``FILTER``).
+    pixscale_arcsec
+        Arcsec per pixel (``PIXSCALE``).
+    focus_nm
+        Focus applied for this file, nm RMS, Noll Z4 (``FOCUSNM``).
+    mag
+        Star magnitude in the band (``MAG``).
+    gain_e_per_adu
+        e- per ADU (``GAIN``); 1 when absent.
+    rdnoise_e
+        Read noise, e- (``RDNOISE``).
+    date_obs
+        ISO 8601 UTC start of the first frame (``DATE-OBS``).
+    extra
+        Further keywords to write or that were read (upper-case names).
+    """
+
+    imagetyp: str
+    exptime_s: float
+    band: str
+    pixscale_arcsec: float
+    focus_nm: float | None = None
+    mag: float | None = None
+    gain_e_per_adu: float | None = None
+    rdnoise_e: float | None = None
+    date_obs: str | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = self.imagetyp.upper()
+        if t != OBJECT_TYPE and t not in BACKGROUND_TYPES:
+            raise FitsLayoutError(f"IMAGETYP {self.imagetyp!r} is not OBJECT/BACKGROUND/DARK/SKY")
+        if self.band not in BANDS:
+            raise FitsLayoutError(f"FILTER {self.band!r} is not H, K or Ks")
+        if not self.exptime_s > 0:
+            raise FitsLayoutError(f"EXPTIME must be > 0 s, got {self.exptime_s}")
+        if not self.pixscale_arcsec > 0:
+            raise FitsLayoutError(f"PIXSCALE must be > 0 arcsec, got {self.pixscale_arcsec}")
+        object.__setattr__(self, "imagetyp", t)
+
+    @property
+    def kind(self) -> FrameKind:
+        """The protocol's frame kind for this file."""
+        return FrameKind.OBJECT if self.imagetyp == OBJECT_TYPE else FrameKind.BACKGROUND
+
+    def to_fits(self) -> fits.Header:
+        h = fits.Header()
+        h["IMAGETYP"] = (self.imagetyp, "OBJECT or BACKGROUND/DARK/SKY")
+        h["EXPTIME"] = (float(self.exptime_s), "[s] exposure time of one frame")
+        h["FILTER"] = (self.band, "H, K or Ks")
+        h["PIXSCALE"] = (float(self.pixscale_arcsec), "[arcsec/pixel]")
+        optional = (
+            ("FOCUSNM", self.focus_nm, "[nm RMS] focus applied (Noll Z4)"),
+            ("MAG", self.mag, "star magnitude in FILTER"),
+            ("GAIN", self.gain_e_per_adu, "[e-/ADU]"),
+            ("RDNOISE", self.rdnoise_e, "[e-] read noise"),
+            ("DATE-OBS", self.date_obs, "UTC start of the first frame"),
+        )
+        for key, value, comment in optional:
+            if value is not None:
+                h[key] = (value, comment)
+        for key, value in self.extra.items():
+            h[key.upper()] = value
+        return h
+
+    @classmethod
+    def from_fits(cls, h: fits.Header, where: str) -> FileHeader:
+        missing = [k for k in ("IMAGETYP", "EXPTIME", "FILTER", "PIXSCALE") if k not in h]
+        if missing:
+            raise FitsLayoutError(f"{where}: missing required keyword(s) {', '.join(missing)}")
+
+        def num(key: str) -> float | None:
+            if key not in h:
+                return None
+            try:
+                return float(h[key])
+            except (TypeError, ValueError):
+                raise FitsLayoutError(f"{where}: keyword {key} is not a number") from None
+
+        known = {"IMAGETYP", "EXPTIME", "FILTER", "PIXSCALE", "FOCUSNM", "MAG", "GAIN"}
+        known |= {"RDNOISE", "DATE-OBS"}
+        structural = {"SIMPLE", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "NAXIS3", "EXTEND"}
+        structural |= {"BZERO", "BSCALE", "COMMENT", "HISTORY", "CHECKSUM", "DATASUM", ""}
+        extra = {k: h[k] for k in h if k not in known and k not in structural}
+        try:
+            return cls(
+                imagetyp=str(h["IMAGETYP"]).strip(),
+                exptime_s=float(h["EXPTIME"]),
+                band=str(h["FILTER"]).strip(),
+                pixscale_arcsec=float(h["PIXSCALE"]),
+                focus_nm=num("FOCUSNM"),
+                mag=num("MAG"),
+                gain_e_per_adu=num("GAIN"),
+                rdnoise_e=num("RDNOISE"),
+                date_obs=str(h["DATE-OBS"]) if "DATE-OBS" in h else None,
+                extra=extra,
+            )
+        except FitsLayoutError as exc:
+            raise FitsLayoutError(f"{where}: {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise FitsLayoutError(f"{where}: bad required keyword ({exc})") from None
+
+
+@dataclass(frozen=True)
+class FrameFile:
+    """One file of the layout, read into memory.
+
+    Attributes
+    ----------
+    path
+        Where it was read from.
+    data
+        Pixels, always 3-D ``(n_frames, ny, nx)``, in the file's dtype.
+    header
+        The layout's keywords.
+    table
+        The ``FRAMES`` columns (each of length ``n_frames``); empty if absent.
+    """
+
+    path: Path
+    data: npt.NDArray[Any]
+    header: FileHeader
+    table: Mapping[str, npt.NDArray[Any]] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.data.shape[0])
+
+    @property
+    def kind(self) -> FrameKind:
+        return self.header.kind
+
+    def focus_nm(self, index: int) -> float | None:
+        """True focus of frame ``index``: the table's ``FOCUSNM``, else the header's."""
+        col = self.table.get("FOCUSNM")
+        if col is not None:
+            return float(col[index])
+        return self.header.focus_nm
+
+    def column(self, name: str, index: int) -> Any | None:
+        """Per-frame value of column ``name`` (None if the table lacks it)."""
+        col = self.table.get(name)
+        return None if col is None else col[index]
+
+
+def write_frame_file(
+    path: str | os.PathLike[str],
+    data: npt.NDArray[Any],
+    header: FileHeader,
+    table: Mapping[str, npt.ArrayLike] | None = None,
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Write one file of the layout atomically.
+
+    Parameters
+    ----------
+    path
+        Destination (``.fits``). Its directory must exist.
+    data
+        ``(ny, nx)`` frame or ``(n, ny, nx)`` cube. ``uint16`` is stored as
+        BITPIX 16 with BZERO 32768; int32 as 32; float32/64 as -32/-64.
+    header
+        The keywords.
+    table
+        Optional per-frame columns, each of length n (1 for a 2-D frame).
+    overwrite
+        Replace an existing file; otherwise an existing file is an error.
+    """
+    dest = Path(path)
+    arr = np.asarray(data)
+    if arr.ndim not in (2, 3):
+        raise FitsLayoutError(f"{dest.name}: data must be 2-D or 3-D, got {arr.ndim}-D")
+    if arr.dtype.kind not in "uif":
+        raise FitsLayoutError(f"{dest.name}: data dtype {arr.dtype} is not numeric")
+    if arr.dtype.kind == "u" and arr.dtype.itemsize > 2:
+        arr = arr.astype(np.int32) if int(arr.max(initial=0)) < 2**31 else arr.astype(np.float64)
+    if arr.dtype.kind == "i" and arr.dtype.itemsize < 2:
+        arr = arr.astype(np.int16)
+    if arr.dtype == np.int64:
+        arr = arr.astype(np.int32)
+    if not dest.parent.is_dir():
+        raise FitsLayoutError(f"output directory {dest.parent} does not exist")
+    if dest.exists() and not overwrite:
+        raise FitsLayoutError(f"{dest} exists (refusing to overwrite)")
+    n = 1 if arr.ndim == 2 else arr.shape[0]
+    hdus: list[Any] = [fits.PrimaryHDU(data=arr, header=header.to_fits(), uint=True)]
+    if table:
+        cols = []
+        for name, values in table.items():
+            col = np.asarray(values)
+            if col.shape != (n,):
+                raise FitsLayoutError(f"{dest.name}: FRAMES column {name} has shape {col.shape}")
+            if col.dtype.kind in "US":
+                fmt = f"{max(1, int(np.char.str_len(col.astype(str)).max(initial=1)))}A"
+            else:
+                fmt = {"f": "D", "i": "K", "u": "K", "b": "L"}[col.dtype.kind]
+            cols.append(fits.Column(name=name.upper(), format=fmt, array=col))
+        hdus.append(fits.BinTableHDU.from_columns(cols, name=TABLE_NAME))
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    os.close(fd)
+    try:
+        fits.HDUList(hdus).writeto(tmp, overwrite=True, checksum=True)
+        os.replace(tmp, dest)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return dest
+
+
+def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
+    """Read one file of the layout; raises :class:`FitsLayoutError` (one line)."""
+    p = Path(path)
+    try:
+        with fits.open(p, memmap=False, uint=True) as hdul:
+            prim = hdul[0]
+            if prim.data is None:
+                raise FitsLayoutError(f"{p.name}: primary HDU holds no image")
+            data = np.asarray(prim.data)
+            header = FileHeader.from_fits(prim.header, p.name)
+            table: dict[str, npt.NDArray[Any]] = {}
+            if TABLE_NAME in hdul:
+                rec = hdul[TABLE_NAME].data
+                if rec is not None:
+                    for name in rec.columns.names:
+                        col = np.asarray(rec[name])
+                        # FITS tables are big-endian; hand out native arrays
+                        table[name.upper()] = col.astype(col.dtype.newbyteorder("="))
+    except FitsLayoutError:
+        raise
+    except (OSError, ValueError, TypeError) as exc:
+        raise FitsLayoutError(f"{p.name}: not a readable FITS file ({exc})") from None
+    if data.ndim == 2:
+        data = data[np.newaxis]
+    if data.ndim != 3:
+        raise FitsLayoutError(f"{p.name}: image must be 2-D or 3-D, got {data.ndim}-D")
+    for name, col in table.items():
+        if len(col) != data.shape[0]:
+            raise FitsLayoutError(
+                f"{p.name}: FRAMES column {name} has {len(col)} rows for {data.shape[0]} frames"
+            )
+    return FrameFile(path=p, data=data, header=header, table=table)
+
+
+def is_fits_name(path: Path) -> bool:
+    name = path.name.lower()
+    return not name.startswith(".") and name.endswith(FITS_SUFFIXES)
+
+
+def list_frame_files(directory: str | os.PathLike[str]) -> list[Path]:
+    """FITS files of a ramp or data set directory, in sorted name order."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise FitsLayoutError(f"{d} is not a directory")
+    return sorted(p for p in d.iterdir() if p.is_file() and is_fits_name(p))
+
+
+def iter_directory(directory: str | os.PathLike[str]) -> Iterator[FrameFile]:
+    """Read each file of a directory in sorted name order."""
+    for p in list_frame_files(directory):
+        yield read_frame_file(p)
+
+
+def split_directory(
+    directory: str | os.PathLike[str],
+) -> tuple[list[FrameFile], list[FrameFile]]:
+    """Read a directory and split it into (backgrounds, objects)."""
+    bgs: list[FrameFile] = []
+    objs: list[FrameFile] = []
+    for f in iter_directory(directory):
+        (bgs if f.kind is FrameKind.BACKGROUND else objs).append(f)
+    return bgs, objs

@@ -1,0 +1,515 @@
+"""The ZeroMQ wire protocol, version 1, defined once for senders and receivers.
+
+Everything that crosses a socket is built and parsed here: the three-part
+frame message (topic, MessagePack header, raw pixels), the two-part
+``focus.estimate`` and ``focus.offset`` messages, and the control
+request/reply maps. The camera simulator, the replay tool, the daemon, the
+benchmark and the CLI client all import these functions, so the schema
+cannot drift between sender and receiver (``docs/protocol.md``).
+
+Receivers ignore unknown keys (forward compatibility); a missing required
+key or a wrong type raises :class:`ProtocolError` whose ``reason`` is a
+short machine-readable token used as a Prometheus label.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, Final
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+PROTOCOL_VERSION: Final = 1
+
+TOPIC_FRAME: Final = b"trick.frame"
+TOPIC_ESTIMATE: Final = b"focus.estimate"
+TOPIC_OFFSET: Final = b"focus.offset"
+
+DEFAULT_FRAME_ENDPOINT: Final = "tcp://127.0.0.1:5555"
+DEFAULT_PUB_ENDPOINT: Final = "tcp://127.0.0.1:5556"
+DEFAULT_CONTROL_ENDPOINT: Final = "tcp://127.0.0.1:5557"
+
+#: Pixel dtypes allowed on the wire (little-endian only, by design).
+WIRE_DTYPES: Final[frozenset[str]] = frozenset({"<u2", "<i2", "<u4", "<i4", "<f4", "<f8"})
+BANDS: Final[frozenset[str]] = frozenset({"H", "K", "Ks"})
+GUARDS: Final[tuple[str, ...]] = (
+    "range_clip",
+    "step_limit",
+    "offset_limit",
+    "low_flux",
+    "saturated",
+    "stale",
+)
+
+
+class FrameKind(StrEnum):
+    """What a frame shows: the star, or a background (dark/sky) without it."""
+
+    OBJECT = "object"
+    BACKGROUND = "background"
+
+
+class LoopState(StrEnum):
+    """Loop state published in ``focus.offset`` and reported by ``status``."""
+
+    OPEN = "open"
+    CLOSED = "closed"
+    HOLD = "hold"
+
+
+class ProtocolError(ValueError):
+    """A message that violates the protocol.
+
+    Parameters
+    ----------
+    reason
+        Short token naming the violation (``parts``, ``header``, ``type``,
+        ``version``, ``dtype``, ``size``, ...). Used as a metric label.
+    detail
+        One human-readable line.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _pack(obj: Mapping[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _unpack_map(raw: bytes, what: str) -> dict[str, Any]:
+    try:
+        obj = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise ProtocolError("header", f"{what} is not MessagePack ({type(exc).__name__})") from exc
+    if not isinstance(obj, dict):
+        raise ProtocolError("header", f"{what} is a MessagePack {type(obj).__name__}, not a map")
+    return obj
+
+
+def _req(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
+    if key not in m:
+        raise ProtocolError("missing", f"required key {key!r} is missing")
+    value = m[key]
+    # bool is an int subclass in Python; the protocol never accepts it as a number
+    if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise ProtocolError("type", f"key {key!r} must be {_names(types)}, got bool")
+    if not isinstance(value, types):
+        got = type(value).__name__
+        raise ProtocolError("type", f"key {key!r} must be {_names(types)}, got {got}")
+    return value
+
+
+def _opt(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
+    if m.get(key) is None:
+        return None
+    return _req(m, key, types)
+
+
+def _names(types: type | tuple[type, ...]) -> str:
+    ts = types if isinstance(types, tuple) else (types,)
+    return " or ".join(t.__name__ for t in ts)
+
+
+_NUM = (int, float)
+
+
+# --------------------------------------------------------------------------- frames
+
+
+@dataclass(frozen=True, slots=True)
+class FrameHeader:
+    """Header of one ``trick.frame`` message (protocol section 1).
+
+    Attributes
+    ----------
+    seq
+        Frame counter of the source, +1 per frame.
+    t
+        Exposure start, seconds since the Unix epoch (UTC).
+    exptime_s
+        Exposure time, s (wire key ``exptime``).
+    shape
+        ``(ny, nx)`` in pixels.
+    dtype
+        Wire dtype string, one of :data:`WIRE_DTYPES`.
+    kind
+        :class:`FrameKind`.
+    band
+        ``H``, ``K`` or ``Ks``.
+    pixscale_arcsec
+        Pixel scale, arcsec per pixel (wire key ``pixscale``).
+    focus_nm
+        True focus in nm RMS, only known to simulators and ramp replays.
+    source
+        Optional name of the source.
+    """
+
+    seq: int
+    t: float
+    exptime_s: float
+    shape: tuple[int, int]
+    dtype: str
+    kind: FrameKind
+    band: str
+    pixscale_arcsec: float
+    focus_nm: float | None = None
+    source: str | None = None
+    v: int = PROTOCOL_VERSION
+
+    @property
+    def nbytes(self) -> int:
+        """Expected size of the pixel part, bytes."""
+        return self.shape[0] * self.shape[1] * np.dtype(self.dtype).itemsize
+
+    def to_wire(self) -> dict[str, Any]:
+        """The header as the MessagePack map the protocol names."""
+        m: dict[str, Any] = {
+            "v": self.v,
+            "seq": self.seq,
+            "t": float(self.t),
+            "exptime": float(self.exptime_s),
+            "shape": [int(self.shape[0]), int(self.shape[1])],
+            "dtype": self.dtype,
+            "kind": str(self.kind),
+            "band": self.band,
+            "pixscale": float(self.pixscale_arcsec),
+        }
+        if self.focus_nm is not None:
+            m["focus_nm"] = float(self.focus_nm)
+        if self.source is not None:
+            m["source"] = self.source
+        return m
+
+    @classmethod
+    def from_wire(cls, m: Mapping[str, Any]) -> FrameHeader:
+        """Validate a decoded header map; raises :class:`ProtocolError`."""
+        v = _req(m, "v", int)
+        if v != PROTOCOL_VERSION:
+            raise ProtocolError("version", f"protocol version {v} is not supported (want 1)")
+        seq = _req(m, "seq", int)
+        if seq < 0:
+            raise ProtocolError("value", f"seq must be >= 0, got {seq}")
+        t = float(_req(m, "t", _NUM))
+        exptime = float(_req(m, "exptime", _NUM))
+        if not exptime > 0 or not math.isfinite(exptime):
+            raise ProtocolError("value", f"exptime must be > 0, got {exptime}")
+        shape = _req(m, "shape", (list, tuple))
+        if (
+            len(shape) != 2
+            or not all(isinstance(s, int) and not isinstance(s, bool) for s in shape)
+            or min(shape) < 1
+        ):
+            raise ProtocolError("shape", f"shape must be [ny, nx] of positive ints, got {shape!r}")
+        dtype = _req(m, "dtype", str)
+        if dtype not in WIRE_DTYPES:
+            raise ProtocolError("dtype", f"dtype {dtype!r} is not one of {sorted(WIRE_DTYPES)}")
+        kind_s = _req(m, "kind", str)
+        try:
+            kind = FrameKind(kind_s)
+        except ValueError:
+            raise ProtocolError("kind", f"kind {kind_s!r} is not object or background") from None
+        band = _req(m, "band", str)
+        if band not in BANDS:
+            raise ProtocolError("band", f"band {band!r} is not H, K or Ks")
+        pixscale = float(_req(m, "pixscale", _NUM))
+        if not pixscale > 0 or not math.isfinite(pixscale):
+            raise ProtocolError("value", f"pixscale must be > 0, got {pixscale}")
+        focus = _opt(m, "focus_nm", _NUM)
+        source = _opt(m, "source", str)
+        return cls(
+            seq=seq,
+            t=t,
+            exptime_s=exptime,
+            shape=(int(shape[0]), int(shape[1])),
+            dtype=dtype,
+            kind=kind,
+            band=band,
+            pixscale_arcsec=pixscale,
+            focus_nm=None if focus is None else float(focus),
+            source=source,
+        )
+
+
+def encode_frame(header: FrameHeader, pixels: npt.NDArray[Any]) -> list[bytes]:
+    """Build the three-part frame message.
+
+    ``pixels`` is converted to ``header.dtype`` (C order) if it is not already.
+    """
+    arr = np.ascontiguousarray(pixels, dtype=np.dtype(header.dtype))
+    if arr.shape != header.shape:
+        raise ValueError(f"pixels have shape {arr.shape}, header says {header.shape}")
+    return [TOPIC_FRAME, _pack(header.to_wire()), arr.tobytes()]
+
+
+def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]:
+    """Parse and validate a received frame message.
+
+    Returns the header and a read-only ``(ny, nx)`` view of the pixels in
+    their wire dtype. NaN/inf pixels raise ``ProtocolError("nonfinite")``.
+    """
+    if len(parts) != 3:
+        raise ProtocolError("parts", f"frame message has {len(parts)} parts, want 3")
+    if bytes(parts[0]) != TOPIC_FRAME:
+        raise ProtocolError("topic", f"topic {bytes(parts[0])[:32]!r} is not trick.frame")
+    header = FrameHeader.from_wire(_unpack_map(bytes(parts[1]), "frame header"))
+    raw = parts[2]
+    if len(raw) != header.nbytes:
+        raise ProtocolError(
+            "size",
+            f"pixel part has {len(raw)} bytes, shape {list(header.shape)} x {header.dtype} "
+            f"needs {header.nbytes}",
+        )
+    pixels = np.frombuffer(raw, dtype=np.dtype(header.dtype)).reshape(header.shape)
+    if pixels.dtype.kind == "f" and not np.isfinite(pixels).all():
+        raise ProtocolError("nonfinite", "frame has NaN or inf pixels")
+    return header, pixels
+
+
+# --------------------------------------------------------------------------- daemon output
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateMsg:
+    """``focus.estimate``: one per accepted or rejected object frame."""
+
+    frame_seq: int
+    t: float
+    accepted: bool
+    reason: str | None
+    estimate_nm: float | None
+    raw_estimate_nm: float | None
+    latency_s: float
+    v: int = PROTOCOL_VERSION
+
+    def to_wire(self) -> dict[str, Any]:
+        return {
+            "v": self.v,
+            "frame_seq": int(self.frame_seq),
+            "t": float(self.t),
+            "accepted": bool(self.accepted),
+            "reason": self.reason,
+            "estimate_nm": None if self.estimate_nm is None else float(self.estimate_nm),
+            "raw_estimate_nm": (
+                None if self.raw_estimate_nm is None else float(self.raw_estimate_nm)
+            ),
+            "latency_s": float(self.latency_s),
+        }
+
+    @classmethod
+    def from_wire(cls, m: Mapping[str, Any]) -> EstimateMsg:
+        est = _opt(m, "estimate_nm", _NUM)
+        raw = _opt(m, "raw_estimate_nm", _NUM)
+        return cls(
+            v=_req(m, "v", int),
+            frame_seq=_req(m, "frame_seq", int),
+            t=float(_req(m, "t", _NUM)),
+            accepted=_req(m, "accepted", bool),
+            reason=_opt(m, "reason", str),
+            estimate_nm=None if est is None else float(est),
+            raw_estimate_nm=None if raw is None else float(raw),
+            latency_s=float(_req(m, "latency_s", _NUM)),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class OffsetMsg:
+    """``focus.offset``: one per loop update (every N accepted frames)."""
+
+    seq: int
+    t: float
+    state: LoopState
+    estimate_nm: float
+    estimate_err_nm: float
+    frames_used: int
+    frames_rejected: int
+    first_frame_seq: int
+    last_frame_seq: int
+    delta_nm: float
+    offset_nm: float
+    sodium_km: float
+    guards: tuple[str, ...]
+    model: str
+    v: int = PROTOCOL_VERSION
+
+    def to_wire(self) -> dict[str, Any]:
+        return {
+            "v": self.v,
+            "seq": int(self.seq),
+            "t": float(self.t),
+            "state": str(self.state),
+            "estimate_nm": float(self.estimate_nm),
+            "estimate_err_nm": float(self.estimate_err_nm),
+            "frames_used": int(self.frames_used),
+            "frames_rejected": int(self.frames_rejected),
+            "first_frame_seq": int(self.first_frame_seq),
+            "last_frame_seq": int(self.last_frame_seq),
+            "delta_nm": float(self.delta_nm),
+            "offset_nm": float(self.offset_nm),
+            "sodium_km": float(self.sodium_km),
+            "guards": list(self.guards),
+            "model": self.model,
+        }
+
+    @classmethod
+    def from_wire(cls, m: Mapping[str, Any]) -> OffsetMsg:
+        state_s = _req(m, "state", str)
+        try:
+            state = LoopState(state_s)
+        except ValueError:
+            raise ProtocolError("value", f"state {state_s!r} is not open, closed or hold") from None
+        guards = _req(m, "guards", (list, tuple))
+        if not all(isinstance(g, str) for g in guards):
+            raise ProtocolError("type", "guards must be a list of str")
+        return cls(
+            v=_req(m, "v", int),
+            seq=_req(m, "seq", int),
+            t=float(_req(m, "t", _NUM)),
+            state=state,
+            estimate_nm=float(_req(m, "estimate_nm", _NUM)),
+            estimate_err_nm=float(_req(m, "estimate_err_nm", _NUM)),
+            frames_used=_req(m, "frames_used", int),
+            frames_rejected=_req(m, "frames_rejected", int),
+            first_frame_seq=_req(m, "first_frame_seq", int),
+            last_frame_seq=_req(m, "last_frame_seq", int),
+            delta_nm=float(_req(m, "delta_nm", _NUM)),
+            offset_nm=float(_req(m, "offset_nm", _NUM)),
+            sodium_km=float(_req(m, "sodium_km", _NUM)),
+            guards=tuple(guards),
+            model=_req(m, "model", str),
+        )
+
+
+def encode_estimate(msg: EstimateMsg) -> list[bytes]:
+    """Two-part ``focus.estimate`` message."""
+    return [TOPIC_ESTIMATE, _pack(msg.to_wire())]
+
+
+def encode_offset(msg: OffsetMsg) -> list[bytes]:
+    """Two-part ``focus.offset`` message."""
+    return [TOPIC_OFFSET, _pack(msg.to_wire())]
+
+
+def decode_published(parts: Sequence[bytes]) -> EstimateMsg | OffsetMsg:
+    """Parse a message from the daemon's PUB socket (for clients and tests)."""
+    if len(parts) != 2:
+        raise ProtocolError("parts", f"published message has {len(parts)} parts, want 2")
+    topic = bytes(parts[0])
+    body = _unpack_map(bytes(parts[1]), topic.decode(errors="replace"))
+    if topic == TOPIC_ESTIMATE:
+        return EstimateMsg.from_wire(body)
+    if topic == TOPIC_OFFSET:
+        return OffsetMsg.from_wire(body)
+    raise ProtocolError("topic", f"unknown topic {topic[:32]!r}")
+
+
+def decode_offset(parts: Sequence[bytes]) -> OffsetMsg:
+    """Parse a ``focus.offset`` message (the bench simulator applies it)."""
+    msg = decode_published(parts)
+    if not isinstance(msg, OffsetMsg):
+        raise ProtocolError("topic", "expected focus.offset")
+    return msg
+
+
+# --------------------------------------------------------------------------- control
+
+
+class Command(StrEnum):
+    """Control-channel commands (protocol section 3)."""
+
+    STATUS = "status"
+    CLOSE = "close"
+    OPEN = "open"
+    HOLD = "hold"
+    RESET = "reset"
+    SET = "set"
+    BACKGROUND = "background"
+
+
+@dataclass(frozen=True, slots=True)
+class ControlRequest:
+    """A validated control request.
+
+    ``gain`` and ``frames_per_update`` are only meaningful for ``set``;
+    ``frames`` only for ``background``. Range checks that depend on the
+    daemon's configuration are left to the daemon; the protocol's own
+    ranges (0 < gain <= 1, frames_per_update >= 1, frames >= 1) are
+    enforced here.
+    """
+
+    cmd: Command
+    gain: float | None = None
+    frames_per_update: int | None = None
+    frames: int | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_wire(self) -> dict[str, Any]:
+        m: dict[str, Any] = {"cmd": str(self.cmd)}
+        if self.gain is not None:
+            m["gain"] = float(self.gain)
+        if self.frames_per_update is not None:
+            m["frames_per_update"] = int(self.frames_per_update)
+        if self.frames is not None:
+            m["frames"] = int(self.frames)
+        return m
+
+
+def encode_request(req: ControlRequest) -> bytes:
+    """MessagePack body of a control request."""
+    return _pack(req.to_wire())
+
+
+def decode_request(raw: bytes) -> ControlRequest:
+    """Parse and validate a control request; raises :class:`ProtocolError`."""
+    m = _unpack_map(raw, "control request")
+    cmd_s = _req(m, "cmd", str)
+    try:
+        cmd = Command(cmd_s)
+    except ValueError:
+        raise ProtocolError("cmd", f"unknown cmd {cmd_s!r}") from None
+    if cmd is Command.SET:
+        gain = _opt(m, "gain", _NUM)
+        fpu = _opt(m, "frames_per_update", int)
+        if gain is None and fpu is None:
+            raise ProtocolError("value", "set needs gain and/or frames_per_update")
+        if gain is not None and not (0.0 < float(gain) <= 1.0):
+            raise ProtocolError("value", f"gain must satisfy 0 < gain <= 1, got {gain}")
+        if fpu is not None and fpu < 1:
+            raise ProtocolError("value", f"frames_per_update must be >= 1, got {fpu}")
+        return ControlRequest(
+            cmd=cmd, gain=None if gain is None else float(gain), frames_per_update=fpu
+        )
+    if cmd is Command.BACKGROUND:
+        frames = _req(m, "frames", int)
+        if frames < 1:
+            raise ProtocolError("value", f"frames must be >= 1, got {frames}")
+        return ControlRequest(cmd=cmd, frames=frames)
+    return ControlRequest(cmd=cmd)
+
+
+def encode_reply(ok: bool, error: str | None = None, **fields: Any) -> bytes:
+    """MessagePack body of a control reply: ``ok`` and, when false, ``error``."""
+    m: dict[str, Any] = {"ok": bool(ok)}
+    if not ok:
+        m["error"] = error or "error"
+    m.update(fields)
+    return _pack(m)
+
+
+def decode_reply(raw: bytes) -> dict[str, Any]:
+    """Parse a control reply (for the CLI client and tests)."""
+    m = _unpack_map(raw, "control reply")
+    ok = _req(m, "ok", bool)
+    if not ok:
+        _req(m, "error", str)
+    return m

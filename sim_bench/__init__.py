@@ -1,0 +1,1 @@
+"""Fourier-optics simulator of the Keck I AO bench and the TRICK camera."""
