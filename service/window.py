@@ -83,7 +83,7 @@ def find_star(image: FloatImage, *, smooth_px: int = 3) -> tuple[int, int]:
     if total <= 0.0:
         return int(iy), int(ix)
     yy, xx = np.mgrid[y0:y1, x0:x1]
-    return int(round(float((yy * box).sum()) / total)), int(round(float((xx * box).sum()) / total))
+    return round(float((yy * box).sum()) / total), round(float((xx * box).sum()) / total)
 
 
 def extract_window(image: FloatImage, size_px: int, center: tuple[int, int]) -> FloatImage:
