@@ -1,0 +1,49 @@
+"""Shared command-line plumbing for ``sim-bench``, ``model-export`` and ``focusloop``.
+
+Each subcommand lives in its own module that exposes ``register(subparsers)``;
+the module's ``register`` adds its parser and sets ``func`` (a callable
+taking the parsed namespace and returning an exit code). Heavy imports happen
+inside ``func``, never at import time, so ``--help`` is instant.
+
+Errors that users can cause raise :class:`UserError`; the dispatcher prints
+them as one line, ``PROG: error: MESSAGE``, and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from typing import Final
+
+EXIT_USAGE: Final = 2
+
+
+class UserError(Exception):
+    """Bad input from the user: reported as one line, exit code 2."""
+
+
+def build_parser(prog: str, description: str, modules: Sequence[str]) -> argparse.ArgumentParser:
+    """The top-level parser, with one subcommand per module in ``modules``."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in modules:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def run_cli(
+    prog: str, description: str, modules: Sequence[str], argv: Sequence[str] | None = None
+) -> int:
+    """Parse ``argv``, run the chosen subcommand, and map errors to exit codes."""
+    parser = build_parser(prog, description, modules)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

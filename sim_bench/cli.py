@@ -1,0 +1,24 @@
+"""``sim-bench``: the simulated Keck I AO bench and TRICK camera."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from service.clitools import run_cli
+
+COMMANDS = (
+    "sim_bench.commands.generate",
+    "sim_bench.commands.ramp",
+    "sim_bench.commands.bench",
+    "sim_bench.commands.serve",
+    "sim_bench.commands.replay",
+)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``sim-bench``."""
+    return run_cli("sim-bench", __doc__ or "", COMMANDS, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
