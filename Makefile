@@ -32,7 +32,7 @@ slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
 demo: $(STAMP)
-	$(PY) -m service.demo
+	$(PY) -m sim_bench.demo
 
 bench: $(STAMP)
 	$(VENV)/bin/sim-bench bench

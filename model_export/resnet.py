@@ -1,0 +1,176 @@
+"""ResNet18 focus estimator, in the style of torchvision's ``resnet.py``.
+
+BasicBlock residual units in four stages of ``[2, 2, 2, 2]`` blocks, batch
+normalisation after every convolution, global average pooling, dropout and a
+linear regression head, as in the paper. Adapted to small, undersampled
+windows (32 px for TRICK in H): a 3x3 stem without max-pool, and a narrow
+width, so that one window costs a few MFLOPs and onnxruntime estimates it in
+well under 0.25 ms on one CPU thread (the daemon's budget).
+
+The first module is the input normalisation (divide each window by its total
+flux) and the last one scales the output to nm RMS, so both live inside the
+exported ONNX graph and the daemon feeds raw background-subtracted windows.
+"""
+
+from __future__ import annotations
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor, nn
+
+
+class ResNetConfig(BaseModel):
+    """Architecture of the focus estimator.
+
+    Attributes
+    ----------
+    width
+        Channels of the first stage; stages 2-4 double it each time.
+    layers
+        BasicBlocks per stage (ResNet18: ``(2, 2, 2, 2)``).
+    stem_stride
+        Stride of the 3x3 stem convolution (2 halves the cost of every stage).
+    dropout
+        Dropout probability before the head.
+    n_outputs
+        Output columns: 1 (focus) or 2 (focus, astigmatism).
+    target_scale_nm
+        The network is trained on ``label_nm / target_scale_nm``; the graph
+        multiplies back so that it outputs nm RMS.
+    flux_floor
+        Lower clamp of the window's total flux (ADU) before dividing, so that
+        an empty window cannot produce inf or NaN.
+    input_scale
+        Fixed factor applied after flux normalisation, so that a window of
+        ``w * w`` pixels has pixel values of order one.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    width: int = Field(default=16, ge=4, le=128)
+    layers: tuple[int, int, int, int] = (2, 2, 2, 2)
+    stem_stride: int = Field(default=2, ge=1, le=2)
+    dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
+    n_outputs: int = Field(default=1, ge=1, le=2)
+    target_scale_nm: float = Field(default=1000.0, gt=0)
+    flux_floor: float = Field(default=1.0, gt=0)
+    input_scale: float = Field(default=100.0, gt=0)
+
+
+class FluxNorm(nn.Module):
+    """Divide each window by its total flux (clamped), times a fixed scale.
+
+    The estimator must not depend on the star's brightness, only on the
+    shape of its PSF; doing this inside the graph keeps the daemon simple.
+    """
+
+    def __init__(self, *, flux_floor: float, scale: float) -> None:
+        super().__init__()
+        self.flux_floor = float(flux_floor)
+        self.scale = float(scale)
+
+    def forward(self, x: Tensor) -> Tensor:
+        total = x.sum(dim=(1, 2, 3), keepdim=True).clamp(min=self.flux_floor)
+        return x * (self.scale / total)
+
+
+def conv3x3(in_ch: int, out_ch: int, stride: int = 1) -> nn.Conv2d:
+    """3x3 convolution with padding, no bias (a batch norm follows)."""
+    return nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=stride, padding=1, bias=False)
+
+
+def conv1x1(in_ch: int, out_ch: int, stride: int = 1) -> nn.Conv2d:
+    """1x1 convolution, used for the projection shortcut."""
+    return nn.Conv2d(in_ch, out_ch, kernel_size=1, stride=stride, bias=False)
+
+
+class BasicBlock(nn.Module):
+    """Two 3x3 conv-BN layers with an identity (or 1x1 projection) shortcut."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = conv3x3(in_ch, out_ch, stride)
+        self.bn1 = nn.BatchNorm2d(out_ch)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = conv3x3(out_ch, out_ch)
+        self.bn2 = nn.BatchNorm2d(out_ch)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = nn.Sequential(conv1x1(in_ch, out_ch, stride), nn.BatchNorm2d(out_ch))
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class FocusResNet(nn.Module):
+    """Fully convolutional ResNet with global pooling: any window size works.
+
+    Input ``(batch, 1, w, w)`` float32 background-subtracted ADU; output
+    ``(batch, n_outputs)`` float32 nm RMS (column 0 focus, Noll Z4).
+    """
+
+    def __init__(self, config: ResNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.norm = FluxNorm(flux_floor=config.flux_floor, scale=config.input_scale)
+        self.conv1 = conv3x3(1, w, stride=config.stem_stride)
+        self.bn1 = nn.BatchNorm2d(w)
+        self.relu = nn.ReLU(inplace=True)
+        widths = (w, 2 * w, 4 * w, 8 * w)
+        strides = (1, 2, 2, 2)
+        stages: list[nn.Module] = []
+        in_ch = w
+        for out_ch, stride, n_blocks in zip(widths, strides, config.layers, strict=True):
+            blocks: list[nn.Module] = [BasicBlock(in_ch, out_ch, stride)]
+            blocks += [BasicBlock(out_ch, out_ch) for _ in range(n_blocks - 1)]
+            stages.append(nn.Sequential(*blocks))
+            in_ch = out_ch
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+        self.avgpool = nn.AdaptiveAvgPool2d(1)
+        self.dropout = nn.Dropout(config.dropout)
+        self.fc = nn.Linear(in_ch, config.n_outputs)
+        self.register_buffer(
+            "output_scale", torch.tensor(config.target_scale_nm, dtype=torch.float32)
+        )
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        # Zero-init the last BN of each block (torchvision's zero_init_residual):
+        # every block starts as the identity, which trains faster on small nets.
+        for m in self.modules():
+            if isinstance(m, BasicBlock):
+                nn.init.zeros_(m.bn2.weight)
+
+    def forward_scaled(self, x: Tensor) -> Tensor:
+        """Output in units of ``target_scale_nm`` (what the loss sees)."""
+        x = self.norm(x)
+        x = self.relu(self.bn1(self.conv1(x)))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        x = torch.flatten(self.avgpool(x), 1)
+        return self.fc(self.dropout(x))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.forward_scaled(x) * self.output_scale
+
+
+def resnet18_focus(config: ResNetConfig | None = None) -> FocusResNet:
+    """The ResNet18 (BasicBlock, [2, 2, 2, 2]) focus estimator."""
+    cfg = config or ResNetConfig()
+    if cfg.layers != (2, 2, 2, 2):
+        cfg = cfg.model_copy(update={"layers": (2, 2, 2, 2)})
+    return FocusResNet(cfg)
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,143 @@
+"""The FITS layout, the shared window extraction, the sodium formula and model metadata."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from service import fitsfiles as F
+from service import model_meta as M
+from service import sodium as S
+from service import window as W
+
+
+def _hdr(**kw: object) -> F.FileHeader:
+    base: dict[str, object] = {
+        "imagetyp": "OBJECT",
+        "exptime_s": 0.01,
+        "band": "K",
+        "pixscale_arcsec": 0.05,
+    }
+    base.update(kw)
+    return F.FileHeader(**base)  # type: ignore[arg-type]
+
+
+def test_uint16_cube_round_trip_uses_bzero(tmp_path: Path) -> None:
+    cube = (np.arange(2 * 3 * 5).reshape(2, 3, 5) + 65000).astype(np.uint16)
+    table = {"FOCUSNM": np.array([-10.0, 20.0]), "BATCH": np.array([4, 4])}
+    p = F.write_frame_file(tmp_path / "a.fits", cube, _hdr(focus_nm=5.0, mag=11.2), table)
+    with fits.open(p) as hdul:
+        assert hdul[0].header["BITPIX"] == 16 and hdul[0].header["BZERO"] == 32768
+        assert hdul[0].header["NAXIS1"] == 5  # NAXIS1 is x
+    f = F.read_frame_file(p)
+    np.testing.assert_array_equal(f.data, cube)
+    assert f.header.mag == 11.2 and f.kind.value == "object"
+    assert f.focus_nm(1) == 20.0  # the table overrides the header
+    assert f.table["BATCH"].dtype.isnative
+
+
+def test_2d_frame_reads_as_one_frame_and_header_focus(tmp_path: Path) -> None:
+    p = F.write_frame_file(tmp_path / "b.fits", np.ones((3, 4), np.float32), _hdr(focus_nm=7.0))
+    f = F.read_frame_file(p)
+    assert f.data.shape == (1, 3, 4) and f.focus_nm(0) == 7.0
+
+
+def test_directory_is_sorted_and_split(tmp_path: Path) -> None:
+    for name, typ in [("c.fits", "OBJECT"), ("a.fits", "DARK"), ("b.fits", "OBJECT")]:
+        F.write_frame_file(tmp_path / name, np.zeros((2, 2), np.int32), _hdr(imagetyp=typ))
+    (tmp_path / "notes.txt").write_text("ignored")
+    assert [p.name for p in F.list_frame_files(tmp_path)] == ["a.fits", "b.fits", "c.fits"]
+    bgs, objs = F.split_directory(tmp_path)
+    assert [f.path.name for f in bgs] == ["a.fits"]
+    assert [f.path.name for f in objs] == ["b.fits", "c.fits"]
+
+
+def test_bad_files_give_one_line_errors(tmp_path: Path) -> None:
+    (tmp_path / "junk.fits").write_bytes(b"not fits at all")
+    with pytest.raises(F.FitsLayoutError) as exc:
+        F.read_frame_file(tmp_path / "junk.fits")
+    assert "\n" not in str(exc.value)
+    fits.PrimaryHDU(np.zeros((2, 2))).writeto(tmp_path / "nokw.fits")
+    with pytest.raises(F.FitsLayoutError, match="IMAGETYP"):
+        F.read_frame_file(tmp_path / "nokw.fits")
+    with pytest.raises(F.FitsLayoutError, match="FILTER"):
+        _hdr(band="V")
+
+
+def test_write_is_atomic_and_refuses_overwrite(tmp_path: Path) -> None:
+    p = F.write_frame_file(tmp_path / "a.fits", np.zeros((2, 2), np.int32), _hdr())
+    with pytest.raises(F.FitsLayoutError, match="exists"):
+        F.write_frame_file(p, np.zeros((2, 2), np.int32), _hdr())
+    with pytest.raises(F.FitsLayoutError):
+        F.write_frame_file(tmp_path / "x.fits", np.zeros((2, 2)), _hdr(), {"FOCUSNM": [1, 2]})
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]  # no temporaries left
+
+
+def test_window_is_centred_on_the_star_and_background_removed() -> None:
+    rng = np.random.default_rng(1)
+    img = 1000.0 + rng.normal(0, 1, (40, 50))
+    yy, xx = np.mgrid[:40, :50]
+    img += 500.0 * np.exp(-((yy - 23) ** 2 + (xx - 31) ** 2) / 4.0)
+    bg = np.full((40, 50), 1000.0)
+    win = W.preprocess(img, window_px=16, background=bg)
+    assert win.shape == (16, 16) and win.dtype == np.float32
+    assert np.unravel_index(np.argmax(win), win.shape) == (8, 8)
+    assert abs(float(win.sum()) - 500.0 * 4.0 * np.pi) < 0.05 * 500.0 * 4.0 * np.pi
+
+
+def test_window_pads_at_the_edge_and_masks_bad_pixels() -> None:
+    img = np.zeros((10, 10), np.float32)
+    img[0, 0] = 50.0
+    img[5, 5] = 1e6
+    mask = np.zeros((10, 10), bool)
+    mask[5, 5] = True
+    win = W.preprocess(img, window_px=6, bad_pixel_mask=mask)
+    assert win[3, 3] == 50.0 and win.sum() == 50.0  # zero-padded, hot pixel removed
+
+
+def test_master_background_median_rejects_outliers() -> None:
+    frames = np.full((5, 3, 3), 10.0)
+    frames[2, 1, 1] = 1e5
+    np.testing.assert_allclose(W.master_background(frames), 10.0)
+
+
+def test_batch_shape_for_the_model() -> None:
+    out = W.preprocess_batch(np.ones((3, 20, 20)), window_px=8)
+    assert out.shape == (3, 1, 8, 8)
+
+
+def test_sodium_focus_matches_conventions() -> None:
+    a = S.sodium_focus_nm(np.array([88e3, 90e3, 92e3]))
+    # conventions.md: 88-92 km gives about +1092 to -1045 nm RMS
+    np.testing.assert_allclose(a, [1092.4, 0.0, -1044.9], atol=0.5)
+    np.testing.assert_allclose(S.sodium_altitude_m(a), [88e3, 90e3, 92e3])
+    assert S.sodium_change_km(float(a[0])) == pytest.approx(-2.0)
+
+
+def _meta(**kw: object) -> M.ModelMetadata:
+    base: dict[str, object] = {
+        "name": "t",
+        "band": "H",
+        "pixscale_arcsec": 0.0467,
+        "input_shape": (32, 32),
+        "scenario": "S4",
+        "valid_range_nm": (-1200.0, 1200.0),
+    }
+    base.update(kw)
+    return M.ModelMetadata(**base)  # type: ignore[arg-type]
+
+
+def test_model_metadata_round_trip_and_validation() -> None:
+    meta = _meta(metrics={"rmse_nm": 20.0})
+    assert M.parse_metadata(meta.to_props()) == meta
+    assert meta.window_px == 32
+    with pytest.raises(M.ModelMetadataError, match="not a focusloop model"):
+        M.parse_metadata({})
+    bad = meta.model_dump()
+    bad["valid_range_nm"] = (5.0, -5.0)
+    with pytest.raises(M.ModelMetadataError, match=r"valid_range_nm|lo < hi"):
+        M.parse_metadata({M.METADATA_KEY: M.ModelMetadata.model_construct(**bad).model_dump_json()})
+    assert M.model_id("ab" * 32) == "ab" * 6

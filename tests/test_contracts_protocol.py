@@ -1,0 +1,182 @@
+"""The wire protocol's schema: round trips and every rejection reason."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from service import protocol as P
+
+
+def _header(**kw: object) -> P.FrameHeader:
+    base: dict[str, object] = {
+        "seq": 7,
+        "t": 1.7e9,
+        "exptime_s": 0.01,
+        "shape": (4, 6),
+        "dtype": "<u2",
+        "kind": P.FrameKind.OBJECT,
+        "band": "H",
+        "pixscale_arcsec": 0.0467,
+    }
+    base.update(kw)
+    return P.FrameHeader(**base)  # type: ignore[arg-type]
+
+
+def _wire(**override: object) -> dict[str, object]:
+    m = _header().to_wire()
+    m.update(override)
+    return m
+
+
+def _parts(header_map: dict[str, object], pixels: bytes | None = None) -> list[bytes]:
+    raw = pixels if pixels is not None else np.zeros((4, 6), "<u2").tobytes()
+    return [P.TOPIC_FRAME, msgpack.packb(header_map), raw]
+
+
+@pytest.mark.parametrize("dtype", sorted(P.WIRE_DTYPES))
+def test_frame_round_trip_every_dtype(dtype: str) -> None:
+    h = _header(dtype=dtype, focus_nm=-123.5, source="test")
+    px = (np.arange(24).reshape(4, 6) * 3).astype(dtype)
+    got_h, got_px = P.decode_frame(P.encode_frame(h, px))
+    assert got_h == h
+    np.testing.assert_array_equal(got_px, px)
+    assert got_px.dtype == np.dtype(dtype)
+
+
+def test_frame_wire_keys_are_the_protocol_names() -> None:
+    m = _header(focus_nm=1.0).to_wire()
+    assert set(m) == {
+        "v", "seq", "t", "exptime", "shape", "dtype", "kind", "band", "pixscale", "focus_nm",
+    }  # fmt: skip
+    assert m["shape"] == [4, 6] and m["v"] == 1
+
+
+def test_unknown_keys_are_ignored() -> None:
+    h, _ = P.decode_frame(_parts(_wire(future_key={"a": 1})))
+    assert h.seq == 7
+
+
+@pytest.mark.parametrize(
+    ("parts", "reason"),
+    [
+        ([P.TOPIC_FRAME, msgpack.packb(_wire())], "parts"),
+        ([*_parts(_wire()), b"extra"], "parts"),
+        ([P.TOPIC_FRAME, b"\xc1not msgpack", b""], "header"),
+        ([P.TOPIC_FRAME, msgpack.packb([1, 2]), b""], "header"),
+        ([b"other", msgpack.packb(_wire()), b""], "topic"),
+    ],
+)
+def test_structural_rejections(parts: list[bytes], reason: str) -> None:
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode_frame(parts)
+    assert exc.value.reason == reason
+
+
+@pytest.mark.parametrize(
+    ("override", "reason"),
+    [
+        ({"v": 2}, "version"),
+        ({"seq": "7"}, "type"),
+        ({"seq": -1}, "value"),
+        ({"exptime": 0.0}, "value"),
+        ({"shape": [4]}, "shape"),
+        ({"shape": [4, 0]}, "shape"),
+        ({"shape": [4.0, 6]}, "shape"),
+        ({"dtype": ">u2"}, "dtype"),
+        ({"dtype": "<u8"}, "dtype"),
+        ({"kind": "flat"}, "kind"),
+        ({"band": "J"}, "band"),
+        ({"pixscale": -0.05}, "value"),
+        ({"pixscale": True}, "type"),
+        ({"focus_nm": "12"}, "type"),
+    ],
+)
+def test_header_rejections(override: dict[str, object], reason: str) -> None:
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode_frame(_parts(_wire(**override)))
+    assert exc.value.reason == reason
+
+
+def test_missing_key_is_rejected() -> None:
+    m = _wire()
+    del m["band"]
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode_frame(_parts(m))
+    assert exc.value.reason == "missing"
+
+
+def test_byte_count_must_match_shape_times_dtype() -> None:
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode_frame(_parts(_wire(), np.zeros(23, "<u2").tobytes()))
+    assert exc.value.reason == "size"
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nonfinite_pixels_are_rejected(bad: float) -> None:
+    px = np.ones((4, 6), "<f4")
+    px[2, 3] = bad
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode_frame(P.encode_frame(_header(dtype="<f4"), px))
+    assert exc.value.reason == "nonfinite"
+
+
+def test_published_messages_round_trip() -> None:
+    est = P.EstimateMsg(
+        frame_seq=3,
+        t=10.0,
+        accepted=False,
+        reason="low_flux",
+        estimate_nm=None,
+        raw_estimate_nm=None,
+        latency_s=0.001,
+    )
+    assert P.decode_published(P.encode_estimate(est)) == est
+    off = P.OffsetMsg(
+        seq=1,
+        t=11.0,
+        state=P.LoopState.CLOSED,
+        estimate_nm=12.0,
+        estimate_err_nm=1.5,
+        frames_used=10,
+        frames_rejected=2,
+        first_frame_seq=0,
+        last_frame_seq=11,
+        delta_nm=3.0,
+        offset_nm=3.0,
+        sodium_km=-0.01,
+        guards=("range_clip",),
+        model="0123456789ab",
+    )
+    assert P.decode_offset(P.encode_offset(off)) == off
+    assert set(off.to_wire()) >= {"first_frame_seq", "last_frame_seq", "sodium_km", "guards"}
+
+
+def test_control_requests() -> None:
+    req = P.decode_request(P.encode_request(P.ControlRequest(cmd=P.Command.SET, gain=0.5)))
+    assert req.cmd is P.Command.SET and req.gain == 0.5 and req.frames_per_update is None
+    assert P.decode_request(msgpack.packb({"cmd": "status", "x": 1})).cmd is P.Command.STATUS
+    bad = [
+        b"\xc1",
+        msgpack.packb({"nocmd": 1}),
+        msgpack.packb({"cmd": "explode"}),
+        msgpack.packb({"cmd": "set"}),
+        msgpack.packb({"cmd": "set", "gain": 0.0}),
+        msgpack.packb({"cmd": "set", "gain": 1.5}),
+        msgpack.packb({"cmd": "set", "frames_per_update": 0}),
+        msgpack.packb({"cmd": "background"}),
+        msgpack.packb({"cmd": "background", "frames": 0}),
+    ]
+    for raw in bad:
+        with pytest.raises(P.ProtocolError):
+            P.decode_request(raw)
+
+
+def test_reply_has_error_only_when_not_ok() -> None:
+    assert P.decode_reply(P.encode_reply(True, state="open")) == {"ok": True, "state": "open"}
+    err = P.decode_reply(P.encode_reply(False, "gain out of range"))
+    assert err == {"ok": False, "error": "gain out of range"}
+    assert math.isfinite(1.0)
