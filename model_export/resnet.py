@@ -112,6 +112,8 @@ class FocusResNet(nn.Module):
     ``(batch, n_outputs)`` float32 nm RMS (column 0 focus, Noll Z4).
     """
 
+    output_scale: Tensor
+
     def __init__(self, config: ResNetConfig) -> None:
         super().__init__()
         self.config = config
@@ -167,7 +169,7 @@ def resnet18_focus(config: ResNetConfig | None = None) -> FocusResNet:
     """The ResNet18 (BasicBlock, [2, 2, 2, 2]) focus estimator."""
     cfg = config or ResNetConfig()
     if cfg.layers != (2, 2, 2, 2):
-        cfg = cfg.model_copy(update={"layers": (2, 2, 2, 2)})
+        raise ValueError(f"ResNet18 has layers (2, 2, 2, 2), got {cfg.layers}")
     return FocusResNet(cfg)
 
 

@@ -19,7 +19,13 @@ from typing import Any
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.protocol import DEFAULT_CONTROL_ENDPOINT, Command, ControlRequest, decode_reply, encode_request
+from service.protocol import (
+    DEFAULT_CONTROL_ENDPOINT,
+    Command,
+    ControlRequest,
+    decode_reply,
+    encode_request,
+)
 
 
 class ControlClientConfig(BaseModel):
@@ -39,11 +45,11 @@ class ControlClientConfig(BaseModel):
     timeout_s: float = Field(default=2.0, gt=0, le=3600)
 
 
-class ControlTimeout(TimeoutError):
+class ControlTimeoutError(TimeoutError):
     """The daemon did not answer within the timeout."""
 
 
-class ControlRefused(RuntimeError):
+class ControlRefusedError(RuntimeError):
     """The daemon answered ``ok: false``; ``reply`` holds the whole reply map."""
 
     def __init__(self, reply: dict[str, Any]) -> None:
@@ -107,11 +113,11 @@ class ControlClient:
         req
             The request.
         check
-            Raise :class:`ControlRefused` when the reply has ``ok: false``.
+            Raise :class:`ControlRefusedError` when the reply has ``ok: false``.
 
         Raises
         ------
-        ControlTimeout
+        ControlTimeoutError
             No reply within ``config.timeout_s``; the socket is recreated.
         service.protocol.ProtocolError
             The reply is not a valid control reply.
@@ -120,18 +126,18 @@ class ControlClient:
         timeout_ms = max(1, round(self.config.timeout_s * 1000.0))  # zmq polls in ms
         try:
             if not sock.poll(timeout_ms, zmq.POLLOUT):
-                raise ControlTimeout(self._timeout_text())
+                raise ControlTimeoutError(self._timeout_text())
             sock.send(encode_request(req), zmq.NOBLOCK)
             if not sock.poll(timeout_ms, zmq.POLLIN):
-                raise ControlTimeout(self._timeout_text())
+                raise ControlTimeoutError(self._timeout_text())
             raw = sock.recv(zmq.NOBLOCK)
-        except (ControlTimeout, zmq.ZMQError):
+        except (ControlTimeoutError, zmq.ZMQError):
             # the REQ state machine now expects a recv that will never come
             self._discard()
             raise
         reply = decode_reply(raw)
         if check and not reply["ok"]:
-            raise ControlRefused(reply)
+            raise ControlRefusedError(reply)
         return reply
 
     def _timeout_text(self) -> str:

@@ -276,6 +276,22 @@ def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]
     return header, pixels
 
 
+def peek_frame_header(parts: Sequence[bytes]) -> FrameHeader | None:
+    """The valid header of a frame message that :func:`decode_frame` rejected, if any.
+
+    A frame whose header is valid but whose pixels are not (wrong byte count,
+    NaN or inf) still has a ``seq`` and a ``kind``; the daemon uses them to
+    track sequence gaps and to publish a rejected ``focus.estimate``.
+    Returns None when the header itself is missing or invalid.
+    """
+    if len(parts) < 2:
+        return None
+    try:
+        return FrameHeader.from_wire(_unpack_map(bytes(parts[1]), "frame header"))
+    except ProtocolError:
+        return None
+
+
 # --------------------------------------------------------------------------- daemon output
 
 

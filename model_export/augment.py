@@ -1,0 +1,111 @@
+"""Training augmentation that keeps the phase diversity's meaning.
+
+The focus sign is read from the orientation of the astigmatic elongation:
+with the Z6 diversity (cos 2 theta) a positive focus stretches the PSF along
+one axis and a negative focus along the other. The x-flip, the y-flip and
+the 180 degree rotation leave cos 2 theta unchanged, so they keep the label;
+a transpose or a 90 degree rotation maps cos 2 theta to -cos 2 theta, which
+looks like the opposite focus, so they are never used. Besides the allowed
+flips: sub-pixel shifts (the window centre is only good to a pixel), flux
+scaling, and extra Gaussian read noise for the noisy scenarios.
+
+Batched torch operations on ``(n, 1, w, w)`` windows; the random generator
+is injected.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor
+
+
+class AugmentConfig(BaseModel):
+    """Augmentation of training windows.
+
+    Attributes
+    ----------
+    flips
+        Random x-flip and y-flip (their product is the 180 degree rotation).
+    shift_px
+        Maximum sub-pixel shift along each axis, pixels (bilinear).
+    flux_scale
+        Range of the random flux factor.
+    extra_read_noise_adu
+        Maximum standard deviation of added Gaussian noise, ADU (0 for
+        noiseless scenarios; for noisy ones a fraction of the read noise, so
+        the data stay consistent with the scenario).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    flips: bool = True
+    shift_px: float = Field(default=0.0, ge=0, le=2)
+    flux_scale: tuple[float, float] = (0.8, 1.25)
+    extra_read_noise_adu: float = Field(default=0.0, ge=0)
+
+
+def flip_x(x: Tensor) -> Tensor:
+    """Mirror along x (last axis): theta -> pi - theta, cos 2 theta kept."""
+    return torch.flip(x, dims=(-1,))
+
+
+def flip_y(x: Tensor) -> Tensor:
+    """Mirror along y: theta -> -theta, cos 2 theta kept."""
+    return torch.flip(x, dims=(-2,))
+
+
+def rotate_180(x: Tensor) -> Tensor:
+    """Rotate by 180 degrees: theta -> theta + pi, cos 2 theta kept."""
+    return torch.flip(x, dims=(-2, -1))
+
+
+def transpose(x: Tensor) -> Tensor:
+    """FORBIDDEN: swaps x and y, cos 2 theta -> -cos 2 theta (flips the focus sign)."""
+    return x.transpose(-2, -1)
+
+
+ALLOWED_TRANSFORMS = (flip_x, flip_y, rotate_180)
+FORBIDDEN_TRANSFORMS = (transpose,)
+
+
+def subpixel_shift(x: Tensor, shift_yx_px: Tensor) -> Tensor:
+    """Shift each window by ``shift_yx_px[i] = (dy, dx)`` pixels, bilinear, zero fill."""
+    n, _, h, w = x.shape
+    theta = torch.zeros(n, 2, 3, dtype=x.dtype, device=x.device)
+    theta[:, 0, 0] = 1.0
+    theta[:, 1, 1] = 1.0
+    # affine_grid works in [-1, 1] coordinates: one pixel is 2 / size; the grid
+    # samples the input at (out - shift), which moves the content by +shift.
+    theta[:, 0, 2] = -2.0 * shift_yx_px[:, 1] / w
+    theta[:, 1, 2] = -2.0 * shift_yx_px[:, 0] / h
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def augment(x: Tensor, config: AugmentConfig, generator: torch.Generator) -> Tensor:
+    """One random augmentation per window of ``x`` ``(n, 1, w, w)``; labels unchanged."""
+    n = x.shape[0]
+
+    def uniform(*shape: int) -> Tensor:
+        return torch.rand(*shape, generator=generator, dtype=x.dtype)
+
+    out = x
+    if config.flips:
+        fx = (uniform(n) < 0.5).view(n, 1, 1, 1)
+        fy = (uniform(n) < 0.5).view(n, 1, 1, 1)
+        out = torch.where(fx, flip_x(out), out)
+        out = torch.where(fy, flip_y(out), out)
+    if config.shift_px > 0:
+        shift = (uniform(n, 2) * 2.0 - 1.0) * config.shift_px
+        out = subpixel_shift(out, shift)
+    lo, hi = config.flux_scale
+    if hi > lo:
+        # log-uniform, so that the scale is symmetric about 1
+        log_s = torch.log(torch.tensor(lo)) + uniform(n) * (torch.log(torch.tensor(hi / lo)))
+        out = out * torch.exp(log_s).view(n, 1, 1, 1)
+    if config.extra_read_noise_adu > 0:
+        sigma = uniform(n).view(n, 1, 1, 1) * config.extra_read_noise_adu
+        out = out + sigma * torch.randn(out.shape, generator=generator, dtype=x.dtype)
+    return out

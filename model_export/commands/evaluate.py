@@ -1,0 +1,67 @@
+"""``model-export evaluate``: score an exported model on a data set or a ramp."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``evaluate`` subcommand."""
+    p = subparsers.add_parser(
+        "evaluate",
+        help="score an ONNX model (R2, RMSE, bias, slope; JSON + plots)",
+        description=(
+            "Estimate every exposure of a data set (or each step of a ramp) with the "
+            "exported model and write report.json and the paper's plots."
+        ),
+    )
+    p.add_argument("--model", type=Path, required=True, help="exported .onnx model")
+    p.add_argument("--data", type=Path, required=True, help="data set or ramp directory")
+    p.add_argument("--ramp", action="store_true", help="a ramp: score per step (implies averaging)")
+    p.add_argument(
+        "--average-cubes", action="store_true",
+        help="estimate each file once from its background-removed average",
+    )  # fmt: skip
+    p.add_argument("--label", help="name used in the plots' file names (default: data dir name)")
+    p.add_argument("--out", type=Path, required=True, help="report directory")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate and print the scores."""
+    from model_export.data import DataError
+    from model_export.evaluate import evaluate, write_report
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+    from service.model_meta import ModelMetadataError
+
+    if not args.model.is_file():
+        raise UserError(f"--model: {args.model} is not a file")
+    if not args.data.is_dir():
+        raise UserError(f"--data: {args.data} is not a directory")
+    average = bool(args.ramp or args.average_cubes)
+    try:
+        ev, meta, ds = evaluate(args.model, args.data, average_cubes=average)
+    except ModelMetadataError as exc:
+        raise UserError(f"--model: {exc}") from None
+    except (DataError, FitsLayoutError, ValueError) as exc:
+        raise UserError(f"--data: {exc}") from None
+    if ds.band != meta.band or abs(ds.pixscale_arcsec - meta.pixscale_arcsec) > 1e-3:
+        print(
+            f"note: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px, model {meta.band} "
+            f"{meta.pixscale_arcsec:.4f} arcsec/px"
+        )
+    label = args.label or args.data.resolve().name
+    path = write_report(args.out, ev, meta, ds, label=label, extra={"data": str(args.data)})
+    s = ev.scores
+    print(
+        f"{label}: n={s.n} (excluded {ev.n_excluded} training/validation exposures)  "
+        f"R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}  "
+        f"| mean-removed R2 {s.r2_mean_removed:.4f} RMSE {s.rmse_mean_removed_nm:.1f} nm"
+    )
+    if ev.monotonic_range_nm is not None:
+        lo, hi = ev.monotonic_range_nm
+        print(f"monotonic over {lo:.0f} .. {hi:.0f} nm")
+    print(f"report: {path}")
+    return 0

@@ -1,0 +1,234 @@
+"""Load a simulated data set, cut the model's windows, and split it by batch.
+
+Every window comes from :func:`service.window.preprocess_batch` with the
+master background of the directory's background files, exactly as the
+daemon does it. Exposures of one simulation batch share an atmosphere, so
+the 80/20 train/test split is made over the ``BATCH`` column, never over
+exposures; the validation split used for model selection is carved out of
+the training batches only.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.fitsfiles import FrameFile, split_directory
+from service.window import master_background, preprocess_batch
+
+# Windows: 1.5 arcsec at 1/3 Nyquist in H (32 px of 46.7 mas), as the daemon's
+# spec; at Nyquist (15.6 mas) 48 px = 0.75 arcsec holds the defocused core
+# (blur radius about 0.26 arcsec at 1000 nm RMS) at a reasonable cost.
+WINDOW_UNDERSAMPLED_PX = 32
+WINDOW_NYQUIST_PX = 48
+NYQUIST_LIMIT_ARCSEC = 0.03
+
+
+def default_window_px(pixscale_arcsec: float) -> int:
+    """The model window for a detector pixel scale (arcsec/px)."""
+    if pixscale_arcsec < NYQUIST_LIMIT_ARCSEC:
+        return WINDOW_NYQUIST_PX
+    return WINDOW_UNDERSAMPLED_PX
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Preprocessed windows and their truth.
+
+    Attributes
+    ----------
+    windows
+        ``(n, 1, w, w)`` float32, background-subtracted ADU.
+    focus_nm
+        True focus (Noll Z4), nm RMS.
+    astig_nm
+        True astigmatism (``ASTIGNM``), nm RMS; NaN where absent.
+    batch
+        Simulation batch of each exposure.
+    seed
+        Data set seed of each exposure (``SEED``; -1 where absent).
+    band, pixscale_arcsec
+        Camera of the data set.
+    read_noise_adu
+        Read noise of the camera, ADU (0 for noiseless scenarios).
+    scenario
+        ``SCENARIO`` header keyword, if the writer gave one.
+    source
+        Resolved path of the directory.
+    """
+
+    windows: npt.NDArray[np.float32]
+    focus_nm: npt.NDArray[np.float64]
+    astig_nm: npt.NDArray[np.float64]
+    batch: npt.NDArray[np.int64]
+    seed: npt.NDArray[np.int64]
+    band: str
+    pixscale_arcsec: float
+    read_noise_adu: float = 0.0
+    scenario: str | None = None
+    source: str = ""
+
+    def __len__(self) -> int:
+        return int(self.focus_nm.shape[0])
+
+    def subset(self, mask: npt.NDArray[np.bool_]) -> Dataset:
+        """The exposures where ``mask`` is True."""
+        return Dataset(
+            windows=self.windows[mask],
+            focus_nm=self.focus_nm[mask],
+            astig_nm=self.astig_nm[mask],
+            batch=self.batch[mask],
+            seed=self.seed[mask],
+            band=self.band,
+            pixscale_arcsec=self.pixscale_arcsec,
+            read_noise_adu=self.read_noise_adu,
+            scenario=self.scenario,
+            source=self.source,
+        )
+
+    def keys(self) -> npt.NDArray[np.int64]:
+        """``(n, 2)`` (seed, batch) pairs: what identifies an atmosphere."""
+        return np.stack([self.seed, self.batch], axis=1)
+
+
+class DataError(ValueError):
+    """A data set directory that cannot be used (one-line message)."""
+
+
+def _column(f: FrameFile, name: str, default: float) -> npt.NDArray[np.float64]:
+    col = f.table.get(name)
+    if col is None:
+        return np.full(f.n_frames, default, dtype=np.float64)
+    return np.asarray(col, dtype=np.float64)
+
+
+def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
+    col = f.table.get("FOCUSNM")
+    if col is not None:
+        return np.asarray(col, dtype=np.float64)
+    if f.header.focus_nm is None:
+        raise DataError(f"{f.path.name}: no FOCUSNM (table column or header): not labelled data")
+    return np.full(f.n_frames, f.header.focus_nm, dtype=np.float64)
+
+
+def load_dataset(
+    directory: str | os.PathLike[str], *, window_px: int | None = None, average_cubes: bool = False
+) -> Dataset:
+    """Read a ``fits-frames.md`` directory and preprocess every object frame.
+
+    Parameters
+    ----------
+    directory
+        Data set or ramp directory.
+    window_px
+        Model window side, pixels; default :func:`default_window_px`.
+    average_cubes
+        Replace each object file by the average of its frames (the paper's
+        on-bench ramp method: one estimate per focus step from the
+        background-removed average of its shots).
+    """
+    d = Path(directory)
+    if not d.is_dir():
+        raise DataError(f"data directory {d} does not exist")
+    bgs, objs = split_directory(d)
+    if not objs:
+        raise DataError(f"{d}: no OBJECT frames")
+    band, pixscale = objs[0].header.band, objs[0].header.pixscale_arcsec
+    for f in objs[1:]:
+        if f.header.band != band or not np.isclose(f.header.pixscale_arcsec, pixscale):
+            raise DataError(f"{f.path.name}: band/pixel scale differ from {objs[0].path.name}")
+    w = window_px or default_window_px(pixscale)
+    background = None
+    if bgs:
+        background = master_background(np.concatenate([b.data for b in bgs], axis=0))
+    windows, focus, astig, batch, seed = [], [], [], [], []
+    for i, f in enumerate(objs):
+        truth = _focus(f)
+        a = _column(f, "ASTIGNM", np.nan)
+        bt = _column(f, "BATCH", i).astype(np.int64)
+        sd = _column(f, "SEED", -1).astype(np.int64)
+        data = f.data.astype(np.float32)
+        if average_cubes:
+            data = data.mean(axis=0, keepdims=True)
+            truth, a, bt, sd = truth.mean(keepdims=True), a.mean(keepdims=True), bt[:1], sd[:1]
+        windows.append(preprocess_batch(data, window_px=w, background=background))
+        focus.append(truth)
+        astig.append(a)
+        batch.append(bt)
+        seed.append(sd)
+    h = objs[0].header
+    rdn_adu = (h.rdnoise_e or 0.0) / (h.gain_e_per_adu or 1.0)
+    scen = h.extra.get("SCENARIO")
+    return Dataset(
+        windows=np.concatenate(windows),
+        focus_nm=np.concatenate(focus),
+        astig_nm=np.concatenate(astig),
+        batch=np.concatenate(batch),
+        seed=np.concatenate(seed),
+        band=band,
+        pixscale_arcsec=float(pixscale),
+        read_noise_adu=float(rdn_adu),
+        scenario=str(scen).strip() if scen is not None else None,
+        source=str(d.resolve()),
+    )
+
+
+class SplitConfig(BaseModel):
+    """How a data set is split by simulation batch.
+
+    Attributes
+    ----------
+    test_fraction
+        Fraction of the batches held out for the test split (never trained on
+        nor used for selection).
+    val_fraction
+        Fraction of the remaining (training) batches used for validation
+        (early stopping and checkpoint choice).
+    seed
+        Seed of the permutation of the batch ids.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    test_fraction: float = Field(default=0.2, gt=0, lt=1)
+    val_fraction: float = Field(default=0.1, gt=0, lt=1)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Split:
+    """Batch ids of each split (sorted)."""
+
+    train: tuple[int, ...]
+    val: tuple[int, ...]
+    test: tuple[int, ...]
+
+
+def split_batches(batch_ids: npt.ArrayLike, config: SplitConfig) -> Split:
+    """Deterministic train/val/test split of the distinct batch ids.
+
+    Needs at least 3 batches; each split gets at least one.
+    """
+    ids = np.unique(np.asarray(batch_ids, dtype=np.int64))
+    if ids.size < 3:
+        raise DataError(f"need at least 3 simulation batches to split, got {ids.size}")
+    perm = np.random.default_rng(config.seed).permutation(ids)
+    n_test = min(max(1, round(config.test_fraction * ids.size)), ids.size - 2)
+    test, rest = perm[:n_test], perm[n_test:]
+    n_val = min(max(1, round(config.val_fraction * rest.size)), rest.size - 1)
+    val, train = rest[:n_val], rest[n_val:]
+
+    def as_tuple(a: npt.NDArray[np.int64]) -> tuple[int, ...]:
+        return tuple(int(v) for v in np.sort(a))
+
+    return Split(train=as_tuple(train), val=as_tuple(val), test=as_tuple(test))
+
+
+def in_batches(ds: Dataset, batches: tuple[int, ...]) -> npt.NDArray[np.bool_]:
+    """Mask of the exposures whose batch is in ``batches``."""
+    return np.isin(ds.batch, np.asarray(batches, dtype=np.int64))

@@ -1,0 +1,132 @@
+"""Score an exported model on a data set or a ramp, as the paper's Table 4.
+
+Data sets are scored per exposure; ramps (``average_cubes``) per focus step,
+from the background-removed average of the step's shots, and reported both
+raw and with the mean error removed. Exposures from the model's own
+training or validation batches are always excluded, so scoring the
+training scenario's directory scores its test split only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from model_export.data import Dataset, load_dataset
+from model_export.export import onnx_session, predict_onnx
+from model_export.metrics import Scores, monotonic_range, score, step_means
+from model_export.plots import plot_prediction, plot_residuals
+from service.model_meta import ModelMetadata, read_metadata
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Truth, estimates and scores of one evaluation."""
+
+    true_nm: npt.NDArray[np.float64]
+    pred_nm: npt.NDArray[np.float64]
+    scores: Scores
+    n_excluded: int
+    monotonic_range_nm: tuple[float, float] | None
+
+
+def training_keys(meta: ModelMetadata, ds: Dataset) -> npt.NDArray[np.int64]:
+    """``(k, 2)`` (seed, batch) pairs of ``ds``'s data set that the model trained or selected on.
+
+    A training data set is recognised by its directory, or by its
+    ``SCENARIO`` header keyword together with a shared seed (a copy).
+    """
+    keys: list[list[int]] = []
+    seeds = {int(s) for s in np.unique(ds.seed)}
+    for entry in meta.recipe.get("data", []):
+        same_dir = entry.get("source") == ds.source
+        scen = entry.get("header_scenario") or ""
+        same_scen = bool(scen) and scen == ds.scenario and bool(seeds & set(entry.get("seeds", [])))
+        if same_dir or same_scen:
+            keys += list(entry.get("train_keys", [])) + list(entry.get("val_keys", []))
+    return np.asarray(keys, dtype=np.int64).reshape(-1, 2)
+
+
+def exclude_training(ds: Dataset, meta: ModelMetadata) -> tuple[Dataset, int]:
+    """Drop exposures of the model's training/validation batches; returns (kept, n dropped)."""
+    keys = training_keys(meta, ds)
+    if keys.size == 0:
+        return ds, 0
+    k = ds.keys()
+    used = (k[:, None, :] == keys[None, :, :]).all(axis=2).any(axis=1)
+    return ds.subset(~used), int(used.sum())
+
+
+def evaluate(
+    model_path: str | os.PathLike[str],
+    data_dir: str | os.PathLike[str],
+    *,
+    average_cubes: bool = False,
+    threads: int = 2,
+) -> tuple[Evaluation, ModelMetadata, Dataset]:
+    """Estimate every exposure (or step average) of ``data_dir`` and score it."""
+    sess = onnx_session(model_path, threads=threads)
+    meta = read_metadata(sess, where=str(model_path))
+    ds = load_dataset(data_dir, window_px=meta.window_px, average_cubes=average_cubes)
+    ds, n_excluded = exclude_training(ds, meta)
+    if len(ds) == 0:
+        raise ValueError(f"{data_dir}: every exposure was used in training or validation")
+    pred = predict_onnx(sess, ds.windows)[:, 0]
+    steps, means = step_means(ds.focus_nm, pred)
+    mono: tuple[float, float] | None = None
+    is_ramp = average_cubes or steps.size < len(ds)  # repeated focus steps
+    if is_ramp and steps.size >= 2 and steps[0] <= 0.0 <= steps[-1]:
+        try:
+            mono = monotonic_range(steps, means)
+        except ValueError:
+            mono = None  # not increasing across 0: no valid interval
+    ev = Evaluation(ds.focus_nm, pred, score(ds.focus_nm, pred), n_excluded, mono)
+    return ev, meta, ds
+
+
+def write_report(
+    out_dir: str | os.PathLike[str],
+    ev: Evaluation,
+    meta: ModelMetadata,
+    ds: Dataset,
+    *,
+    label: str,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """``report.json`` plus ``eval_<label>_prediction.png`` and ``eval_<label>_residuals.png``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    s = ev.scores
+    title = (
+        f"{label}: model {meta.name} ({meta.scenario}); "
+        f"R$^2$ {s.r2:.3f}, RMSE {s.rmse_nm:.1f} nm (mean-removed {s.rmse_mean_removed_nm:.1f})"
+    )
+    plot_prediction(
+        ev.true_nm, ev.pred_nm, out / f"eval_{label}_prediction.png",
+        title=title, valid_range_nm=meta.valid_range_nm,
+    )  # fmt: skip
+    plot_residuals(ev.true_nm, ev.pred_nm, out / f"eval_{label}_residuals.png", title=title)
+    report = {
+        "label": label,
+        "model": meta.name,
+        "model_scenario": meta.scenario,
+        "model_band": meta.band,
+        "model_pixscale_arcsec": meta.pixscale_arcsec,
+        "data_band": ds.band,
+        "data_pixscale_arcsec": ds.pixscale_arcsec,
+        "n_excluded_training": ev.n_excluded,
+        "scores": s.as_dict(),
+        "monotonic_range_nm": list(ev.monotonic_range_nm) if ev.monotonic_range_nm else None,
+        "valid_range_nm": list(meta.valid_range_nm),
+        **(extra or {}),
+    }
+    path = out / "report.json"
+    path.write_text(json.dumps(report, indent=2))
+    np.savez(out / "predictions.npz", true_nm=ev.true_nm, pred_nm=ev.pred_nm)
+    return path

@@ -1,0 +1,130 @@
+"""ONNX export with the focusloop metadata, and the export check.
+
+The graph takes ``(batch, 1, w, w)`` float32 background-subtracted windows
+(dynamic batch axis) and returns ``(batch, n_outputs)`` float32 nm RMS; the
+flux normalisation and the output scaling are inside it. The
+:class:`service.model_meta.ModelMetadata` is stored as JSON in the ONNX
+``metadata_props``. The check compares onnxruntime with torch on real
+windows.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from model_export.resnet import FocusResNet
+from service.model_meta import ModelMetadata, read_metadata
+
+OPSET = 17
+
+
+class ExportCheckError(RuntimeError):
+    """onnxruntime and torch disagree beyond the tolerance."""
+
+
+def git_revision(directory: str | os.PathLike[str] | None = None) -> str:
+    """``git rev-parse HEAD`` of ``directory`` (default: this package), 'unknown' if none."""
+    where = Path(directory) if directory else Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: ModelMetadata) -> Path:
+    """Write ``model`` as ONNX with ``meta`` embedded; atomic (temp file then rename)."""
+    import onnx
+
+    dest = Path(out_path)
+    if not dest.parent.is_dir():
+        raise FileNotFoundError(f"output directory {dest.parent} does not exist")
+    model = model.eval()
+    ny, nx = meta.input_shape
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        with warnings.catch_warnings():
+            # The TorchScript exporter is deprecated in favour of dynamo, which
+            # needs onnxscript (not installed); it is still the supported path here.
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                model,
+                (torch.zeros(1, 1, ny, nx),),
+                str(tmp),
+                input_names=[meta.input_name],
+                output_names=[meta.output_name],
+                dynamic_axes={meta.input_name: {0: "batch"}, meta.output_name: {0: "batch"}},
+                opset_version=OPSET,
+                dynamo=False,
+                do_constant_folding=True,
+            )
+        proto = onnx.load(str(tmp))
+        for key, value in meta.to_props().items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
+        proto.producer_name = "focusloop model-export"
+        onnx.checker.check_model(proto)
+        onnx.save(proto, str(tmp))
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return dest
+
+
+def onnx_session(path: str | os.PathLike[str], threads: int = 1) -> object:
+    """An onnxruntime CPU session (``threads`` intra-op threads)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def predict_onnx(
+    session: object, windows: npt.NDArray[np.float32], batch: int = 256
+) -> npt.NDArray[np.float64]:
+    """Run the exported model over ``(n, 1, w, w)`` windows; ``(n, n_outputs)`` nm."""
+    meta = read_metadata(session)
+    out = []
+    for i in range(0, windows.shape[0], batch):
+        chunk = np.ascontiguousarray(windows[i : i + batch], dtype=np.float32)
+        out.append(session.run(None, {meta.input_name: chunk})[0])  # type: ignore[attr-defined]
+    return np.concatenate(out).astype(np.float64)
+
+
+def check_export(
+    model: FocusResNet,
+    path: str | os.PathLike[str],
+    windows: npt.NDArray[np.float32],
+    *,
+    rtol: float = 1e-4,
+) -> float:
+    """Max relative difference between onnxruntime and torch on ``windows``.
+
+    The difference is relative to the largest torch output (so that
+    near-zero focus values do not blow it up). Raises
+    :class:`ExportCheckError` above ``rtol``.
+    """
+    model = model.eval()
+    with torch.no_grad():
+        ref = model(torch.from_numpy(np.ascontiguousarray(windows))).numpy().astype(np.float64)
+    got = predict_onnx(onnx_session(path), windows)
+    scale = max(float(np.max(np.abs(ref))), 1e-12)
+    rel = float(np.max(np.abs(got - ref)) / scale)
+    if not rel <= rtol:
+        raise ExportCheckError(f"onnxruntime differs from torch by {rel:.2e} (relative) > {rtol}")
+    return rel

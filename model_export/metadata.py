@@ -1,0 +1,59 @@
+"""Build the :class:`service.model_meta.ModelMetadata` of an exported model."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from service.model_meta import ModelMetadata
+
+
+def metadata_from_checkpoint(
+    ckpt: dict[str, Any],
+    *,
+    name: str,
+    metrics: dict[str, float],
+    valid_range_nm: tuple[float, float],
+    git_revision: str,
+    extra_recipe: dict[str, Any] | None = None,
+) -> ModelMetadata:
+    """Metadata of a trained checkpoint: camera, window, recipe, seeds, metrics, range."""
+    info = ckpt["info"]
+    w = int(info["window_px"])
+    n_out = int(ckpt["resnet_config"]["n_outputs"])
+    outputs = ("focus_nm", "astig_nm")[:n_out]
+    last = info["data"][-1]
+    recipe = {
+        "architecture": "ResNet18 (BasicBlock [2,2,2,2]), 3x3 stem, flux-normalised input",
+        "resnet": ckpt["resnet_config"],
+        "train": ckpt["train_config"],
+        "augment": ckpt["augment_config"],
+        "split_config": info["split_config"],
+        "curriculum": info["curriculum"],
+        "epochs_run": int(ckpt["epoch"]),
+        "best_epoch": int(ckpt["best_epoch"]),
+        "train_wall_s": float(sum(h["time_s"] for h in ckpt["history"])),
+        "params": info["params"],
+        "mflops_per_window": info["mflops_per_window"],
+        "data": info["data"],
+        # Flat copies for :func:`model_export.evaluate.exclude_training`.
+        "train_keys": last["train_keys"],
+        "val_keys": last["val_keys"],
+        "test_keys": last["test_keys"],
+        **(extra_recipe or {}),
+    }
+    seeds = sorted({int(s) for entry in info["data"] for s in entry["seeds"]})
+    return ModelMetadata(
+        name=name,
+        band=info["band"],
+        pixscale_arcsec=float(info["pixscale_arcsec"]),
+        input_shape=(w, w),
+        outputs=outputs,
+        scenario=">".join(info["curriculum"]),
+        recipe=recipe,
+        dataset_seeds=seeds,
+        git_revision=git_revision,
+        metrics=metrics,
+        valid_range_nm=valid_range_nm,
+        created_utc=dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    )

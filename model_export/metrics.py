@@ -1,0 +1,139 @@
+"""Scores of a focus estimator, as in the paper's Table 4.
+
+Pure functions on arrays of true and predicted focus (nm RMS). "Mean
+removed" scores subtract the mean prediction error first, as the paper does
+for the on-bench ramps (an uncalibrated focus offset between TRICK and the
+bench's own wavefront sensor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.ArrayLike
+
+
+def _pair(true_nm: Array, pred_nm: Array) -> tuple[npt.NDArray[np.float64], ...]:
+    t = np.asarray(true_nm, dtype=np.float64).ravel()
+    p = np.asarray(pred_nm, dtype=np.float64).ravel()
+    if t.shape != p.shape or t.size == 0:
+        raise ValueError(f"true and predicted must be equal, non-empty: {t.shape} vs {p.shape}")
+    return t, p
+
+
+def rmse(true_nm: Array, pred_nm: Array) -> float:
+    """Root-mean-square error, nm."""
+    t, p = _pair(true_nm, pred_nm)
+    return float(np.sqrt(np.mean((p - t) ** 2)))
+
+
+def bias(true_nm: Array, pred_nm: Array) -> float:
+    """Mean of prediction - truth, nm."""
+    t, p = _pair(true_nm, pred_nm)
+    return float(np.mean(p - t))
+
+
+def r2(true_nm: Array, pred_nm: Array) -> float:
+    """Coefficient of determination 1 - SS_res / SS_tot (NaN for constant truth)."""
+    t, p = _pair(true_nm, pred_nm)
+    ss_tot = float(np.sum((t - t.mean()) ** 2))
+    if ss_tot == 0.0:
+        return float("nan")
+    return 1.0 - float(np.sum((p - t) ** 2)) / ss_tot
+
+
+def slope(true_nm: Array, pred_nm: Array) -> float:
+    """Least-squares slope of prediction against truth (1 is ideal)."""
+    t, p = _pair(true_nm, pred_nm)
+    var = float(np.sum((t - t.mean()) ** 2))
+    if var == 0.0:
+        return float("nan")
+    return float(np.sum((t - t.mean()) * (p - p.mean())) / var)
+
+
+def remove_mean(true_nm: Array, pred_nm: Array) -> npt.NDArray[np.float64]:
+    """Predictions with the mean error removed (their mean becomes the truth's)."""
+    t, p = _pair(true_nm, pred_nm)
+    return p - p.mean() + t.mean()
+
+
+@dataclass(frozen=True)
+class Scores:
+    """R^2, RMSE (nm), bias (nm) and slope, raw and mean-removed."""
+
+    n: int
+    r2: float
+    rmse_nm: float
+    bias_nm: float
+    slope: float
+    r2_mean_removed: float
+    rmse_mean_removed_nm: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+def score(true_nm: Array, pred_nm: Array) -> Scores:
+    """All scores of one evaluation."""
+    t, p = _pair(true_nm, pred_nm)
+    pm = remove_mean(t, p)
+    return Scores(
+        n=int(t.size),
+        r2=r2(t, p),
+        rmse_nm=rmse(t, p),
+        bias_nm=bias(t, p),
+        slope=slope(t, p),
+        r2_mean_removed=r2(t, pm),
+        rmse_mean_removed_nm=rmse(t, pm),
+    )
+
+
+def step_means(
+    true_nm: Array, pred_nm: Array
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Distinct true focus steps (sorted) and the mean prediction at each."""
+    t, p = _pair(true_nm, pred_nm)
+    steps, inverse = np.unique(t, return_inverse=True)
+    sums = np.bincount(inverse, weights=p)
+    counts = np.bincount(inverse)
+    return steps, sums / counts
+
+
+def monotonic_range(steps_nm: Array, mean_pred_nm: Array) -> tuple[float, float]:
+    """Largest interval of steps containing 0 over which the response strictly increases.
+
+    Parameters
+    ----------
+    steps_nm
+        Sorted, distinct true focus of each ramp step, nm; must bracket 0.
+    mean_pred_nm
+        Mean prediction at each step, nm.
+
+    Returns
+    -------
+    ``(lo, hi)``: the first and last steps of the interval, nm.
+    """
+    s = np.asarray(steps_nm, dtype=np.float64)
+    m = np.asarray(mean_pred_nm, dtype=np.float64)
+    if s.shape != m.shape or s.size < 2:
+        raise ValueError("steps and mean predictions must be equal arrays of >= 2 steps")
+    if np.any(np.diff(s) <= 0):
+        raise ValueError("steps must be sorted and distinct")
+    if not s[0] <= 0.0 <= s[-1]:
+        raise ValueError(f"the ramp {s[0]:.0f}..{s[-1]:.0f} nm does not contain 0")
+    # Start from the segment that contains 0 (the step at or just below 0).
+    i0 = int(np.searchsorted(s, 0.0, side="right")) - 1
+    i0 = min(max(i0, 0), s.size - 2)
+    if not m[i0 + 1] > m[i0]:
+        raise ValueError(
+            f"the mean response does not increase between {s[i0]:.0f} and {s[i0 + 1]:.0f} nm"
+        )
+    lo, hi = i0, i0 + 1
+    while lo > 0 and m[lo - 1] < m[lo]:
+        lo -= 1
+    while hi < s.size - 1 and m[hi + 1] > m[hi]:
+        hi += 1
+    return float(s[lo]), float(s[hi])

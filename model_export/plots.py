@@ -1,0 +1,71 @@
+"""Figures as in the paper: predicted against true focus, and residuals.
+
+matplotlib with the Agg backend (no display); one PNG per figure.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+
+def _pyplot():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_prediction(
+    true_nm: npt.ArrayLike,
+    pred_nm: npt.ArrayLike,
+    path: str | os.PathLike[str],
+    *,
+    title: str,
+    valid_range_nm: tuple[float, float] | None = None,
+) -> Path:
+    """Scatter of predicted vs true focus (nm RMS) with the 1:1 line."""
+    plt = _pyplot()
+    t, p = np.asarray(true_nm, float), np.asarray(pred_nm, float)
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=110)
+    ax.scatter(t, p, s=4 if t.size > 200 else 14, alpha=0.5, color="C0", label="estimates")
+    lim = [min(t.min(), p.min()), max(t.max(), p.max())]
+    ax.plot(lim, lim, "k--", lw=1, label="1:1")
+    if valid_range_nm is not None:
+        for v in valid_range_nm:
+            ax.axvline(v, color="C3", lw=0.8, ls=":")
+    ax.set_xlabel("true focus [nm RMS]")
+    ax.set_ylabel("estimated focus [nm RMS]")
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def plot_residuals(
+    true_nm: npt.ArrayLike, pred_nm: npt.ArrayLike, path: str | os.PathLike[str], *, title: str
+) -> Path:
+    """Residual (estimate - truth) against true focus, nm RMS."""
+    plt = _pyplot()
+    t, p = np.asarray(true_nm, float), np.asarray(pred_nm, float)
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
+    ax.scatter(t, p - t, s=4 if t.size > 200 else 14, alpha=0.5, color="C1")
+    ax.axhline(0.0, color="k", lw=1)
+    ax.set_xlabel("true focus [nm RMS]")
+    ax.set_ylabel("estimate - truth [nm RMS]")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

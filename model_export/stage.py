@@ -1,0 +1,135 @@
+"""One training stage (one scenario's data), and the curriculum of stages.
+
+A stage loads a data set, splits it by batch, trains (optionally from the
+previous stage's best weights; the network is fully convolutional, so the
+window may change between stages) and records the provenance that export
+and evaluation need: camera, window, seeds and the (seed, batch) keys of
+every split.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model_export.augment import AugmentConfig
+from model_export.data import Dataset, SplitConfig, in_batches, load_dataset, split_batches
+from model_export.flops import count_macs
+from model_export.resnet import ResNetConfig, count_parameters, resnet18_focus
+from model_export.train import BEST, LAST, TrainConfig, load_checkpoint, train
+
+# Default added read noise for augmentation, as a fraction of the scenario's
+# read noise: keeps noisy-scenario windows statistically close to the simulated ones.
+EXTRA_NOISE_FRACTION = 0.5
+
+
+def _keys(ds: Dataset) -> list[list[int]]:
+    return [[int(s), int(b)] for s, b in np.unique(ds.keys(), axis=0)]
+
+
+def run_stage(
+    *,
+    scenario: str,
+    data_dir: str | os.PathLike[str],
+    run_dir: Path,
+    train_config: TrainConfig,
+    split_config: SplitConfig,
+    resnet_config: ResNetConfig,
+    augment_config: AugmentConfig | None = None,
+    extra_noise_fraction: float = EXTRA_NOISE_FRACTION,
+    init: str | os.PathLike[str] | None = None,
+    window_px: int | None = None,
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> Path:
+    """Train one scenario; returns the path of the stage's ``best.pt``."""
+    t0 = time.perf_counter()
+    log(f"[{scenario}] loading {data_dir}")
+    ds = load_dataset(data_dir, window_px=window_px)
+    split = split_batches(ds.batch, split_config)
+    train_ds = ds.subset(in_batches(ds, split.train))
+    val_ds = ds.subset(in_batches(ds, split.val))
+    test_ds = ds.subset(in_batches(ds, split.test))
+    w = int(ds.windows.shape[-1])
+    log(
+        f"[{scenario}] {len(ds)} exposures in {len(np.unique(ds.batch))} batches, "
+        f"{w} px windows: train {len(train_ds)}, val {len(val_ds)}, test {len(test_ds)} "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+    lineage: list[dict[str, Any]] = []
+    torch.manual_seed(train_config.seed)
+    if init is not None:
+        prev = load_checkpoint(init)
+        resnet_config = ResNetConfig.model_validate(prev["resnet_config"])
+        model = resnet18_focus(resnet_config)
+        model.load_state_dict(prev["model"])
+        lineage = list(prev["info"].get("data", []))
+        log(f"[{scenario}] initialised from {init}")
+    else:
+        model = resnet18_focus(resnet_config)
+    # The added noise follows each stage's data (0 for noiseless scenarios).
+    augment_config = (augment_config or AugmentConfig()).model_copy(
+        update={"extra_read_noise_adu": extra_noise_fraction * ds.read_noise_adu}
+    )
+    data_entry = {
+        "scenario": scenario,
+        "header_scenario": ds.scenario or "",
+        "source": ds.source,
+        "seeds": sorted({int(s) for s in ds.seed}),
+        "split": {"train": list(split.train), "val": list(split.val), "test": list(split.test)},
+        "train_keys": _keys(train_ds),
+        "val_keys": _keys(val_ds),
+        "test_keys": _keys(test_ds),
+    }
+    info = {
+        "scenario": scenario,
+        "curriculum": [e["scenario"] for e in lineage] + [scenario],
+        "band": ds.band,
+        "pixscale_arcsec": ds.pixscale_arcsec,
+        "window_px": w,
+        "split_config": split_config.model_dump(mode="json"),
+        "data": [*lineage, data_entry],
+        "params": count_parameters(model),
+        "mflops_per_window": 2 * count_macs(model, w) / 1e6,
+        "init": str(init) if init else "",
+    }
+    if (run_dir / LAST).exists() and not resume:
+        raise FileExistsError(f"{run_dir / LAST} exists: pass --resume or choose another --out")
+    train(
+        model,
+        train_ds,
+        val_ds,
+        config=train_config,
+        augment_config=augment_config,
+        run_dir=run_dir,
+        info=info,
+        resume=resume,
+        log=lambda msg: log(f"[{scenario}] {msg}"),
+    )
+    return run_dir / BEST
+
+
+def run_curriculum(
+    stages: Sequence[tuple[str, Path]],
+    *,
+    run_dir: Path,
+    init: str | os.PathLike[str] | None = None,
+    **kwargs: Any,
+) -> Path:
+    """Train the stages in order, each from the previous stage's best checkpoint.
+
+    With one stage the checkpoints go straight into ``run_dir``; with several,
+    into ``run_dir/<scenario>/``.
+    """
+    best: str | os.PathLike[str] | None = init
+    for scenario, data_dir in stages:
+        sub = run_dir if len(stages) == 1 else run_dir / scenario
+        best = run_stage(scenario=scenario, data_dir=data_dir, run_dir=sub, init=best, **kwargs)
+    assert best is not None
+    return Path(best)

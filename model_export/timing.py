@@ -1,0 +1,75 @@
+"""Latency of an exported model in onnxruntime (the daemon's runtime).
+
+The daemon's budget is 1000 frames/s on 2 cores with p99 <= 5 ms including
+ZeroMQ and preprocessing, so the model itself must take <= 0.25 ms per
+window at batch 1 on one thread. Medians of many runs are reported because
+a shared CPU makes single timings noisy.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Median and 99th percentile latency of one batch, seconds."""
+
+    batch: int
+    threads: int
+    median_s: float
+    p99_s: float
+
+    @property
+    def per_window_s(self) -> float:
+        return self.median_s / self.batch
+
+
+def time_onnx(
+    model_path: str | os.PathLike[str],
+    *,
+    batches: Sequence[int] = (1, 8, 32),
+    threads: Sequence[int] = (1, 2),
+    runs: int = 500,
+    seed: int = 0,
+) -> list[Timing]:
+    """Time ``session.run`` for each (threads, batch) on random windows."""
+    import onnxruntime as ort
+
+    from service.model_meta import read_metadata
+
+    rng = np.random.default_rng(seed)
+    out: list[Timing] = []
+    for n_threads in threads:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = n_threads
+        opts.inter_op_num_threads = 1
+        sess = ort.InferenceSession(
+            str(model_path), sess_options=opts, providers=["CPUExecutionProvider"]
+        )
+        meta = read_metadata(sess)
+        ny, nx = meta.input_shape
+        for batch in batches:
+            x = rng.gamma(1.0, 100.0, size=(batch, 1, ny, nx)).astype(np.float32)
+            feed = {meta.input_name: x}
+            for _ in range(20):  # warm-up: allocations, thread pool start
+                sess.run(None, feed)
+            samples = np.empty(runs)
+            for i in range(runs):
+                t0 = time.perf_counter()
+                sess.run(None, feed)
+                samples[i] = time.perf_counter() - t0
+            out.append(
+                Timing(
+                    batch=batch,
+                    threads=n_threads,
+                    median_s=float(np.median(samples)),
+                    p99_s=float(np.percentile(samples, 99)),
+                )
+            )
+    return out

@@ -1,0 +1,252 @@
+"""Training loop: seeded, checkpointed each epoch, resumable, with progress lines.
+
+AdamW on a Huber (or MSE) loss of the scaled target ``focus_nm /
+target_scale_nm``, a linear warm-up then cosine learning rate computed from
+the global step (so a resumed run follows the same schedule without a
+scheduler state), and model selection on the validation batches only.
+
+Checkpoints are ``torch.save`` of plain dicts of state dicts, numbers, strings
+and lists, so they load with ``torch.load(..., weights_only=True)``:
+``last.pt`` after every epoch (for ``--resume``) and ``best.pt`` at the best
+validation RMSE (the one to export).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+
+from model_export.augment import AugmentConfig, augment
+from model_export.data import Dataset
+from model_export.resnet import FocusResNet, ResNetConfig, resnet18_focus
+
+LAST: str = "last.pt"
+BEST: str = "best.pt"
+
+
+class TrainConfig(BaseModel):
+    """Optimiser and schedule.
+
+    Attributes
+    ----------
+    epochs
+        Passes over the training batches.
+    batch_size
+        Windows per optimiser step.
+    lr
+        Peak learning rate of AdamW.
+    weight_decay
+        AdamW decoupled weight decay.
+    warmup_epochs
+        Linear warm-up, epochs (fractional allowed).
+    loss
+        ``huber`` (robust to the rare badly-centred window) or ``mse``.
+    huber_delta
+        Huber transition, in units of the scaled target (0.05 = 50 nm).
+    patience
+        Stop after this many epochs without a better validation RMSE (0: never).
+    seed
+        Seeds torch (init, dropout, shuffling, augmentation) and numpy.
+    threads
+        ``torch.set_num_threads``: the machine has 2 cores.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    epochs: int = Field(default=40, ge=1)
+    batch_size: int = Field(default=128, ge=2)
+    lr: float = Field(default=3e-3, gt=0)
+    weight_decay: float = Field(default=1e-4, ge=0)
+    warmup_epochs: float = Field(default=1.0, ge=0)
+    loss: Literal["huber", "mse"] = "huber"
+    huber_delta: float = Field(default=0.05, gt=0)
+    patience: int = Field(default=0, ge=0)
+    seed: int = 0
+    threads: int = Field(default=2, ge=1)
+
+
+@dataclass(frozen=True)
+class EpochLog:
+    """One epoch's figures (losses in scaled units, RMSE in nm)."""
+
+    epoch: int
+    train_loss: float
+    val_loss: float
+    val_rmse_nm: float
+    lr: float
+    time_s: float
+
+
+def learning_rate(step: int, steps_per_epoch: int, config: TrainConfig) -> float:
+    """Linear warm-up then cosine decay to 0 at the last step."""
+    total = config.epochs * steps_per_epoch
+    warm = config.warmup_epochs * steps_per_epoch
+    if step < warm:
+        return config.lr * (step + 1) / warm
+    progress = (step - warm) / max(total - warm, 1.0)
+    return config.lr * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
+def targets(ds: Dataset, model_config: ResNetConfig) -> npt.NDArray[np.float32]:
+    """``(n, n_outputs)`` scaled labels: focus, then astigmatism if asked for."""
+    cols = [ds.focus_nm]
+    if model_config.n_outputs == 2:
+        if np.any(np.isnan(ds.astig_nm)):
+            raise ValueError("two outputs need the ASTIGNM column for every exposure")
+        cols.append(ds.astig_nm)
+    return (np.stack(cols, axis=1) / model_config.target_scale_nm).astype(np.float32)
+
+
+def predict(model: FocusResNet, windows: npt.NDArray[np.float32], batch: int = 512) -> npt.NDArray:
+    """Model output in nm, ``(n, n_outputs)``, eval mode, no gradients."""
+    model.eval()
+    out = []
+    with torch.no_grad():
+        for i in range(0, windows.shape[0], batch):
+            out.append(model(torch.from_numpy(windows[i : i + batch])).numpy())
+    return np.concatenate(out).astype(np.float64)
+
+
+def _loss(pred: torch.Tensor, y: torch.Tensor, config: TrainConfig) -> torch.Tensor:
+    if config.loss == "mse":
+        return F.mse_loss(pred, y)
+    return F.huber_loss(pred, y, delta=config.huber_delta)
+
+
+def _save(obj: dict[str, Any], path: Path) -> None:
+    # atomic: a killed run never leaves a truncated checkpoint
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`train` (weights only: no code runs)."""
+    ckpt: dict[str, Any] = torch.load(Path(path), map_location="cpu", weights_only=True)
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict[str, Any]) -> FocusResNet:
+    """The network of a checkpoint, in eval mode."""
+    model = resnet18_focus(ResNetConfig.model_validate(ckpt["resnet_config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval()
+
+
+def train(
+    model: FocusResNet,
+    train_ds: Dataset,
+    val_ds: Dataset,
+    *,
+    config: TrainConfig,
+    augment_config: AugmentConfig,
+    run_dir: Path,
+    info: dict[str, Any],
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train ``model`` and write ``last.pt``/``best.pt`` under ``run_dir``.
+
+    Parameters
+    ----------
+    info
+        Provenance stored in every checkpoint (scenario, camera, splits, seeds).
+    resume
+        Continue from ``run_dir/last.pt`` (same configuration).
+
+    Returns
+    -------
+    The best checkpoint's dict.
+    """
+    torch.set_num_threads(config.threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    mcfg = model.config
+    x_train = torch.from_numpy(train_ds.windows)
+    y_train = torch.from_numpy(targets(train_ds, mcfg))
+    y_val = targets(val_ds, mcfg)
+    n = x_train.shape[0]
+    steps_per_epoch = max(n // config.batch_size, 1)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    history: list[dict[str, float]] = []
+    start_epoch, best_rmse, best_epoch = 0, math.inf, -1
+    if resume and (run_dir / LAST).exists():
+        last = load_checkpoint(run_dir / LAST)
+        model.load_state_dict(last["model"])
+        opt.load_state_dict(last["optimizer"])
+        start_epoch, history = int(last["epoch"]), list(last["history"])
+        best_rmse, best_epoch = float(last["best_val_rmse_nm"]), int(last["best_epoch"])
+        log(f"resuming {run_dir} after epoch {start_epoch}")
+
+    def checkpoint(epoch: int) -> dict[str, Any]:
+        return {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "epoch": epoch,
+            "best_val_rmse_nm": best_rmse,
+            "best_epoch": best_epoch,
+            "history": history,
+            "resnet_config": mcfg.model_dump(mode="json"),
+            "train_config": config.model_dump(mode="json"),
+            "augment_config": augment_config.model_dump(mode="json"),
+            "info": info,
+        }
+
+    patience_left = config.patience
+    for epoch in range(start_epoch, config.epochs):
+        t0 = time.perf_counter()
+        # Per-epoch seeds: a resumed run draws the same shuffles and noise.
+        torch.manual_seed(config.seed * 100_003 + epoch)
+        gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
+        perm = torch.randperm(n, generator=gen)
+        model.train()
+        total, count = 0.0, 0
+        for k in range(steps_per_epoch):
+            idx = perm[k * config.batch_size : (k + 1) * config.batch_size]
+            lr = learning_rate(epoch * steps_per_epoch + k, steps_per_epoch, config)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            xb = augment(x_train[idx], augment_config, gen)
+            loss = _loss(model.forward_scaled(xb), y_train[idx], config)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * idx.numel()
+            count += idx.numel()
+        pred_val = predict(model, val_ds.windows) / mcfg.target_scale_nm
+        val_loss = float(_loss(torch.from_numpy(pred_val), torch.from_numpy(y_val), config))
+        val_rmse = float(np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2)))
+        val_rmse *= mcfg.target_scale_nm
+        entry = EpochLog(epoch + 1, total / count, val_loss, val_rmse, lr, time.perf_counter() - t0)
+        history.append(entry.__dict__)
+        improved = val_rmse < best_rmse
+        if improved:
+            best_rmse, best_epoch = val_rmse, epoch + 1
+            patience_left = config.patience
+        else:
+            patience_left -= 1
+        ck = checkpoint(epoch + 1)
+        if improved:
+            _save(ck, run_dir / BEST)
+        _save(ck, run_dir / LAST)
+        (run_dir / "history.json").write_text(json.dumps(history, indent=1))
+        log(
+            f"epoch {epoch + 1}/{config.epochs}  train {entry.train_loss:.5f}  "
+            f"val {val_loss:.5f}  val RMSE {val_rmse:.1f} nm{' *' if improved else ''}  "
+            f"lr {lr:.2e}  {entry.time_s:.1f} s"
+        )
+        if config.patience and patience_left <= 0:
+            log(f"early stop: no better validation RMSE for {config.patience} epochs")
+            break
+    return load_checkpoint(run_dir / BEST)

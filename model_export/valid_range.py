@@ -1,0 +1,43 @@
+"""The model's valid range, and the test split of its training data.
+
+The valid range is the interval of true focus over which the model's mean
+response strictly increases, measured on a simulated ramp that extends
+beyond the sodium range (several exposures per step, same camera as the
+model): outside it an estimate cannot be trusted, since a larger focus
+would give a smaller (or equal) answer.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from model_export.data import DataError, Dataset, load_dataset
+from model_export.metrics import monotonic_range, step_means
+from model_export.resnet import FocusResNet
+from model_export.train import predict
+
+
+def ramp_valid_range(
+    model: FocusResNet, ramp_dir: str | os.PathLike[str], *, window_px: int
+) -> tuple[float, float]:
+    """Monotonic interval (nm) of ``model``'s mean response over a ramp directory."""
+    ramp = load_dataset(ramp_dir, window_px=window_px)
+    steps, means = step_means(np.round(ramp.focus_nm, 3), predict(model, ramp.windows)[:, 0])
+    return monotonic_range(steps, means)
+
+
+def test_split(ckpt: dict[str, Any], data_dir: str | os.PathLike[str]) -> Dataset:
+    """The exposures of ``data_dir`` in the checkpoint's test split (same data set only)."""
+    entry = ckpt["info"]["data"][-1]
+    ds = load_dataset(data_dir, window_px=int(ckpt["info"]["window_px"]))
+    if ds.source != entry["source"] and not set(entry["seeds"]) & set(ds.seed.tolist()):
+        raise DataError(f"--data {data_dir} is not the data set the checkpoint was trained on")
+    keys = np.asarray(entry["test_keys"], dtype=np.int64).reshape(-1, 2)
+    k = ds.keys()
+    mask = (k[:, None, :] == keys[None, :, :]).all(axis=2).any(axis=1)
+    if not mask.any():
+        raise DataError(f"--data {data_dir}: none of the checkpoint's test batches found")
+    return ds.subset(mask)

@@ -1,0 +1,132 @@
+"""The master background and bad-pixel mask, and the window cut for the model.
+
+The background comes from a FITS file named in the configuration, from the
+next N ``background`` frames on the ``background`` control command, or both
+(the command replaces the file's). Subtraction and the window cut are
+:func:`service.window.preprocess`, the one implementation shared with
+training and evaluation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from service.window import master_background, preprocess
+
+
+class BackgroundError(ValueError):
+    """A background or mask file that cannot be used (one line)."""
+
+
+def load_background_file(path: Path, mask: npt.NDArray[np.bool_] | None) -> npt.NDArray[np.float32]:
+    """Master background from a FITS file of background frames (fits-frames.md)."""
+    # astropy is slow to import; only a configured background file needs it
+    from service.fitsfiles import FitsLayoutError, read_frame_file
+
+    try:
+        ff = read_frame_file(path)
+    except FitsLayoutError as exc:
+        raise BackgroundError(f"background.file: {exc}") from None
+    if str(ff.kind) != "background":
+        raise BackgroundError(f"background.file: {path.name} has IMAGETYP OBJECT, not a background")
+    if mask is not None and mask.shape != ff.data.shape[1:]:
+        raise BackgroundError(
+            f"background.bad_pixel_mask: shape {mask.shape} does not match the background "
+            f"{ff.data.shape[1:]}"
+        )
+    return master_background(ff.data, bad_pixel_mask=mask)
+
+
+def load_mask(path: Path) -> npt.NDArray[np.bool_]:
+    """Bad-pixel mask from a 2-D FITS image; nonzero means bad."""
+    from astropy.io import fits
+
+    try:
+        with fits.open(path, memmap=False) as hdul:
+            data = hdul[0].data
+    except (OSError, ValueError, TypeError) as exc:
+        raise BackgroundError(f"background.bad_pixel_mask: {path}: not readable ({exc})") from None
+    if data is None or np.ndim(data) != 2:
+        raise BackgroundError(f"background.bad_pixel_mask: {path.name} must hold a 2-D image")
+    return np.asarray(data) != 0
+
+
+@dataclass
+class _Collection:
+    wanted: int
+    deadline_s: float
+    frames: list[npt.NDArray[Any]]
+
+
+class BackgroundStore:
+    """The current master background, the mask, and a pending collection of frames.
+
+    Parameters
+    ----------
+    background
+        Master background at start (ADU) or None.
+    mask
+        Bad-pixel mask (True = bad) or None.
+    """
+
+    def __init__(
+        self,
+        background: npt.NDArray[np.float32] | None = None,
+        mask: npt.NDArray[np.bool_] | None = None,
+    ) -> None:
+        self.background = background
+        self.mask = mask
+        self._pending: _Collection | None = None
+
+    @property
+    def pending(self) -> int:
+        """Background frames still wanted by a running collection (0: none)."""
+        p = self._pending
+        return 0 if p is None else p.wanted - len(p.frames)
+
+    def start(self, n_frames: int, deadline_s: float) -> None:
+        """Collect the next ``n_frames`` background frames (replaces a running collection)."""
+        self._pending = _Collection(wanted=n_frames, deadline_s=deadline_s, frames=[])
+
+    def expire(self, now_s: float) -> bool:
+        """Give up a collection past its deadline; True if one was dropped."""
+        if self._pending is not None and now_s > self._pending.deadline_s:
+            self._pending = None
+            return True
+        return False
+
+    def add(self, pixels: npt.NDArray[Any]) -> bool:
+        """Offer one background frame; True when it completed a new master background.
+
+        A frame whose shape differs from the first collected one restarts
+        the collection with it (the camera window changed).
+        """
+        p = self._pending
+        if p is None:
+            return False
+        if p.frames and pixels.shape != p.frames[0].shape:
+            p.frames.clear()
+        p.frames.append(np.array(pixels, copy=True))
+        if len(p.frames) < p.wanted:
+            return False
+        mask = self.mask if self.mask is not None and self.mask.shape == pixels.shape else None
+        self.background = master_background(np.stack(p.frames), bad_pixel_mask=mask)
+        self._pending = None
+        return True
+
+    def usable_for(self, shape: tuple[int, int]) -> bool:
+        """Whether the background (if any) and mask fit frames of ``shape``."""
+        bg_ok = self.background is None or self.background.shape == shape
+        mask_ok = self.mask is None or self.mask.shape == shape
+        return bg_ok and mask_ok
+
+    def window(self, pixels: npt.NDArray[Any], window_px: int) -> npt.NDArray[np.float32]:
+        """Background-subtracted model window around the star (``service.window.preprocess``)."""
+        return preprocess(
+            pixels, window_px=window_px, background=self.background, bad_pixel_mask=self.mask
+        )

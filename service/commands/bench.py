@@ -1,0 +1,165 @@
+"""``focusloop bench``: frames/s, losses and latency of a daemon, next to raw onnxruntime.
+
+Publishes synthetic frames shaped by the model's metadata (or recorded FITS
+frames from ``--data``) at ``--rate`` into a running daemon, or into one it
+starts itself with ``--start-daemon``, and prints one JSON document on
+stdout; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from service.clitools import UserError
+from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``bench``."""
+    p = subparsers.add_parser(
+        "bench",
+        help="measure a daemon's throughput and latency",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--rate", type=float, default=1000.0, help="target frames/s (0: closed-loop, max rate)"
+    )
+    p.add_argument("--duration-s", type=float, default=60.0, help="measured run length, s")
+    p.add_argument(
+        "--frames-endpoint",
+        default=DEFAULT_FRAME_ENDPOINT,
+        help="endpoint to bind the frame PUB on (the daemon connects)",
+    )
+    p.add_argument(
+        "--results-endpoint",
+        default=DEFAULT_PUB_ENDPOINT,
+        help="the daemon's estimates PUB endpoint",
+    )
+    p.add_argument("--model", type=Path, help="ONNX model (default: the shipped default model)")
+    p.add_argument("--data", type=Path, help="directory of FITS frames to send instead")
+    p.add_argument(
+        "--start-daemon",
+        action="store_true",
+        help="start 'focusloop serve' on free loopback ports for the run",
+    )
+    p.add_argument(
+        "--inflight", type=int, default=64, help="closed-loop mode: most frames outstanding"
+    )
+    p.add_argument("--ort-batch", type=int, default=32, help="batch of the raw onnxruntime timing")
+    p.add_argument(
+        "--ort-threads",
+        type=int,
+        default=1,
+        help="onnxruntime intra-op threads (match the daemon's model.intra_op_threads)",
+    )
+    p.add_argument("--ort-time-s", type=float, default=2.0, help="seconds per raw timing")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic frames")
+    p.set_defaults(func=_run)
+
+
+def _say(msg: str) -> None:
+    print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import onnxruntime as ort
+    from pydantic import ValidationError
+
+    from service import benchmark as bm
+    from service.model_meta import (
+        ModelMetadataError,
+        default_model_path,
+        model_id,
+        read_metadata,
+        sha256_file,
+    )
+    from service.window import preprocess_batch
+
+    model_path: Path = args.model if args.model is not None else default_model_path()
+    if not model_path.is_file():
+        raise UserError(f"--model {model_path}: no such file")
+    if args.data is not None and not args.data.is_dir():
+        raise UserError(f"--data {args.data}: not a directory")
+    try:
+        cfg = bm.BenchConfig(
+            rate_hz=args.rate,
+            duration_s=args.duration_s,
+            frames_endpoint=args.frames_endpoint,
+            results_endpoint=args.results_endpoint,
+            inflight=args.inflight,
+            ort_batch=args.ort_batch,
+            ort_threads=args.ort_threads,
+            ort_time_s=args.ort_time_s,
+            seed=args.seed,
+        )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = {"rate_hz": "rate"}.get(str(first["loc"][0]), str(first["loc"][0]))
+        raise UserError(f"--{field.replace('_', '-')}: {first['msg']}") from None
+    try:
+        sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+        meta = read_metadata(sess, str(model_path))
+    except ModelMetadataError as exc:
+        raise UserError(f"--model: {exc}") from None
+    except Exception as exc:  # onnxruntime raises its own unrelated types
+        raise UserError(f"--model {model_path}: not a loadable ONNX model ({exc})") from None
+    del sess
+
+    rng = np.random.default_rng(cfg.seed)
+    try:
+        templates = (
+            bm.fits_templates(args.data)
+            if args.data is not None
+            else bm.synthetic_templates(meta, rng)
+        )
+    except bm.BenchError as exc:
+        raise UserError(str(exc)) from None
+
+    try:
+        if args.start_daemon:
+            _say(f"starting a daemon with {model_path}")
+            with bm.started_daemon(model_path) as ep:
+                run_cfg = cfg.model_copy(
+                    update={"frames_endpoint": ep.frames, "results_endpoint": ep.publish}
+                )
+                result = bm.run_bench(run_cfg, templates, progress=_say)
+        else:
+            result = bm.run_bench(cfg, templates, progress=_say)
+    except bm.BenchError as exc:
+        raise UserError(str(exc)) from None
+
+    _say("timing raw onnxruntime")
+    windows = preprocess_batch(
+        np.stack([t.pixels for t in templates[:64]]), window_px=meta.window_px
+    )
+    raw = bm.raw_onnxruntime(
+        model_path, windows, batch=cfg.ort_batch, threads=cfg.ort_threads, time_s=cfg.ort_time_s
+    )
+    est = result["estimated_fps"]
+    report: dict[str, Any] = {
+        "target_rate_hz": cfg.rate_hz,
+        "duration_s": cfg.duration_s,
+        "mode": "paced" if cfg.rate_hz > 0 else f"closed-loop (inflight {cfg.inflight})",
+        "source": f"data:{args.data}" if args.data is not None else "synthetic",
+        "started_daemon": bool(args.start_daemon),
+        **result,
+        "onnxruntime": raw,
+        "throughput_ratio": (est / raw["batch_fps"]) if est else None,
+        "model": {
+            "path": str(model_path),
+            "id": model_id(sha256_file(model_path)),
+            "band": meta.band,
+            "pixscale_arcsec": meta.pixscale_arcsec,
+            "input_shape": list(meta.input_shape),
+        },
+        "host": {"cpus": os.cpu_count()},
+    }
+    print(json.dumps(report, indent=2))
+    return 0

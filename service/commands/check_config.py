@@ -1,0 +1,81 @@
+"""``focusloop check-config FILE``: validate a configuration without serving.
+
+Checks the file and the environment overrides, that the model loads, runs,
+has valid metadata and matches its sha256 pin, and that the background and
+mask files (if any) are usable; prints a summary. Exit 0 if all is well,
+2 with one line on stderr otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``check-config``."""
+    p = subparsers.add_parser(
+        "check-config",
+        help="validate a daemon configuration file and its model",
+        description="Validate a daemon configuration (file plus FOCUSLOOP_ environment "
+        "overrides), load and verify its model, and print a summary.",
+    )
+    p.add_argument("config", type=Path, help="TOML configuration file")
+    p.add_argument("--json", action="store_true", help="print the resolved configuration as JSON")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import json
+
+    from service.clitools import UserError
+    from service.config import ConfigError, load_config
+    from service.daemon import DaemonStartError, load_background, load_checked_model
+
+    try:
+        cfg = load_config(args.config)
+        model, _ = load_checked_model(cfg)
+        bg = load_background(cfg)
+    except (ConfigError, DaemonStartError) as exc:
+        raise UserError(str(exc)) from None
+    if args.json:
+        out = cfg.model_dump(mode="json")
+        out["model"]["id"] = model.id
+        out["model"]["sha256_actual"] = model.sha256
+        print(json.dumps(out, indent=2))
+        return 0
+    meta = model.meta
+    bands = ",".join(cfg.model.accept_bands or (meta.band,))
+    lc = cfg.loop
+    lines = [
+        f"config      {args.config}: OK",
+        f"model       {model.path} id {model.id} ({meta.name}, {meta.scenario})"
+        + ("  sha256 pin matches" if cfg.model.sha256 else "  (no sha256 pin)"),
+        f"model io    band {meta.band} pixscale {meta.pixscale_arcsec:g} arcsec/px "
+        f"window {meta.input_shape[0]}x{meta.input_shape[1]} valid range "
+        f"{meta.valid_range_nm[0]:g}..{meta.valid_range_nm[1]:g} nm",
+        f"accept      bands {bands}, pixscale +-{cfg.model.pixscale_rtol:.0%}, "
+        f"saturation {cfg.checks.saturation_adu:g} ADU, min flux {cfg.checks.min_flux_adu:g} ADU",
+        f"loop        gain {lc.gain:g}, {lc.frames_per_update} frames/update, step limit "
+        f"{lc.step_limit_nm:g} nm, offset limit {lc.offset_limit_nm:g} nm, "
+        f"start {lc.initial_state}",
+        f"frames      connect {cfg.endpoints.frames}",
+        f"publish     bind {cfg.endpoints.publish}",
+        f"control     bind {cfg.endpoints.control}",
+        "metrics     "
+        + (
+            f"http://{cfg.metrics.host}:{cfg.metrics.port}/metrics"
+            if cfg.metrics.enabled
+            else "off"
+        ),
+        "background  "
+        + (
+            f"{cfg.background.file} ({'x'.join(map(str, bg.background.shape))})"
+            if bg.background is not None and cfg.background.file is not None
+            else "none at start (subtract the border median until 'background')"
+        )
+        + (f", mask {cfg.background.bad_pixel_mask}" if bg.mask is not None else ""),
+        f"state       {cfg.state.path or 'not persisted'}",
+    ]
+    print("\n".join(lines))
+    return 0

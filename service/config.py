@@ -1,0 +1,330 @@
+"""The daemon's configuration: one TOML file plus ``FOCUSLOOP_...`` environment overrides.
+
+:func:`load_config` reads the TOML file, then applies environment variables
+named ``FOCUSLOOP_<SECTION>__<KEY>`` (e.g. ``FOCUSLOOP_LOOP__GAIN=0.3``),
+which take precedence over the file. Everything is validated once at start:
+an unknown key or an invalid value raises :class:`ConfigError` whose message
+is one line naming the key (``loop.gain: ...``), so ``focusloop serve`` and
+``focusloop check-config`` can report it and exit with code 2.
+
+All endpoints default to loopback. Units are in the key names; focus is in
+nm RMS (Noll Z4) as everywhere at the project's boundaries.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from collections.abc import Mapping
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, Final
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from service.model_meta import default_model_path
+from service.protocol import (
+    BANDS,
+    DEFAULT_CONTROL_ENDPOINT,
+    DEFAULT_FRAME_ENDPOINT,
+    DEFAULT_PUB_ENDPOINT,
+)
+
+ENV_PREFIX: Final = "FOCUSLOOP_"
+ENV_NESTED_DELIMITER: Final = "__"
+
+_SECTION = ConfigDict(frozen=True, extra="forbid")
+
+
+class ConfigError(ValueError):
+    """An unreadable or invalid configuration; the message is one line naming the key."""
+
+
+class InitialState(StrEnum):
+    """Loop state at start when no persisted state is restored."""
+
+    OPEN = "open"
+    CLOSED = "closed"
+    HOLD = "hold"
+
+
+class LogLevel(StrEnum):
+    """Minimum level of the JSON log events on stdout."""
+
+    DEBUG = "debug"
+    INFO = "info"
+    WARNING = "warning"
+    ERROR = "error"
+
+
+def _check_endpoint(value: str) -> str:
+    # ZeroMQ accepts many transports; the daemon only needs these, and a typo
+    # (e.g. a missing "tcp://") should fail at start rather than at bind time.
+    if not value.startswith(("tcp://", "ipc://", "inproc://")):
+        raise ValueError(f"endpoint {value!r} must start with tcp://, ipc:// or inproc://")
+    return value
+
+
+class EndpointsConfig(BaseModel):
+    """ZeroMQ endpoints (protocol.md) and socket buffer sizes."""
+
+    model_config = _SECTION
+
+    frames: str = Field(
+        default=DEFAULT_FRAME_ENDPOINT, description="Frame source PUB endpoint; the daemon connects"
+    )
+    publish: str = Field(
+        default=DEFAULT_PUB_ENDPOINT, description="Estimates/offsets PUB endpoint; the daemon binds"
+    )
+    control: str = Field(
+        default=DEFAULT_CONTROL_ENDPOINT, description="Control REP endpoint; the daemon binds"
+    )
+    rcvhwm: int = Field(
+        default=100_000, ge=1, description="Receive high-water mark of the frame SUB, messages"
+    )
+    sndhwm: int = Field(
+        default=100_000, ge=1, description="Send high-water mark of the publish PUB, messages"
+    )
+
+    _frames = field_validator("frames", "publish", "control")(_check_endpoint)
+
+
+class MetricsConfig(BaseModel):
+    """Prometheus HTTP endpoint."""
+
+    model_config = _SECTION
+
+    enabled: bool = Field(default=True, description="Serve /metrics over HTTP")
+    host: str = Field(default="127.0.0.1", description="Address the metrics server binds")
+    port: int = Field(default=9108, ge=0, le=65535, description="TCP port (0: any free port)")
+
+
+class ModelConfig(BaseModel):
+    """The ONNX focus estimator and how it is run."""
+
+    model_config = _SECTION
+
+    path: Path = Field(default_factory=default_model_path, description="ONNX model file")
+    sha256: str | None = Field(
+        default=None,
+        pattern="^[0-9a-f]{64}$",
+        description="Pinned sha256 (64 lower-case hex digits) of the model file; unset: no pin",
+    )
+    accept_bands: tuple[str, ...] | None = Field(
+        default=None, description="Bands accepted for estimation; unset: the model's band"
+    )
+    pixscale_rtol: float = Field(
+        default=0.10, ge=0.0, lt=1.0, description="Allowed relative pixel-scale mismatch"
+    )
+    intra_op_threads: int = Field(default=1, ge=0, description="onnxruntime intra-op threads")
+    inter_op_threads: int = Field(default=1, ge=0, description="onnxruntime inter-op threads")
+    warmup_runs: int = Field(default=5, ge=0, description="Inference runs before READY")
+    max_batch: int = Field(
+        default=32, ge=1, le=4096, description="Most frames drained and run in one session call"
+    )
+
+    @field_validator("accept_bands")
+    @classmethod
+    def _bands(cls, value: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        if value is None:
+            return None
+        if not value:
+            raise ValueError("accept_bands must name at least one band (or be left unset)")
+        bad = [b for b in value if b not in BANDS]
+        if bad:
+            raise ValueError(f"unknown band(s) {bad}; choose from {sorted(BANDS)}")
+        return value
+
+
+class BackgroundConfig(BaseModel):
+    """Master background and bad-pixel mask loaded at start."""
+
+    model_config = _SECTION
+
+    file: Path | None = Field(
+        default=None, description="FITS file of background frames (fits-frames.md); unset: none"
+    )
+    bad_pixel_mask: Path | None = Field(
+        default=None, description="FITS image, nonzero = bad pixel; unset: no mask"
+    )
+
+
+class ChecksConfig(BaseModel):
+    """Per-frame checks before estimation (``service.frames``)."""
+
+    model_config = _SECTION
+
+    saturation_adu: float = Field(
+        default=60_000.0, gt=0, description="A raw pixel at or above this level: saturated, ADU"
+    )
+    min_flux_adu: float = Field(
+        default=100.0, ge=0, description="Least background-subtracted window sum, ADU"
+    )
+
+    @field_validator("saturation_adu", "min_flux_adu")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be finite")
+        return value
+
+
+class LoopConfig(BaseModel):
+    """The focus integrator and its guards (``service.loop``)."""
+
+    model_config = _SECTION
+
+    gain: float = Field(default=0.3, gt=0.0, le=1.0, description="Integrator gain, 0 < g <= 1")
+    frames_per_update: int = Field(
+        default=30, ge=1, le=100_000, description="Accepted frames per loop update"
+    )
+    step_limit_nm: float = Field(
+        default=100.0, gt=0, description="Largest offset change per update, nm RMS"
+    )
+    offset_limit_nm: float = Field(
+        default=1100.0, gt=0, description="Largest absolute accumulated offset, nm RMS"
+    )
+    min_valid_fraction: float = Field(
+        default=0.5,
+        gt=0.0,
+        le=1.0,
+        description="Least fraction of object frames in a window that must be accepted",
+    )
+    stale_after_s: float = Field(
+        default=5.0, gt=0, description="No frame for this long: automatic hold (stale), s"
+    )
+    clip_sigma: float = Field(default=3.0, gt=0, description="Sigma-clipping threshold, sigma")
+    clip_iters: int = Field(default=5, ge=0, description="Sigma-clipping iterations")
+    initial_state: InitialState = Field(
+        default=InitialState.OPEN, description="State at start when none is restored"
+    )
+
+
+class StateConfig(BaseModel):
+    """Persisted loop state (offset, state) across restarts."""
+
+    model_config = _SECTION
+
+    path: Path | None = Field(
+        default=None, description="JSON state file, written atomically; unset: not persisted"
+    )
+
+
+class LoggingConfig(BaseModel):
+    """Structured JSON logs on stdout."""
+
+    model_config = _SECTION
+
+    level: LogLevel = Field(default=LogLevel.INFO, description="Least level logged")
+    rejection_summary_s: float = Field(
+        default=10.0, gt=0, description="Interval of the rejection-summary event, s"
+    )
+
+
+class RuntimeConfig(BaseModel):
+    """Main-loop timing."""
+
+    model_config = _SECTION
+
+    poll_interval_s: float = Field(
+        default=0.05, gt=0, le=1.0, description="Longest wait of the socket poll, s"
+    )
+    background_timeout_s: float = Field(
+        default=600.0, gt=0, description="A pending 'background' command gives up after this, s"
+    )
+
+
+class DaemonConfig(BaseSettings):
+    """Everything ``focusloop serve`` needs; frozen and validated at start."""
+
+    model_config = SettingsConfigDict(
+        frozen=True,
+        extra="forbid",
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter=ENV_NESTED_DELIMITER,
+        case_sensitive=False,
+    )
+
+    endpoints: EndpointsConfig = Field(default_factory=EndpointsConfig)
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    background: BackgroundConfig = Field(default_factory=BackgroundConfig)
+    checks: ChecksConfig = Field(default_factory=ChecksConfig)
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+    state: StateConfig = Field(default_factory=StateConfig)
+    logging: LoggingConfig = Field(default_factory=LoggingConfig)
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        # The environment overrides the file (the file arrives as init kwargs);
+        # no .env or secrets directories: one file and the environment, nothing hidden.
+        return (env_settings, init_settings)
+
+
+def _resolve_paths(values: dict[str, Any], base: Path) -> dict[str, Any]:
+    """Make relative file paths in the TOML relative to the file's directory."""
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in values.items()}
+    for section, key in (
+        ("model", "path"),
+        ("background", "file"),
+        ("background", "bad_pixel_mask"),
+        ("state", "path"),
+    ):
+        sec = out.get(section)
+        if isinstance(sec, dict) and isinstance(sec.get(key), str):
+            p = Path(sec[key]).expanduser()
+            sec[key] = str(p if p.is_absolute() else base / p)
+    return out
+
+
+def _one_line(exc: ValidationError) -> str:
+    first = exc.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "config"
+    msg = str(first["msg"]).replace("\n", " ")
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    more = len(exc.errors()) - 1
+    return f"{loc}: {msg}" + (f" (and {more} more error(s))" if more else "")
+
+
+def load_config(path: str | os.PathLike[str] | None) -> DaemonConfig:
+    """Read, merge (file, then environment) and validate the configuration.
+
+    Parameters
+    ----------
+    path
+        TOML file; ``None`` uses the defaults and the environment only.
+        Relative file paths inside it are relative to its directory.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file or the first invalid key.
+    """
+    values: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            with p.open("rb") as f:
+                values = tomllib.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} does not exist") from None
+        except OSError as exc:
+            raise ConfigError(f"config file {p}: cannot read ({exc.strerror})") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {p}: not valid TOML ({exc})") from None
+        values = _resolve_paths(values, p.resolve().parent)
+    try:
+        return DaemonConfig(**values)
+    except ValidationError as exc:
+        raise ConfigError(_one_line(exc)) from None

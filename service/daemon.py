@@ -1,0 +1,555 @@
+"""The focus-loop daemon: frames in, estimates and offsets out, control on the side.
+
+:class:`Daemon` wires the stages, each a small typed callable or a class
+holding state: :class:`~service.source.FrameSource` (SUB, drained into
+micro-batches) -> :func:`~service.protocol.decode_frame` -> sequence
+tracking -> :mod:`service.frames` checks -> :class:`~service.background.BackgroundStore`
+window -> :class:`~service.estimator.Estimator` (one session call per
+batch) -> :func:`~service.guard.range_guard` -> :class:`~service.loop.FocusLoop`
+-> :class:`~service.publish.Publisher`. The control REP socket shares the
+poller with the SUB socket, so one thread does everything and a control
+request is answered between two batches.
+
+:func:`start` builds a daemon from a configuration (every failure there is a
+:class:`DaemonStartError` with one line); :meth:`Daemon.run` serves until
+asked to stop, then publishes a final ``focus.offset``, persists the state
+and returns.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import zmq
+
+from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
+from service.config import DaemonConfig
+from service.control import CommandRefusedError, ControlServer
+from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
+from service.frames import BACKGROUND, FrameCriteria, check_flux, check_header, check_saturation
+from service.guard import range_guard
+from service.logs import RejectionSummary, make_logger
+from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
+from service.metrics import Metrics
+from service.notify import SystemdNotifier
+from service.protocol import (
+    EstimateMsg,
+    FrameKind,
+    LoopState,
+    OffsetMsg,
+    ProtocolError,
+    decode_frame,
+    peek_frame_header,
+)
+from service.publish import Publisher
+from service.sodium import sodium_change_km
+from service.source import FrameSource, Received, SequenceTracker
+from service.state import PersistedState, StateFileError, load_state, save_state
+
+
+class DaemonStartError(RuntimeError):
+    """The daemon cannot start (one line naming the config key or file)."""
+
+
+@dataclass(frozen=True)
+class Clocks:
+    """Injected clocks: ``wall`` (s since the epoch) and ``mono`` (s, for intervals)."""
+
+    wall: Callable[[], float] = time.time
+    mono: Callable[[], float] = time.monotonic
+
+
+@dataclass
+class _Item:
+    """One object frame of a batch, in arrival order."""
+
+    seq: int
+    t_recv: float
+    reason: str | None
+    index: int  # row in the batch's window stack, -1 if rejected
+
+
+class Daemon:
+    """The running daemon: sockets, model, loop and counters.
+
+    Build it with :func:`start`; the constructor only wires injected parts.
+    """
+
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        model: LoadedModel,
+        *,
+        context: zmq.Context,
+        metrics: Metrics,
+        log: Any,
+        notifier: SystemdNotifier,
+        background: BackgroundStore,
+        restored: PersistedState | None,
+        clocks: Clocks,
+    ) -> None:
+        self.cfg = cfg
+        self.model = model
+        self.metrics = metrics
+        self.log = log
+        self.notifier = notifier
+        self.background = background
+        self.clocks = clocks
+        meta = model.meta
+        self.estimator = Estimator(model.session, meta)
+        self.criteria = FrameCriteria(
+            window_px=meta.window_px,
+            accept_bands=frozenset(cfg.model.accept_bands or (meta.band,)),
+            pixscale_arcsec=meta.pixscale_arcsec,
+            pixscale_rtol=cfg.model.pixscale_rtol,
+            saturation_adu=cfg.checks.saturation_adu,
+            min_flux_adu=cfg.checks.min_flux_adu,
+        )
+        lc = cfg.loop
+        params = LoopParams(
+            gain=lc.gain,
+            frames_per_update=lc.frames_per_update,
+            step_limit_nm=lc.step_limit_nm,
+            offset_limit_nm=lc.offset_limit_nm,
+            min_valid_fraction=lc.min_valid_fraction,
+            stale_after_s=lc.stale_after_s,
+            clip_sigma=lc.clip_sigma,
+            clip_iters=lc.clip_iters,
+        )
+        if restored is not None:
+            self.loop = FocusLoop(
+                params,
+                clock=clocks.mono,
+                state=restored.state,
+                offset_nm=max(-lc.offset_limit_nm, min(lc.offset_limit_nm, restored.offset_nm)),
+                update_seq=restored.update_seq,
+            )
+        else:
+            self.loop = FocusLoop(params, clock=clocks.mono, state=LoopState(lc.initial_state))
+        self.seq = SequenceTracker()
+        self.summary = RejectionSummary(log, cfg.logging.rejection_summary_s, clocks.mono)
+        self.frames_received = 0
+        self.frames_rejected = 0
+        self._started_mono = clocks.mono()
+        self._last_state = self.loop.state
+        ep = cfg.endpoints
+        self.source = FrameSource(context, ep.frames, ep.rcvhwm, clocks.wall)
+        self.publisher = _bind(
+            lambda: Publisher(context, ep.publish, ep.sndhwm), "publish", ep.publish
+        )
+        self.control = _bind(lambda: ControlServer(context, ep.control), "control", ep.control)
+        self.poller = zmq.Poller()
+        self.poller.register(self.source.socket, zmq.POLLIN)
+        self.poller.register(self.control.socket, zmq.POLLIN)
+        metrics.set_model(
+            id=model.id,
+            band=meta.band,
+            pixscale_arcsec=meta.pixscale_arcsec,
+            input_shape=f"{meta.input_shape[0]}x{meta.input_shape[1]}",
+            valid_range_nm=f"{meta.valid_range_nm[0]:g},{meta.valid_range_nm[1]:g}",
+            name=meta.name,
+            scenario=meta.scenario,
+        )
+        metrics.offset_nm.set(self.loop.offset_nm)
+        metrics.loop_state.state(str(self.loop.state))
+
+    # ------------------------------------------------------------------ main loop
+
+    def run(self, should_stop: Callable[[], bool]) -> int:
+        """Serve until ``should_stop()``; then the final offset, state and exit code 0."""
+        poll_ms = max(1, round(self.cfg.runtime.poll_interval_s * 1e3))  # s -> ms for zmq
+        max_batch = self.cfg.model.max_batch
+        self.notifier.ready()
+        self.log.info("ready", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
+        while not should_stop():
+            events = dict(self.poller.poll(poll_ms))
+            if self.source.socket in events:
+                batch = self.source.drain(max_batch)
+                if batch:
+                    self.process(batch)
+            if self.control.socket in events:
+                self.control.serve_pending(self)
+                self._after_change("command")
+            self.housekeeping()
+        return self.shutdown()
+
+    def housekeeping(self) -> None:
+        """Timers: stale guard, rejection summary, background deadline, watchdog."""
+        upd = self.loop.tick()
+        if upd is not None:
+            self._publish_update(upd)
+        self.summary.maybe_log()
+        if self.background.expire(self.clocks.mono()):
+            self.log.warning("background_timeout", timeout_s=self.cfg.runtime.background_timeout_s)
+        self.notifier.watchdog()
+
+    def shutdown(self) -> int:
+        """Final ``focus.offset``, persist, close; returns the exit code 0."""
+        self.notifier.stopping()
+        self.summary.flush()
+        self._publish_update(self.loop.final())
+        self.source.close()
+        self.control.close()
+        self.publisher.close()
+        self.log.info("stopped", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
+        return 0
+
+    # ------------------------------------------------------------------ frames
+
+    def process(self, batch: list[Received]) -> None:
+        """Decode, check, estimate (one session call) and feed the loop, in arrival order."""
+        m = self.metrics
+        m.frames_received.inc(len(batch))
+        self.frames_received += len(batch)
+        self.loop.touch()
+        items: list[_Item] = []
+        windows: list[np.ndarray[Any, Any]] = []
+        w = self.criteria.window_px
+        for rec in batch:
+            try:
+                header, pixels = decode_frame(rec.parts)
+            except ProtocolError as exc:
+                self._reject(exc.reason)
+                h = peek_frame_header(rec.parts)
+                if h is not None:
+                    self._track(h.seq)
+                    if h.kind is FrameKind.OBJECT:
+                        items.append(_Item(h.seq, rec.t_recv, exc.reason, -1))
+                continue
+            self._track(header.seq)
+            if header.kind is FrameKind.BACKGROUND:
+                self._background_frame(pixels)
+                continue
+            reason = check_header(header, self.criteria)
+            if reason is None and not self.background.usable_for(header.shape):
+                reason = BACKGROUND
+            if reason is None:
+                reason = check_saturation(pixels, self.criteria)
+            if reason is None:
+                win = self.background.window(pixels, w)
+                reason = check_flux(win, self.criteria)
+                if reason is None:
+                    windows.append(win)
+            if reason is not None:
+                self._reject(reason)
+            items.append(_Item(header.seq, rec.t_recv, reason, -1 if reason else len(windows) - 1))
+        if not items:
+            return
+        est, raw, clipped = self._infer(windows)
+        if est is None:
+            for it in items:
+                if it.reason is None:
+                    it.reason = "inference"
+                    self._reject("inference")
+        for it in items:
+            ok = it.reason is None and est is not None
+            e = float(est[it.index]) if ok and est is not None else None
+            r = float(raw[it.index]) if ok and raw is not None else None
+            c = bool(clipped[it.index]) if ok and clipped is not None else False
+            now = self.clocks.wall()
+            latency = max(0.0, now - it.t_recv)
+            self.publisher.estimate(
+                EstimateMsg(
+                    frame_seq=it.seq,
+                    t=now,
+                    accepted=ok,
+                    reason=it.reason,
+                    estimate_nm=e,
+                    raw_estimate_nm=r,
+                    latency_s=latency,
+                )
+            )
+            m.end_to_end_latency.observe(latency)
+            upd = self.loop.add(it.seq, e, reason=it.reason, clipped=c)
+            if upd is not None:
+                self._publish_update(upd)
+        if est is not None and len(est):
+            m.estimate_nm.set(float(est[-1]))
+
+    def _infer(self, windows: list[np.ndarray[Any, Any]]) -> tuple[Any, Any, Any]:
+        if not windows:
+            return np.empty(0), np.empty(0), np.empty(0, dtype=bool)
+        stack = np.stack(windows)[:, np.newaxis]
+        t0 = time.perf_counter()
+        try:
+            raw = self.estimator.estimate(stack)
+        except Exception as exc:  # a model failing at run time must not stop the daemon
+            self.log.error("inference_failed", error=str(exc).splitlines()[0] if str(exc) else "")
+            return None, None, None
+        self.metrics.inference_latency.observe(time.perf_counter() - t0)
+        self.metrics.batch_size.observe(len(windows))
+        est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
+        n_clip = int(clipped.sum())
+        if n_clip:
+            self.metrics.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
+        return est, raw, clipped
+
+    def _reject(self, reason: str) -> None:
+        self.frames_rejected += 1
+        self.metrics.frames_rejected.labels(reason=reason).inc()
+        self.summary.add(reason)
+
+    def _track(self, seq: int) -> None:
+        ev = self.seq.observe(seq)
+        if ev.lost:
+            self.metrics.frames_lost.inc(ev.lost)
+        if ev.reset:
+            self.metrics.source_resets.inc()
+            self.log.warning("source_reset", seq=seq)
+
+    def _background_frame(self, pixels: np.ndarray[Any, Any]) -> None:
+        if self.background.add(pixels):
+            assert self.background.background is not None
+            self.log.info(
+                "background_built",
+                shape=list(self.background.background.shape),
+                median_adu=float(np.median(self.background.background)),
+            )
+
+    # ------------------------------------------------------------------ output
+
+    def _publish_update(self, upd: Update) -> None:
+        msg = OffsetMsg(
+            seq=upd.seq,
+            t=self.clocks.wall(),
+            state=upd.state,
+            estimate_nm=upd.estimate_nm,
+            estimate_err_nm=upd.estimate_err_nm,
+            frames_used=upd.frames_used,
+            frames_rejected=upd.frames_rejected,
+            first_frame_seq=upd.first_frame_seq,
+            last_frame_seq=upd.last_frame_seq,
+            delta_nm=upd.delta_nm,
+            offset_nm=upd.offset_nm,
+            sodium_km=sodium_change_km(upd.offset_nm),
+            guards=upd.guards,
+            model=self.model.id,
+        )
+        self.publisher.offset(msg)
+        # debug only: at 1 kHz and 30 frames per update this is 33 events/s
+        self.log.debug("update", **msg.to_wire())
+        m = self.metrics
+        m.updates.inc()
+        m.offset_nm.set(upd.offset_nm)
+        for g in upd.guards:
+            if g != RANGE_CLIP:  # range_clip is counted per frame in _infer
+                m.guard_actions.labels(guard=g).inc()
+        self._after_change(self.loop.auto_hold or "update")
+        self._persist()
+
+    def _after_change(self, cause: str) -> None:
+        state = self.loop.state
+        if state is not self._last_state:
+            self.log.info(
+                "state_changed",
+                previous=str(self._last_state),
+                state=str(state),
+                cause=cause,
+                offset_nm=self.loop.offset_nm,
+            )
+            self._last_state = state
+            self.metrics.loop_state.state(str(state))
+            self.notifier.status(f"state {state}, offset {self.loop.offset_nm:.1f} nm")
+
+    def _persist(self) -> None:
+        path = self.cfg.state.path
+        if path is None:
+            return
+        st = PersistedState(
+            offset_nm=self.loop.offset_nm,
+            state=self.loop.commanded_state,
+            update_seq=self.loop.update_seq,
+        )
+        try:
+            save_state(path, st)
+        except OSError as exc:
+            # the loop keeps running; the operator sees the event and the next save retries
+            self.log.error("state_save_failed", path=str(path), error=exc.strerror)
+
+    # ------------------------------------------------------------------ control (ControlTarget)
+
+    def status(self) -> dict[str, Any]:
+        """Reply fields of ``status`` (protocol section 3)."""
+        meta = self.model.meta
+        return {
+            "state": str(self.loop.state),
+            "offset_nm": self.loop.offset_nm,
+            "gain": self.loop.params.gain,
+            "frames_per_update": self.loop.params.frames_per_update,
+            "frames_received": self.frames_received,
+            "frames_rejected": self.frames_rejected,
+            "uptime_s": self.clocks.mono() - self._started_mono,
+            "model": {
+                "id": self.model.id,
+                "band": meta.band,
+                "pixscale": meta.pixscale_arcsec,
+                "input_shape": list(meta.input_shape),
+                "valid_range_nm": list(meta.valid_range_nm),
+            },
+        }
+
+    def set_state(self, state: LoopState) -> dict[str, Any]:
+        """``open``, ``close``, ``hold``."""
+        self.loop.command(state)
+        self._after_change(f"command {state}")
+        self._persist()
+        return {"state": str(self.loop.state), "offset_nm": self.loop.offset_nm}
+
+    def reset(self) -> dict[str, Any]:
+        """``reset``: offset back to 0."""
+        self.loop.reset()
+        self.metrics.offset_nm.set(0.0)
+        self.log.info("offset_reset")
+        self._persist()
+        return {"state": str(self.loop.state), "offset_nm": self.loop.offset_nm}
+
+    def set_params(self, gain: float | None, frames_per_update: int | None) -> dict[str, Any]:
+        """``set``: refused as a whole if any value is out of range."""
+        from pydantic import ValidationError
+
+        try:
+            self.loop.set_params(gain=gain, frames_per_update=frames_per_update)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            raise CommandRefusedError(f"{first['loc'][0]}: {first['msg']}") from None
+        p = self.loop.params
+        self.log.info("params_set", gain=p.gain, frames_per_update=p.frames_per_update)
+        return {"gain": p.gain, "frames_per_update": p.frames_per_update}
+
+    def start_background(self, frames: int) -> dict[str, Any]:
+        """``background``: collect the next ``frames`` background frames."""
+        limit = 10_000  # frames are held in memory until the median is taken
+        if frames > limit:
+            raise CommandRefusedError(f"frames must be <= {limit}, got {frames}")
+        self.background.start(frames, self.clocks.mono() + self.cfg.runtime.background_timeout_s)
+        self.log.info("background_started", frames=frames)
+        return {"frames": frames}
+
+
+def _bind(make: Callable[[], Any], key: str, endpoint: str) -> Any:
+    try:
+        return make()
+    except zmq.ZMQError as exc:
+        raise DaemonStartError(f"endpoints.{key}: cannot bind {endpoint} ({exc})") from None
+
+
+def load_checked_model(cfg: DaemonConfig) -> tuple[LoadedModel, Estimator]:
+    """Load, verify and warm up the configured model; raises :class:`DaemonStartError`."""
+    mc = cfg.model
+    try:
+        model = load_model(
+            mc.path,
+            sha256_pin=mc.sha256,
+            intra_op_threads=mc.intra_op_threads,
+            inter_op_threads=mc.inter_op_threads,
+        )
+        est = Estimator(model.session, model.meta)
+        est.warm_up(max(1, mc.warmup_runs), mc.max_batch)
+    except ModelLoadError as exc:
+        raise DaemonStartError(str(exc)) from None
+    return model, est
+
+
+def load_background(cfg: DaemonConfig) -> BackgroundStore:
+    """The background store from the configured files; raises :class:`DaemonStartError`."""
+    bc = cfg.background
+    try:
+        mask = load_mask(bc.bad_pixel_mask) if bc.bad_pixel_mask is not None else None
+        bg = load_background_file(bc.file, mask) if bc.file is not None else None
+    except BackgroundError as exc:
+        raise DaemonStartError(str(exc)) from None
+    return BackgroundStore(bg, mask)
+
+
+def restore_state(path: Path | None, log: Any) -> PersistedState | None:
+    """The persisted state, or None (no file, or a corrupt one: logged and ignored)."""
+    if path is None:
+        return None
+    try:
+        st = load_state(path)
+    except StateFileError as exc:
+        log.error("state_file_ignored", path=str(path), error=str(exc))
+        return None
+    if st is not None:
+        log.info("state_restored", offset_nm=st.offset_nm, state=str(st.state))
+    return st
+
+
+def start(
+    cfg: DaemonConfig,
+    *,
+    environ: Mapping[str, str],
+    stdout: TextIO,
+    clocks: Clocks | None = None,
+) -> tuple[Daemon, Callable[[], None]]:
+    """Build a ready-to-run daemon; returns it and a cleanup callable.
+
+    Raises
+    ------
+    DaemonStartError
+        A model, background, endpoint or metrics problem (one line).
+    """
+    from prometheus_client import CollectorRegistry, start_http_server
+
+    clocks = clocks or Clocks()
+    log = make_logger(str(cfg.logging.level), stdout)
+    model, _ = load_checked_model(cfg)
+    background = load_background(cfg)
+    restored = restore_state(cfg.state.path, log)
+    registry = CollectorRegistry()
+    metrics = Metrics(registry)
+    server: Any = None
+    if cfg.metrics.enabled:
+        try:
+            server, _thread = start_http_server(
+                cfg.metrics.port, addr=cfg.metrics.host, registry=registry
+            )
+        except OSError as exc:
+            raise DaemonStartError(
+                f"metrics.port: cannot serve on {cfg.metrics.host}:{cfg.metrics.port} "
+                f"({exc.strerror})"
+            ) from None
+    context = zmq.Context()
+    notifier = SystemdNotifier(environ, clocks.mono)
+
+    def cleanup() -> None:
+        if server is not None:
+            server.shutdown()
+            server.server_close()
+        notifier.close()
+        context.term()
+
+    try:
+        daemon = Daemon(
+            cfg,
+            model,
+            context=context,
+            metrics=metrics,
+            log=log,
+            notifier=notifier,
+            background=background,
+            restored=restored,
+            clocks=clocks,
+        )
+    except BaseException:
+        context.destroy(linger=0)
+        if server is not None:
+            server.shutdown()
+            server.server_close()
+        raise
+    log.info(
+        "started",
+        model=model.id,
+        model_path=str(model.path),
+        band=model.meta.band,
+        frames=cfg.endpoints.frames,
+        publish=cfg.endpoints.publish,
+        control=cfg.endpoints.control,
+        metrics=(f"{cfg.metrics.host}:{server.server_port}" if server is not None else "disabled"),
+    )
+    return daemon, cleanup

@@ -1,0 +1,83 @@
+"""Structured JSON logs on stdout (structlog), and rate-limited rejection summaries.
+
+One event per state change, start and stop; never one line per frame:
+rejections are counted and summarised at most once per
+``rejection_summary_s`` with counts by reason.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, TextIO
+
+import structlog
+
+_LEVELS = {"debug": 10, "info": 20, "warning": 30, "error": 40}
+
+
+def make_logger(level: str, stream: TextIO) -> Any:
+    """A JSON event logger writing one line per event to ``stream``.
+
+    Built with :func:`structlog.wrap_logger` rather than the global
+    ``structlog.configure``, so nothing global changes (tests build several).
+    """
+    return structlog.wrap_logger(
+        structlog.PrintLogger(stream),
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.JSONRenderer(sort_keys=False),
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
+        cache_logger_on_first_use=True,
+    ).bind(logger="focusloop")
+
+
+class RejectionSummary:
+    """Counts rejections by reason and logs one summary per interval.
+
+    Parameters
+    ----------
+    log
+        Structured logger.
+    interval_s
+        Least time between two summary events, s.
+    clock
+        Monotonic clock, s (injected).
+    """
+
+    def __init__(self, log: Any, interval_s: float, clock: Callable[[], float]) -> None:
+        self._log = log
+        self._interval_s = interval_s
+        self._clock = clock
+        self._counts: Counter[str] = Counter()
+        self._since = clock()
+
+    def add(self, reason: str, n: int = 1) -> None:
+        """Count ``n`` rejections with ``reason`` (no logging here: hot path)."""
+        self._counts[reason] += n
+
+    def maybe_log(self) -> bool:
+        """Log the summary if the interval has passed and something was rejected."""
+        now = self._clock()
+        if now - self._since < self._interval_s:
+            return False
+        if not self._counts:
+            self._since = now
+            return False
+        self.flush(now)
+        return True
+
+    def flush(self, now: float | None = None) -> None:
+        """Log what was counted now (if anything) and start a new interval."""
+        now = self._clock() if now is None else now
+        if self._counts:
+            self._log.warning(
+                "frames_rejected",
+                counts=dict(self._counts),
+                total=sum(self._counts.values()),
+                interval_s=round(now - self._since, 3),
+            )
+        self._counts.clear()
+        self._since = now

@@ -1,0 +1,93 @@
+"""The frame source: a ZeroMQ SUB socket, drained in bursts, and sequence tracking.
+
+The SUB socket connects (so the camera or simulator may start, stop and
+restart in any order: ZeroMQ reconnects by itself) and has a large receive
+high-water mark, so that a burst waiting while a batch is inferred is not
+dropped. :meth:`FrameSource.drain` takes every message already waiting, up
+to a maximum, without blocking: that is the micro-batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zmq
+
+from service.protocol import TOPIC_FRAME
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """One raw frame message and its receipt time (s since the epoch)."""
+
+    parts: list[bytes]
+    t_recv: float
+
+
+class FrameSource:
+    """SUB socket on the frame endpoint, subscribed to ``trick.frame``.
+
+    Parameters
+    ----------
+    context
+        ZeroMQ context (injected).
+    endpoint
+        Frame source's PUB endpoint; connected, not bound.
+    rcvhwm
+        Receive high-water mark, messages.
+    clock
+        Wall clock, s since the epoch, for receipt times.
+    """
+
+    def __init__(
+        self, context: zmq.Context, endpoint: str, rcvhwm: int, clock: Callable[[], float]
+    ) -> None:
+        self.socket: zmq.Socket = context.socket(zmq.SUB)
+        self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        # kernel buffer too, so a burst survives while the loop is busy
+        self.socket.setsockopt(zmq.RCVBUF, 8 << 20)
+        self.socket.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
+        self.socket.connect(endpoint)
+        self._clock = clock
+
+    def drain(self, max_messages: int) -> list[Received]:
+        """All messages already waiting, up to ``max_messages``, without blocking."""
+        out: list[Received] = []
+        while len(out) < max_messages:
+            try:
+                parts = self.socket.recv_multipart(flags=zmq.NOBLOCK, copy=True)
+            except zmq.Again:
+                break
+            out.append(Received(parts=parts, t_recv=self._clock()))
+        return out
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.socket.close(linger=0)
+
+
+@dataclass(frozen=True, slots=True)
+class SeqEvent:
+    """What one frame's ``seq`` says: ``lost`` frames before it, or a source reset."""
+
+    lost: int = 0
+    reset: bool = False
+
+
+class SequenceTracker:
+    """Detects lost frames (gaps in ``seq``) and source restarts (``seq`` going back)."""
+
+    def __init__(self) -> None:
+        self.last_seq: int | None = None
+
+    def observe(self, seq: int) -> SeqEvent:
+        """Account for one received frame's ``seq``."""
+        last, self.last_seq = self.last_seq, seq
+        if last is None:
+            return SeqEvent()
+        if seq <= last:
+            # a restarted source counts from 0 again: not a loss
+            return SeqEvent(reset=True)
+        return SeqEvent(lost=seq - last - 1)

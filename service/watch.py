@@ -1,0 +1,185 @@
+"""The live view of the focus loop: state from the daemon's messages, a rich view, a plot.
+
+:class:`WatchState` takes the ``focus.estimate`` and ``focus.offset``
+messages (and optionally the control ``status`` reply) and keeps counters,
+rates and the time series; :func:`render` turns it into a rich renderable;
+:func:`plot` writes the time series (per-frame estimates, update means and
+the accumulated offset) as a PNG with matplotlib's Agg backend.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rich.console import Group, RenderableType
+from rich.panel import Panel
+from rich.table import Table
+
+from service.protocol import EstimateMsg, OffsetMsg
+
+RATE_WINDOW_S = 10.0
+
+
+@dataclass
+class WatchState:
+    """What the watcher has seen so far (times are publish times, s since the epoch)."""
+
+    estimates_accepted: int = 0
+    estimates_rejected: int = 0
+    reasons: collections.Counter[str] = field(default_factory=collections.Counter)
+    guards: collections.Counter[str] = field(default_factory=collections.Counter)
+    last_estimate: EstimateMsg | None = None
+    last_offset: OffsetMsg | None = None
+    status: dict[str, Any] | None = None
+    status_error: str | None = None
+    # time series for the plot
+    est_t: list[float] = field(default_factory=list)
+    est_nm: list[float] = field(default_factory=list)
+    upd_t: list[float] = field(default_factory=list)
+    upd_estimate_nm: list[float] = field(default_factory=list)
+    upd_offset_nm: list[float] = field(default_factory=list)
+    upd_state: list[str] = field(default_factory=list)
+    _recent: collections.deque[tuple[float, bool]] = field(
+        default_factory=lambda: collections.deque(maxlen=100_000)
+    )
+    _recent_updates: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=10_000)
+    )
+
+    def update(self, msg: EstimateMsg | OffsetMsg, received_t: float) -> None:
+        """Account one message received at ``received_t`` (s since the epoch)."""
+        if isinstance(msg, EstimateMsg):
+            self.last_estimate = msg
+            self._recent.append((received_t, msg.accepted))
+            if msg.accepted:
+                self.estimates_accepted += 1
+            else:
+                self.estimates_rejected += 1
+                self.reasons[msg.reason or "unknown"] += 1
+            if msg.estimate_nm is not None:
+                self.est_t.append(msg.t)
+                self.est_nm.append(msg.estimate_nm)
+        else:
+            self.last_offset = msg
+            self._recent_updates.append(received_t)
+            self.guards.update(msg.guards)
+            self.upd_t.append(msg.t)
+            self.upd_estimate_nm.append(msg.estimate_nm)
+            self.upd_offset_nm.append(msg.offset_nm)
+            self.upd_state.append(str(msg.state))
+
+    def rates(self, now: float) -> tuple[float, float, float]:
+        """Accepted and rejected estimates per second, and updates per second, recently."""
+        t0 = now - RATE_WINDOW_S
+        acc = sum(1 for t, ok in self._recent if t >= t0 and ok)
+        rej = sum(1 for t, ok in self._recent if t >= t0 and not ok)
+        upd = sum(1 for t in self._recent_updates if t >= t0)
+        return acc / RATE_WINDOW_S, rej / RATE_WINDOW_S, upd / RATE_WINDOW_S
+
+
+def _fmt(x: float | None, unit: str = "nm") -> str:
+    return "-" if x is None else f"{x:+.1f} {unit}"
+
+
+def render(state: WatchState, now: float | None = None) -> RenderableType:
+    """The live view: loop state, last update, rates, guards and rejections."""
+    now = time.time() if now is None else now
+    acc_hz, rej_hz, upd_hz = state.rates(now)
+    off = state.last_offset
+    loop = Table.grid(padding=(0, 2))
+    loop.add_column(style="bold")
+    loop.add_column()
+    loop_state = off.state if off is not None else (state.status or {}).get("state", "?")
+    loop.add_row("state", str(loop_state).upper())
+    loop.add_row("offset", _fmt(off.offset_nm if off else None))
+    if off is not None:
+        loop.add_row("sodium change", f"{off.sodium_km:+.3f} km")
+        loop.add_row(
+            "last update",
+            f"#{off.seq}: estimate {off.estimate_nm:+.1f} +/- {off.estimate_err_nm:.1f} nm, "
+            f"delta {off.delta_nm:+.1f} nm, {off.frames_used} used / "
+            f"{off.frames_rejected} rejected, {now - off.t:.1f} s ago",
+        )
+        loop.add_row("model", off.model)
+    est = state.last_estimate
+    if est is not None:
+        verdict = "accepted" if est.accepted else f"rejected ({est.reason})"
+        loop.add_row(
+            "last frame",
+            f"seq {est.frame_seq}: {_fmt(est.estimate_nm)} (raw {_fmt(est.raw_estimate_nm)}), "
+            f"{verdict}, latency {est.latency_s * 1e3:.1f} ms",
+        )
+    loop.add_row(
+        "rates",
+        f"{acc_hz:.1f} accepted/s, {rej_hz:.1f} rejected/s, {upd_hz:.2f} updates/s "
+        f"(last {RATE_WINDOW_S:.0f} s)",
+    )
+    loop.add_row(
+        "frames", f"{state.estimates_accepted} accepted, {state.estimates_rejected} rejected"
+    )
+    if state.status is not None:
+        s = state.status
+        loop.add_row(
+            "daemon",
+            f"gain {s.get('gain', '?')}, {s.get('frames_per_update', '?')} frames/update, "
+            f"{s.get('frames_received', '?')} received, up {float(s.get('uptime_s', 0)):.0f} s",
+        )
+    elif state.status_error is not None:
+        loop.add_row("daemon", f"[red]{state.status_error}[/red]")
+    counts = Table(title="guards and rejections", expand=False)
+    counts.add_column("what")
+    counts.add_column("count", justify="right")
+    for name, n in sorted(state.guards.items()):
+        counts.add_row(f"guard {name}", str(n))
+    for name, n in sorted(state.reasons.items()):
+        counts.add_row(f"rejected: {name}", str(n))
+    parts: list[RenderableType] = [Panel(loop, title="focusloop")]
+    if state.guards or state.reasons:
+        parts.append(counts)
+    return Group(*parts)
+
+
+def plot(state: WatchState, path: Path, *, title: str = "focusloop") -> Path:
+    """Write the time series as a PNG (matplotlib Agg); returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    times = state.est_t + state.upd_t
+    t0 = min(times) if times else 0.0
+    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    if state.est_t:
+        ax.plot(
+            [t - t0 for t in state.est_t],
+            state.est_nm,
+            ".",
+            ms=2,
+            alpha=0.4,
+            color="tab:gray",
+            label="per-frame estimate",
+        )
+    if state.upd_t:
+        ut = [t - t0 for t in state.upd_t]
+        ax.plot(ut, state.upd_estimate_nm, "o-", ms=3, color="tab:blue", label="update estimate")
+        ax.step(ut, state.upd_offset_nm, where="post", color="tab:red", label="offset")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("focus (nm RMS)")
+    ax.set_title(title)
+    if times:
+        ax.legend(loc="best", fontsize="small")
+    # write next to the destination, then rename: no half-written PNG on a crash
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    try:
+        fig.savefig(tmp, dpi=120)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+    return path

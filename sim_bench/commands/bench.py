@@ -1,0 +1,75 @@
+"""``sim-bench bench``: time the simulator and print the figures as JSON."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "bench",
+        help="time the simulator (steps/s, exposures/s, pupil scaling); JSON on stdout",
+        description=(
+            "Time the real batch path of the S4 scenario (closed loop + PSF + detector, no "
+            "file I/O) in worker processes with one BLAS thread each: closed-loop steps per "
+            "second and exposures per second on one core, exposures per second with one "
+            "batch per core, and the cost of a loop step at pupil samplings 80, 160 and 320 "
+            "px. Medians of --repeats runs. Progress goes to stderr, JSON to stdout."
+        ),
+    )
+    p.add_argument("--steps", type=int, default=None, help="kept loop steps of a timed batch")
+    p.add_argument("--repeats", type=int, default=None, help="runs per figure (median)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--quick", action="store_true", help="short batches, one run: seconds")
+    p.set_defaults(func=_run)
+
+
+def override(config: Any, n_steps: int, pupil_px: int) -> Any:
+    """``config`` keeping ``n_steps`` loop steps per batch on a ``pupil_px`` grid."""
+    update = {"steps_per_batch": config.discard_steps + n_steps, "pupil_px": pupil_px}
+    return type(config).model_validate({**config.model_dump(), **update})
+
+
+def _run(args: argparse.Namespace) -> int:
+    import importlib
+    import json
+    import sys
+
+    from pydantic import ValidationError
+
+    from service.clitools import UserError
+    from sim_bench.benchmark import QUICK, BenchConfig, TimeLoop, run_benchmark
+    from sim_bench.exposure import simulate_batch
+    from sim_bench.scenarios import scenario
+
+    fields: dict[str, Any] = dict(QUICK) if args.quick else {}
+    for name in ("steps", "repeats", "workers"):
+        value = getattr(args, name)
+        if value is not None:
+            fields[name] = value
+    try:
+        bench = BenchConfig(**fields)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UserError(f"--{err['loc'][0]}: {err['msg']}") from None
+    time_loop: TimeLoop | None
+    try:
+        time_loop = importlib.import_module("sim_bench.aoloop").time_loop
+    except (ImportError, AttributeError):  # the AO loop alone is an extra figure
+        time_loop = None
+
+    def say(msg: str) -> None:
+        print(f"sim-bench bench: {msg}", file=sys.stderr, flush=True)
+
+    result = run_benchmark(
+        bench,
+        scenario_config=scenario(bench.scenario),
+        override=override,
+        batch_fn=simulate_batch,
+        time_loop=time_loop,
+        progress=say,
+    )
+    result["quick"] = bool(args.quick)
+    print(json.dumps(result, indent=2))
+    return 0

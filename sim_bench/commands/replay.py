@@ -1,0 +1,108 @@
+"""``sim-bench replay DIR``: publish a FITS directory as TRICK frames."""
+
+from __future__ import annotations
+
+import argparse
+
+from service.protocol import DEFAULT_FRAME_ENDPOINT
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "replay",
+        help="publish a FITS directory (ramp, recording, data set) as frames",
+        description=(
+            "Publish the frames of a FITS directory (fits-frames.md) on a ZeroMQ PUB socket: "
+            "background files first, then object files in sorted name order. Waits "
+            "--startup-delay-s after binding so that subscribers can connect (slow joiner)."
+        ),
+    )
+    p.add_argument("directory", help="directory of FITS files")
+    p.add_argument("--rate", type=float, default=20.0, help="frames per second (default 20)")
+    p.add_argument("--loop", action="store_true", help="repeat until stopped")
+    p.add_argument(
+        "--endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB endpoint to bind (%(default)s)"
+    )
+    p.add_argument(
+        "--startup-delay-s",
+        type=float,
+        default=1.0,
+        help="wait after binding before the first frame, s (default 1)",
+    )
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import sys
+    import threading
+    from pathlib import Path
+
+    import zmq
+    from pydantic import ValidationError
+    from tqdm import tqdm
+
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+    from sim_bench.replay import ReplayConfig, directory_frames, replay
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    try:
+        config = ReplayConfig(
+            rate_hz=args.rate,
+            loop=args.loop,
+            endpoint=args.endpoint,
+            startup_delay_s=args.startup_delay_s,
+        )
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UserError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+    directory = Path(args.directory)
+    if not directory.is_dir():
+        raise UserError(f"DIR: {directory} is not a directory")
+    try:
+        frames = directory_frames(directory)
+    except FitsLayoutError as exc:
+        raise UserError(str(exc)) from None
+    if not frames:
+        raise UserError(f"DIR: {directory} holds no FITS frames")
+
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.PUB)
+    sock.setsockopt(zmq.LINGER, 1000)
+    sock.setsockopt(zmq.SNDHWM, 100_000)
+    try:
+        sock.bind(config.endpoint)
+    except zmq.ZMQError as exc:
+        sock.close(0)
+        ctx.term()
+        raise UserError(f"--endpoint: cannot bind {config.endpoint} ({exc})") from None
+
+    stop = threading.Event()
+
+    def _stop(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    bar = tqdm(
+        total=None if config.loop else len(frames),
+        unit="frame",
+        desc=f"replay {directory.name}",
+        file=sys.stderr,
+    )
+    try:
+        n = replay(
+            frames,
+            config=config,
+            send=sock.send_multipart,
+            stop=stop,
+            progress=lambda _n: bar.update(1),
+        )
+    finally:
+        bar.close()
+        sock.close()
+        ctx.term()
+    print(f"published {n} frames from {directory}", file=sys.stderr)
+    return 0

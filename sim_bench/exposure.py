@@ -1,0 +1,237 @@
+"""Simulated TRICK exposures: closed-loop residuals + sodium focus + diversity -> frames.
+
+For each exposure of a batch: the sodium altitude h ~ U(88, 92) km gives the
+focus a4 (:func:`service.sodium.sodium_focus_nm`); the residual OPD of each
+of the exposure's 10 loop steps has its piston, tip, tilt and focus fitted
+and removed (:class:`~sim_bench.zernike.ModeProjector`; tip and tilt are
+removed from the simulation, as in the paper) and ``a4 Z4`` plus the 200 nm
+RMS Z6 diversity added; the 10 PSFs are summed on the detector (so the label
+is exact); the detector model adds the noise.
+
+:func:`simulate_batch` is a pure function of ``(config, batch_index, seed)``:
+every random stream derives from ``SeedSequence([seed, batch_index])``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Final, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from service.fitsfiles import FileHeader
+from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M, sodium_focus_nm
+from sim_bench.aoloop import AOLoop
+from sim_bench.atmosphere import LayeredAtmosphere
+from sim_bench.detector import read_out
+from sim_bench.propagation import MFTPropagator
+from sim_bench.pupil import Pupil, keck_pupil
+from sim_bench.scenarios import CameraConfig, ScenarioConfig
+from sim_bench.zernike import ModeProjector, zernike_basis
+
+# Modes fitted and removed from every residual before the focus is substituted.
+_REMOVED_MODES: Final = (1, 2, 3, 4)
+NM_PER_M: Final = 1e9
+
+
+class ResidualSource(Protocol):
+    """A continuing closed-loop residual: the next ``n_steps`` OPD maps (m)."""
+
+    def next_steps(self, n_steps: int) -> npt.NDArray[np.float32]: ...
+
+
+class ZeroResidual:
+    """Placeholder residual (a perfect AO loop): zero OPD for every step."""
+
+    def __init__(self, *, pupil_px: int) -> None:
+        self._n = pupil_px
+
+    def next_steps(self, n_steps: int) -> npt.NDArray[np.float32]:
+        """``(n_steps, n, n)`` zeros."""
+        return np.zeros((n_steps, self._n, self._n), dtype=np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def shared_pupil(n_px: int) -> Pupil:
+    """The default Keck pupil at ``n_px``, built once per process (read-only array)."""
+    pupil = keck_pupil(n_px=n_px)
+    # Shared between callers and threads: make accidental writes fail loudly.
+    pupil.amplitude.flags.writeable = False
+    return pupil
+
+
+class LoopResidual:
+    """Residuals of the closed AO loop (:class:`sim_bench.aoloop.AOLoop`) on a fresh atmosphere."""
+
+    def __init__(self, config: ScenarioConfig, *, pupil: Pupil, rng: np.random.Generator) -> None:
+        atm_rng, wfs_rng = rng.spawn(2)
+        atmosphere = LayeredAtmosphere(
+            config.atmosphere, pupil_px=pupil.n_px, pixel_m=pupil.pixel_m, rng=atm_rng
+        )
+        self._loop = AOLoop(config.ao, atmosphere=atmosphere, pupil=pupil, rng=wfs_rng)
+
+    def next_steps(self, n_steps: int) -> npt.NDArray[np.float32]:
+        """``(n_steps, n, n)`` residual OPD (m) of the next loop steps."""
+        return self._loop.run(n_steps)
+
+
+def residual_source(
+    config: ScenarioConfig, *, pupil: Pupil, rng: np.random.Generator
+) -> ResidualSource:
+    """The residual source ``config.residual`` names: the closed loop or a perfect one."""
+    if config.residual == "none":
+        return ZeroResidual(pupil_px=pupil.n_px)
+    return LoopResidual(config, pupil=pupil, rng=rng)
+
+
+class ExposureRenderer:
+    """Expected star electrons of one exposure from its loop-step residuals.
+
+    Parameters
+    ----------
+    camera
+        Camera, star and diversity.
+    pupil
+        Pupil on the simulation grid.
+    """
+
+    def __init__(self, *, camera: CameraConfig, pupil: Pupil) -> None:
+        self.camera = camera
+        self.pupil = pupil
+        self.propagator = MFTPropagator(
+            pupil=pupil,
+            wavelength_m=camera.wavelength_m,
+            pixscale_arcsec=camera.pixel_arcsec,
+            frame_shape=camera.frame_shape,
+            subpixel_per_nyquist=camera.subpixel_per_nyquist,
+        )
+        basis = zernike_basis(_REMOVED_MODES, n_px=pupil.n_px, diameter_m=pupil.diameter_m)
+        self._projector = ModeProjector(basis=basis, weights=pupil.amplitude)
+        self._z4 = basis[_REMOVED_MODES.index(4)].astype(np.float32)
+        div = zernike_basis([camera.diversity_mode], n_px=pupil.n_px, diameter_m=pupil.diameter_m)
+        # nm at the configuration boundary -> m inside.
+        self._diversity_m = (div[0] * camera.diversity_nm / NM_PER_M).astype(np.float32)
+        self._photons = camera.photons_per_exposure
+
+    def aberrated_opd_m(
+        self, residual_m: npt.NDArray[Any], focus_nm: float
+    ) -> npt.NDArray[np.float32]:
+        """Residuals ``(k, n, n)`` (m), Z1-Z4 replaced by ``focus_nm`` Z4, plus the diversity."""
+        res = np.asarray(residual_m, dtype=np.float32)
+        opd = self._projector.remove(res)
+        opd += self._z4 * np.float32(focus_nm / NM_PER_M) + self._diversity_m
+        return opd
+
+    def electrons(self, residual_m: npt.NDArray[Any], focus_nm: float) -> npt.NDArray[np.float32]:
+        """Expected star electrons ``(ny, nx)`` of one exposure over the steps of ``residual_m``."""
+        opd = self.aberrated_opd_m(residual_m, focus_nm)
+        # Each step carries an equal share of the exposure's photons.
+        scale = np.float32(self._photons / opd.shape[0])
+        return self.propagator.psf_sum(opd) * scale
+
+
+def detector_frames(
+    camera: CameraConfig, electrons: npt.NDArray[Any], rng: np.random.Generator
+) -> npt.NDArray[Any]:
+    """Read ``electrons`` (expected star e-, any shape) out through ``camera``'s detector."""
+    return read_out(
+        electrons,
+        rng=rng,
+        photon_noise=camera.photon_noise,
+        read_noise_e=camera.read_noise_e,
+        background_e_per_px=camera.background_e_per_px,
+        bias_adu=camera.bias_adu,
+        gain_e_per_adu=camera.gain_e_per_adu,
+    )
+
+
+def object_header(camera: CameraConfig, **extra: Any) -> FileHeader:
+    """The FITS keywords of ``camera``'s object frames (IMAGETYP OBJECT)."""
+    return FileHeader(
+        imagetyp="OBJECT",
+        exptime_s=camera.exptime_s,
+        band=camera.band,
+        pixscale_arcsec=camera.pixel_arcsec,
+        mag=camera.magnitude,
+        gain_e_per_adu=camera.gain_e_per_adu,
+        rdnoise_e=camera.read_noise_e,
+        extra=extra,
+    )
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """One simulated batch.
+
+    Attributes
+    ----------
+    frames
+        ``(n_exp, ny, nx)`` object frames, ADU: uint16 for noisy cameras,
+        float32 (unquantised) for noiseless ones.
+    backgrounds
+        ``(n_bg, ny, nx)`` star-free frames of the same detector model.
+    table
+        Per-exposure truth: ``FOCUSNM`` (the label, sodium focus, nm RMS Z4),
+        ``ASTIGNM`` (diversity coefficient, nm RMS), ``SODIUMKM`` (km),
+        ``BATCH``, ``SEED``, ``STEP`` (first loop step, counted from the
+        batch start) and ``TIME`` (s since the batch start).
+    header
+        FITS keywords of the object frames.
+    """
+
+    frames: npt.NDArray[Any]
+    backgrounds: npt.NDArray[Any]
+    table: Mapping[str, npt.NDArray[Any]]
+    header: FileHeader
+
+
+def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> BatchResult:
+    """Simulate one batch of ``config.exposures_per_batch`` exposures.
+
+    Parameters
+    ----------
+    config
+        The scenario.
+    batch_index
+        Index of the batch (>= 0); part of the random streams' key.
+    seed
+        Run seed (>= 0).
+
+    Returns
+    -------
+    BatchResult
+        Frames, backgrounds, per-exposure truth and header.
+    """
+    if batch_index < 0 or seed < 0:
+        raise ValueError(f"batch_index and seed must be >= 0, got {batch_index}, {seed}")
+    cam = config.camera
+    ss_loop, ss_sodium, ss_obj, ss_bg = np.random.SeedSequence([seed, batch_index]).spawn(4)
+    pupil = shared_pupil(config.pupil_px)
+    renderer = ExposureRenderer(camera=cam, pupil=pupil)
+    source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
+    n_exp, k = config.exposures_per_batch, cam.steps_per_exposure
+    # km -> m at the boundary of service.sodium.
+    altitude_m = np.random.default_rng(ss_sodium).uniform(SODIUM_MIN_M, SODIUM_MAX_M, size=n_exp)
+    focus_nm = sodium_focus_nm(altitude_m)
+    source.next_steps(config.discard_steps)
+    electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)
+    for i in range(n_exp):
+        electrons[i] = renderer.electrons(source.next_steps(k), float(focus_nm[i]))
+    frames = detector_frames(cam, electrons, np.random.default_rng(ss_obj))
+    bg_e = np.zeros((config.backgrounds_per_batch, *cam.frame_shape), dtype=np.float32)
+    backgrounds = detector_frames(cam, bg_e, np.random.default_rng(ss_bg))
+    step = config.discard_steps + k * np.arange(n_exp)
+    table = {
+        "FOCUSNM": focus_nm.astype(np.float64),
+        "ASTIGNM": np.full(n_exp, cam.diversity_nm, dtype=np.float64),
+        "SODIUMKM": altitude_m / 1e3,  # m -> km at the table boundary
+        "BATCH": np.full(n_exp, batch_index, dtype=np.int64),
+        "SEED": np.full(n_exp, seed, dtype=np.int64),
+        "STEP": step.astype(np.int64),
+        "TIME": step * config.loop_dt_s,
+    }
+    header = object_header(cam, SCENARIO=config.name)
+    return BatchResult(frames=frames, backgrounds=backgrounds, table=table, header=header)

@@ -1,0 +1,361 @@
+"""The live simulated bench: a TRICK that publishes frames in real time.
+
+Each tick the bench
+
+1. applies the newest ``focus.offset`` from the daemon (the focus in the
+   frames is the sodium focus minus the applied offset, conventions.md),
+2. answers its small control socket (``background``: publish N background
+   frames next; ``status``), a bench extension documented in docs/bench.md,
+3. asks the drift model for the sodium focus at the compressed drift time,
+   renders the next exposure with that focus from the exposure stream and
+   publishes it as ``trick.frame`` with the true focus in ``focus_nm``,
+4. logs the true residual to the truth log, so the loop can be scored,
+5. sleeps until the next tick on the monotonic clock (if the simulator cannot
+   keep up it says so and publishes as fast as it can).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+import zmq
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.protocol import (
+    DEFAULT_FRAME_ENDPOINT,
+    DEFAULT_PUB_ENDPOINT,
+    TOPIC_OFFSET,
+    Command,
+    FrameHeader,
+    FrameKind,
+    ProtocolError,
+    decode_offset,
+    decode_request,
+    encode_frame,
+    encode_reply,
+)
+from sim_bench.drift import Drift, in_sodium_range
+from sim_bench.replay import Clock, wire_dtype
+
+log = logging.getLogger("sim_bench.live")
+
+DEFAULT_BENCH_CONTROL_ENDPOINT = "tcp://127.0.0.1:5558"
+TRUTH_COLUMNS = ("t", "sodium_focus_nm", "offset_nm", "residual_focus_nm", "seq")
+
+
+class ExposureSource(Protocol):
+    """What the bench needs from ``sim_bench.stream.ExposureStream``."""
+
+    @property
+    def band(self) -> str: ...
+
+    @property
+    def pixscale_arcsec(self) -> float: ...
+
+    @property
+    def exptime_s(self) -> float: ...
+
+    def next_exposure(self, focus_nm: float) -> tuple[npt.NDArray[Any], dict[str, Any]]: ...
+
+    def background(self) -> npt.NDArray[Any]: ...
+
+
+class LiveConfig(BaseModel):
+    """Configuration of the live bench."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    rate_hz: float = Field(default=10.0, gt=0.0, le=10_000.0, description="Frames per second")
+    frames_endpoint: str = Field(default=DEFAULT_FRAME_ENDPOINT, description="PUB bind")
+    offsets_endpoint: str | None = Field(
+        default=DEFAULT_PUB_ENDPOINT, description="Daemon PUB to connect to (None: no feedback)"
+    )
+    control_endpoint: str | None = Field(
+        default=DEFAULT_BENCH_CONTROL_ENDPOINT, description="Bench REP bind (None: none)"
+    )
+    time_compression: float = Field(
+        default=1.0, gt=0.0, le=1e6, description="Drift clock / wall clock"
+    )
+    background_every_s: float | None = Field(
+        default=None, gt=0.0, description="Publish a background burst this often, s (None: never)"
+    )
+    background_frames: int = Field(default=20, ge=1, le=10_000, description="Frames per burst")
+    duration_s: float | None = Field(default=None, gt=0.0, description="Stop after this, s")
+    progress_every_s: float = Field(default=10.0, gt=0.0, description="Progress log period, s")
+    source: str = Field(default="sim-bench", description="Source name in the frame headers")
+
+
+@dataclass
+class BenchSockets:
+    """The bench's sockets: frames PUB (bound), offsets SUB and control REP (optional)."""
+
+    frames: zmq.Socket[Any]
+    offsets: zmq.Socket[Any] | None
+    control: zmq.Socket[Any] | None
+
+    def close(self) -> None:
+        for s in (self.frames, self.offsets, self.control):
+            if s is not None:
+                s.close(linger=0)
+
+
+def open_sockets(ctx: zmq.Context[Any], config: LiveConfig) -> BenchSockets:
+    """Bind and connect the bench's sockets; raises ``zmq.ZMQError`` naming the endpoint."""
+    frames = ctx.socket(zmq.PUB)
+    frames.setsockopt(zmq.SNDHWM, 10_000)
+    offsets = control = None
+    try:
+        frames.bind(config.frames_endpoint)
+        if config.offsets_endpoint is not None:
+            offsets = ctx.socket(zmq.SUB)
+            offsets.setsockopt(zmq.SUBSCRIBE, TOPIC_OFFSET)
+            offsets.connect(config.offsets_endpoint)
+        if config.control_endpoint is not None:
+            control = ctx.socket(zmq.REP)
+            control.bind(config.control_endpoint)
+    except zmq.ZMQError:
+        BenchSockets(frames, offsets, control).close()
+        raise
+    return BenchSockets(frames=frames, offsets=offsets, control=control)
+
+
+class TruthLog:
+    """CSV log of the true residual focus, one row per object frame, flushed per row."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self._stream = stream
+        self._writer = csv.writer(stream)
+        self._writer.writerow(TRUTH_COLUMNS)
+        stream.flush()
+
+    def write(self, *, t: float, sodium_focus_nm: float, offset_nm: float, seq: int) -> None:
+        residual = sodium_focus_nm - offset_nm
+        self._writer.writerow(
+            [f"{t:.6f}", f"{sodium_focus_nm:.3f}", f"{offset_nm:.3f}", f"{residual:.3f}", seq]
+        )
+        self._stream.flush()
+
+
+@dataclass(frozen=True)
+class TruthRows:
+    """A truth log read back as arrays."""
+
+    t: npt.NDArray[np.float64]
+    sodium_focus_nm: npt.NDArray[np.float64]
+    offset_nm: npt.NDArray[np.float64]
+    residual_focus_nm: npt.NDArray[np.float64]
+    seq: npt.NDArray[np.int64]
+
+
+def read_truth_log(path: Path) -> TruthRows:
+    """Read a truth log written by :class:`TruthLog` (partial last lines are skipped)."""
+    rows: list[list[str]] = []
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None or tuple(header) != TRUTH_COLUMNS:
+            raise ValueError(f"{path}: not a truth log (header {header})")
+        rows = [r for r in reader if len(r) == len(TRUTH_COLUMNS)]
+    arr = np.array(rows, dtype=np.float64).reshape(-1, len(TRUTH_COLUMNS))
+    return TruthRows(
+        t=arr[:, 0],
+        sodium_focus_nm=arr[:, 1],
+        offset_nm=arr[:, 2],
+        residual_focus_nm=arr[:, 3],
+        seq=arr[:, 4].astype(np.int64),
+    )
+
+
+class LiveBench:
+    """The publishing loop of the simulated bench (state: seq, offset, pending backgrounds).
+
+    Parameters
+    ----------
+    config
+        Rate, endpoints, time compression, background bursts, duration.
+    stream
+        Renders exposures for a given focus (``ExposureStream``).
+    drift
+        Sodium focus (nm RMS) versus drift time.
+    sockets
+        Bound/connected sockets (:func:`open_sockets`).
+    truth
+        Where to log the true residual (None: no log).
+    clock
+        Time source (system clock by default).
+    """
+
+    def __init__(
+        self,
+        *,
+        config: LiveConfig,
+        stream: ExposureSource,
+        drift: Drift,
+        sockets: BenchSockets,
+        truth: TruthLog | None = None,
+        clock: Clock | None = None,
+    ) -> None:
+        self.config = config
+        self._stream = stream
+        self._drift = drift
+        self._sockets = sockets
+        self._truth = truth
+        self._clock = clock or Clock()
+        self.seq = 0
+        self.offset_nm = 0.0
+        self.sodium_focus_nm = drift.focus_nm(0.0)
+        self.pending_backgrounds = 0
+        self.offsets_received = 0
+        self._warned_range = False
+
+    # ----------------------------------------------------------------- inputs
+
+    def poll_offsets(self) -> None:
+        """Apply the newest ``focus.offset`` waiting on the SUB socket."""
+        sock = self._sockets.offsets
+        if sock is None:
+            return
+        while sock.poll(0):
+            parts = sock.recv_multipart()
+            try:
+                msg = decode_offset(parts)
+            except ProtocolError as exc:
+                log.warning("ignoring invalid focus.offset: %s", exc)
+                continue
+            if math.isfinite(msg.offset_nm):
+                self.offset_nm = msg.offset_nm
+                self.offsets_received += 1
+
+    def poll_control(self) -> None:
+        """Answer at most one waiting control request."""
+        sock = self._sockets.control
+        if sock is None or not sock.poll(0):
+            return
+        raw = sock.recv()
+        try:
+            req = decode_request(raw)
+        except ProtocolError as exc:
+            sock.send(encode_reply(False, str(exc)))
+            return
+        if req.cmd is Command.BACKGROUND and req.frames is not None:
+            self.pending_backgrounds += req.frames
+            sock.send(encode_reply(True, frames=req.frames))
+        elif req.cmd is Command.STATUS:
+            sock.send(
+                encode_reply(
+                    True,
+                    seq=self.seq,
+                    offset_nm=self.offset_nm,
+                    sodium_focus_nm=self.sodium_focus_nm,
+                    rate_hz=self.config.rate_hz,
+                    pending_backgrounds=self.pending_backgrounds,
+                )
+            )
+        else:
+            sock.send(
+                encode_reply(False, f"the bench supports only background and status, not {req.cmd}")
+            )
+
+    # ----------------------------------------------------------------- output
+
+    def _publish(
+        self, pixels: npt.NDArray[Any], kind: FrameKind, t: float, focus_nm: float | None
+    ) -> None:
+        header = FrameHeader(
+            seq=self.seq,
+            t=t,
+            exptime_s=self._stream.exptime_s,
+            shape=(int(pixels.shape[0]), int(pixels.shape[1])),
+            dtype=wire_dtype(pixels.dtype),
+            kind=kind,
+            band=self._stream.band,
+            pixscale_arcsec=self._stream.pixscale_arcsec,
+            focus_nm=focus_nm,
+            source=self.config.source,
+        )
+        self._sockets.frames.send_multipart(encode_frame(header, pixels))
+        self.seq += 1
+
+    def step(self, drift_time_s: float) -> None:
+        """Publish one frame: a pending background, else the next exposure."""
+        t = self._clock.time()
+        self.sodium_focus_nm = self._drift.focus_nm(drift_time_s)
+        if not self._warned_range and not in_sodium_range(self.sodium_focus_nm):
+            log.warning(
+                "sodium focus %.0f nm is outside the 88-92 km training range",
+                self.sodium_focus_nm,
+            )
+            self._warned_range = True
+        if self.pending_backgrounds > 0:
+            self._publish(self._stream.background(), FrameKind.BACKGROUND, t, None)
+            self.pending_backgrounds -= 1
+            return
+        focus_nm = self.sodium_focus_nm - self.offset_nm
+        pixels, _truth = self._stream.next_exposure(focus_nm)
+        seq = self.seq
+        self._publish(pixels, FrameKind.OBJECT, t, focus_nm)
+        if self._truth is not None:
+            self._truth.write(
+                t=t, sodium_focus_nm=self.sodium_focus_nm, offset_nm=self.offset_nm, seq=seq
+            )
+
+    def run(self, stop: threading.Event) -> int:
+        """Publish until ``stop`` is set or the duration is over; returns frames published."""
+        clk, cfg = self._clock, self.config
+        period_s = 1.0 / cfg.rate_hz
+        t0 = clk.monotonic()
+        next_tick = t0
+        next_bg = t0 if cfg.background_every_s is not None else math.inf
+        next_progress = t0 + cfg.progress_every_s
+        behind_since: float | None = None
+        log.info(
+            "bench publishing %s-band frames at %.1f Hz on %s",
+            self._stream.band,
+            cfg.rate_hz,
+            cfg.frames_endpoint,
+        )
+        while not stop.is_set():
+            now = clk.monotonic()
+            if cfg.duration_s is not None and now - t0 >= cfg.duration_s:
+                break
+            if now >= next_bg and cfg.background_every_s is not None:
+                self.pending_backgrounds += cfg.background_frames
+                next_bg += cfg.background_every_s
+            self.poll_offsets()
+            self.poll_control()
+            self.step((now - t0) * cfg.time_compression)
+            if now >= next_progress:
+                log.info(
+                    "seq %d, sodium %.1f nm, offset %.1f nm, residual %.1f nm, %d offsets",
+                    self.seq,
+                    self.sodium_focus_nm,
+                    self.offset_nm,
+                    self.sodium_focus_nm - self.offset_nm,
+                    self.offsets_received,
+                )
+                next_progress += cfg.progress_every_s
+            next_tick += period_s
+            wait_s = next_tick - clk.monotonic()
+            if wait_s < -period_s:
+                # Behind by more than a frame: say so (once a minute) and restart the
+                # schedule from now instead of bursting to catch up.
+                now = clk.monotonic()
+                if behind_since is None or now - behind_since > 60.0:
+                    log.warning(
+                        "simulator cannot keep up with %.1f Hz; publishing as fast as it can",
+                        cfg.rate_hz,
+                    )
+                    behind_since = now
+                next_tick = now
+            elif clk.sleep(wait_s, stop):
+                break
+        log.info("bench stopped after %d frames", self.seq)
+        return self.seq

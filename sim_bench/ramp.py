@@ -1,0 +1,173 @@
+"""On-bench focus ramps T1 and T2 (paper, Table 3), simulated.
+
+The bench's calibration source sees no atmosphere, so a shot's wavefront is
+the bench model: static non-common-path aberrations (NCPA, fixed Zernike
+coefficients), an uncalibrated focus offset between TRICK and the bench's
+own wavefront sensor, and a weak residual (independent random Zernike
+coefficients on Z5..Z21 at every 1 ms step, standing in for bench seeing and
+vibration), plus TRICK's 200 nm RMS Z6 diversity. The ramp commands focus
+``start_nm .. stop_nm`` in ``step_nm`` steps; each step gives
+``shots_per_step`` exposures, and ``n_background`` star-free frames are taken
+once. The label of a step is the commanded focus (the offset is what the
+paper's mean removal absorbs).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sim_bench.exposure import ExposureRenderer, detector_frames, shared_pupil
+from sim_bench.scenarios import CameraConfig
+from sim_bench.zernike import zernike_basis
+
+TRICK_PIXSCALE_ARCSEC: Final = 0.05
+# Bench NCPA (Noll j, nm RMS): about 38 nm RMS in all, astigmatism, coma,
+# trefoil and spherical, the order of a well-aligned AO bench's NCPA.
+DEFAULT_NCPA_NM: Final = (
+    (5, 25.0),
+    (6, -15.0),
+    (7, 12.0),
+    (8, -10.0),
+    (9, 8.0),
+    (10, -6.0),
+    (11, 15.0),
+)
+_RESIDUAL_MODES: Final = tuple(range(5, 22))
+NM_PER_M: Final = 1e9
+
+
+class RampConfig(BaseModel):
+    """One focus ramp on the bench.
+
+    Attributes
+    ----------
+    name
+        Ramp id (T1, T2 or custom).
+    camera
+        TRICK in K at its real 0.05 arcsec pixels.
+    start_nm, stop_nm, step_nm
+        Commanded focus ramp, nm RMS (Noll Z4), both ends included.
+    shots_per_step
+        Exposures per focus step.
+    n_background
+        Star-free frames taken once for the ramp.
+    ncpa_nm
+        Static bench aberrations as (Noll j, nm RMS) pairs (j >= 5).
+    focus_offset_nm
+        Focus seen by TRICK when the bench commands 0, nm RMS.
+    residual_rms_nm
+        RMS of the weak per-step residual, nm, spread equally over Z5..Z21.
+    pupil_px
+        Pupil grid size.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field(min_length=1)
+    camera: CameraConfig
+    start_nm: float = -300.0
+    stop_nm: float = 300.0
+    step_nm: float = Field(default=10.0, gt=0.0)
+    shots_per_step: int = Field(default=30, ge=1)
+    n_background: int = Field(default=30, ge=1)
+    ncpa_nm: tuple[tuple[int, float], ...] = DEFAULT_NCPA_NM
+    focus_offset_nm: float = 20.0
+    residual_rms_nm: float = Field(default=10.0, ge=0.0)
+    pupil_px: int = Field(default=160, ge=16, le=512)
+
+    @model_validator(mode="after")
+    def _check(self) -> RampConfig:
+        if self.stop_nm < self.start_nm:
+            raise ValueError(f"stop_nm ({self.stop_nm}) must be >= start_nm ({self.start_nm})")
+        if any(j < 5 for j, _ in self.ncpa_nm):
+            raise ValueError("ncpa_nm modes must be Noll j >= 5 (focus and below are set apart)")
+        return self
+
+    @property
+    def n_steps(self) -> int:
+        """Number of focus steps (61 for -300..300 by 10)."""
+        return len(ramp_focus_values_nm(self))
+
+
+def ramp_focus_values_nm(config: RampConfig) -> npt.NDArray[np.float64]:
+    """Commanded focus of each step, nm RMS: start, start + step, ... <= stop."""
+    n = int(np.floor((config.stop_nm - config.start_nm) / config.step_nm + 1e-9)) + 1
+    return config.start_nm + config.step_nm * np.arange(n, dtype=np.float64)
+
+
+def _trick_k(magnitude: float) -> CameraConfig:
+    return CameraConfig(
+        band="K",
+        magnitude=magnitude,
+        photon_noise=True,
+        read_noise_e=5.0,
+        pixscale_arcsec=TRICK_PIXSCALE_ARCSEC,
+        # Thermal background of the warm bench optics in K over 10 ms, per 50 mas pixel.
+        background_e_per_px=5.0,
+    )
+
+
+_PRESETS: Final = {"T1": 11.2, "T2": 12.3}
+
+
+def ramp_preset(name: str) -> RampConfig:
+    """The paper's ramp ``name`` (T1: K = 11.2, T2: K = 12.3); ValueError otherwise."""
+    try:
+        mag = _PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown ramp {name!r}; known: {', '.join(_PRESETS)}") from None
+    return RampConfig(name=name, camera=_trick_k(mag))
+
+
+def _bench_static_m(config: RampConfig) -> npt.NDArray[np.float32]:
+    js = [j for j, _ in config.ncpa_nm]
+    if not js:
+        return np.zeros((config.pupil_px, config.pupil_px), dtype=np.float32)
+    basis = zernike_basis(js, n_px=config.pupil_px)
+    coeff_m = np.array([a for _, a in config.ncpa_nm]) / NM_PER_M  # nm -> m
+    return np.tensordot(coeff_m, basis, axes=1).astype(np.float32)
+
+
+def simulate_ramp_step(
+    config: RampConfig, *, step_index: int, seed: int
+) -> tuple[npt.NDArray[np.uint16] | npt.NDArray[np.float32], float]:
+    """Shots ``(shots_per_step, ny, nx)`` ADU of step ``step_index`` and its commanded focus (nm).
+
+    Deterministic in ``(config, step_index, seed)``; streams from
+    ``SeedSequence([seed, 1, step_index])``.
+    """
+    focus = ramp_focus_values_nm(config)
+    if not 0 <= step_index < len(focus):
+        raise ValueError(f"step_index must be in 0..{len(focus) - 1}, got {step_index}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    cam = config.camera
+    ss_res, ss_det = np.random.SeedSequence([seed, 1, step_index]).spawn(2)
+    renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(config.pupil_px))
+    static = _bench_static_m(config)
+    k = cam.steps_per_exposure
+    res_basis = zernike_basis(_RESIDUAL_MODES, n_px=config.pupil_px).astype(np.float32)
+    rng = np.random.default_rng(ss_res)
+    sigma_m = config.residual_rms_nm / NM_PER_M / np.sqrt(len(_RESIDUAL_MODES))
+    true_focus_nm = float(focus[step_index]) + config.focus_offset_nm
+    electrons = np.empty((config.shots_per_step, *cam.frame_shape), dtype=np.float32)
+    for i in range(config.shots_per_step):
+        coeff = rng.normal(0.0, sigma_m, size=(k, len(_RESIDUAL_MODES))).astype(np.float32)
+        opd = np.tensordot(coeff, res_basis, axes=1) + static
+        electrons[i] = renderer.electrons(opd, true_focus_nm)
+    return detector_frames(cam, electrons, np.random.default_rng(ss_det)), float(focus[step_index])
+
+
+def simulate_ramp_background(
+    config: RampConfig, *, seed: int
+) -> npt.NDArray[np.uint16] | npt.NDArray[np.float32]:
+    """``(n_background, ny, nx)`` star-free frames, ADU; stream ``SeedSequence([seed, 0])``."""
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    cam = config.camera
+    zeros = np.zeros((config.n_background, *cam.frame_shape), dtype=np.float32)
+    return detector_frames(cam, zeros, np.random.default_rng(np.random.SeedSequence([seed, 0])))

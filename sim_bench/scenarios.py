@@ -1,0 +1,253 @@
+"""Configurations of the simulated TRICK camera and of the paper's scenarios S1-S8.
+
+:class:`CameraConfig` describes the focal-plane sensor (band, star, noise,
+sampling, window, detector) and :class:`ScenarioConfig` a full simulated data
+set (camera, batches, atmosphere, AO loop). :func:`scenario` gives the
+paper's Table 2: S1-S4 at H = 13 (13,500 exposures), S5-S8 at H = 15
+(8,800), alternating noiseless / photon + 5 e- read noise and sampling 1 /
+1/3 of Nyquist.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sim_bench.aoloop import AOLoopConfig
+from sim_bench.atmosphere import AtmosphereConfig
+from sim_bench.photometry import (
+    DEFAULT_THROUGHPUT,
+    KECK_COLLECTING_AREA_M2,
+    band_data,
+    photons_per_exposure,
+)
+from sim_bench.propagation import nyquist_pixscale_arcsec
+from sim_bench.pupil import KECK_DIAMETER_M
+
+MIN_FRAME_ARCSEC: Final = 1.5
+
+
+class CameraConfig(BaseModel):
+    """The simulated TRICK camera and the star it sees.
+
+    Attributes
+    ----------
+    band
+        Filter: H, K or Ks (monochromatic PSF at the band centre).
+    magnitude
+        Star magnitude in ``band``.
+    photon_noise
+        Poisson noise on star and background.
+    read_noise_e
+        Gaussian read noise, e- RMS.
+    sampling_nyquist
+        Pixel as a fraction of Nyquist: 1 -> lambda/(2D), 1/3 -> 3 lambda/(2D)
+        at the band centre. Exactly one of this and ``pixscale_arcsec``.
+    pixscale_arcsec
+        Pixel scale, arcsec (TRICK: 0.05).
+    frame_px
+        Side of the square window, pixels; None picks the smallest odd size
+        covering ``MIN_FRAME_ARCSEC`` (1.5 arcsec). Must cover 1.5 arcsec.
+    exptime_s
+        Exposure time, s (10 loop steps at 1 kHz).
+    steps_per_exposure
+        Loop steps summed on the detector per exposure.
+    bias_adu
+        Detector offset, ADU (keeps read-noise excursions above 0).
+    background_e_per_px
+        Sky + dark electrons per pixel per exposure (0: the paper's simulation
+        has none).
+    gain_e_per_adu
+        e- per ADU (2, typical of H2RG read-outs; quantisation noise 0.6 e-).
+    collecting_area_m2
+        Collecting area, m^2 (Keck pupil's transmitting area).
+    throughput
+        Atmosphere-top to detected-electron efficiency (see photometry.py).
+    diversity_nm
+        Phase-diversity astigmatism, nm RMS.
+    diversity_mode
+        Noll index of the diversity mode (6: Z6, cos 2 theta).
+    subpixel_per_nyquist
+        Pixel-integration sub-pixels are at most lambda/(2D) / this.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    band: Literal["H", "K", "Ks"] = "H"
+    magnitude: float = Field(ge=-5.0, le=30.0)
+    photon_noise: bool
+    read_noise_e: float = Field(ge=0.0)
+    sampling_nyquist: float | None = Field(default=None, gt=0.0)
+    pixscale_arcsec: float | None = Field(default=None, gt=0.0)
+    frame_px: int | None = Field(default=None, ge=3, le=1024)
+    exptime_s: float = Field(default=0.01, gt=0.0)
+    steps_per_exposure: int = Field(default=10, ge=1)
+    bias_adu: float = Field(default=1000.0, ge=0.0, le=60000.0)
+    background_e_per_px: float = Field(default=0.0, ge=0.0)
+    gain_e_per_adu: float = Field(default=2.0, gt=0.0)
+    collecting_area_m2: float = Field(default=KECK_COLLECTING_AREA_M2, gt=0.0)
+    throughput: float = Field(default=DEFAULT_THROUGHPUT, gt=0.0, le=1.0)
+    diversity_nm: float = 200.0
+    diversity_mode: int = Field(default=6, ge=2)
+    subpixel_per_nyquist: float = Field(default=1.0, gt=0.0, le=8.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> CameraConfig:
+        if (self.sampling_nyquist is None) == (self.pixscale_arcsec is None):
+            raise ValueError("give exactly one of sampling_nyquist and pixscale_arcsec")
+        if self.frame_px is not None and self.frame_px * self.pixel_arcsec < MIN_FRAME_ARCSEC:
+            raise ValueError(
+                f"frame_px={self.frame_px} covers {self.frame_px * self.pixel_arcsec:.3f} arcsec,"
+                f" less than {MIN_FRAME_ARCSEC} arcsec"
+            )
+        return self
+
+    @property
+    def wavelength_m(self) -> float:
+        """Band-centre wavelength, m (the PSF's monochromatic wavelength)."""
+        return band_data(self.band).centre_m
+
+    @property
+    def pixel_arcsec(self) -> float:
+        """Resolved pixel scale, arcsec (from ``pixscale_arcsec`` or the sampling factor)."""
+        if self.pixscale_arcsec is not None:
+            return self.pixscale_arcsec
+        assert self.sampling_nyquist is not None
+        nyq = nyquist_pixscale_arcsec(self.wavelength_m, KECK_DIAMETER_M)
+        return nyq / self.sampling_nyquist
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """``(ny, nx)`` of the window."""
+        if self.frame_px is not None:
+            return (self.frame_px, self.frame_px)
+        n = math.ceil(MIN_FRAME_ARCSEC / self.pixel_arcsec - 1e-9)
+        n += 1 - n % 2  # odd, so the optical axis sits on the central pixel
+        return (n, n)
+
+    @property
+    def photons_per_exposure(self) -> float:
+        """Mean detected star electrons per exposure (photometry.py)."""
+        return photons_per_exposure(
+            band=self.band,
+            magnitude=self.magnitude,
+            exptime_s=self.exptime_s,
+            collecting_area_m2=self.collecting_area_m2,
+            throughput=self.throughput,
+        )
+
+    @property
+    def noiseless(self) -> bool:
+        """True when frames carry no noise (they are then float32 ADU, unquantised)."""
+        return not self.photon_noise and self.read_noise_e == 0
+
+
+class ScenarioConfig(BaseModel):
+    """One simulated data set: camera, batches, atmosphere and AO loop.
+
+    Attributes
+    ----------
+    name
+        Scenario id (S1..S8 or a custom name).
+    n_exposures
+        Exposures in the full data set.
+    camera
+        The TRICK camera and star.
+    steps_per_batch
+        Closed-loop steps per batch (1 kHz), including the discarded ones.
+    discard_steps
+        Steps discarded at the start of each batch while the loop converges.
+    backgrounds_per_batch
+        Star-free frames per batch (same detector model), for the master background.
+    pupil_px
+        Pupil grid size.
+    atmosphere
+        Layered atmosphere (:mod:`sim_bench.atmosphere`).
+    ao
+        The closed AO loop (:mod:`sim_bench.aoloop`).
+    residual
+        ``"aoloop"``: residuals of the closed loop; ``"none"``: a perfect loop
+        (zero residual, diffraction-limited apart from focus and diversity),
+        for fast tests and checks of the optics alone.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field(min_length=1)
+    n_exposures: int = Field(ge=1)
+    camera: CameraConfig
+    steps_per_batch: int = Field(default=1030, ge=1)
+    discard_steps: int = Field(default=30, ge=0)
+    backgrounds_per_batch: int = Field(default=10, ge=1)
+    pupil_px: int = Field(default=160, ge=16, le=512)
+    atmosphere: AtmosphereConfig = Field(default_factory=AtmosphereConfig)
+    ao: AOLoopConfig = Field(default_factory=AOLoopConfig)
+    residual: Literal["aoloop", "none"] = "aoloop"
+
+    @model_validator(mode="after")
+    def _check(self) -> ScenarioConfig:
+        kept = self.steps_per_batch - self.discard_steps
+        if kept < self.camera.steps_per_exposure:
+            raise ValueError(
+                f"steps_per_batch - discard_steps = {kept} is less than one exposure"
+                f" ({self.camera.steps_per_exposure} steps)"
+            )
+        if kept % self.camera.steps_per_exposure:
+            raise ValueError(
+                f"steps_per_batch - discard_steps = {kept} is not a multiple of"
+                f" steps_per_exposure = {self.camera.steps_per_exposure}"
+            )
+        step_s = self.camera.exptime_s / self.camera.steps_per_exposure
+        if not math.isclose(step_s * self.ao.loop_rate_hz, 1.0, rel_tol=1e-9):
+            raise ValueError(
+                f"camera exptime_s / steps_per_exposure = {step_s} s does not match"
+                f" ao.loop_rate_hz = {self.ao.loop_rate_hz}"
+            )
+        if self.residual == "aoloop" and self.pupil_px % self.ao.n_lenslets:
+            raise ValueError(
+                f"pupil_px={self.pupil_px} must be a multiple of ao.n_lenslets={self.ao.n_lenslets}"
+            )
+        return self
+
+    @property
+    def exposures_per_batch(self) -> int:
+        """(steps_per_batch - discard_steps) / steps_per_exposure (100 by default)."""
+        kept = self.steps_per_batch - self.discard_steps
+        return kept // self.camera.steps_per_exposure
+
+    @property
+    def loop_dt_s(self) -> float:
+        """Duration of one loop step, s (exptime / steps per exposure: 1 ms)."""
+        return self.camera.exptime_s / self.camera.steps_per_exposure
+
+
+# Paper, Table 2: id -> (exposures, H mag, noisy, sampling factor).
+_TABLE2: Final[dict[str, tuple[int, float, bool, float]]] = {
+    "S1": (13_500, 13.0, False, 1.0),
+    "S2": (13_500, 13.0, True, 1.0),
+    "S3": (13_500, 13.0, False, 1.0 / 3.0),
+    "S4": (13_500, 13.0, True, 1.0 / 3.0),
+    "S5": (8_800, 15.0, False, 1.0),
+    "S6": (8_800, 15.0, True, 1.0),
+    "S7": (8_800, 15.0, False, 1.0 / 3.0),
+    "S8": (8_800, 15.0, True, 1.0 / 3.0),
+}
+SCENARIOS: Final[tuple[str, ...]] = tuple(_TABLE2)
+
+
+def scenario(name: str) -> ScenarioConfig:
+    """The paper's scenario ``name`` (S1..S8); ValueError naming the known ones otherwise."""
+    try:
+        n_exp, mag, noisy, sampling = _TABLE2[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+    camera = CameraConfig(
+        band="H",
+        magnitude=mag,
+        photon_noise=noisy,
+        read_noise_e=5.0 if noisy else 0.0,
+        sampling_nyquist=sampling,
+    )
+    return ScenarioConfig(name=name, n_exposures=n_exp, camera=camera)

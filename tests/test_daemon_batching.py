@@ -1,0 +1,103 @@
+"""Micro-batching inside the daemon (in-process, inproc sockets, fake session)."""
+
+from __future__ import annotations
+
+import io
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+from conftest import TinyModel
+from prometheus_client import CollectorRegistry
+from test_daemon_support import header, star_frame
+
+from service import protocol as P
+from service.background import BackgroundStore
+from service.config import DaemonConfig
+from service.daemon import Clocks, Daemon
+from service.estimator import LoadedModel
+from service.logs import make_logger
+from service.metrics import Metrics
+from service.notify import SystemdNotifier
+
+
+class CountingSession:
+    """Fake session: focus = window sum / 100; records the batch sizes."""
+
+    def __init__(self) -> None:
+        self.batches: list[int] = []
+
+    def run(self, output_names: list[str] | None, input_feed: dict[str, Any]) -> list[Any]:
+        (x,) = input_feed.values()
+        self.batches.append(int(x.shape[0]))
+        return [x.sum(axis=(1, 2, 3))[:, None] / 100.0]
+
+
+def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path: Path) -> None:
+    ctx = zmq.Context()
+    cfg = DaemonConfig.model_validate(
+        {
+            "endpoints": {
+                "frames": "inproc://frames",
+                "publish": "inproc://out",
+                "control": "inproc://ctl",
+            },
+            "model": {"path": str(tiny_model.path), "max_batch": 32},
+            "loop": {"frames_per_update": 10, "initial_state": "closed"},
+        }
+    )
+    session = CountingSession()
+    model = LoadedModel(session=session, meta=tiny_model.meta, sha256="ab" * 32, path=tmp_path)
+    pub = ctx.socket(zmq.PUB)
+    pub.bind("inproc://frames")
+    d = Daemon(
+        cfg,
+        model,
+        context=ctx,
+        metrics=Metrics(CollectorRegistry()),
+        log=make_logger("info", io.StringIO()),
+        notifier=SystemdNotifier({}, time.monotonic),
+        background=BackgroundStore(),
+        restored=None,
+        clocks=Clocks(),
+    )
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect("inproc://out")
+    try:
+        frame = star_frame(5000.0).astype("<f4")
+        # the SUB's subscription reaches the PUB asynchronously: wait for a probe
+        for _ in range(200):
+            pub.send_multipart([P.TOPIC_FRAME, P._pack(header(0)), frame.tobytes()])
+            if d.source.socket.poll(10):
+                break
+        d.source.drain(1000)
+        for seq in range(1, 41):
+            pub.send_multipart([P.TOPIC_FRAME, P._pack(header(seq)), frame.tobytes()])
+        time.sleep(0.05)
+        batch = d.source.drain(cfg.model.max_batch)
+        assert len(batch) == 32
+        d.process(batch)
+        assert session.batches == [32]  # 32 frames, one inference call
+        msgs = []
+        while sub.poll(100):
+            msgs.append(P.decode_published(sub.recv_multipart()))
+        est = [m for m in msgs if isinstance(m, P.EstimateMsg)]
+        off = [m for m in msgs if isinstance(m, P.OffsetMsg)]
+        assert [m.frame_seq for m in est] == list(range(1, 33))  # arrival order kept
+        want = float(np.float32(session_expect(frame)))
+        assert all(abs(m.estimate_nm - want) < 1e-3 for m in est if m.estimate_nm is not None)
+        assert len(off) == 3 and [o.last_frame_seq for o in off] == [10, 20, 30]
+        rest = d.source.drain(cfg.model.max_batch)
+        assert len(rest) == 8
+    finally:
+        d.shutdown()
+        ctx.destroy(linger=0)
+
+
+def session_expect(frame: np.ndarray[Any, Any]) -> float:
+    from service.window import preprocess
+
+    return float(preprocess(frame, window_px=16).sum()) / 100.0

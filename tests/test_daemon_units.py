@@ -1,0 +1,384 @@
+"""Unit tests of the daemon's stages with in-memory fakes (clock, session, registry)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from conftest import TinyModel, write_tiny_model
+from prometheus_client import CollectorRegistry, generate_latest
+
+from service import frames as F
+from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
+from service.config import ConfigError, load_config
+from service.control import CommandRefusedError, handle_request
+from service.estimator import Estimator, ModelLoadError, load_model
+from service.guard import range_guard
+from service.logs import RejectionSummary, make_logger
+from service.metrics import Metrics
+from service.model_meta import sha256_file
+from service.notify import SystemdNotifier
+from service.protocol import FrameHeader, FrameKind, LoopState, decode_reply
+from service.source import SequenceTracker
+from service.state import PersistedState, StateFileError, load_state, save_state
+
+
+class FakeClock:
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+# ------------------------------------------------------------------ guard, checks, seq
+
+
+def test_range_guard() -> None:
+    est, clipped = range_guard(np.array([-900.0, -10.0, 0.0, 599.0, 700.0]), (-600.0, 600.0))
+    assert list(est) == [-600.0, -10.0, 0.0, 599.0, 600.0]
+    assert list(clipped) == [True, False, False, False, True]
+
+
+CRIT = F.FrameCriteria(
+    window_px=16,
+    accept_bands=frozenset({"K", "Ks"}),
+    pixscale_arcsec=0.05,
+    pixscale_rtol=0.1,
+    saturation_adu=60000.0,
+    min_flux_adu=100.0,
+)
+
+
+def _hdr(**over: Any) -> FrameHeader:
+    base: dict[str, Any] = {
+        "seq": 0,
+        "t": 0.0,
+        "exptime_s": 0.01,
+        "shape": (32, 32),
+        "dtype": "<u2",
+        "kind": FrameKind.OBJECT,
+        "band": "K",
+        "pixscale_arcsec": 0.05,
+    }
+    base.update(over)
+    return FrameHeader(**base)
+
+
+def test_header_checks() -> None:
+    assert F.check_header(_hdr(), CRIT) is None
+    assert F.check_header(_hdr(band="Ks", pixscale_arcsec=0.054), CRIT) is None
+    assert F.check_header(_hdr(shape=(15, 64)), CRIT) == "shape"
+    assert F.check_header(_hdr(band="H"), CRIT) == "band"
+    assert F.check_header(_hdr(pixscale_arcsec=0.0444), CRIT) == "pixscale"
+
+
+def test_pixel_and_flux_checks() -> None:
+    px = np.full((32, 32), 1000, dtype="<u2")
+    assert F.check_saturation(px, CRIT) is None
+    px[3, 3] = 60000
+    assert F.check_saturation(px, CRIT) == "saturated"
+    w = np.zeros((16, 16), np.float32)
+    assert F.check_flux(w, CRIT) == "zero_flux"
+    w[8, 8] = 99.0
+    assert F.check_flux(w, CRIT) == "low_flux"
+    w[8, 9] = 2.0
+    assert F.check_flux(w, CRIT) is None
+
+
+def test_sequence_tracker() -> None:
+    t = SequenceTracker()
+    assert t.observe(5).lost == 0
+    assert t.observe(6).lost == 0
+    assert t.observe(10).lost == 3
+    ev = t.observe(0)
+    assert ev.reset and ev.lost == 0
+    assert t.observe(1).lost == 0
+
+
+# ------------------------------------------------------------------ state
+
+
+def test_state_roundtrip_atomic(tmp_path: Path) -> None:
+    p = tmp_path / "sub" / "state.json"
+    assert load_state(p) is None
+    save_state(p, PersistedState(offset_nm=-12.5, state=LoopState.CLOSED, update_seq=7))
+    save_state(p, PersistedState(offset_nm=33.0, state=LoopState.HOLD, update_seq=8))
+    st = load_state(p)
+    assert st is not None and (st.offset_nm, st.state, st.update_seq) == (33.0, "hold", 8)
+    assert sorted(x.name for x in p.parent.iterdir()) == ["state.json"]  # no temporaries
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"{broken", b"[]", b'{"offset_nm": "x", "state": "open"}', b'{"offset_nm": 1}', b"\xff"],
+)
+def test_corrupt_state_is_an_error(tmp_path: Path, content: bytes) -> None:
+    p = tmp_path / "state.json"
+    p.write_bytes(content)
+    with pytest.raises(StateFileError, match=r"state\.json"):
+        load_state(p)
+
+
+# ------------------------------------------------------------------ notify
+
+
+def test_sd_notify_messages_and_watchdog(tmp_path: Path) -> None:
+    addr = str(tmp_path / "notify.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(addr)
+    srv.settimeout(1.0)
+    clock = FakeClock()
+    n = SystemdNotifier({"NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "2000000"}, clock)
+    try:
+        assert n.watchdog_interval_s == 1.0
+        assert n.ready()
+        assert srv.recv(100) == b"READY=1"
+        assert n.watchdog()
+        assert srv.recv(100) == b"WATCHDOG=1"
+        clock.t += 0.5
+        assert not n.watchdog()  # not yet half the interval
+        clock.t += 0.6
+        assert n.watchdog()
+        assert srv.recv(100) == b"WATCHDOG=1"
+        assert n.stopping()
+        assert srv.recv(100) == b"STOPPING=1"
+    finally:
+        n.close()
+        srv.close()
+    off = SystemdNotifier({}, clock)
+    assert not off.enabled and not off.ready() and not off.watchdog()
+
+
+# ------------------------------------------------------------------ logs, metrics
+
+
+def test_rejection_summary_rate_limited() -> None:
+    buf = io.StringIO()
+    clock = FakeClock()
+    summ = RejectionSummary(make_logger("info", buf), 5.0, clock)
+    for _ in range(1000):
+        summ.add("saturated")
+    summ.add("band", 3)
+    assert not summ.maybe_log()
+    clock.t += 5.0
+    assert summ.maybe_log()
+    clock.t += 1.0
+    summ.add("band")
+    assert not summ.maybe_log()
+    lines = [json.loads(x) for x in buf.getvalue().splitlines()]
+    assert len(lines) == 1
+    assert lines[0]["event"] == "frames_rejected"
+    assert lines[0]["counts"] == {"saturated": 1000, "band": 3} and lines[0]["total"] == 1003
+    quiet = io.StringIO()
+    make_logger("warning", quiet).info("hidden")
+    assert quiet.getvalue() == ""
+
+
+def test_metrics_names_on_injected_registry() -> None:
+    reg = CollectorRegistry()
+    m = Metrics(reg)
+    m.frames_rejected.labels(reason="band").inc()
+    m.loop_state.state("closed")
+    m.set_model(id="abc", band="K")
+    text = generate_latest(reg).decode()
+    for name in [
+        "focusloop_frames_received_total",
+        'focusloop_frames_rejected_total{reason="band"} 1.0',
+        "focusloop_frames_lost_total",
+        "focusloop_inference_latency_seconds_bucket",
+        "focusloop_end_to_end_latency_seconds_bucket",
+        "focusloop_estimate_nm",
+        "focusloop_offset_nm",
+        'focusloop_loop_state{focusloop_loop_state="closed"} 1.0',
+        'focusloop_guard_actions_total{guard="step_limit"} 0.0',
+        'focusloop_model_info{band="K",id="abc"} 1.0',
+        "focusloop_updates_total",
+    ]:
+        assert name in text, name
+    Metrics(CollectorRegistry())  # a second registry: no global collision
+
+
+# ------------------------------------------------------------------ config
+
+
+def test_config_defaults_are_loopback(monkeypatch: pytest.MonkeyPatch) -> None:
+    for k in list(os.environ):
+        if k.startswith("FOCUSLOOP_"):
+            monkeypatch.delenv(k)
+    c = load_config(None)
+    assert c.endpoints.frames == "tcp://127.0.0.1:5555"
+    assert c.endpoints.publish == "tcp://127.0.0.1:5556"
+    assert c.endpoints.control == "tcp://127.0.0.1:5557"
+    assert (c.metrics.host, c.metrics.port) == ("127.0.0.1", 9108)
+    assert c.model.path.name == "focus_default.onnx"
+
+
+def test_config_file_env_and_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text('[loop]\ngain = 0.4\nframes_per_update = 12\n[model]\npath = "m/x.onnx"\n')
+    c = load_config(p)
+    assert (c.loop.gain, c.loop.frames_per_update) == (0.4, 12)
+    assert c.model.path == tmp_path / "m" / "x.onnx"  # relative to the file
+    monkeypatch.setenv("FOCUSLOOP_LOOP__GAIN", "0.3")
+    monkeypatch.setenv("FOCUSLOOP_MODEL__ACCEPT_BANDS", '["K", "Ks"]')
+    c = load_config(p)
+    assert c.loop.gain == 0.3 and c.loop.frames_per_update == 12
+    assert c.model.accept_bands == ("K", "Ks")
+    with pytest.raises(Exception, match="frozen"):
+        c.loop.gain = 0.9
+    monkeypatch.setenv("FOCUSLOOP_MODEL__ACCEPT_BANDS", '["J"]')
+    with pytest.raises(ConfigError, match=r"^model\.accept_bands: "):
+        load_config(p)
+    monkeypatch.delenv("FOCUSLOOP_MODEL__ACCEPT_BANDS")
+    p.write_text("[loop]\nstep_limit_nm = -1\n")
+    with pytest.raises(ConfigError, match=r"^loop\.step_limit_nm: "):
+        load_config(p)
+    p.write_text("[endpoints]\nframes = '127.0.0.1:5555'\n")
+    with pytest.raises(ConfigError, match=r"^endpoints\.frames: "):
+        load_config(p)
+    p.write_text("[loops]\ngain = 0.3\n")
+    with pytest.raises(ConfigError, match=r"^loops: unknown key"):
+        load_config(p)
+
+
+# ------------------------------------------------------------------ control
+
+
+class FakeTarget:
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, Any]] = []
+
+    def status(self) -> dict[str, Any]:
+        return {"state": "open"}
+
+    def set_state(self, state: LoopState) -> dict[str, Any]:
+        self.calls.append(("state", state))
+        return {"state": str(state)}
+
+    def reset(self) -> dict[str, Any]:
+        self.calls.append(("reset", None))
+        return {"offset_nm": 0.0}
+
+    def set_params(self, gain: float | None, frames_per_update: int | None) -> dict[str, Any]:
+        if frames_per_update is not None and frames_per_update > 100:
+            raise CommandRefusedError("frames_per_update: too large")
+        self.calls.append(("set", (gain, frames_per_update)))
+        return {}
+
+    def start_background(self, frames: int) -> dict[str, Any]:
+        self.calls.append(("background", frames))
+        return {"frames": frames}
+
+
+def test_handle_request_dispatch_and_refusals() -> None:
+    t = FakeTarget()
+
+    def ask(m: Any) -> dict[str, Any]:
+        return decode_reply(handle_request(msgpack.packb(m), t)[0])
+
+    assert ask({"cmd": "status"}) == {"ok": True, "state": "open"}
+    assert ask({"cmd": "close"})["state"] == "closed"
+    assert ask({"cmd": "background", "frames": 4}) == {"ok": True, "frames": 4}
+    assert ask({"cmd": "set", "gain": 0.2, "future_key": 1})["ok"] is True
+    r = ask({"cmd": "set", "frames_per_update": 1000})
+    assert r["ok"] is False and "frames_per_update" in r["error"]
+    assert ask({"cmd": "set", "gain": 2.0})["ok"] is False
+    assert ask({"cmd": "nope"})["ok"] is False
+    assert ask(["cmd", "status"])["ok"] is False
+    assert t.calls == [("state", LoopState.CLOSED), ("background", 4), ("set", (0.2, None))]
+
+
+# ------------------------------------------------------------------ estimator
+
+
+class FakeSession:
+    def __init__(self) -> None:
+        self.batches: list[int] = []
+
+    def run(self, output_names: list[str] | None, input_feed: dict[str, Any]) -> list[Any]:
+        (x,) = input_feed.values()
+        self.batches.append(x.shape[0])
+        return [np.stack([x.sum(axis=(1, 2, 3)), np.zeros(x.shape[0])], axis=1)]
+
+
+def test_estimator_column_zero_with_fake_session(tiny_model: TinyModel) -> None:
+    s = FakeSession()
+    est = Estimator(s, tiny_model.meta)
+    x = np.ones((3, 1, 16, 16), np.float32)
+    x[1] *= 2
+    assert list(est.estimate(x)) == [256.0, 512.0, 256.0]
+    est.warm_up(4, 32)
+    assert s.batches[1:] == [1, 32, 1, 32]
+
+
+def test_load_model_checks(tmp_path: Path, tiny_model: TinyModel) -> None:
+    kw: dict[str, Any] = {"intra_op_threads": 1, "inter_op_threads": 1}
+    m = load_model(tiny_model.path, sha256_pin=sha256_file(tiny_model.path), **kw)
+    assert m.id == sha256_file(tiny_model.path)[:12] and m.meta.window_px == 16
+    with pytest.raises(ModelLoadError, match=r"model\.sha256"):
+        load_model(tiny_model.path, sha256_pin="f" * 64, **kw)
+    with pytest.raises(ModelLoadError, match="does not exist"):
+        load_model(tmp_path / "nope.onnx", sha256_pin=None, **kw)
+    bare = write_tiny_model(tmp_path / "bare.onnx", with_metadata=False)
+    with pytest.raises(ModelLoadError, match="no 'focusloop' metadata"):
+        load_model(bare.path, sha256_pin=None, **kw)
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(os.urandom(300))
+    with pytest.raises(ModelLoadError, match="not a loadable ONNX model"):
+        load_model(junk, sha256_pin=None, **kw)
+
+
+# ------------------------------------------------------------------ background
+
+
+def test_background_collection_median_and_restart() -> None:
+    store = BackgroundStore()
+    assert not store.add(np.zeros((4, 4)))  # nothing pending: ignored
+    store.start(3, deadline_s=10.0)
+    assert store.pending == 3
+    assert not store.add(np.full((4, 4), 10.0))
+    assert not store.add(np.full((5, 5), 99.0))  # window changed: restart with it
+    assert store.pending == 2
+    assert not store.add(np.full((5, 5), 100.0))
+    assert store.add(np.full((5, 5), 5000.0))  # a cosmic-ray frame: the median ignores it
+    assert store.background is not None and store.background.shape == (5, 5)
+    assert np.all(store.background == 100.0)
+    store.start(2, deadline_s=10.0)
+    assert not store.expire(9.0) and store.expire(11.0) and store.pending == 0
+
+
+def test_background_and_mask_files(tmp_path: Path) -> None:
+    from astropy.io import fits
+
+    from service.fitsfiles import FileHeader, write_frame_file
+
+    hdr = FileHeader(imagetyp="DARK", exptime_s=0.01, band="K", pixscale_arcsec=0.05)
+    cube = np.stack([np.full((8, 8), v, np.float32) for v in (10.0, 12.0, 11.0)])
+    path = write_frame_file(tmp_path / "dark.fits", cube, hdr)
+    mask_arr = np.zeros((8, 8), np.int16)
+    mask_arr[2, 3] = 1
+    fits.PrimaryHDU(mask_arr).writeto(tmp_path / "mask.fits")
+    mask = load_mask(tmp_path / "mask.fits")
+    bg = load_background_file(path, mask)
+    assert bg[0, 0] == 11.0 and bg[2, 3] == 0.0
+    store = BackgroundStore(bg, mask)
+    frame = np.full((8, 8), 11.0, np.float32)
+    frame[4, 4] += 300.0
+    frame[2, 3] = 1e4  # a hot pixel, masked
+    w = store.window(frame, 4)
+    assert float(w.sum()) == pytest.approx(300.0)
+    obj = write_frame_file(
+        tmp_path / "obj.fits", cube, FileHeader(**{**hdr.__dict__, "imagetyp": "OBJECT"})
+    )
+    with pytest.raises(BackgroundError, match=r"background\.file"):
+        load_background_file(obj, None)
+    with pytest.raises(BackgroundError, match="bad_pixel_mask"):
+        load_background_file(path, np.zeros((3, 3), bool))

@@ -1,0 +1,117 @@
+"""Offline estimation: the shared preprocessing, range clip, cube averages, scores, the CLI."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_e2e_support import BAND, PIXSCALE_ARCSEC, OracleStream, write_oracle_model
+
+from service.clitools import run_cli
+from service.fitsfiles import FileHeader, write_frame_file
+from service.offline import score
+
+ESTIMATE = ["service.commands.estimate"]
+
+
+def _cli(*argv: str) -> int:
+    return run_cli("focusloop", "", ESTIMATE, ["estimate", *argv])
+
+
+def _ramp(d: Path, steps: list[float], shots: int, noise_adu: float = 20.0) -> None:
+    stream = OracleStream(np.random.default_rng(5), noise_adu=noise_adu)
+    hdr = dict(exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC)
+    write_frame_file(
+        d / "bg.fits",
+        np.stack([stream.background() for _ in range(10)]),
+        FileHeader(imagetyp="BACKGROUND", **hdr),  # type: ignore[arg-type]
+    )
+    for i, f in enumerate(steps):
+        cube = np.stack([stream.next_exposure(f)[0] for _ in range(shots)])
+        write_frame_file(
+            d / f"step_{i:03d}.fits",
+            cube,
+            FileHeader(imagetyp="OBJECT", focus_nm=f, **hdr),  # type: ignore[arg-type]
+        )
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_score_mean_removed() -> None:
+    truth = np.linspace(-300, 300, 61)
+    s = score(truth + 100.0, truth)
+    assert s.rmse_nm == pytest.approx(100.0)
+    assert s.rmse_mean_removed_nm == pytest.approx(0.0, abs=1e-9)
+    assert s.r2_mean_removed == pytest.approx(1.0)
+    assert s.r2 < 0.9
+    with pytest.raises(ValueError):
+        score([1.0], [1.0])
+
+
+def test_cli_per_frame_and_range_clip(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = tmp_path / "ramp"
+    data.mkdir()
+    _ramp(data, [-800.0, -200.0, 0.0, 200.0, 800.0], shots=6)
+    model = write_oracle_model(tmp_path / "oracle.onnx", valid_range_nm=(-500.0, 500.0))
+    out = tmp_path / "est.csv"
+    rc = _cli(str(data), "--model", str(model), "--out", str(out))
+    assert rc == 0
+    rows = _read(out)
+    assert list(rows[0]) == ["file", "index", "estimate_nm", "raw_estimate_nm", "focus_nm"]
+    assert len(rows) == 30  # backgrounds are not estimated
+    truth = np.array([float(r["focus_nm"]) for r in rows])
+    raw = np.array([float(r["raw_estimate_nm"]) for r in rows])
+    est = np.array([float(r["estimate_nm"]) for r in rows])
+    # per-frame noise: 20 ADU / 2 ADU per nm = 10 nm
+    assert np.abs(raw - truth).max() < 50.0
+    np.testing.assert_allclose(est, np.clip(raw, -500.0, 500.0))
+    assert est.max() == 500.0 and raw.max() > 700.0
+    printed = capsys.readouterr().out
+    assert "R^2" in printed and "raw estimate" in printed and "oracle-test" in printed
+
+
+def test_cli_average_cubes_beats_single_frames(tmp_path: Path) -> None:
+    data = tmp_path / "ramp"
+    data.mkdir()
+    steps = list(np.arange(-300.0, 301.0, 50.0))
+    _ramp(data, steps, shots=16, noise_adu=60.0)
+    model = write_oracle_model(tmp_path / "oracle.onnx")
+    per_frame, averaged = tmp_path / "f.csv", tmp_path / "a.csv"
+    args = ["--model", str(model)]
+    assert _cli(str(data), *args, "--out", str(per_frame)) == 0
+    assert _cli(str(data), *args, "--average-cubes", "--out", str(averaged)) == 0
+    rows = _read(averaged)
+    assert len(rows) == len(steps) and {r["index"] for r in rows} == {"mean"}
+    err_avg = [float(r["estimate_nm"]) - float(r["focus_nm"]) for r in rows]
+    err_one = [float(r["estimate_nm"]) - float(r["focus_nm"]) for r in _read(per_frame)]
+    # averaging 16 shots beats a single shot by about 4x in RMS error
+    assert np.std(err_avg) < 0.5 * np.std(err_one)
+    np.testing.assert_allclose([float(r["focus_nm"]) for r in rows], steps)
+
+
+def test_cli_single_file_uses_its_directory_background(tmp_path: Path) -> None:
+    _ramp(tmp_path, [250.0], shots=3, noise_adu=0.0)
+    model = write_oracle_model(tmp_path / "oracle.onnx")
+    out = tmp_path / "one.csv"
+    argv = [str(tmp_path / "step_000.fits"), "--model", str(model), "--out", str(out)]
+    assert _cli(*argv) == 0
+    rows = _read(out)
+    assert [float(r["estimate_nm"]) for r in rows] == pytest.approx([250.0] * 3, abs=1.0)
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model = write_oracle_model(tmp_path / "oracle.onnx")
+    out = tmp_path / "x.csv"
+    rc = _cli(str(tmp_path / "nope"), "--model", str(model), "--out", str(out))
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("focusloop: error: PATH:") and "\n" not in err
+    rc = _cli(str(tmp_path), "--model", "missing.onnx", "--out", str(out))
+    assert rc == 2 and "--model" in capsys.readouterr().err
+    rc = _cli(str(tmp_path), "--model", str(model), "--out", str(out))
+    assert rc == 2 and "no FITS" in capsys.readouterr().err
+    assert not out.exists()

@@ -1,0 +1,72 @@
+"""Augmentation keeps the astigmatic diversity; a transpose would flip the focus sign."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from model_export.augment import (
+    ALLOWED_TRANSFORMS,
+    FORBIDDEN_TRANSFORMS,
+    AugmentConfig,
+    augment,
+    subpixel_shift,
+)
+from model_export.synthetic import psf
+
+
+def elongation(img: npt.NDArray[np.float64]) -> float:
+    """(Ixx - Iyy) / (Ixx + Iyy) of the second moments: > 0 means stretched along x."""
+    y, x = np.mgrid[: img.shape[0], : img.shape[1]]
+    w = img / img.sum()
+    cx, cy = (w * x).sum(), (w * y).sum()
+    ixx, iyy = (w * (x - cx) ** 2).sum(), (w * (y - cy) ** 2).sum()
+    return float((ixx - iyy) / (ixx + iyy))
+
+
+def as_tensor(img: npt.NDArray[np.float64]) -> torch.Tensor:
+    return torch.from_numpy(img.astype(np.float32))[None, None]
+
+
+def test_focus_sign_sets_the_elongation_axis() -> None:
+    plus, minus = psf(700.0), psf(-700.0)
+    assert elongation(plus) > 0.1
+    assert elongation(minus) < -0.1
+
+
+def test_transpose_of_plus_focus_looks_like_minus_focus() -> None:
+    plus, minus = psf(700.0), psf(-700.0)
+    for forbidden in FORBIDDEN_TRANSFORMS:
+        t = forbidden(as_tensor(plus))[0, 0].numpy().astype(np.float64)
+        assert np.sign(elongation(t)) == np.sign(elongation(minus))
+        # closer to the -focus PSF than to the +focus one
+        assert np.abs(t - minus).sum() < 0.1 * np.abs(t - plus).sum()
+
+
+def test_allowed_transforms_keep_the_elongation_axis() -> None:
+    plus = psf(700.0)
+    for allowed in ALLOWED_TRANSFORMS:
+        t = allowed(as_tensor(plus))[0, 0].numpy().astype(np.float64)
+        assert elongation(t) > 0.1
+        assert abs(elongation(t) - elongation(plus)) < 1e-6
+
+
+def test_random_augmentation_keeps_elongation_and_is_seeded() -> None:
+    plus = as_tensor(psf(700.0) * 1e4).repeat(16, 1, 1, 1)
+    cfg = AugmentConfig(shift_px=0.5, extra_read_noise_adu=0.0)
+    a = augment(plus, cfg, torch.Generator().manual_seed(1))
+    b = augment(plus, cfg, torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+    assert a.shape == plus.shape
+    for img in a[:, 0].numpy().astype(np.float64):
+        assert elongation(img) > 0.1
+
+
+def test_subpixel_shift_moves_the_centroid() -> None:
+    img = as_tensor(psf(0.0))
+    out = subpixel_shift(img, torch.tensor([[0.0, 0.5]]))[0, 0].numpy()
+    x = np.arange(img.shape[-1])
+    c0 = (img[0, 0].numpy().sum(axis=0) * x).sum() / img.sum().item()
+    c1 = (out.sum(axis=0) * x).sum() / out.sum()
+    assert abs((c1 - c0) - 0.5) < 0.02

@@ -1,0 +1,131 @@
+"""Tiny end-to-end run through the CLI: train, export, onnxruntime, evaluate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from model_export.cli import main
+from model_export.data import load_dataset
+from model_export.synthetic import SyntheticConfig, write_dataset, write_ramp
+from model_export.train import load_checkpoint, model_from_checkpoint
+from service.model_meta import read_metadata
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("e2e")
+    cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0)
+    data = write_dataset(root / "data", cfg, n_batches=6, per_batch=8, seed=5)
+    ramp = write_ramp(root / "ramp", cfg, steps_nm=[-400, -200, 0, 200, 400], shots=3, seed=9)
+    rundir = root / "run"
+    args = ["train", "--scenario", "S4", "--data", str(data), "--out", str(rundir)]
+    args += ["--epochs", "2", "--batch-size", "8", "--width", "8", "--threads", "1"]
+    assert main(args) == 0
+    model = root / "model.onnx"
+    args = ["export", "--checkpoint", str(rundir / "best.pt"), "--data", str(data)]
+    args += ["--valid-range", "-1000", "1000", "--out", str(model)]
+    assert main(args) == 0
+    return {"root": root, "data": data, "ramp": ramp, "run": rundir, "model": model}
+
+
+def test_checkpoint_records_the_batch_split(run: dict[str, Path]) -> None:
+    ckpt = load_checkpoint(run["run"] / "best.pt")
+    split = ckpt["info"]["data"][-1]["split"]
+    assert set(split["train"]) | set(split["val"]) | set(split["test"]) == set(range(6))
+    assert not set(split["test"]) & (set(split["train"]) | set(split["val"]))
+    assert (run["run"] / "last.pt").is_file()
+    assert len(ckpt["history"]) >= 1
+
+
+def test_onnx_matches_torch_and_has_metadata(run: dict[str, Path]) -> None:
+    sess = ort.InferenceSession(str(run["model"]), providers=["CPUExecutionProvider"])
+    meta = read_metadata(sess)
+    assert meta.input_shape == (32, 32)
+    assert meta.band == "H"
+    assert meta.valid_range_nm == (-1000.0, 1000.0)
+    assert "test_rmse_nm" in meta.metrics
+    assert meta.recipe["test_keys"]
+    ds = load_dataset(run["data"], window_px=32)
+    for batch in (1, 5):  # dynamic batch axis
+        out = sess.run(None, {meta.input_name: ds.windows[:batch]})[0]
+        assert out.shape == (batch, 1)
+    model = model_from_checkpoint(load_checkpoint(run["run"] / "best.pt"))
+    with torch.no_grad():
+        ref = model(torch.from_numpy(ds.windows)).numpy()
+    got = sess.run(None, {meta.input_name: ds.windows})[0]
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max())
+
+
+def test_resume_continues_after_last_epoch(
+    run: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "--data", str(run["data"]), "--out", str(run["run"]), "--resume"]
+    args += ["--epochs", "3", "--batch-size", "8", "--width", "8", "--threads", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "resuming" in out and "epoch 3/3" in out and "epoch 1/3" not in out
+
+
+def test_evaluate_scores_only_unseen_batches(run: dict[str, Path]) -> None:
+    out = run["root"] / "report"
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                str(run["model"]),
+                "--data",
+                str(run["data"]),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    report = json.loads((out / "report.json").read_text())
+    ckpt = load_checkpoint(run["run"] / "best.pt")
+    n_test = 8 * len(ckpt["info"]["data"][-1]["split"]["test"])
+    assert report["scores"]["n"] == n_test
+    assert report["n_excluded_training"] == 48 - n_test
+    assert list(out.glob("eval_*_prediction.png")) and list(out.glob("eval_*_residuals.png"))
+
+
+def test_evaluate_ramp_one_estimate_per_step(run: dict[str, Path]) -> None:
+    out = run["root"] / "ramp_report"
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(run["ramp"]), "--ramp"]
+    assert main([*args, "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["scores"]["n"] == 5
+
+
+def test_bad_input_is_one_line_exit_2(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                str(tmp_path / "x.onnx"),
+                "--data",
+                str(run["data"]),
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err.strip()
+    assert "--model" in err and len(err.splitlines()) == 1
+    assert main(["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "r")]) == 2
+    assert "--data" in capsys.readouterr().err
+    bad = tmp_path / "m.onnx"
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--out", str(bad)]
+    assert main([*args, "--valid-range", "5", "-5"]) == 2
+    assert not bad.exists() and not list(tmp_path.glob(".m.onnx*"))

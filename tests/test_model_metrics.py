@@ -1,0 +1,72 @@
+"""Scores on inputs whose answer is known analytically."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model_export.metrics import monotonic_range, r2, remove_mean, rmse, score, slope, step_means
+
+
+def test_perfect_prediction() -> None:
+    t = np.linspace(-1000, 1000, 41)
+    s = score(t, t)
+    assert s.r2 == pytest.approx(1.0)
+    assert s.rmse_nm == pytest.approx(0.0)
+    assert s.bias_nm == pytest.approx(0.0)
+    assert s.slope == pytest.approx(1.0)
+
+
+def test_offset_is_removed_by_mean_removal() -> None:
+    t = np.linspace(-300, 300, 61)
+    p = t + 40.0
+    s = score(t, p)
+    assert s.rmse_nm == pytest.approx(40.0)
+    assert s.bias_nm == pytest.approx(40.0)
+    assert s.rmse_mean_removed_nm == pytest.approx(0.0, abs=1e-9)
+    assert s.r2_mean_removed == pytest.approx(1.0)
+    assert np.mean(remove_mean(t, p)) == pytest.approx(np.mean(t))
+
+
+def test_r2_slope_rmse_known_values() -> None:
+    t = np.array([-1.0, 0.0, 1.0])
+    p = 2.0 * t
+    assert slope(t, p) == pytest.approx(2.0)
+    assert rmse(t, p) == pytest.approx(np.sqrt(2.0 / 3.0))
+    # SS_res = 2, SS_tot = 2 -> R^2 = 0
+    assert r2(t, p) == pytest.approx(0.0)
+    # predicting the mean gives R^2 = 0 too; the opposite sign gives -3
+    assert r2(t, -t) == pytest.approx(-3.0)
+
+
+def test_mismatched_inputs_raise() -> None:
+    with pytest.raises(ValueError):
+        rmse([1.0, 2.0], [1.0])
+
+
+def test_step_means_average_repeats() -> None:
+    steps, means = step_means([0, 0, 10, 10, 10], [1, 3, 9, 10, 11])
+    np.testing.assert_allclose(steps, [0, 10])
+    np.testing.assert_allclose(means, [2, 10])
+
+
+def test_monotonic_range_stops_where_the_response_turns() -> None:
+    s = np.arange(-1500.0, 1501.0, 50.0)
+    # increasing up to +-1200 nm, then folding back (a saturating estimator)
+    m = np.where(np.abs(s) <= 1200, s, np.sign(s) * (2400 - np.abs(s)))
+    assert monotonic_range(s, m) == (-1200.0, 1200.0)
+
+
+def test_monotonic_range_flat_step_ends_interval() -> None:
+    s = np.arange(-500.0, 501.0, 100.0)
+    m = s.copy()
+    m[-1] = m[-2]  # equal is not strictly increasing
+    m[0] = m[1] + 1.0
+    assert monotonic_range(s, m) == (-400.0, 400.0)
+
+
+def test_monotonic_range_needs_zero_and_increase() -> None:
+    with pytest.raises(ValueError, match="contain 0"):
+        monotonic_range([100.0, 200.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="does not increase"):
+        monotonic_range([-100.0, 100.0], [2.0, 1.0])

@@ -1,0 +1,322 @@
+"""The benchmark's pacing, matching and report, against an in-process echo daemon."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zmq
+
+from service import benchmark as bm
+from service.clitools import run_cli
+from service.model_meta import ModelMetadata
+from service.protocol import (
+    TOPIC_FRAME,
+    EstimateMsg,
+    FrameKind,
+    decode_frame,
+    encode_estimate,
+)
+from service.window import find_star, subtract_background
+
+WINDOW_PX = 16
+META = ModelMetadata(
+    name="tiny",
+    band="K",
+    pixscale_arcsec=0.05,
+    input_shape=(WINDOW_PX, WINDOW_PX),
+    scenario="S4",
+    valid_range_nm=(-500.0, 500.0),
+)
+
+REPORT_KEYS = {
+    "frames_published",
+    "frames_estimated",
+    "frames_lost",
+    "frames_accepted",
+    "rejected_by_reason",
+    "published_fps",
+    "estimated_fps",
+    "latency_daemon",
+    "latency_send_to_receive",
+    "onnxruntime",
+    "throughput_ratio",
+    "model",
+}
+
+
+@pytest.fixture
+def model_path(tiny_model: Any) -> Path:
+    """The conftest's tiny model (16 px window, K band, 0.05 arcsec/px, like META)."""
+    assert tiny_model.meta.input_shape == META.input_shape
+    return Path(tiny_model.path)
+
+
+class EchoDaemon:
+    """Connects to the frame endpoint and answers each object frame with an estimate.
+
+    Odd ``seq`` are "rejected" with reason ``low_flux`` so the report's
+    rejection count can be checked.
+    """
+
+    def __init__(self, frames_endpoint: str) -> None:
+        self.ctx = zmq.Context()
+        self.sub = self.ctx.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
+        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub.connect(frames_endpoint)
+        self.pub = self.ctx.socket(zmq.PUB)
+        self.pub.setsockopt(zmq.LINGER, 0)
+        port = self.pub.bind_to_random_port("tcp://127.0.0.1")
+        self.results_endpoint = f"tcp://127.0.0.1:{port}"
+        self.seqs: list[int] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            if not self.sub.poll(20):
+                continue
+            t_rx = time.monotonic()
+            header, _ = decode_frame(self.sub.recv_multipart())
+            self.seqs.append(header.seq)
+            if header.kind is not FrameKind.OBJECT:
+                continue
+            ok = header.seq % 2 == 0
+            msg = EstimateMsg(
+                frame_seq=header.seq,
+                t=time.time(),
+                accepted=ok,
+                reason=None if ok else "low_flux",
+                estimate_nm=1.0 if ok else None,
+                raw_estimate_nm=1.0,
+                latency_s=time.monotonic() - t_rx,
+            )
+            self.pub.send_multipart(encode_estimate(msg))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sub.close(linger=0)
+        self.pub.close(linger=0)
+        self.ctx.term()
+
+
+@pytest.fixture
+def echo() -> Iterator[tuple[str, EchoDaemon]]:
+    frames_endpoint = f"tcp://127.0.0.1:{bm.free_port()}"
+    daemon = EchoDaemon(frames_endpoint)
+    yield frames_endpoint, daemon
+    daemon.stop()
+
+
+def test_synthetic_frames_look_like_the_model_wants() -> None:
+    tpls = bm.synthetic_templates(META, np.random.default_rng(1), n=4)
+    for t in tpls:
+        assert t.pixels.shape == META.input_shape and t.pixels.dtype.str == "<u2"
+        assert t.band == "K" and t.pixscale_arcsec == 0.05
+        assert int(t.pixels.max()) < 60_000  # not saturated
+        sub = subtract_background(t.pixels)
+        assert sub.sum() > 1e5  # well above any flux floor
+        cy, cx = find_star(sub)
+        assert abs(cy - WINDOW_PX // 2) <= 2 and abs(cx - WINDOW_PX // 2) <= 2
+    assert not np.array_equal(tpls[0].pixels, tpls[1].pixels)
+
+
+class FakeClock:
+    """Monotonic clock whose sleep oversleeps by a fixed amount, like a loaded kernel."""
+
+    def __init__(self, oversleep_s: float) -> None:
+        self.now = 100.0
+        self.oversleep_s = oversleep_s
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.now += dt + self.oversleep_s
+
+
+class FakePub:
+    def __init__(self) -> None:
+        self.sent: list[list[Any]] = []
+
+    def send_multipart(self, parts: list[Any], copy: bool = True) -> None:
+        self.sent.append(parts)
+
+
+def test_pacing_follows_an_absolute_schedule_without_drift() -> None:
+    clock = FakeClock(oversleep_s=0.3e-3)
+    pub = FakePub()
+    tpls = bm.synthetic_templates(META, np.random.default_rng(0), n=2)
+    send_s, late = bm.publish_paced(
+        pub,  # type: ignore[arg-type]
+        tpls,
+        seq0=7,
+        n_frames=500,
+        rate_hz=1000.0,
+        clock=clock,
+        sleep=clock.sleep,
+    )
+    due = 100.0 + np.arange(500) * 1e-3
+    # each send is late by at most one oversleep, never by an accumulated sum
+    assert np.all(send_s - due >= 0) and np.all(send_s - due <= 0.31e-3)
+    assert late == 0
+    seqs = [decode_frame(p)[0].seq for p in pub.sent]
+    assert seqs == list(range(7, 507))
+
+
+def test_pacing_counts_late_frames_without_slowing_down() -> None:
+    clock = FakeClock(oversleep_s=0.0)
+    pub = FakePub()
+    tpls = bm.synthetic_templates(META, np.random.default_rng(0), n=1)
+
+    def stall_once(dt: float) -> None:
+        clock.sleep(dt)
+        if len(pub.sent) == 10:
+            clock.now += 5e-3  # a 5 ms hiccup after frame 10
+
+    send_s, late = bm.publish_paced(
+        pub,  # type: ignore[arg-type]
+        tpls,
+        seq0=0,
+        n_frames=100,
+        rate_hz=1000.0,
+        clock=clock,
+        sleep=stall_once,
+    )
+    # the schedule catches up: the last frame is still due at t0 + 99 ms
+    assert send_s[-1] - send_s[0] == pytest.approx(99e-3, abs=1e-6)
+    assert 1 <= late <= 5
+
+
+def test_quantiles_ms() -> None:
+    q = bm.quantiles_ms(np.linspace(0.0, 1e-3, 1001))
+    assert q["p50_ms"] == pytest.approx(0.5) and q["p99_ms"] == pytest.approx(0.99)
+    assert q["max_ms"] == pytest.approx(1.0)
+    assert bm.quantiles_ms([])["p50_ms"] is None
+
+
+def test_run_bench_matches_estimates_by_seq(echo: tuple[str, EchoDaemon]) -> None:
+    frames_endpoint, daemon = echo
+    cfg = bm.BenchConfig(
+        rate_hz=400.0,
+        duration_s=0.5,
+        frames_endpoint=frames_endpoint,
+        results_endpoint=daemon.results_endpoint,
+        warmup_s=0.1,
+        connect_timeout_s=5.0,
+    )
+    tpls = bm.synthetic_templates(META, np.random.default_rng(0), n=4)
+    res = bm.run_bench(cfg, tpls)
+    n = res["frames_published"]
+    assert n == 200
+    # a loopback echo loses nothing; odd seqs were "rejected"
+    assert res["frames_estimated"] == n and res["frames_lost"] == 0
+    assert res["rejected_by_reason"] == {"low_flux": n // 2}
+    assert res["frames_accepted"] == n - n // 2
+    # frames before the SUB joined are gone (slow joiner); from then on the daemon
+    # saw one gap-free sequence through connection, warm-up and measurement
+    first = daemon.seqs[0]
+    assert daemon.seqs == list(range(first, first + len(daemon.seqs)))
+    for key in ("latency_daemon", "latency_send_to_receive"):
+        q = res[key]
+        assert q["p50_ms"] is not None and 0 <= q["p50_ms"] <= q["p90_ms"] <= q["p99_ms"]
+
+
+def test_run_bench_without_daemon_is_a_bench_error() -> None:
+    cfg = bm.BenchConfig(
+        frames_endpoint=f"tcp://127.0.0.1:{bm.free_port()}",
+        results_endpoint=f"tcp://127.0.0.1:{bm.free_port()}",
+        connect_timeout_s=0.3,
+    )
+    with pytest.raises(bm.BenchError, match=r"no focus\.estimate"):
+        bm.run_bench(cfg, bm.synthetic_templates(META, np.random.default_rng(0), n=1))
+
+
+def test_raw_onnxruntime_timing(model_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    windows = rng.normal(size=(5, 1, WINDOW_PX, WINDOW_PX)).astype(np.float32)
+    raw = bm.raw_onnxruntime(model_path, windows, batch=8, threads=1, time_s=0.1)
+    assert raw["batch_size"] == 8 and raw["threads"] == 1
+    assert raw["batch1_median_ms"] > 0 and raw["batch_fps"] > 0
+    assert raw["batch1_fps"] == pytest.approx(1e3 / raw["batch1_median_ms"])
+
+
+def bench_cli(*argv: str) -> int:
+    return run_cli("focusloop", "", ["service.commands.bench"], ["bench", *argv])
+
+
+def test_bench_cli_prints_json_report(
+    echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    frames_endpoint, daemon = echo
+    rc = bench_cli(
+        "--rate", "300", "--duration-s", "0.3", "--model", str(model_path),
+        "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
+        "--ort-time-s", "0.05",
+    )  # fmt: skip
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report.keys() >= REPORT_KEYS
+    assert report["model"]["input_shape"] == [WINDOW_PX, WINDOW_PX]
+    assert report["frames_published"] == report["frames_estimated"] + report["frames_lost"]
+
+
+def test_bench_cli_closed_loop(
+    echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    frames_endpoint, daemon = echo
+    rc = bench_cli(
+        "--rate", "0", "--duration-s", "0.3", "--model", str(model_path), "--inflight", "4",
+        "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
+        "--ort-time-s", "0.05",
+    )  # fmt: skip
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["mode"].startswith("closed-loop") and report["frames_published"] > 0
+    assert report["throughput_ratio"] is not None
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--rate", "-1"], "--rate"),
+        (["--duration-s", "0"], "--duration-s"),
+        (["--model", "/nonexistent.onnx"], "--model"),
+        (["--data", "/nonexistent-dir"], "--data"),
+    ],
+)
+def test_bench_cli_bad_input(
+    argv: list[str], needle: str, model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if "--model" not in argv:
+        argv = [*argv, "--model", str(model_path)]
+    assert bench_cli(*argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("service.commands.serve") is None,
+    reason="the daemon's serve command is not there yet",
+)
+def test_bench_against_a_started_daemon(
+    model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = bench_cli(
+        "--start-daemon", "--rate", "200", "--duration-s", "1", "--model", str(model_path),
+        "--ort-time-s", "0.05",
+    )  # fmt: skip
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report.keys() >= REPORT_KEYS and report["started_daemon"] is True
+    assert report["frames_published"] > 0

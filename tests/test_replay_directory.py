@@ -1,0 +1,126 @@
+"""Replaying a FITS directory: order, header fields, truth, dtypes, looping, pacing."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zmq
+from test_e2e_support import loopback
+
+from service.fitsfiles import FileHeader, write_frame_file
+from service.protocol import TOPIC_FRAME, FrameKind, decode_frame
+from sim_bench.replay import ReplayConfig, directory_frames, replay, wire_dtype
+
+
+def _write_set(d: Path) -> None:
+    rng = np.random.default_rng(0)
+    # the background sorts last by name but must be published first
+    write_frame_file(
+        d / "z_dark.fits",
+        rng.integers(900, 1100, (3, 8, 10)).astype(np.uint16),
+        FileHeader(imagetyp="DARK", exptime_s=0.5, band="K", pixscale_arcsec=0.05),
+    )
+    write_frame_file(
+        d / "a_step.fits",
+        rng.integers(1000, 2000, (4, 8, 10)).astype(np.uint16),
+        FileHeader(imagetyp="OBJECT", exptime_s=0.5, band="K", pixscale_arcsec=0.05),
+        {"FOCUSNM": np.array([-300.0, -290.0, -280.0, -270.0])},
+    )
+    write_frame_file(
+        d / "b_single.fits",
+        rng.normal(0, 1, (8, 10)).astype(np.float32),
+        FileHeader(imagetyp="OBJECT", exptime_s=0.5, band="K", pixscale_arcsec=0.05, focus_nm=40.0),
+    )
+    write_frame_file(
+        d / "c_unknown.fits",
+        rng.normal(0, 1, (2, 8, 10)),
+        FileHeader(imagetyp="OBJECT", exptime_s=0.5, band="K", pixscale_arcsec=0.05),
+    )
+    (d / "notes.txt").write_text("ignored")
+
+
+def test_wire_dtypes() -> None:
+    assert wire_dtype(np.uint16) == "<u2"
+    assert wire_dtype(">u2") == "<u2"  # FITS is big-endian; the wire is little-endian
+    assert wire_dtype(np.float32) == "<f4"
+    assert wire_dtype(np.int32) == "<i4"
+    assert wire_dtype(np.uint8) == "<u2"
+    assert wire_dtype(np.float64) == "<f8"
+    with pytest.raises(ValueError, match="complex"):
+        wire_dtype(np.complex64)
+
+
+def test_directory_order_and_truth(tmp_path: Path) -> None:
+    _write_set(tmp_path)
+    frames = directory_frames(tmp_path)
+    assert [f.kind for f in frames] == [FrameKind.BACKGROUND] * 3 + [FrameKind.OBJECT] * 7
+    assert [f.focus_nm for f in frames] == [None] * 3 + [-300.0, -290.0, -280.0, -270.0, 40.0] + [
+        None,
+        None,
+    ]
+    assert frames[3].origin == "a_step.fits[0]"
+
+
+def _collect(endpoint: str, n: int, ctx: zmq.Context[Any], timeout_s: float) -> list[Any]:
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
+    sub.connect(endpoint)
+    out = []
+    t_end = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < t_end:
+        if sub.poll(50):
+            out.append((time.monotonic(), *decode_frame(sub.recv_multipart())))
+    sub.close(0)
+    return out
+
+
+def test_replay_over_zmq_with_loop_and_rate(tmp_path: Path) -> None:
+    _write_set(tmp_path)
+    frames = directory_frames(tmp_path)
+    endpoint = loopback()
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.bind(endpoint)
+    stop = threading.Event()
+    cfg = ReplayConfig(rate_hz=40.0, loop=True, endpoint=endpoint, startup_delay_s=0.3)
+    th = threading.Thread(
+        target=replay,
+        kwargs={"frames": frames, "config": cfg, "send": pub.send_multipart, "stop": stop},
+        daemon=True,
+    )
+    th.start()
+    got = _collect(endpoint, 20, ctx, 5.0)
+    stop.set()
+    th.join(2)
+    pub.close(0)
+    ctx.term()
+    assert not th.is_alive()
+    assert len(got) == 20
+    # nothing lost to the slow joiner: the first frame is seq 0, a background
+    assert got[0][1].seq == 0 and got[0][1].kind is FrameKind.BACKGROUND
+    assert [g[1].seq for g in got] == list(range(20))
+    # looping: frame 10 is the first background again, with the same pixels
+    assert got[10][1].kind is FrameKind.BACKGROUND
+    np.testing.assert_array_equal(got[10][2], got[0][2])
+    h = got[3][1]
+    assert (h.band, h.pixscale_arcsec, h.exptime_s, h.dtype) == ("K", 0.05, 0.5, "<u2")
+    assert h.focus_nm == -300.0 and h.source == "sim-bench-replay"
+    assert got[7][1].dtype == "<f4" and got[7][1].focus_nm == 40.0
+    assert got[8][1].dtype == "<f8" and got[8][1].focus_nm is None
+    np.testing.assert_array_equal(got[3][2], frames[3].pixels)
+    rate = (len(got) - 1) / (got[-1][0] - got[0][0])
+    assert 30.0 < rate < 50.0
+
+
+def test_replay_without_loop_stops_after_the_directory(tmp_path: Path) -> None:
+    _write_set(tmp_path)
+    frames = directory_frames(tmp_path)
+    sent: list[list[bytes]] = []
+    cfg = ReplayConfig(rate_hz=1000.0, startup_delay_s=0.0)
+    n = replay(frames, config=cfg, send=sent.append, stop=threading.Event())
+    assert n == len(sent) == 10

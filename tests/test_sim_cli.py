@@ -1,0 +1,161 @@
+"""``sim-bench generate | ramp | bench``: bad input, real small runs, benchmark JSON."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from service.fitsfiles import read_frame_file, split_directory
+from sim_bench.benchmark import BenchConfig, run_benchmark
+from sim_bench.cli import main
+from sim_bench.dataset import DatasetPlan, ExecutionConfig, generate_dataset, resolve_scenario
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_sim_dataset import FakeScenario, contents, fake_batch
+
+BAD_GENERATE = [
+    (["--scenario", "S9"], "--scenario"),
+    (["--scenario", "S4", "--magnitude", "-1"], "--magnitude"),
+    (["--scenario", "S4", "--sampling", "0"], "--sampling"),
+    (["--scenario", "S4", "--sampling", "200"], "--sampling"),
+    (["--scenario", "S4", "--exposures", "0"], "--exposures"),
+    (["--scenario", "S4", "--workers", "0"], "--workers"),
+    (["--scenario", "S4", "--seed", "-3"], "--seed"),
+]
+BAD_RAMP = [
+    (["--preset", "T9"], "--preset"),
+    (["--preset", "T1", "--step-nm", "-5"], "--step-nm"),
+    (["--preset", "T1", "--magnitude", "-2"], "--magnitude"),
+]
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+@pytest.mark.parametrize(("argv", "flag"), BAD_GENERATE)
+def test_generate_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], flag: str
+) -> None:
+    out = tmp_path / "out"
+    assert main(["generate", *argv, "--out", str(out)]) == 2
+    assert flag in one_line_error(capsys)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("argv", "flag"), BAD_RAMP)
+def test_ramp_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], flag: str
+) -> None:
+    out = tmp_path / "out"
+    assert main(["ramp", *argv, "--out", str(out)]) == 2
+    assert flag in one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_unusable_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    for out in (a_file, a_file / "sub", Path("/proc/focusloop-test")):
+        assert main(["generate", "--scenario", "S4", "--exposures", "1", "--out", str(out)]) == 2
+        assert "--out" in one_line_error(capsys)
+        assert main(["ramp", "--preset", "T1", "--out", str(out)]) == 2
+        assert "--out" in one_line_error(capsys)
+    assert a_file.read_text() == "x"
+
+
+def test_bench_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--steps", "1"]) == 2
+    assert "--steps" in one_line_error(capsys)
+
+
+def test_exit_code_in_a_real_process(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sim_bench.cli", "generate", "--scenario", "S9", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--scenario" in lines[0] and "S4" in lines[0]
+    assert not out.exists()
+
+
+def test_ramp_cli_writes_replayable_ramp(tmp_path: Path) -> None:
+    out = tmp_path / "ramp"
+    argv = ["ramp", "--preset", "T1", "--step-nm", "300", "--seed", "5", "--quiet"]
+    assert main([*argv, "--workers", "1", "--out", str(out)]) == 0
+    bgs, objs = split_directory(out)
+    assert [b.path.name for b in bgs] == ["00_background.fits"]
+    assert [o.header.focus_nm for o in objs] == [-300.0, 0.0, 300.0]
+    assert all(o.n_frames == 30 and o.header.band == "K" for o in objs)
+    assert [int(o.table["STEP"][0]) for o in objs] == [0, 1, 2]
+    # Defocus spreads the light: the in-focus step has the brightest peak.
+    peaks = [float(np.mean(o.data.reshape(30, -1).max(axis=1))) for o in objs]
+    assert peaks[1] > peaks[0] and peaks[1] > peaks[2]
+    before = contents(out)
+    (out / objs[1].path.name).unlink()
+    assert main([*argv, "--workers", "1", "--out", str(out)]) == 0
+    assert contents(out) == before
+    assert main([*argv[:-3], "--seed", "6", "--out", str(out)]) == 2
+
+
+def test_generate_small_real_dataset(tmp_path: Path) -> None:
+    config = resolve_scenario("S4")
+    small = config.model_validate({**config.model_dump(), "pupil_px": 80, "steps_per_batch": 50})
+    assert small.exposures_per_batch == 2
+    plan = DatasetPlan(scenario=small, seed=3, n_exposures=3, exposures_per_batch=2)
+    out = tmp_path / "ds"
+    generate_dataset(plan, out, execution=ExecutionConfig(workers=1, in_process=True))
+    bgs, objs = split_directory(out)
+    assert len(bgs) == 1 and [o.n_frames for o in objs] == [2, 1]
+    first = read_frame_file(out / "batch_00000.fits")
+    assert first.data.dtype == np.uint16 and first.header.band == "H"
+    assert first.header.pixscale_arcsec == pytest.approx(3 * 0.0156, rel=0.05)
+    focus = np.concatenate([o.table["FOCUSNM"] for o in objs])
+    assert np.all((focus > -1100) & (focus < 1150))
+
+
+def test_generate_cli_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    argv = ["generate", "--scenario", "S1", "--exposures", "1", "--workers", "1", "--quiet"]
+    assert main([*argv, "--out", str(out)]) == 0
+    man = json.loads((out / "dataset.json").read_text())
+    assert man["complete"] and man["scenario"]["name"] == "S1" and man["n_exposures"] == 1
+    f = read_frame_file(out / "batch_00000.fits")
+    assert f.n_frames == 1 and f.data.dtype == np.float32  # S1 is noiseless
+    assert main([*argv, "--seed", "1", "--out", str(out)]) == 2
+    assert "seed" in capsys.readouterr().err
+
+
+def _fake_override(config: Any, n_steps: int, pupil_px: int) -> FakeScenario:
+    return FakeScenario(exposures_per_batch=max(1, n_steps // 10), frame_px=pupil_px // 8)
+
+
+def test_benchmark_result_keys() -> None:
+    bench = BenchConfig(steps=20, scaling_steps=10, repeats=1, samplings_px=(16, 32), workers=2)
+    result = run_benchmark(
+        bench, scenario_config=FakeScenario(), override=_fake_override, batch_fn=fake_batch
+    )
+    json.dumps(result)
+    for key in ("closed_loop_steps_per_s_one_core", "exposures_per_s_one_core", "cores"):
+        assert key in result
+    assert result["exposures_per_s_all_cores"] > 0 and result["batch_exposures"] == 2
+    assert [r["n_px"] for r in result["pupil_scaling"]] == [16, 32]
+
+
+@pytest.mark.slow
+def test_bench_quick_prints_json() -> None:
+    cmd = [sys.executable, "-m", "sim_bench.cli", "bench", "--quick"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    for key in ("closed_loop_steps_per_s_one_core", "exposures_per_s_all_cores", "pupil_scaling"):
+        assert key in result
+    assert [r["n_px"] for r in result["pupil_scaling"]] == [80, 160, 320]

@@ -1,0 +1,194 @@
+"""Scenarios, batches, ramps and the live stream: labels, photometry, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.sodium import sodium_focus_nm
+from sim_bench.exposure import ExposureRenderer, shared_pupil, simulate_batch
+from sim_bench.ramp import (
+    ramp_focus_values_nm,
+    ramp_preset,
+    simulate_ramp_background,
+    simulate_ramp_step,
+)
+from sim_bench.scenarios import SCENARIOS, CameraConfig, ScenarioConfig, scenario
+from sim_bench.stream import ExposureStream
+from sim_bench.zernike import ModeProjector, zernike_basis
+
+
+def _perfect(name: str, **kw: object) -> ScenarioConfig:
+    """Scenario ``name`` with a perfect AO loop and short batches (fast)."""
+    base = scenario(name)
+    args = {"residual": "none", "steps_per_batch": 80, "discard_steps": 0} | kw
+    return base.model_copy(update=args)
+
+
+def test_table2() -> None:
+    assert SCENARIOS == ("S1", "S2", "S3", "S4", "S5", "S6", "S7", "S8")
+    for name in SCENARIOS:
+        s = scenario(name)
+        i = int(name[1])
+        assert s.n_exposures == (13_500 if i <= 4 else 8_800)
+        assert s.camera.band == "H" and s.camera.magnitude == (13.0 if i <= 4 else 15.0)
+        noisy = i % 2 == 0
+        assert s.camera.photon_noise is noisy and s.camera.read_noise_e == (5.0 if noisy else 0)
+        assert s.camera.sampling_nyquist == pytest.approx(1.0 if i in (1, 2, 5, 6) else 1 / 3)
+        assert s.exposures_per_batch == 100
+        ny, nx = s.camera.frame_shape
+        assert ny == nx and ny % 2 == 1 and ny * s.camera.pixel_arcsec >= 1.5
+    with pytest.raises(ValueError, match="S1, S2"):
+        scenario("S9")
+
+
+def test_camera_validation() -> None:
+    with pytest.raises(ValueError, match="exactly one"):
+        CameraConfig(
+            magnitude=13, photon_noise=False, read_noise_e=0, sampling_nyquist=1, pixscale_arcsec=0.05
+        )
+    with pytest.raises(ValueError, match="1.5 arcsec"):
+        CameraConfig(
+            magnitude=13, photon_noise=False, read_noise_e=0, pixscale_arcsec=0.05, frame_px=21
+        )
+    with pytest.raises(ValueError, match="multiple"):
+        scenario("S1").model_copy(update={}).model_validate(
+            scenario("S1").model_dump() | {"steps_per_batch": 1035}
+        )
+
+
+def test_batch_labels_and_determinism() -> None:
+    cfg = _perfect("S4")
+    a = simulate_batch(cfg, batch_index=3, seed=11)
+    b = simulate_batch(cfg, batch_index=3, seed=11)
+    c = simulate_batch(cfg, batch_index=4, seed=11)
+    assert a.frames.shape == (8, 33, 33) and a.frames.dtype == np.uint16
+    assert a.backgrounds.shape == (cfg.backgrounds_per_batch, 33, 33)
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_array_equal(a.table["FOCUSNM"], b.table["FOCUSNM"])
+    assert not np.array_equal(a.table["FOCUSNM"], c.table["FOCUSNM"])
+    t = a.table
+    assert set(t) >= {"FOCUSNM", "ASTIGNM", "SODIUMKM", "BATCH", "SEED", "TIME"}
+    assert np.all((t["SODIUMKM"] >= 88) & (t["SODIUMKM"] <= 92))
+    np.testing.assert_allclose(t["FOCUSNM"], sodium_focus_nm(t["SODIUMKM"] * 1e3))
+    np.testing.assert_allclose(t["ASTIGNM"], 200.0)
+    assert np.all(t["BATCH"] == 3) and np.all(t["SEED"] == 11)
+    np.testing.assert_allclose(np.diff(t["TIME"]), 0.01)
+    h = a.header
+    assert h.imagetyp == "OBJECT" and h.band == "H" and h.exptime_s == 0.01
+    assert h.pixscale_arcsec == pytest.approx(cfg.camera.pixel_arcsec)
+    assert h.mag == 13.0 and h.rdnoise_e == 5.0 and h.gain_e_per_adu == 2.0
+
+
+def test_frames_hold_the_photometric_flux() -> None:
+    # Noiseless: frame - bias, in e-, sums to photons * window fraction.
+    cfg = _perfect("S3")
+    res = simulate_batch(cfg, batch_index=0, seed=1)
+    cam = cfg.camera
+    assert res.frames.dtype == np.float32
+    renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(cfg.pupil_px))
+    frac = renderer.propagator.window_fraction
+    flux_e = (res.frames.astype(np.float64) - cam.bias_adu).sum(axis=(1, 2)) * cam.gain_e_per_adu
+    # Defocus moves a little light out of the window, never into it.
+    assert np.all(flux_e <= cam.photons_per_exposure * 1.0001)
+    assert np.all(flux_e > 0.9 * cam.photons_per_exposure * frac)
+    np.testing.assert_allclose(res.backgrounds, cam.bias_adu)
+    # The label is exact: frame i is the PSF of exactly its FOCUSNM.
+    i = 2
+    steps = np.zeros((cam.steps_per_exposure, cfg.pupil_px, cfg.pupil_px), dtype=np.float32)
+    e = renderer.electrons(steps, float(res.table["FOCUSNM"][i]))
+    np.testing.assert_allclose(res.frames[i], e / cam.gain_e_per_adu + cam.bias_adu, rtol=1e-5)
+
+
+def test_noisy_photon_count_matches_formula() -> None:
+    cfg = _perfect("S2", steps_per_batch=400)
+    res = simulate_batch(cfg, batch_index=0, seed=5)
+    cam = cfg.camera
+    flux_e = (res.frames.astype(np.float64) - res.backgrounds.mean()).sum(axis=(1, 2))
+    flux_e *= cam.gain_e_per_adu
+    frac = ExposureRenderer(camera=cam, pupil=shared_pupil(160)).propagator.window_fraction
+    # Poisson + read noise over 97^2 px: about 2 % per frame, 0.3 % on the mean of 40.
+    assert abs(flux_e.mean() / (cam.photons_per_exposure * frac) - 1) < 0.03
+
+
+def test_focus_substitution_replaces_residual_focus() -> None:
+    cam = scenario("S3").camera
+    pupil = shared_pupil(160)
+    renderer = ExposureRenderer(camera=cam, pupil=pupil)
+    js = [1, 2, 3, 4, 6, 7]
+    z = zernike_basis(js, n_px=160)
+    residual = 50e-9 * z[0] + 80e-9 * z[1] + 300e-9 * z[3] + 40e-9 * z[5]
+    opd = renderer.aberrated_opd_m(residual[np.newaxis].astype(np.float32), -150.0)
+    coeffs = ModeProjector(basis=z, weights=pupil.amplitude).coefficients(opd[0]) * 1e9
+    # Piston and x tilt gone, focus exactly the substituted value, diversity
+    # added, coma kept; the y tilt that coma carries on the obscured pupil is
+    # removed with tip/tilt (tip and tilt are removed from the simulation).
+    np.testing.assert_allclose(coeffs[[0, 1, 3, 4, 5]], [0.0, 0.0, -150.0, 200.0, 40.0], atol=0.05)
+    assert abs(coeffs[2]) > 1.0
+
+
+def test_ramp_presets_and_steps() -> None:
+    t1, t2 = ramp_preset("T1"), ramp_preset("T2")
+    assert (t1.camera.band, t1.camera.magnitude, t2.camera.magnitude) == ("K", 11.2, 12.3)
+    assert t1.camera.pixel_arcsec == 0.05
+    values = ramp_focus_values_nm(t1)
+    assert len(values) == 61 and values[0] == -300 and values[-1] == 300
+    assert len(ramp_focus_values_nm(t1.model_copy(update={"step_nm": 20.0}))) == 31
+    with pytest.raises(ValueError, match="T1, T2"):
+        ramp_preset("T3")
+    cfg = t1.model_copy(update={"shots_per_step": 3})
+    shots, focus = simulate_ramp_step(cfg, step_index=0, seed=2)
+    again, _ = simulate_ramp_step(cfg, step_index=0, seed=2)
+    assert shots.shape == (3, 31, 31) and shots.dtype == np.uint16 and focus == -300.0
+    np.testing.assert_array_equal(shots, again)
+    bg = simulate_ramp_background(cfg, seed=2)
+    assert bg.shape == (30, 31, 31)
+    # Background: bias + 5 e- / 2 e-/ADU.
+    assert abs(bg.mean() - (1000 + 2.5)) < 0.1
+    with pytest.raises(ValueError, match="step_index"):
+        simulate_ramp_step(cfg, step_index=61, seed=2)
+
+
+def test_ramp_ends_elongate_perpendicular() -> None:
+    cfg = ramp_preset("T1").model_copy(update={"shots_per_step": 4})
+    bg = simulate_ramp_background(cfg, seed=0).astype(np.float64).mean(axis=0)
+
+    def moments(step: int) -> tuple[float, float]:
+        img = simulate_ramp_step(cfg, step_index=step, seed=0)[0].astype(np.float64).mean(0)
+        img = np.clip(img - bg, 0, None)
+        yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+        w = img / img.sum()
+        cy, cx = (w * yy).sum(), (w * xx).sum()
+        return float((w * (xx - cx) ** 2).sum()), float((w * (yy - cy) ** 2).sum())
+
+    xx_m, yy_m = moments(0)  # -300 nm
+    xx_p, yy_p = moments(60)  # +300 nm
+    assert xx_p > yy_p and yy_m > xx_m
+
+
+def test_stream_continues_and_substitutes_focus() -> None:
+    cfg = _perfect("S4")
+    stream = ExposureStream(config=cfg, seed=3)
+    assert (stream.band, stream.exptime_s, stream.frame_shape) == ("H", 0.01, (33, 33))
+    assert stream.pixscale_arcsec == pytest.approx(cfg.camera.pixel_arcsec)
+    f1, t1 = stream.next_exposure(250.0)
+    f2, t2 = stream.next_exposure(-250.0)
+    assert f1.shape == (33, 33) and f1.dtype == np.uint16
+    assert t1["focus_nm"] == 250.0 and t2["time_s"] - t1["time_s"] == pytest.approx(0.01)
+    assert stream.background().shape == (33, 33)
+    with pytest.raises(ValueError, match="exactly one"):
+        ExposureStream(config=cfg)
+    with pytest.raises(ValueError, match="focus_nm"):
+        stream.next_exposure(float("nan"))
+
+
+@pytest.mark.slow
+def test_closed_loop_batch_runs() -> None:
+    # With engineer B's loop: frames differ from the perfect loop's, and the
+    # Strehl-like peak drops but stays a star (not diverged).
+    cfg = scenario("S3").model_copy(update={"steps_per_batch": 230, "discard_steps": 30})
+    loop = simulate_batch(cfg, batch_index=0, seed=1)
+    perfect = simulate_batch(cfg.model_copy(update={"residual": "none"}), batch_index=0, seed=1)
+    np.testing.assert_array_equal(loop.table["FOCUSNM"], perfect.table["FOCUSNM"])
+    ratio = loop.frames.max(axis=(1, 2)).mean() / perfect.frames.max(axis=(1, 2)).mean()
+    assert 0.05 < ratio < 1.0

@@ -1,0 +1,146 @@
+"""PSF formation: energy, agreement with HCIPy, sampling, and the diversity sign."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim_bench.propagation import (
+    ARCSEC_PER_RAD,
+    MFTPropagator,
+    nyquist_pixscale_arcsec,
+    pixscale_for_sampling_arcsec,
+    subpixels_per_pixel,
+)
+from sim_bench.pupil import keck_pupil
+from sim_bench.zernike import zernike_basis
+
+H_M = 1.654e-6
+D_M = 10.949
+
+
+@pytest.fixture(scope="module")
+def pupil():  # type: ignore[no-untyped-def]
+    return keck_pupil()
+
+
+def test_sampling_conversions() -> None:
+    nyq = nyquist_pixscale_arcsec(H_M, D_M)
+    assert math.isclose(nyq, 0.01558, rel_tol=1e-3)  # conventions.md: 15.6 mas in H
+    assert math.isclose(pixscale_for_sampling_arcsec(1 / 3, H_M, D_M), 3 * nyq)
+    assert subpixels_per_pixel(nyq, H_M, D_M, 1.0) == 1
+    assert subpixels_per_pixel(3 * nyq, H_M, D_M, 1.0) == 3
+    assert subpixels_per_pixel(0.05, 2.179e-6, D_M, 1.0) == 3  # TRICK in K
+
+
+def test_energy_conserved_over_alias_period(pupil) -> None:  # type: ignore[no-untyped-def]
+    # A window as large as the alias period lambda/dx holds all the energy,
+    # with or without aberrations (Parseval), to float32 rounding.
+    period_arcsec = H_M / pupil.pixel_m * ARCSEC_PER_RAD
+    n = 320
+    prop = MFTPropagator(
+        pupil=pupil, wavelength_m=H_M, pixscale_arcsec=period_arcsec / n, frame_shape=(n, n)
+    )
+    assert abs(prop.window_fraction - 1.0) < 1e-4
+    rng = np.random.default_rng(0)
+    opd = rng.normal(0.0, 150e-9, size=(2, pupil.n_px, pupil.n_px))
+    np.testing.assert_allclose(prop.psf(opd).sum(axis=(1, 2)), 1.0, atol=1e-4)
+
+
+def test_window_fraction_of_small_window(pupil) -> None:  # type: ignore[no-untyped-def]
+    # A 1.5 arcsec window at Nyquist holds most but not all of the energy; a
+    # larger window holds more (the wings are not lost to aliasing).
+    nyq = nyquist_pixscale_arcsec(H_M, D_M)
+    small = MFTPropagator(pupil=pupil, wavelength_m=H_M, pixscale_arcsec=nyq, frame_shape=(97, 97))
+    big = MFTPropagator(pupil=pupil, wavelength_m=H_M, pixscale_arcsec=nyq, frame_shape=(193, 193))
+    assert 0.97 < small.window_fraction < big.window_fraction < 1.0
+
+
+def test_matches_hcipy(pupil) -> None:  # type: ignore[no-untyped-def]
+    hcipy = pytest.importorskip("hcipy")
+    n_det = 41
+    pix = nyquist_pixscale_arcsec(H_M, D_M) / 2  # finer than Nyquist: q = 1 point samples
+    prop = MFTPropagator(
+        pupil=pupil,
+        wavelength_m=H_M,
+        pixscale_arcsec=pix,
+        frame_shape=(n_det, n_det),
+        subpixel_per_nyquist=1.0,
+    )
+    assert prop.q == 1
+    pgrid = hcipy.make_pupil_grid(pupil.n_px, pupil.diameter_m)
+    fgrid = hcipy.make_uniform_grid([n_det, n_det], n_det * pix / ARCSEC_PER_RAD)
+    fraunhofer = hcipy.FraunhoferPropagator(pgrid, fgrid, focal_length=1.0)
+    basis = zernike_basis([4, 6], n_px=pupil.n_px)
+    for a4_nm, a6_nm in ((0.0, 0.0), (300.0, 200.0)):
+        opd = (a4_nm * basis[0] + a6_nm * basis[1]) * 1e-9
+        ours = prop.psf(opd).astype(np.float64)
+        field = pupil.amplitude.astype(np.float64) * np.exp(2j * np.pi * opd / H_M)
+        wf = hcipy.Wavefront(hcipy.Field(field.ravel(), pgrid), H_M)
+        theirs = fraunhofer(wf).power.shaped
+        ours /= ours.max()
+        theirs = theirs / theirs.max()
+        assert np.max(np.abs(ours - theirs)) < 1e-3
+
+
+def test_sampling_one_binned_equals_one_third(pupil) -> None:  # type: ignore[no-untyped-def]
+    nyq = nyquist_pixscale_arcsec(H_M, D_M)
+    opd = zernike_basis([4, 6], n_px=pupil.n_px)
+    opd = (250e-9 * opd[0] + 200e-9 * opd[1]).astype(np.float32)
+    fine = MFTPropagator(pupil=pupil, wavelength_m=H_M, pixscale_arcsec=nyq, frame_shape=(99, 99))
+    binned = fine.psf(opd).reshape(33, 3, 33, 3).sum(axis=(1, 3))
+    # Same sub-pixels (Nyquist): identical up to float32 rounding.
+    coarse = MFTPropagator(
+        pupil=pupil, wavelength_m=H_M, pixscale_arcsec=3 * nyq, frame_shape=(33, 33)
+    )
+    assert coarse.q == 3
+    peak = binned.max()
+    assert np.max(np.abs(coarse.psf(opd) - binned)) < 1e-4 * peak
+    # Finer sub-pixels (q = 6) change the result only by the midpoint-rule
+    # error of Nyquist sub-pixels: measured 1.9 % of the peak.
+    dense = MFTPropagator(
+        pupil=pupil,
+        wavelength_m=H_M,
+        pixscale_arcsec=3 * nyq,
+        frame_shape=(33, 33),
+        subpixel_per_nyquist=2.0,
+    )
+    assert dense.q == 6
+    diff = np.max(np.abs(dense.psf(opd) - binned)) / peak
+    assert 1e-4 < diff < 0.04
+    assert abs(dense.psf(opd).sum() - binned.sum()) < 1e-3
+
+
+def _second_moments(img: np.ndarray) -> tuple[float, float]:
+    ny, nx = img.shape
+    yy, xx = np.mgrid[0:ny, 0:nx].astype(np.float64)
+    w = img / img.sum()
+    cy, cx = (w * yy).sum(), (w * xx).sum()
+    return float((w * (xx - cx) ** 2).sum()), float((w * (yy - cy) ** 2).sum())
+
+
+def test_diversity_sign_elongation(pupil) -> None:  # type: ignore[no-untyped-def]
+    # Z6 = sqrt(6) rho^2 cos 2theta adds curvature along x and removes it along
+    # y. With +200 nm Z6, +focus adds to the x curvature -> the PSF is
+    # elongated along x (<x^2> > <y^2>); -focus -> elongated along y.
+    nyq = nyquist_pixscale_arcsec(H_M, D_M)
+    prop = MFTPropagator(
+        pupil=pupil, wavelength_m=H_M, pixscale_arcsec=3 * nyq, frame_shape=(33, 33)
+    )
+    z4, z6 = zernike_basis([4, 6], n_px=pupil.n_px)
+    plus = prop.psf((500e-9 * z4 + 200e-9 * z6).astype(np.float32))
+    minus = prop.psf((-500e-9 * z4 + 200e-9 * z6).astype(np.float32))
+    xx_p, yy_p = _second_moments(plus)
+    xx_m, yy_m = _second_moments(minus)
+    assert xx_p > 1.2 * yy_p
+    assert yy_m > 1.2 * xx_m
+
+
+def test_bad_input(pupil) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match="pixscale_arcsec"):
+        MFTPropagator(pupil=pupil, wavelength_m=H_M, pixscale_arcsec=0.0, frame_shape=(9, 9))
+    prop = MFTPropagator(pupil=pupil, wavelength_m=H_M, pixscale_arcsec=0.05, frame_shape=(9, 9))
+    with pytest.raises(ValueError, match="opd_m"):
+        prop.psf(np.zeros((10, 10)))
