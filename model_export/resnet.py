@@ -50,7 +50,7 @@ class ResNetConfig(BaseModel):
     width: int = Field(default=16, ge=4, le=128)
     layers: tuple[int, int, int, int] = (2, 2, 2, 2)
     stem_stride: int = Field(default=2, ge=1, le=2)
-    dropout: float = Field(default=0.1, ge=0.0, lt=1.0)
+    dropout: float = Field(default=0.05, ge=0.0, lt=1.0)
     n_outputs: int = Field(default=1, ge=1, le=2)
     target_scale_nm: float = Field(default=1000.0, gt=0)
     flux_floor: float = Field(default=1.0, gt=0)

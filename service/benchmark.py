@@ -416,6 +416,8 @@ def raw_onnxruntime(
     return {
         "threads": threads,
         "batch1_median_ms": med * 1e3,  # s -> ms for the report
+        # the mean includes time lost to other processes; the median mostly does not
+        "batch1_mean_ms": float(np.mean(one)) * 1e3,
         "batch1_fps": 1.0 / med,
         "batch_size": batch,
         "batch_fps": batch * n_calls / elapsed,
@@ -535,11 +537,19 @@ def run_bench(
     try:
         pub.setsockopt(zmq.LINGER, 0)
         pub.setsockopt(zmq.SNDHWM, 200_000)  # the benchmark itself must never drop
-        pub.bind(cfg.frames_endpoint)
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.RCVHWM, 200_000)
         sub.setsockopt(zmq.SUBSCRIBE, TOPIC_ESTIMATE)
-        sub.connect(cfg.results_endpoint)
+        try:
+            pub.bind(cfg.frames_endpoint)
+        except zmq.ZMQError as exc:
+            raise BenchError(
+                f"--frames-endpoint {cfg.frames_endpoint}: cannot bind ({exc})"
+            ) from None
+        try:
+            sub.connect(cfg.results_endpoint)
+        except zmq.ZMQError as exc:
+            raise BenchError(f"--results-endpoint {cfg.results_endpoint}: {exc}") from None
         permits = threading.Semaphore(cfg.inflight)
         collector = EstimateCollector(sub, on_estimate=permits.release)
         collector.start()
@@ -583,7 +593,7 @@ def run_bench(
                     progress=lambda i: say(f"sent {i}/{n}") if i and i % (10 * 1000) == 0 else None,
                 )
             else:
-                send_s, late = _closed_loop(pub, templates, seq, cfg.duration_s, permits)
+                send_s, late = _closed_loop(pub, templates, seq, cfg.duration_s, permits, say)
             _drain(collector, seq, send_s.size, cfg.drain_s)
         finally:
             collector.stop()
@@ -602,11 +612,14 @@ def _closed_loop(
     seq0: int,
     duration_s: float,
     permits: threading.Semaphore,
+    say: Callable[[str], None],
 ) -> tuple[npt.NDArray[np.float64], int]:
     times: list[float] = []
     end = time.monotonic() + duration_s
     chunk = 200  # the duration is checked between chunks
     while time.monotonic() < end:
+        if times and len(times) % 10_000 == 0:
+            say(f"sent {len(times)} frames, {end - time.monotonic():.0f} s left")
         s, _ = publish_paced(
             pub,
             templates,

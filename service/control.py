@@ -105,7 +105,12 @@ class ControlServer:
                 reply = encode_reply(False, error=f"bad request: {len(frames)} parts, want 1")
                 req = None
             else:
-                reply, req = handle_request(frames[0], target)
+                try:
+                    reply, req = handle_request(frames[0], target)
+                except Exception as exc:
+                    # a REP socket must answer every request or it stays stuck: a bug in a
+                    # command becomes ok=false for that request, never a dead control channel
+                    reply, req = encode_reply(False, error=f"internal error: {exc!r}"[:200]), None
             self.socket.send(reply)
             handled.append(req)
         return handled

@@ -212,32 +212,14 @@ class Daemon:
         w = self.criteria.window_px
         for rec in batch:
             try:
-                header, pixels = decode_frame(rec.parts)
-            except ProtocolError as exc:
-                self._reject(exc.reason)
-                h = peek_frame_header(rec.parts)
-                if h is not None:
-                    self._track(h.seq)
-                    if h.kind is FrameKind.OBJECT:
-                        items.append(_Item(h.seq, rec.t_recv, exc.reason, -1))
+                item = self._prepare(rec, windows, w)
+            except Exception as exc:
+                # a frame that trips an unforeseen error is dropped, never the daemon
+                self._reject("internal")
+                self.log.error("frame_failed", error=repr(exc)[:200])
                 continue
-            self._track(header.seq)
-            if header.kind is FrameKind.BACKGROUND:
-                self._background_frame(pixels)
-                continue
-            reason = check_header(header, self.criteria)
-            if reason is None and not self.background.usable_for(header.shape):
-                reason = BACKGROUND
-            if reason is None:
-                reason = check_saturation(pixels, self.criteria)
-            if reason is None:
-                win = self.background.window(pixels, w)
-                reason = check_flux(win, self.criteria)
-                if reason is None:
-                    windows.append(win)
-            if reason is not None:
-                self._reject(reason)
-            items.append(_Item(header.seq, rec.t_recv, reason, -1 if reason else len(windows) - 1))
+            if item is not None:
+                items.append(item)
         if not items:
             return
         est, raw, clipped = self._infer(windows)
@@ -270,6 +252,39 @@ class Daemon:
                 self._publish_update(upd)
         if est is not None and len(est):
             m.estimate_nm.set(float(est[-1]))
+
+    def _prepare(self, rec: Received, windows: list[np.ndarray[Any, Any]], w: int) -> _Item | None:
+        """Decode and check one message; appends its window when accepted.
+
+        Returns the object frame's item (accepted or rejected), or None for a
+        background frame or a message without a valid header.
+        """
+        try:
+            header, pixels = decode_frame(rec.parts)
+        except ProtocolError as exc:
+            self._reject(exc.reason)
+            h = peek_frame_header(rec.parts)
+            if h is None:
+                return None
+            self._track(h.seq)
+            return _Item(h.seq, rec.t_recv, exc.reason, -1) if h.kind is FrameKind.OBJECT else None
+        self._track(header.seq)
+        if header.kind is FrameKind.BACKGROUND:
+            self._background_frame(pixels)
+            return None
+        reason = check_header(header, self.criteria)
+        if reason is None and not self.background.usable_for(header.shape):
+            reason = BACKGROUND
+        if reason is None:
+            reason = check_saturation(pixels, self.criteria)
+        if reason is None:
+            win = self.background.window(pixels, w)
+            reason = check_flux(win, self.criteria)
+            if reason is None:
+                windows.append(win)
+                return _Item(header.seq, rec.t_recv, None, len(windows) - 1)
+        self._reject(reason)
+        return _Item(header.seq, rec.t_recv, reason, -1)
 
     def _infer(self, windows: list[np.ndarray[Any, Any]]) -> tuple[Any, Any, Any]:
         if not windows:
@@ -518,9 +533,9 @@ def start(
     notifier = SystemdNotifier(environ, clocks.mono)
 
     def cleanup() -> None:
-        if server is not None:
-            server.shutdown()
-            server.server_close()
+        # The metrics server runs in a daemon thread and dies with the process;
+        # server.shutdown() would wait up to its 0.5 s poll interval, a quarter of
+        # the 2 s the stop may take.
         notifier.close()
         context.term()
 

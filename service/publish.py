@@ -29,7 +29,7 @@ class Publisher:
     def __init__(self, context: zmq.Context, endpoint: str, sndhwm: int) -> None:
         self.socket: zmq.Socket = context.socket(zmq.PUB)
         self.socket.setsockopt(zmq.SNDHWM, sndhwm)
-        self.socket.setsockopt(zmq.LINGER, 500)  # let the final offset leave at shutdown
+        self.socket.setsockopt(zmq.LINGER, 200)  # let the final offset leave at shutdown
         self.socket.bind(endpoint)
 
     def estimate(self, msg: EstimateMsg) -> None:

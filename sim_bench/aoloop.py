@@ -167,6 +167,9 @@ class AOLoop:
             command_modes=self.dm.mode_overlaps(modes * w),
             rcond=config.svd_rcond,
         )
+        # Entries below 1e-9 of the largest (actuators outside the pupil)
+        # would be float32 denormals, which make the product ~10x slower.
+        recon[np.abs(recon) < 1e-9 * np.abs(recon).max()] = 0.0
         self._gain_recon = (config.gain * recon).astype(np.float32)
         self.noise_rad = slope_noise_rad(config, self.wfs)
         self._noise32 = np.tile(self.noise_rad, 2).astype(np.float32)
@@ -175,7 +178,10 @@ class AOLoop:
         flat = modes[:3].reshape(3, -1)
         gram = (flat * w.ravel()) @ flat.T
         self._ptt_fit = np.linalg.solve(gram, flat * w.ravel()).astype(np.float32)
-        self._ptt_basis = flat.astype(np.float32)
+        # Z1 = 1, Z2 = 2x/R, Z3 = 2y/R; removed as planes over the whole grid
+        # (identical to the modes wherever the pupil transmits).
+        coord = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m / (pupil.diameter_m / 2.0)
+        self._two_rho = (2.0 * coord).astype(np.float32)
         self._commands = np.zeros(self.dm.n_commands, dtype=np.float32)
         self._pending: deque[npt.NDArray[np.float32]] = deque()
         self._atm = np.empty((n, n), dtype=np.float32)
@@ -203,9 +209,9 @@ class AOLoop:
         self._pending.append(self._gain_recon @ slopes)
         if len(self._pending) > self.config.lag_steps:
             self._commands += self._pending.popleft()
-        flat = self._res.reshape(-1)
-        ptt = (self._ptt_fit @ flat) @ self._ptt_basis
-        np.subtract(flat, ptt, out=out.reshape(-1))
+        piston, tip, tilt = self._ptt_fit @ self._res.reshape(-1)
+        np.subtract(self._res, (piston + tip * self._two_rho)[None, :], out=out)
+        out -= (tilt * self._two_rho)[:, None]
         self.step_index += 1
 
     def step(self) -> npt.NDArray[np.float64]:

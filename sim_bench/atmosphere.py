@@ -99,7 +99,9 @@ class AtmosphereConfig(BaseModel):
         # The paper's fractions sum to 0.97 (rounding); they are normalised
         # (see normalised_fractions), but a sum far from 1 is a typo.
         if abs(sum(self.fractions) - 1.0) > 0.05:
-            raise ValueError(f"fractions must sum to 1 (within 0.05), got {sum(self.fractions):.4f}")
+            raise ValueError(
+                f"fractions must sum to 1 (within 0.05), got {sum(self.fractions):.4f}"
+            )
         if any(v < 0 or not math.isfinite(v) for v in self.wind_speed_m_s):
             raise ValueError("wind_speed_m_s must be finite and >= 0")
         return self
@@ -254,11 +256,12 @@ class ExtensionOperator:
 class _FrozenLayer:
     """One infinite screen moving at a constant velocity (internal).
 
-    Storage axes are flipped where needed so that the sampled window always
-    moves towards increasing storage indices; new columns/rows are added on
-    the leading edges and the stored screen (an (m, m) square inside a
-    larger buffer) slides along, so memory stays bounded for runs of any
-    length.
+    The stored screen is an (m, m) square (the "valid square") inside a
+    (3m, 3m) buffer, in the pupil's own orientation (no flips, so every
+    array operation runs on unit-stride rows). As the sampled window moves
+    by -v t, new columns/rows are drawn on whichever edge it approaches and
+    the square slides; when it reaches the buffer edge it is copied back to
+    the other end (amortised), so memory stays bounded for runs of any length.
     """
 
     def __init__(
@@ -273,70 +276,93 @@ class _FrozenLayer:
     ) -> None:
         m = op.m_px
         vx, vy = velocity_px_s
-        # opd(x, t) = screen(x - v t): the window moves by -v t in the screen.
-        self.sx = -1 if vx > 0 else 1
-        self.sy = -1 if vy > 0 else 1
-        # A layer moving along x alone (|vy| below 1e-9 px/s, i.e. < 1 px in
-        # 30 years) never needs the y interpolation pass.
+        # A layer moving along one axis only (the other speed below 1e-9 px/s,
+        # i.e. < 1 px in 30 years) skips that axis's interpolation pass.
         self.moves_y = abs(vy) > 1e-9
-        self.speed_px_s = (abs(vx), abs(vy) if self.moves_y else 0.0)
+        # opd(x, t) = screen(x - v t): the window moves by -v t in the screen.
+        self.window_px_s = (-vx, -vy if self.moves_y else 0.0)
         self.op = op
         self.b = b_scaled
         self.rng = rng
         self.n = n_px
         self.m = m
         self.buf = np.zeros((3 * m, 3 * m), dtype=np.float32)
-        self.buf[:m, :m] = screen_m[:: self.sy, :: self.sx]
+        self.buf[m : 2 * m, m : 2 * m] = screen_m
         # dx[:, j] = buf[:, j + 1] - buf[:, j], kept up to date as the screen
-        # grows, saves one pass of the bilinear interpolation per step.
+        # grows: it saves one pass of the bilinear interpolation per step.
         self.dx = np.zeros_like(self.buf)
-        self.dx[:m, : m - 1] = np.diff(self.buf[:m, :m], axis=1)
-        # Valid square: world storage index of its first row/column, and
-        # where it sits in the buffer.
-        self.world0 = [0, 0]  # (row, column)
-        self.buf0 = [0, 0]
+        self.dx[m : 2 * m, m : 2 * m - 1] = np.diff(screen_m, axis=1)
+        # The valid square: world index (px) of its first row/column, and its
+        # first row/column in the buffer. The window starts at world (0, 0),
+        # centred in the square.
+        margin = (m - n_px - 1) // 2
+        self.world0 = [-margin, -margin]  # (row, column)
+        self.buf0 = [m, m]
+        self.last_t_s = -math.inf
 
-    def _add(self, axis: int) -> None:
-        """Append one column (axis 1) or row (axis 0) on the leading edge."""
+    def _add(self, axis: int, high: bool) -> None:
+        """Draw one column (axis 1) or row (axis 0) on the high or low edge."""
         m = self.m
-        r, c = self.buf0
-        if self.buf0[axis] + m >= self.buf.shape[axis]:
-            # Slide the valid square back to the buffer start (amortised copy).
+        size = self.buf.shape[axis]
+        start = self.buf0[axis]
+        if (high and start + m >= size) or (not high and start == 0):
+            # Slide the valid square to the opposite end of the buffer.
+            dest = 0 if high else size - m
+            src = slice(start, start + m)
+            dst = slice(dest, dest + m)
             if axis == 1:
-                self.buf[:, :m] = self.buf[:, c : c + m]
-                self.dx[:, :m] = self.dx[:, c : c + m]
-                self.buf0[1] = c = 0
+                self.buf[:, dst] = self.buf[:, src]
+                self.dx[:, dst] = self.dx[:, src]
             else:
-                self.buf[:m, :] = self.buf[r : r + m, :]
-                self.dx[:m, :] = self.dx[r : r + m, :]
-                self.buf0[0] = r = 0
+                self.buf[dst, :] = self.buf[src, :]
+                self.dx[dst, :] = self.dx[src, :]
+            self.buf0[axis] = dest
+        r, c = self.buf0
         square = self.buf[r : r + m, c : c + m]
         view = square if axis == 1 else square.T
+        if not high:
+            view = view[:, ::-1]  # the leading edge is always local column m
         new = self.op.a @ self.op.stencil(view)
         new += self.b @ self.rng.standard_normal(m, dtype=np.float32)
+        rows, cols = slice(r, r + m), slice(c, c + m)
         if axis == 1:
-            self.buf[r : r + m, c + m] = new
-            np.subtract(new, self.buf[r : r + m, c + m - 1], out=self.dx[r : r + m, c + m - 1])
+            if high:
+                self.buf[rows, c + m] = new
+                np.subtract(new, self.buf[rows, c + m - 1], out=self.dx[rows, c + m - 1])
+            else:
+                self.buf[rows, c - 1] = new
+                np.subtract(self.buf[rows, c], new, out=self.dx[rows, c - 1])
         else:
-            self.buf[r + m, c : c + m] = new
-            np.subtract(new[1:], new[:-1], out=self.dx[r + m, c : c + m - 1])
-        self.buf0[axis] += 1
-        self.world0[axis] += 1
+            row = r + m if high else r - 1
+            self.buf[row, cols] = new
+            np.subtract(new[1:], new[:-1], out=self.dx[row, c : c + m - 1])
+        shift = 1 if high else -1
+        if not high:
+            self.buf0[axis] -= 1
+        else:
+            self.buf0[axis] += 1
+        self.world0[axis] += shift
 
     def window(
         self, t_s: float
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], float, float]:
         """(n+1, n) blocks of the screen and of dx, and the fractions (fy, fx), at ``t_s``."""
-        py = self.speed_px_s[1] * t_s
-        px = self.speed_px_s[0] * t_s
+        if t_s < self.last_t_s:
+            raise ValueError(f"t_s={t_s} is before {self.last_t_s}: time must not go back")
+        self.last_t_s = t_s
+        py = self.window_px_s[1] * t_s
+        px = self.window_px_s[0] * t_s
         iy, ix = math.floor(py), math.floor(px)
         need = self.n + 1
-        while ix + need > self.world0[1] + self.m:
-            self._add(1)
-        while iy + need > self.world0[0] + self.m:
-            self._add(0)
-        if ix < self.world0[1] or iy < self.world0[0]:
-            raise ValueError(f"t_s={t_s} is behind the stored screen: time must not go back")
+        m = self.m
+        while ix + need > self.world0[1] + m:
+            self._add(1, high=True)
+        while ix < self.world0[1]:
+            self._add(1, high=False)
+        while iy + need > self.world0[0] + m:
+            self._add(0, high=True)
+        while iy < self.world0[0]:
+            self._add(0, high=False)
         by = self.buf0[0] + iy - self.world0[0]
         bx = self.buf0[1] + ix - self.world0[1]
         rows = slice(by, by + need)
@@ -381,7 +407,10 @@ class LayeredAtmosphere:
         to_m = config.wavelength_ref_m / (2.0 * math.pi)
         self._layers: list[_FrozenLayer] = []
         for frac, speed, theta in zip(
-            config.normalised_fractions, config.wind_speed_m_s, config.wind_direction_rad, strict=True
+            config.normalised_fractions,
+            config.wind_speed_m_s,
+            config.wind_direction_rad,
+            strict=True,
         ):
             if frac == 0:
                 continue
@@ -425,9 +454,9 @@ class LayeredAtmosphere:
                 np.subtract(row[1:], row[:-1], out=tmp)
                 tmp *= np.float32(fy)
                 tmp += row[:-1]
-                out += tmp[:: layer.sy, :: layer.sx]
+                out += tmp
             else:
-                out += row[:-1, :: layer.sx]
+                out += row[:-1]
 
     def opd_m(self, t_s: float) -> npt.NDArray[np.float64]:
         """Total OPD (m), (n, n) float64, at time ``t_s`` (s)."""

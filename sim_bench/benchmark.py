@@ -4,18 +4,19 @@ Every timing runs in spawned worker processes with one BLAS thread each
 (:class:`sim_bench.dataset.Executor`), so "one core" means one core and "all
 cores" means one batch per core, as ``sim-bench generate`` runs them.
 
-What is timed is the real batch path, :func:`sim_bench.exposure.simulate_batch`
-(closed-loop steps, PSF formation and the detector model; no file I/O):
+What is timed (never file I/O):
 
-- the cost of a loop step: from two batches that differ only in their number
-  of kept loop steps, so the one-off batch set-up (pupil, atmosphere,
-  reconstructor) cancels; at each pupil sampling for the scaling figure;
-- exposures per second: whole batches, set-up included, which is the rate a
-  data set is generated at, on one core and with one batch per core;
+- the cost of a loop step with PSF formation and the detector, the body of
+  :func:`sim_bench.exposure.simulate_batch`'s exposure loop (residual source
+  -> renderer -> detector) timed exposure by exposure after the set-up and
+  the discarded steps, at each pupil sampling (80, 160, 320 px);
+- exposures per second: whole :func:`simulate_batch` calls, set-up included,
+  which is the rate a data set is generated at, on one core and with one
+  batch per core;
 - optionally the AO loop alone (:func:`sim_bench.aoloop.time_loop`).
 
-Each figure is the median of ``repeats`` runs, after a warm-up run (imports
-and caches).
+Each figure is the median of ``repeats`` runs (a step's cost within a run is
+the median over its exposures), after a warm-up run (imports and caches).
 """
 
 from __future__ import annotations
@@ -29,13 +30,15 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from sim_bench.dataset import BatchFunction, ExecutionConfig, Executor
+from sim_bench.dataset import BatchFunction, ExecutionConfig, Executor, usable_cores
 
 # (config, n_kept_steps, pupil_px) -> the config whose batch keeps that many
 # loop steps after the discarded ones, on that pupil grid.
 ConfigOverride = Callable[[Any, int, int], Any]
+# (config, n_exposures, seed) -> seconds per loop step of each exposure.
+StepTimer = Callable[[Any, int, int], list[float]]
 TimeLoop = Callable[[int, int], float]
-# Kept steps of the shortest batch: one exposure (10 loop steps).
+# Kept loop steps of the warm-up batch: one exposure.
 SHORT_STEPS = 10
 
 
@@ -48,8 +51,8 @@ class BenchConfig(BaseModel):
         Scenario whose camera and photometry are simulated.
     steps
         Kept loop steps of the timed full batch (1000: 100 exposures).
-    scaling_steps
-        Extra loop steps of the batches timed at each pupil sampling.
+    timed_exposures
+        Exposures timed one by one per run at each pupil sampling.
     repeats
         Runs per figure; the median is reported.
     samplings_px
@@ -63,15 +66,15 @@ class BenchConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     scenario: str = "S4"
-    steps: int = Field(default=1000, ge=2 * SHORT_STEPS)
-    scaling_steps: int = Field(default=100, ge=SHORT_STEPS)
+    steps: int = Field(default=1000, ge=10)
+    timed_exposures: int = Field(default=10, ge=1)
     repeats: int = Field(default=3, ge=1)
     samplings_px: tuple[int, ...] = Field(default=(80, 160, 320), min_length=1)
     pupil_px: int = Field(default=160, ge=16)
-    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1)
+    workers: int = Field(default_factory=usable_cores, ge=1)
 
 
-QUICK: dict[str, Any] = {"steps": 20, "scaling_steps": 10, "repeats": 1}
+QUICK: dict[str, Any] = {"steps": 20, "timed_exposures": 3, "repeats": 1}
 """Overrides for ``--quick``: seconds, not minutes; the figures are only indicative."""
 
 
@@ -80,6 +83,38 @@ def time_batch(batch_fn: BatchFunction, config: Any, seed: int) -> float:
     t0 = time.perf_counter()
     batch_fn(config, batch_index=0, seed=seed)
     return time.perf_counter() - t0
+
+
+def time_exposure_steps(config: Any, n_exposures: int, seed: int) -> list[float]:
+    """Seconds per loop step of ``n_exposures`` successive exposures (runs in a worker).
+
+    The same calls as :func:`sim_bench.exposure.simulate_batch` makes per
+    exposure: the next ``steps_per_exposure`` closed-loop residuals, the
+    PSFs summed on the detector grid, the detector read-out. The set-up and
+    the discarded steps are not timed.
+    """
+    import numpy as np
+
+    from sim_bench.exposure import (
+        ExposureRenderer,
+        detector_frames,
+        residual_source,
+        shared_pupil,
+    )
+
+    rng = np.random.default_rng(seed)
+    pupil = shared_pupil(config.pupil_px)
+    renderer = ExposureRenderer(camera=config.camera, pupil=pupil)
+    source = residual_source(config, pupil=pupil, rng=rng)
+    source.next_steps(config.discard_steps)
+    k = config.camera.steps_per_exposure
+    out = []
+    for _ in range(n_exposures):
+        t0 = time.perf_counter()
+        electrons = renderer.electrons(source.next_steps(k), 0.0)
+        detector_frames(config.camera, electrons[np.newaxis], rng)
+        out.append((time.perf_counter() - t0) / k)
+    return out
 
 
 def _median_s(ex: Executor, task: Callable[[], float], repeats: int) -> float:
@@ -92,6 +127,7 @@ def run_benchmark(
     scenario_config: Any,
     override: ConfigOverride,
     batch_fn: BatchFunction,
+    step_timer: StepTimer = time_exposure_steps,
     time_loop: TimeLoop | None = None,
     progress: Callable[[str], None] = lambda _msg: None,
 ) -> dict[str, Any]:
@@ -107,38 +143,40 @@ def run_benchmark(
         ``override(config, n_steps, pupil_px)``: the configuration to time.
     batch_fn
         The batch function timed (picklable: it runs in worker processes).
+    step_timer
+        ``step_timer(config, n_exposures, seed)``: seconds per loop step of
+        successive exposures, set-up excluded.
     time_loop
         ``time_loop(n_px, n_steps)``: seconds per step of the AO loop alone;
         None leaves those figures out.
     progress
         Called with a short message before each measurement.
     """
-
-    def task(n_steps: int, pupil_px: int) -> Callable[[], float]:
-        cfg = override(scenario_config, n_steps, pupil_px)
-        return functools.partial(time_batch, batch_fn, cfg, 1)
-
-    n_exp = int(override(scenario_config, bench.steps, bench.pupil_px).exposures_per_batch)
-    full = task(bench.steps, bench.pupil_px)
+    full_cfg = override(scenario_config, bench.steps, bench.pupil_px)
+    n_exp = int(full_cfg.exposures_per_batch)
+    full = functools.partial(time_batch, batch_fn, full_cfg, 1)
+    short_cfg = override(scenario_config, SHORT_STEPS, bench.pupil_px)
+    warm = functools.partial(time_batch, batch_fn, short_cfg, 1)
     scaling: list[dict[str, Any]] = []
     with Executor(ExecutionConfig(workers=1)) as one:
+        progress("one core: warm-up")
+        list(one.run([(0, warm)]))
         for n_px in bench.samplings_px:
-            progress(f"one core, {n_px} px pupil: batches of {SHORT_STEPS} and more loop steps")
-            short = task(SHORT_STEPS, n_px)
-            longer = task(SHORT_STEPS + bench.scaling_steps, n_px)
-            list(one.run([(0, short)]))  # warm-up
-            dt = _median_s(one, longer, bench.repeats) - _median_s(one, short, bench.repeats)
-            row: dict[str, Any] = {"n_px": n_px, "step_s": dt / bench.scaling_steps}
+            progress(f"one core, {n_px} px pupil: {bench.timed_exposures} exposures per run")
+            cfg = override(scenario_config, bench.steps, n_px)
+            timer = functools.partial(step_timer, cfg, bench.timed_exposures, 3)
+            runs = [
+                statistics.median(t) for _, t in one.run([(i, timer) for i in range(bench.repeats)])
+            ]
+            row: dict[str, Any] = {"n_px": n_px, "step_s": statistics.median(runs)}
             if time_loop is not None:
-                loop = functools.partial(time_loop, n_px, bench.scaling_steps)
+                loop = functools.partial(time_loop, n_px, 10 * bench.timed_exposures)
                 row["loop_only_step_s"] = _median_s(one, loop, bench.repeats)
             scaling.append(row)
-        progress(f"one core: full batch of {bench.steps} loop steps")
-        t_short = _median_s(one, task(SHORT_STEPS, bench.pupil_px), bench.repeats)
+        progress(f"one core: whole batches of {bench.steps} loop steps")
         t_full = _median_s(one, full, bench.repeats)
     with Executor(ExecutionConfig(workers=bench.workers)) as many:
-        progress(f"{bench.workers} workers: one full batch each")
-        warm = task(SHORT_STEPS, bench.pupil_px)
+        progress(f"{bench.workers} workers: one whole batch each")
         list(many.run([(i, warm) for i in range(bench.workers)]))
         walls = []
         for _ in range(bench.repeats):
@@ -149,23 +187,21 @@ def run_benchmark(
     ref = next((r["step_s"] for r in scaling if r["n_px"] == bench.pupil_px), None)
     for r in scaling:
         r["relative_cost"] = r["step_s"] / ref if ref else None
-    marginal_s = t_full - t_short
     one_core = n_exp / t_full
     all_cores = bench.workers * n_exp / wall
     return {
         "scenario": bench.scenario,
         "cores": os.cpu_count(),
+        "usable_cores": usable_cores(),
         "workers": bench.workers,
         "blas_threads_per_worker": 1,
         "repeats": bench.repeats,
         "statistic": "median",
         "pupil_px": bench.pupil_px,
+        "closed_loop_steps_per_s_one_core": 1.0 / ref if ref else None,
         "batch_kept_steps": bench.steps,
         "batch_exposures": n_exp,
         "batch_s_one_core": t_full,
-        "closed_loop_steps_per_s_one_core": (
-            (bench.steps - SHORT_STEPS) / marginal_s if marginal_s > 0 else None
-        ),
         "exposures_per_s_one_core": one_core,
         "exposures_per_s_all_cores": all_cores,
         "parallel_speedup": all_cores / one_core,

@@ -65,8 +65,9 @@ BLAS_THREAD_VARS: Final = (
     "BLIS_NUM_THREADS",
     "NUMEXPR_NUM_THREADS",
 )
-# Keys of a manifest that describe the run, not the content.
-_VOLATILE_KEYS: Final = frozenset({"complete"})
+# Keys of a manifest that are not compared at a restart: progress, and the
+# source digest (an edit is warned about, not refused; see prepare_output_dir).
+_VOLATILE_KEYS: Final = frozenset({"complete", "source_sha256"})
 
 
 class DatasetError(ValueError):
@@ -124,6 +125,14 @@ def batch_sizes(n_exposures: int, exposures_per_batch: int) -> list[int]:
 # ----------------------------------------------------------------------- execution
 
 
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 class ExecutionConfig(BaseModel):
     """Where tasks run.
 
@@ -142,7 +151,7 @@ class ExecutionConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1)
+    workers: int = Field(default_factory=usable_cores, ge=1)
     scheduler: str | None = None
     in_process: bool = False
     connect_timeout_s: float = Field(default=10.0, gt=0)
@@ -269,10 +278,31 @@ def software_version() -> str:
         return "unknown"
 
 
+def source_digest() -> str:
+    """SHA-256 over the simulator's Python sources (``sim_bench``, commands excluded).
+
+    Recorded in manifests so that resuming after an edit of the physics,
+    which the package version does not reveal, can be warned about.
+    """
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        rel = p.relative_to(root).as_posix()
+        if not rel.startswith("commands/"):
+            h.update(rel.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
     """Write ``obj`` as JSON via a temporary file and a rename (never half-written)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
     try:
+        # mkstemp makes the file 0600; a manifest should be as readable as any file.
+        os.fchmod(fd, 0o666 & ~umask)
         with os.fdopen(fd, "w") as fh:
             json.dump(obj, fh, indent=2, sort_keys=True)
             fh.write("\n")
@@ -338,6 +368,12 @@ def prepare_output_dir(
             raise DatasetError(
                 f"--out {out_dir} holds a run made with different arguments "
                 f"({key} differs from {manifest_name}); use --overwrite to replace it"
+            )
+        if old.get("source_sha256") != manifest.get("source_sha256"):
+            print(
+                f"warning: the simulator's source changed since {out_dir} was started; "
+                "resumed files may differ from the existing ones (--overwrite restarts)",
+                file=sys.stderr,
             )
     names = sorted(p.name for p in out_dir.iterdir() if p.is_file())
     foreign = [n for n in names if is_fits_name(Path(n)) and not owned(n)]
@@ -453,6 +489,7 @@ class DatasetPlan(BaseModel):
             "format": MANIFEST_FORMAT,
             "kind": "dataset",
             "software_version": software_version(),
+            "source_sha256": source_digest(),
             "scenario": self.scenario.model_dump(mode="json"),
             "seed": self.seed,
             "n_exposures": self.n_exposures,
@@ -624,6 +661,7 @@ class RampPlan(BaseModel):
             "format": MANIFEST_FORMAT,
             "kind": "ramp",
             "software_version": software_version(),
+            "source_sha256": source_digest(),
             "ramp": self.ramp.model_dump(mode="json"),
             "seed": self.seed,
             "shots_per_step": self.shots_per_step,
@@ -736,6 +774,8 @@ def generate_ramp(
 # Largest simulated window side, px: beyond it a frame no longer fits the
 # Fourier grid of any pupil sampling we run (and its FFT takes minutes).
 MAX_FRAME_PX: Final = 1024
+# Smallest: the star's core and a ring of pixels around it for the background.
+MIN_FRAME_PX: Final = 5
 
 
 def _validation_message(exc: ValidationError, flags: Mapping[str, str]) -> str:
@@ -770,6 +810,11 @@ def resolve_camera(
         raise DatasetError(
             f"--sampling {sampling}: the 1.5 arcsec window would be {nx} px wide "
             f"(at most {MAX_FRAME_PX})"
+        )
+    if min(ny, nx) < MIN_FRAME_PX:
+        raise DatasetError(
+            f"--sampling {sampling}: {out.pixel_arcsec:.3g} arcsec pixels leave a "
+            f"{nx} px window (at least {MIN_FRAME_PX})"
         )
     return out
 

@@ -56,7 +56,7 @@ class DemoConfig(BaseModel):
     figure: Path | None = Field(default=None, description="Figure path (default out_dir/...)")
     scenario: str = Field(default="S4", description="Bench scenario")
     model: Path | None = Field(default=None, description="ONNX model (default: the shipped one)")
-    rate_hz: float = Field(default=10.0, gt=0.0, le=1000.0, description="Bench frame rate")
+    rate_hz: float = Field(default=5.0, gt=0.0, le=1000.0, description="Bench frame rate")
     frames_per_update: int = Field(default=10, ge=1, description="Daemon frames per update")
     gain: float = Field(default=0.5, gt=0.0, le=1.0, description="Integrator gain")
     step_limit_nm: float = Field(default=100.0, gt=0.0, description="Largest step per update")
@@ -356,7 +356,9 @@ def closed_loop_figure(
             ax.axvspan(float(t[0]) if t.size else 0.0, t_close - t0, color="0.92", zorder=0)
             ax.axvline(t_close - t0, color="k", ls="--", lw=0.8)
     if t_close is not None:
-        ax1.text(t_close - t0, ax1.get_ylim()[1], " loop closed", va="top", fontsize="small")
+        top = ax1.get_ylim()[1]
+        ax1.text(t_close - t0, top, " loop closed", va="top", fontsize="small")
+        ax1.text(0.0, top, " open loop", va="top", fontsize="small")
     if scores is not None:
         ax2.set_title(
             f"after settling: residual {scores.closed_loop_rms_nm:.1f} nm RMS vs "
@@ -416,8 +418,11 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     truth_path = out / "truth.csv"
     watch = sys.stdout.isatty() if cfg.watch is None else cfg.watch
     t_close: float | None = None
+    model_id = ""
     t_start = time.time()
     old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+    # Ctrl-C raises KeyboardInterrupt even where SIGINT came in ignored (a background job)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     daemon_ctl = ControlClient(ControlClientConfig(endpoint=ep.control, timeout_s=1.0))
     bench_ctl = ControlClient(ControlClientConfig(endpoint=ep.bench_control, timeout_s=1.0))
     try:
@@ -428,6 +433,7 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
                 "daemon status", daemon_ctl.status, timeout_s=60.0, alive=daemon.alive
             )
             model = status.get("model", {})
+            model_id = str(model.get("id", ""))
             _say(f"daemon ready: model {model.get('id')} ({model.get('band')} band)")
             bench = kids.start("bench", bench_argv(cfg, ep, truth_path), out / "bench.log")
             wait_for(
@@ -479,7 +485,7 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
                     daemon_ctl.close_loop()
                     t_close = now
                     _say("loop closed")
-                if now >= next_note:
+                if now >= next_note and not watch:  # the live view shows the same
                     st = daemon_ctl.status()
                     _say(
                         f"state {st['state']}, offset {st['offset_nm']:+.1f} nm, "
@@ -496,6 +502,7 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
         daemon_ctl.close()
         bench_ctl.close()
         signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
     if not truth_path.exists():
         return None
     rows = read_truth_log(truth_path)
@@ -504,6 +511,10 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     scores = None
     if t_close is not None:
         scores = loop_scores(rows, t_close=t_close, settle_s=cfg.settle_s)
+    if scores is not None and scores.n_closed == 0:
+        _say(f"stopped within {cfg.settle_s:g} s of closing the loop: nothing to score")
+        scores = None
+    if scores is not None:
         _say(
             f"true residual focus after settling: {scores.closed_loop_rms_nm:.1f} nm RMS "
             f"closed loop vs {scores.open_loop_rms_nm:.1f} nm RMS open loop "
@@ -513,6 +524,8 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     fig = cfg.figure_path
     fig.parent.mkdir(parents=True, exist_ok=True)
     model_name = (cfg.model or Path("focus_default.onnx")).name
+    if model_id:
+        model_name += f" ({model_id})"
     closed_loop_figure(
         rows,
         t_close=t_close,
@@ -534,7 +547,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--figure", default=None, help="figure path (default OUT/closed_loop.png)")
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped model)")
     p.add_argument("--scenario", default="S4", help="bench scenario (default S4)")
-    p.add_argument("--rate", type=float, default=10.0, help="bench frame rate, Hz (default 10)")
+    p.add_argument("--rate", type=float, default=5.0, help="bench frame rate, Hz (default 5)")
     p.add_argument("--frames-per-update", type=int, default=10, help="daemon frames per update")
     p.add_argument("--gain", type=float, default=0.5, help="integrator gain (default 0.5)")
     p.add_argument("--drift", choices=("constant", "ramp", "random-walk"), default="ramp")

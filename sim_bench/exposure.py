@@ -15,6 +15,7 @@ every random stream derives from ``SeedSequence([seed, batch_index])``.
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Final, Protocol
@@ -235,3 +236,33 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     }
     header = object_header(cam, SCENARIO=config.name)
     return BatchResult(frames=frames, backgrounds=backgrounds, table=table, header=header)
+
+
+def time_render(
+    camera: CameraConfig, *, n_exposures: int = 100, pupil_px: int = 160, seed: int = 0
+) -> dict[str, float]:
+    """Measured CPU time per loop step of the optics, s.
+
+    Returns ``psf_s`` (:meth:`MFTPropagator.psf_sum` alone) and ``render_s``
+    (:meth:`ExposureRenderer.electrons`: focus substitution + PSF) over
+    ``n_exposures`` exposures of random 50 nm RMS residuals, after one
+    warm-up. CPU (process) time, so that other jobs on a shared machine
+    inflate it less than wall time; set ``OPENBLAS_NUM_THREADS=1`` before
+    Python starts to measure one core.
+    """
+    if n_exposures < 1:
+        raise ValueError(f"n_exposures must be >= 1, got {n_exposures}")
+    renderer = ExposureRenderer(camera=camera, pupil=shared_pupil(pupil_px))
+    k = camera.steps_per_exposure
+    res = np.random.default_rng(seed).normal(0.0, 50e-9, (k, pupil_px, pupil_px))
+    res = res.astype(np.float32)
+    renderer.electrons(res, 0.0)
+    start = time.process_time()
+    for _ in range(n_exposures):
+        renderer.propagator.psf_sum(res)
+    psf_s = (time.process_time() - start) / (n_exposures * k)
+    start = time.process_time()
+    for _ in range(n_exposures):
+        renderer.electrons(res, 100.0)
+    render_s = (time.process_time() - start) / (n_exposures * k)
+    return {"psf_s": psf_s, "render_s": render_s}

@@ -12,6 +12,9 @@ Each tick the bench
 4. logs the true residual to the truth log, so the loop can be scored,
 5. sleeps until the next tick on the monotonic clock (if the simulator cannot
    keep up it says so and publishes as fast as it can).
+
+Like the replay, it waits ``startup_delay_s`` after binding before the first
+frame, so that subscribers that connect at start (the daemon) miss nothing.
 """
 
 from __future__ import annotations
@@ -89,6 +92,9 @@ class LiveConfig(BaseModel):
     )
     background_frames: int = Field(default=20, ge=1, le=10_000, description="Frames per burst")
     duration_s: float | None = Field(default=None, gt=0.0, description="Stop after this, s")
+    startup_delay_s: float = Field(
+        default=1.0, ge=0.0, le=60.0, description="Wait after bind for subscribers (slow joiner)"
+    )
     progress_every_s: float = Field(default=10.0, gt=0.0, description="Progress log period, s")
     source: str = Field(default="sim-bench", description="Source name in the frame headers")
 
@@ -311,6 +317,9 @@ class LiveBench:
         """Publish until ``stop`` is set or the duration is over; returns frames published."""
         clk, cfg = self._clock, self.config
         period_s = 1.0 / cfg.rate_hz
+        # PUB/SUB drops what is sent before a subscriber has joined
+        if clk.sleep(cfg.startup_delay_s, stop):
+            return 0
         t0 = clk.monotonic()
         next_tick = t0
         next_bg = t0 if cfg.background_every_s is not None else math.inf

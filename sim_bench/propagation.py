@@ -21,8 +21,10 @@ Monochromatic at the band centre (see docs/simulator.md). The optical axis
 falls on the centre of pixel ``(ny // 2, nx // 2)``, the pixel that
 :func:`service.window.extract_window` centres on.
 
-Speed: complex64, precomputed matrices, phasors computed only on lit pupil
-pixels, and the 10 loop steps of an exposure batched into two large GEMMs.
+Speed: float32, precomputed matrices, the bounding box of the lit pupil
+only, the complex products done as 3 real GEMMs each (Gauss's trick, 25 %
+fewer flops than complex GEMM) with all the 10 loop steps of an exposure
+in each GEMM, and reused work buffers.
 """
 
 from __future__ import annotations
@@ -63,10 +65,10 @@ def subpixels_per_pixel(
 
 def _mft_matrix(
     coords_m: npt.NDArray[np.float64], angles_rad: npt.NDArray[np.float64], wavelength_m: float
-) -> npt.NDArray[np.complex64]:
-    """M[k, x] = exp(-2 pi i x theta_k / lambda), complex64, shape (n_angles, n_coords)."""
+) -> npt.NDArray[np.complex128]:
+    """M[k, x] = exp(-2 pi i x theta_k / lambda), shape (n_angles, n_coords)."""
     arg = -2.0 * math.pi / wavelength_m * np.outer(angles_rad, coords_m)
-    return np.exp(1j * arg).astype(np.complex64)
+    return np.exp(1j * arg)
 
 
 def _subpixel_angles_rad(n_pixels: int, q: int, pixscale_arcsec: float) -> npt.NDArray:
@@ -126,15 +128,34 @@ class MFTPropagator:
         n = pupil.n_px
         self._n = n
         amp = pupil.amplitude.astype(np.float64)
-        self._amp_grid = amp.ravel().astype(np.float32)
+        # Only the bounding box of the lit pupil enters the transforms (the
+        # Keck pupil fills 160 rows but only 146 columns at 160 px).
+        rows_lit = np.flatnonzero(amp.any(axis=1))
+        cols_lit = np.flatnonzero(amp.any(axis=0))
+        if rows_lit.size == 0:
+            raise ValueError("pupil amplitude is zero everywhere")
+        self._ys = slice(int(rows_lit[0]), int(rows_lit[-1]) + 1)
+        self._xs = slice(int(cols_lit[0]), int(cols_lit[-1]) + 1)
+        self._amp = amp[self._ys, self._xs].astype(np.float32)
         self._ws_b = -1
         self._ws: dict[str, npt.NDArray[Any]] = {}
         coords = grid_coordinates_m(n, pupil.pixel_m)
-        self._my = _mft_matrix(
-            coords, _subpixel_angles_rad(ny, self.q, pixscale_arcsec), wavelength_m
+        my = _mft_matrix(
+            coords[self._ys], _subpixel_angles_rad(ny, self.q, pixscale_arcsec), wavelength_m
         )
-        mx = _mft_matrix(coords, _subpixel_angles_rad(nx, self.q, pixscale_arcsec), wavelength_m)
-        self._mxt = np.ascontiguousarray(mx.T)
+        mx = _mft_matrix(
+            coords[self._xs], _subpixel_angles_rad(nx, self.q, pixscale_arcsec), wavelength_m
+        )
+        mxt = mx.T
+        # Real and imaginary planes for the 3-multiplication (Gauss) complex
+        # product: 3 real GEMMs per complex one, 25 % fewer flops than cgemm.
+        f32 = np.float32
+        self._a = np.ascontiguousarray(my.real, dtype=f32)
+        self._a_plus_b = np.ascontiguousarray(my.real + my.imag, dtype=f32)
+        self._b_minus_a = np.ascontiguousarray(my.imag - my.real, dtype=f32)
+        self._yr = np.ascontiguousarray(mxt.real, dtype=f32)
+        self._yi = np.ascontiguousarray(mxt.imag, dtype=f32)
+        self._yr_plus_yi = np.ascontiguousarray(mxt.real + mxt.imag, dtype=f32)
         dtheta_rad = pixscale_arcsec / ARCSEC_PER_RAD / self.q
         # Parseval: energy per sub-pixel = |E|^2 (dx dtheta / lambda)^2 / sum(A^2).
         self._norm = float((pupil.pixel_m * dtheta_rad / wavelength_m) ** 2 / np.sum(amp**2))
@@ -144,32 +165,33 @@ class MFTPropagator:
     def _workspace(self, b: int) -> dict[str, npt.NDArray[Any]]:
         """Buffers for a batch of ``b`` steps, reused across calls (no page faults)."""
         if self._ws_b != b:
-            n, nys, nxs = self._n, self._my.shape[0], self._mxt.shape[1]
+            nys, nyp = self._a.shape
+            nxp, nxs = self._yr.shape
+            # Layout (pupil row, step, pupil column): each transform is one GEMM
+            # over all the steps at once.
+            pupil_shape, mid_shape = (nyp, b, nxp), (nys, b, nxp)
             self._ws = {
-                "phase": np.empty((b, n * n), dtype=np.float32),
-                "trig": np.empty((b, n * n), dtype=np.float32),
-                "field": np.empty((b, n * n), dtype=np.complex64),
-                "rows": np.empty((b * n, nxs), dtype=np.complex64),
-                "focal": np.empty((b, nys, nxs), dtype=np.complex64),
-                "inten": np.empty((b, nys, nxs), dtype=np.float32),
+                name: np.empty(shape, dtype=np.float32)
+                for name, shape in (
+                    ("phase", pupil_shape),
+                    ("cos", pupil_shape),
+                    ("sin", pupil_shape),
+                    ("sum", pupil_shape),
+                    ("k1", mid_shape),
+                    ("tr", mid_shape),
+                    ("ti", mid_shape),
+                    ("t_sum", mid_shape),
+                    ("t_diff", mid_shape),
+                    ("e1", (nys, b, nxs)),
+                    ("er", (nys, b, nxs)),
+                    ("ei", (nys, b, nxs)),
+                )
             }
             self._ws_b = b
         return self._ws
 
-    def _field(self, opd_m: npt.NDArray[Any], ws: dict[str, npt.NDArray[Any]]) -> None:
-        """Pupil fields A exp(i k W) into ``ws["field"]`` for OPDs ``(b, n, n)`` in m."""
-        b = opd_m.shape[0]
-        phase, trig = ws["phase"], ws["trig"]
-        np.multiply(opd_m.reshape(b, -1), self._k, out=phase, casting="same_kind")
-        pairs = ws["field"].view(np.float32).reshape(b, -1, 2)
-        # Whole-grid trig (0.6 ns/element) is cheaper than gathering lit pixels.
-        np.cos(phase, out=trig)
-        np.multiply(trig, self._amp_grid, out=pairs[..., 0])
-        np.sin(phase, out=trig)
-        np.multiply(trig, self._amp_grid, out=pairs[..., 1])
-
     def _subpixel_intensity(self, opd_m: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
-        """Normalised sub-pixel intensities ``(b, ny q, nx q)`` float32 (a reused buffer)."""
+        """Normalised sub-pixel intensities ``(ny q, b, nx q)`` float32 (a reused buffer)."""
         opd = np.asarray(opd_m)
         if opd.ndim == 2:
             opd = opd[np.newaxis]
@@ -179,23 +201,50 @@ class MFTPropagator:
             opd = opd.astype(np.float32)
         b = opd.shape[0]
         ws = self._workspace(b)
-        self._field(opd, ws)
-        # Both transforms as large GEMMs: rows of all steps at once, then columns.
-        rows = ws["rows"]
-        np.matmul(ws["field"].reshape(b * self._n, self._n), self._mxt, out=rows)
-        focal = ws["focal"]
-        np.matmul(self._my, rows.reshape(b, self._n, -1), out=focal)
-        sq = focal.view(np.float32)
-        inten = ws["inten"]
-        np.multiply(sq[..., 0::2], sq[..., 0::2], out=inten)
-        inten += np.square(sq[..., 1::2])
-        inten *= np.float32(self._norm)
-        return inten
+        nys, nyp = self._a.shape
+        nxp, nxs = self._yr.shape
+        # Pupil field c + i d = A cos(kW) + i A sin(kW).
+        phase, c, d, cd = ws["phase"], ws["cos"], ws["sin"], ws["sum"]
+        np.multiply(
+            opd[:, self._ys, self._xs].transpose(1, 0, 2), self._k, out=phase, casting="same_kind"
+        )
+        np.cos(phase, out=c)
+        np.multiply(c, self._amp[:, np.newaxis, :], out=c)
+        np.sin(phase, out=d)
+        np.multiply(d, self._amp[:, np.newaxis, :], out=d)
+        np.add(c, d, out=cd)
+        # T = (a + i b) F over pupil rows: k1 = a(c + d), Tr = k1 - (a + b) d,
+        # Ti = k1 + (b - a) c.
+        k1, tr, ti = ws["k1"], ws["tr"], ws["ti"]
+        flat = (nyp, b * nxp)
+        np.matmul(self._a, cd.reshape(flat), out=k1.reshape(nys, -1))
+        np.matmul(self._a_plus_b, d.reshape(flat), out=tr.reshape(nys, -1))
+        np.subtract(k1, tr, out=tr)
+        np.matmul(self._b_minus_a, c.reshape(flat), out=ti.reshape(nys, -1))
+        np.add(ti, k1, out=ti)
+        # E = T (yr + i yi) over pupil columns: e1 = Tr (yr + yi),
+        # Er = e1 - (Tr + Ti) yi, Ei = e1 + (Ti - Tr) yr.
+        t_sum, t_diff = ws["t_sum"], ws["t_diff"]
+        np.add(tr, ti, out=t_sum)
+        np.subtract(ti, tr, out=t_diff)
+        e1, er, ei = ws["e1"], ws["er"], ws["ei"]
+        rows = (nys * b, nxp)
+        np.matmul(tr.reshape(rows), self._yr_plus_yi, out=e1.reshape(-1, nxs))
+        np.matmul(t_sum.reshape(rows), self._yi, out=er.reshape(-1, nxs))
+        np.subtract(e1, er, out=er)
+        np.matmul(t_diff.reshape(rows), self._yr, out=ei.reshape(-1, nxs))
+        np.add(ei, e1, out=ei)
+        np.square(er, out=er)
+        np.square(ei, out=ei)
+        np.add(er, ei, out=er)
+        er *= np.float32(self._norm)
+        return er
 
     def _bin(self, sub: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Sum ``(b, ny q, nx q)`` sub-pixels into ``(b, ny, nx)`` pixels (a new array)."""
         q = self.q
         if q == 1:
-            return sub
+            return sub.copy()
         ny, nx = self.frame_shape
         return sub.reshape(-1, ny, q, nx, q).sum(axis=(2, 4))
 
@@ -205,10 +254,10 @@ class MFTPropagator:
         Each is the fraction of the energy falling in each pixel (sums to
         about :attr:`window_fraction` for a diffraction-limited OPD).
         """
-        out = self._bin(self._subpixel_intensity(opd_m)).copy()
+        out = self._bin(self._subpixel_intensity(opd_m).transpose(1, 0, 2))
         return out[0] if np.ndim(opd_m) == 2 else out
 
     def psf_sum(self, opd_m: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
         """Sum over the stack of :meth:`psf`, ``(ny, nx)``: the steps of one exposure."""
-        sub = self._subpixel_intensity(opd_m).sum(axis=0, keepdims=True)
-        return self._bin(sub)[0].copy()
+        sub = self._subpixel_intensity(opd_m).sum(axis=1)
+        return self._bin(sub[np.newaxis])[0]

@@ -92,6 +92,20 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         assert len(off) == 3 and [o.last_frame_seq for o in off] == [10, 20, 30]
         rest = d.source.drain(cfg.model.max_batch)
         assert len(rest) == 8
+        # a frame that trips an unexpected error is dropped and counted; the rest go on
+        calls = {"n": 0}
+        real = d.background.window
+
+        def flaky(pixels: Any, window_px: int) -> Any:
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise RuntimeError("unexpected")
+            return real(pixels, window_px)
+
+        d.background.window = flaky  # type: ignore[method-assign]
+        d.process(rest)
+        assert session.batches[-1] == 7
+        assert d.metrics.frames_rejected.labels(reason="internal")._value.get() == 1
     finally:
         d.shutdown()
         ctx.destroy(linger=0)

@@ -7,6 +7,7 @@ restart the daemon start their own.
 from __future__ import annotations
 
 import json
+import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -98,6 +99,17 @@ def test_accepted_estimate_fields(live: tuple[Bench, DaemonProcess], tiny_model:
     assert msg.raw_estimate_nm == pytest.approx(want, rel=1e-4)
     assert 0.0 <= msg.latency_s < 1.0
     assert t0 <= msg.t <= time.time()
+
+
+@pytest.mark.parametrize("dtype", ["<u2", "<i2", "<u4", "<i4", "<f8"])
+def test_every_wire_dtype_is_estimated(
+    live: tuple[Bench, DaemonProcess], tiny_model: TinyModel, dtype: str
+) -> None:
+    bench, _ = live
+    frame = np.round(star_frame(7000.0))
+    msg = bench.estimate_for(bench.send(frame, dtype=dtype))
+    assert msg.accepted is True
+    assert msg.estimate_nm == pytest.approx(tiny_model.predict_nm(window_sum(frame, W)), rel=1e-4)
 
 
 def test_range_guard_clips(live: tuple[Bench, DaemonProcess], tiny_model: TinyModel) -> None:
@@ -411,6 +423,9 @@ def test_background_command_builds_master(live: tuple[Bench, DaemonProcess]) -> 
         0.01 * float((frame[8:24, 8:24] - 500.0).sum()), rel=1e-3
     )
     assert bench.cmd("background", frames=0)["ok"] is False
+    # a frame the master background does not fit is rejected, not mis-subtracted
+    msg = bench.estimate_for(bench.send(star_frame(5000.0, shape=(40, 40))))
+    assert (msg.accepted, msg.reason) == (False, "background_shape")
     # back to the 200 ADU bias of the other tests' frames
     bench.cmd("background", frames=1)
     bench.send(np.full((32, 32), 200.0), kind="background")
@@ -418,7 +433,10 @@ def test_background_command_builds_master(live: tuple[Bench, DaemonProcess]) -> 
 
 
 def test_logs_are_json_without_per_frame_lines(live: tuple[Bench, DaemonProcess]) -> None:
-    _, proc = live
+    bench, proc = live
+    bench.cmd("hold")
+    bench.cmd("close")
+    bench.estimate_for(bench.send(GOOD, band="Ks"))
     time.sleep(0.3)  # one rejection-summary interval
     events = [json.loads(line) for line in proc.log_text().splitlines() if line.strip()]
     names = [e["event"] for e in events]
@@ -426,20 +444,42 @@ def test_logs_are_json_without_per_frame_lines(live: tuple[Bench, DaemonProcess]
     assert "frames_rejected" in names  # summaries with counts by reason
     summary = next(e for e in events if e["event"] == "frames_rejected")
     assert summary["total"] == sum(summary["counts"].values())
-    received = live[0].cmd("status")["frames_received"]
+    received = bench.cmd("status")["frames_received"]
     assert len(events) < received / 2
 
 
 # ----------------------------------------------------------------------- lifecycle
 
 
+def _notify_socket(tmp: Path) -> socket.socket:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(str(tmp / "notify.sock"))
+    s.settimeout(0.0)
+    return s
+
+
+def _notifications(s: socket.socket) -> list[bytes]:
+    out = []
+    while True:
+        try:
+            out.append(s.recv(4096))
+        except BlockingIOError:
+            return out
+
+
 def test_sigterm_final_status_state_restart(tiny_model: TinyModel, tmp_path: Path) -> None:
     ep = _endpoints()
     cfg = _config(tmp_path, tiny_model, ep)
-    proc = DaemonProcess(cfg, tmp_path / "d.log").start()
+    notify = _notify_socket(tmp_path)
+    env = {"NOTIFY_SOCKET": str(tmp_path / "notify.sock"), "WATCHDOG_USEC": "200000"}
+    proc = DaemonProcess(cfg, tmp_path / "d.log", env=env).start()
     bench = Bench(ep)
     try:
         bench.wait_ready(proc)
+        time.sleep(0.3)  # a few watchdog intervals (0.1 s)
+        got = _notifications(notify)
+        assert got[0] == b"READY=1"
+        assert got.count(b"WATCHDOG=1") >= 2
         bench.flush_window(GOOD)
         bench.cmd("reset")
         for _ in range(FPU):
@@ -449,6 +489,7 @@ def test_sigterm_final_status_state_restart(tiny_model: TinyModel, tmp_path: Pat
         rc, took_s = proc.terminate()
         assert rc == 0
         assert took_s < 2.0
+        assert _notifications(notify)[-1] == b"STOPPING=1"
         final = bench.next_offset(timeout_s=1.0)
         assert final.offset_nm == pytest.approx(upd.offset_nm)
         assert final.seq == upd.seq + 1 and final.delta_nm == 0.0
@@ -473,6 +514,7 @@ def test_sigterm_final_status_state_restart(tiny_model: TinyModel, tmp_path: Pat
         finally:
             assert proc3.terminate()[0] == 0
     finally:
+        notify.close()
         bench.close()
         proc.kill()
 

@@ -382,3 +382,31 @@ def test_background_and_mask_files(tmp_path: Path) -> None:
         load_background_file(obj, None)
     with pytest.raises(BackgroundError, match="bad_pixel_mask"):
         load_background_file(path, np.zeros((3, 3), bool))
+
+
+def test_control_server_survives_a_failing_command() -> None:
+    import zmq
+
+    from service.control import ControlServer
+
+    class Broken(FakeTarget):
+        def status(self) -> dict[str, Any]:
+            raise RuntimeError("boom")
+
+    ctx = zmq.Context()
+    try:
+        srv = ControlServer(ctx, "inproc://ctl-test")
+        req = ctx.socket(zmq.REQ)
+        req.connect("inproc://ctl-test")
+        for body in ({"cmd": "status"}, {"cmd": "close"}):
+            req.send(msgpack.packb(body))
+            assert srv.socket.poll(1000)
+            srv.serve_pending(Broken())
+            assert req.poll(1000)
+            replies = decode_reply(req.recv())
+            if body["cmd"] == "status":
+                assert replies["ok"] is False and "boom" in replies["error"]
+            else:
+                assert replies == {"ok": True, "state": "closed"}
+    finally:
+        ctx.destroy(linger=0)

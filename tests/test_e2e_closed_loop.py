@@ -57,6 +57,7 @@ def _run_loop(
         offsets_endpoint=ep.publish,
         control_endpoint=ep.bench_control,
         time_compression=60.0,
+        startup_delay_s=0.2,
     )
     # the layer at 89.3 km (about +375 nm) descending 0.4 km/h, x60: +3.6 nm/s
     drift = make_drift(

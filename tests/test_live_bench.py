@@ -59,6 +59,7 @@ class _Rig:
             frames_endpoint=loopback(),
             offsets_endpoint=loopback(),
             control_endpoint=loopback(),
+            startup_delay_s=0.0,
             **cfg,
         )
         self.offsets = self.ctx.socket(zmq.PUB)
@@ -87,7 +88,7 @@ class _Rig:
         self.thread.start()
 
     def recv(self, n: int, timeout_s: float = 10.0) -> list[tuple[Any, Any]]:
-        out = []
+        out: list[tuple[Any, Any]] = []
         t_end = time.monotonic() + timeout_s
         while len(out) < n and time.monotonic() < t_end:
             if self.frames.poll(100):

@@ -320,3 +320,61 @@ def test_bench_against_a_started_daemon(
     report = json.loads(capsys.readouterr().out)
     assert report.keys() >= REPORT_KEYS and report["started_daemon"] is True
     assert report["frames_published"] > 0
+
+
+def write_ramp(directory: Path) -> None:
+    from service.fitsfiles import FileHeader, write_frame_file
+
+    rng = np.random.default_rng(3)
+    stars = np.stack([t.pixels for t in bm.synthetic_templates(META, rng, n=3)])
+    for i, focus in enumerate((-100.0, 100.0)):
+        header = FileHeader(imagetyp="OBJECT", exptime_s=0.02, band="K", pixscale_arcsec=0.05)
+        table = {"FOCUSNM": np.full(3, focus)}
+        write_frame_file(directory / f"step{i}.fits", stars, header, table)
+    bg = FileHeader(imagetyp="DARK", exptime_s=0.02, band="K", pixscale_arcsec=0.05)
+    write_frame_file(directory / "dark.fits", np.full((2, 16, 16), 1000, np.uint16), bg)
+
+
+def test_fits_templates_take_object_frames_in_order(tmp_path: Path) -> None:
+    write_ramp(tmp_path)
+    tpls = bm.fits_templates(tmp_path)
+    assert len(tpls) == 6  # the dark is not sent
+    assert [t.focus_nm for t in tpls] == [-100.0] * 3 + [100.0] * 3
+    assert all(t.pixels.dtype.str == "<u2" and t.exptime_s == 0.02 for t in tpls)
+    # the wire message round-trips with the file's truth
+    header, pixels = decode_frame(bm.frame_parts(tpls[4], 9, 0.0))
+    assert header.focus_nm == 100.0 and np.array_equal(pixels, tpls[4].pixels)
+
+
+def test_bench_cli_replays_fits_frames(
+    echo: tuple[str, EchoDaemon],
+    model_path: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    write_ramp(tmp_path)
+    frames_endpoint, daemon = echo
+    rc = bench_cli(
+        "--rate", "200", "--duration-s", "0.2", "--model", str(model_path), "--data", str(tmp_path),
+        "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
+        "--ort-time-s", "0.05",
+    )  # fmt: skip
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["source"].startswith("data:") and report["frames_published"] == 40
+
+
+def test_bench_cli_endpoint_in_use_is_one_line(
+    model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ctx = zmq.Context()
+    taken = ctx.socket(zmq.PUB)
+    port = taken.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        assert bench_cli("--model", str(model_path), "--frames-endpoint",
+                         f"tcp://127.0.0.1:{port}") == 2  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--frames-endpoint" in err[0]
+    finally:
+        taken.close(linger=0)
+        ctx.term()

@@ -230,3 +230,9 @@ def test_cli_against_a_real_daemon(tiny_model: Any, capsys: pytest.CaptureFixtur
         assert cli("status", "--endpoint", ep.control) == 0
         out = capsys.readouterr().out
         assert "closed" in out and re.search(r"gain\s+0.5\n", out)
+
+
+def test_cli_malformed_endpoint_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli("status", "--endpoint", "127.0.0.1:5557") == 2
+    err = capsys.readouterr().err.strip()
+    assert "--endpoint" in err and "\n" not in err

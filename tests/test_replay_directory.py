@@ -70,7 +70,7 @@ def _collect(endpoint: str, n: int, ctx: zmq.Context[Any], timeout_s: float) -> 
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
     sub.connect(endpoint)
-    out = []
+    out: list[Any] = []
     t_end = time.monotonic() + timeout_s
     while len(out) < n and time.monotonic() < t_end:
         if sub.poll(50):

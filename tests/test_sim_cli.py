@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ BAD_GENERATE = [
     (["--scenario", "S4", "--magnitude", "-1"], "--magnitude"),
     (["--scenario", "S4", "--sampling", "0"], "--sampling"),
     (["--scenario", "S4", "--sampling", "200"], "--sampling"),
+    (["--scenario", "S4", "--sampling", "0.02"], "--sampling"),
     (["--scenario", "S4", "--exposures", "0"], "--exposures"),
     (["--scenario", "S4", "--workers", "0"], "--workers"),
     (["--scenario", "S4", "--seed", "-3"], "--seed"),
@@ -129,7 +131,7 @@ def test_generate_cli_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     man = json.loads((out / "dataset.json").read_text())
     assert man["complete"] and man["scenario"]["name"] == "S1" and man["n_exposures"] == 1
     f = read_frame_file(out / "batch_00000.fits")
-    assert f.n_frames == 1 and f.data.dtype == np.float32  # S1 is noiseless
+    assert f.n_frames == 1 and f.data.dtype.kind == "f"  # S1 is noiseless: float ADU
     assert main([*argv, "--seed", "1", "--out", str(out)]) == 2
     assert "seed" in capsys.readouterr().err
 
@@ -138,16 +140,26 @@ def _fake_override(config: Any, n_steps: int, pupil_px: int) -> FakeScenario:
     return FakeScenario(exposures_per_batch=max(1, n_steps // 10), frame_px=pupil_px // 8)
 
 
+def fake_step_timer(config: FakeScenario, n_exposures: int, seed: int) -> list[float]:
+    return [1e-3 * config.frame_px] * n_exposures
+
+
 def test_benchmark_result_keys() -> None:
-    bench = BenchConfig(steps=20, scaling_steps=10, repeats=1, samplings_px=(16, 32), workers=2)
+    bench = BenchConfig(steps=20, timed_exposures=2, repeats=1, samplings_px=(16, 32), workers=2)
     result = run_benchmark(
-        bench, scenario_config=FakeScenario(), override=_fake_override, batch_fn=fake_batch
+        bench,
+        scenario_config=FakeScenario(),
+        override=_fake_override,
+        batch_fn=fake_batch,
+        step_timer=fake_step_timer,
     )
     json.dumps(result)
     for key in ("closed_loop_steps_per_s_one_core", "exposures_per_s_one_core", "cores"):
         assert key in result
     assert result["exposures_per_s_all_cores"] > 0 and result["batch_exposures"] == 2
     assert [r["n_px"] for r in result["pupil_scaling"]] == [16, 32]
+    # Relative to the 160 px default when present, else absent: here no 160 px row.
+    assert result["closed_loop_steps_per_s_one_core"] is None
 
 
 @pytest.mark.slow
@@ -159,3 +171,22 @@ def test_bench_quick_prints_json() -> None:
     for key in ("closed_loop_steps_per_s_one_core", "exposures_per_s_all_cores", "pupil_scaling"):
         assert key in result
     assert [r["n_px"] for r in result["pupil_scaling"]] == [80, 160, 320]
+
+
+@pytest.mark.slow
+def test_generate_cli_sigkill_then_resume_is_bit_identical(tmp_path: Path) -> None:
+    ref, out = tmp_path / "ref", tmp_path / "killed"
+    argv = ["generate", "--scenario", "S4", "--exposures", "250", "--seed", "9", "--quiet"]
+    assert main([*argv, "--workers", "2", "--out", str(ref)]) == 0
+    cmd = [sys.executable, "-m", "sim_bench.cli", *argv, "--workers", "1", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    try:
+        while not (out / "batch_00000.fits").exists():
+            assert proc.poll() is None
+            time.sleep(0.05)
+        proc.kill()
+    finally:
+        proc.wait()
+    assert not (out / "batch_00002.fits").exists()
+    assert main([*argv, "--workers", "1", "--out", str(out)]) == 0
+    assert contents(out) == contents(ref)

@@ -310,3 +310,17 @@ def test_ramp_layout_resume_and_refusal(tmp_path: Path) -> None:
         write_ramp(tmp_path, ramp_plan(seed=4))
     write_ramp(tmp_path, ramp_plan(seed=4), overwrite=True)
     assert contents(tmp_path) != before
+
+
+def test_resume_after_a_source_edit_warns(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    generate_dataset(plan(4), tmp_path, execution=IN_PROCESS, batch_fn=fake_batch, progress=False)
+    path = tmp_path / DATASET_MANIFEST
+    man = json.loads(path.read_text())
+    path.write_text(json.dumps({**man, "source_sha256": "0" * 64}))
+    capsys.readouterr()
+    generate_dataset(plan(4), tmp_path, execution=IN_PROCESS, batch_fn=fake_batch, progress=False)
+    assert "source changed" in capsys.readouterr().err
+    generate_dataset(plan(4), tmp_path, execution=IN_PROCESS, batch_fn=fake_batch, progress=False)
+    assert "source changed" not in capsys.readouterr().err

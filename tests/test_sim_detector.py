@@ -19,7 +19,9 @@ def test_photons_follow_the_formula() -> None:
     assert math.isclose(n, 2.85e9 * 10 ** (-5.2) * 72.0 * 0.01 * 0.3, rel_tol=1e-12)
     # 5 magnitudes = a factor 100; K has its own zero point.
     fainter = photons_per_exposure(band="H", magnitude=18.0, exptime_s=0.01)
-    assert math.isclose(photons_per_exposure(band="H", magnitude=13.0, exptime_s=0.01), 100 * fainter)
+    assert math.isclose(
+        photons_per_exposure(band="H", magnitude=13.0, exptime_s=0.01), 100 * fainter
+    )
     ratio = photons_per_exposure(band="K", magnitude=0, exptime_s=1) / photons_per_exposure(
         band="H", magnitude=0, exptime_s=1
     )

@@ -45,9 +45,13 @@ def test_table2() -> None:
 def test_camera_validation() -> None:
     with pytest.raises(ValueError, match="exactly one"):
         CameraConfig(
-            magnitude=13, photon_noise=False, read_noise_e=0, sampling_nyquist=1, pixscale_arcsec=0.05
+            magnitude=13,
+            photon_noise=False,
+            read_noise_e=0,
+            sampling_nyquist=1,
+            pixscale_arcsec=0.05,
         )
-    with pytest.raises(ValueError, match="1.5 arcsec"):
+    with pytest.raises(ValueError, match=r"1\.5 arcsec"):
         CameraConfig(
             magnitude=13, photon_noise=False, read_noise_e=0, pixscale_arcsec=0.05, frame_px=21
         )
@@ -167,22 +171,30 @@ def test_ramp_ends_elongate_perpendicular() -> None:
 
 
 def test_stream_continues_and_substitutes_focus() -> None:
-    cfg = _perfect("S4")
+    cfg = _perfect("S3")
     stream = ExposureStream(config=cfg, seed=3)
     assert (stream.band, stream.exptime_s, stream.frame_shape) == ("H", 0.01, (33, 33))
     assert stream.pixscale_arcsec == pytest.approx(cfg.camera.pixel_arcsec)
     f1, t1 = stream.next_exposure(250.0)
     f2, t2 = stream.next_exposure(-250.0)
-    assert f1.shape == (33, 33) and f1.dtype == np.uint16
     assert t1["focus_nm"] == 250.0 and t2["time_s"] - t1["time_s"] == pytest.approx(0.01)
-    assert stream.background().shape == (33, 33)
+    # Noiseless and a perfect loop: each frame is exactly the PSF of its focus.
+    cam = cfg.camera
+    renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(cfg.pupil_px))
+    zeros = np.zeros((cam.steps_per_exposure, 160, 160), dtype=np.float32)
+    for frame, focus in ((f1, 250.0), (f2, -250.0)):
+        expected = renderer.electrons(zeros, focus) / cam.gain_e_per_adu + cam.bias_adu
+        np.testing.assert_allclose(frame, expected, rtol=1e-5)
+    assert not np.allclose(f1, f2, rtol=1e-3)
+    noisy = ExposureStream(config=_perfect("S4"), rng=np.random.default_rng(1))
+    frame, _ = noisy.next_exposure(0.0)
+    assert frame.dtype == np.uint16 and noisy.background().shape == (33, 33)
     with pytest.raises(ValueError, match="exactly one"):
         ExposureStream(config=cfg)
     with pytest.raises(ValueError, match="focus_nm"):
         stream.next_exposure(float("nan"))
 
 
-@pytest.mark.slow
 def test_closed_loop_batch_runs() -> None:
     # With engineer B's loop: frames differ from the perfect loop's, and the
     # Strehl-like peak drops but stays a star (not diverged).

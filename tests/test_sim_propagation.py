@@ -47,6 +47,9 @@ def test_energy_conserved_over_alias_period(pupil) -> None:  # type: ignore[no-u
     rng = np.random.default_rng(0)
     opd = rng.normal(0.0, 150e-9, size=(2, pupil.n_px, pupil.n_px))
     np.testing.assert_allclose(prop.psf(opd).sum(axis=(1, 2)), 1.0, atol=1e-4)
+    # The exposure sum is the sum of the steps' PSFs; one map gives one PSF.
+    np.testing.assert_allclose(prop.psf_sum(opd), prop.psf(opd).sum(axis=0), atol=1e-9)
+    np.testing.assert_allclose(prop.psf(opd[1]), prop.psf(opd)[1], atol=1e-9)
 
 
 def test_window_fraction_of_small_window(pupil) -> None:  # type: ignore[no-untyped-def]
@@ -111,6 +114,21 @@ def test_sampling_one_binned_equals_one_third(pupil) -> None:  # type: ignore[no
     diff = np.max(np.abs(dense.psf(opd) - binned)) / peak
     assert 1e-4 < diff < 0.04
     assert abs(dense.psf(opd).sum() - binned.sum()) < 1e-3
+    # At sampling 1, q = 1 point-samples the pixel; q = 2 adds most of the
+    # pixel MTF: measured 5.9 % of the peak, the cost of the cheap default.
+    point = MFTPropagator(pupil=pupil, wavelength_m=H_M, pixscale_arcsec=nyq, frame_shape=(97, 97))
+    integ = MFTPropagator(
+        pupil=pupil,
+        wavelength_m=H_M,
+        pixscale_arcsec=nyq,
+        frame_shape=(97, 97),
+        subpixel_per_nyquist=2.0,
+    )
+    assert (point.q, integ.q) == (1, 2)
+    p_img, i_img = point.psf(opd), integ.psf(opd)
+    diff1 = np.max(np.abs(p_img - i_img)) / i_img.max()
+    assert 0.01 < diff1 < 0.10
+    assert p_img.max() > i_img.max()  # pixel integration blurs the core
 
 
 def _second_moments(img: np.ndarray) -> tuple[float, float]:

@@ -31,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--loss", choices=("huber", "mse"), default="huber")
     p.add_argument("--patience", type=int, default=0, help="early-stopping patience (0: off)")
     p.add_argument("--width", type=int, default=16, help="channels of the first stage")
-    p.add_argument("--dropout", type=float, default=0.1)
+    p.add_argument("--dropout", type=float, default=0.05)
     p.add_argument("--outputs", type=int, choices=(1, 2), default=1, help="2 adds astigmatism")
     p.add_argument("--window", type=int, help="window side, px (default from the pixel scale)")
     p.add_argument(

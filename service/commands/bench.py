@@ -122,6 +122,7 @@ def _run(args: argparse.Namespace) -> int:
     except bm.BenchError as exc:
         raise UserError(str(exc)) from None
 
+    load_before = os.getloadavg()[0]
     try:
         if args.start_daemon:
             _say(f"starting a daemon with {model_path}")
@@ -159,7 +160,12 @@ def _run(args: argparse.Namespace) -> int:
             "pixscale_arcsec": meta.pixscale_arcsec,
             "input_shape": list(meta.input_shape),
         },
-        "host": {"cpus": os.cpu_count()},
+        # the machine may be shared: the load says how much of it the run had
+        "host": {
+            "cpus": os.cpu_count(),
+            "loadavg_1m_before": load_before,
+            "loadavg_1m_after": os.getloadavg()[0],
+        },
     }
     print(json.dumps(report, indent=2))
     return 0

@@ -36,18 +36,20 @@ def _run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config)
     except ConfigError as exc:
         raise UserError(str(exc)) from None
+    try:
+        daemon, cleanup = start(cfg, environ=os.environ, stdout=sys.stdout)
+    except DaemonStartError as exc:
+        raise UserError(str(exc)) from None
     stop = {"requested": False}
 
     def _on_signal(signum: int, _frame: object) -> None:
         # only set a flag: the main loop notices it within one poll interval
         stop["requested"] = True
 
+    # installed once start-up succeeded: a signal during start-up simply ends the
+    # process (nothing is persisted yet), and a failed start leaves handlers alone
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    try:
-        daemon, cleanup = start(cfg, environ=os.environ, stdout=sys.stdout)
-    except DaemonStartError as exc:
-        raise UserError(str(exc)) from None
     try:
         return daemon.run(lambda: stop["requested"])
     finally:

@@ -70,6 +70,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--truth-log", default=None, help="CSV of the true residual focus")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: fresh)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many s")
+    p.add_argument(
+        "--startup-delay-s",
+        type=float,
+        default=1.0,
+        help="wait after binding before the first frame, for subscribers to join (default 1)",
+    )
     p.set_defaults(func=_run)
 
 
@@ -98,6 +104,7 @@ def _run(args: argparse.Namespace) -> int:
         "background_every_s": "--background-every-s",
         "background_frames": "--background-frames",
         "duration_s": "--duration-s",
+        "startup_delay_s": "--startup-delay-s",
         "start_km": "--drift-start-km",
         "rate_km_per_hour": "--drift-rate-km-per-hour",
         "sigma_km_per_sqrt_hour": "--drift-sigma-km-per-sqrt-hour",
@@ -114,6 +121,7 @@ def _run(args: argparse.Namespace) -> int:
             background_every_s=args.background_every_s,
             background_frames=args.background_frames,
             duration_s=args.duration_s,
+            startup_delay_s=args.startup_delay_s,
         )
         drift_config = DriftConfig(
             kind=args.drift,

@@ -1,0 +1,54 @@
+"""``k-data``: simulate the K-band (50 mas) training set derived from S4."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``k-data`` subcommand (of ``python -m model_export.simdata``)."""
+    p = subparsers.add_parser(
+        "k-data",
+        help="simulate S4 with TRICK in K at 50 mas (for a model scored on T1/T2)",
+        description="Write a data set like sim-bench generate, for the K-band scenario 'K4'.",
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--exposures", type=int, default=13_500)
+    p.add_argument("--magnitude", type=float, default=11.7, help="K magnitude (default 11.7)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate the data set (resumable)."""
+    from pathlib import Path
+
+    from pydantic import ValidationError
+
+    from model_export.simdata import k_band_scenario
+    from service.clitools import UserError
+    from sim_bench.dataset import DatasetError, DatasetPlan, execution_config, generate_dataset
+
+    if args.exposures < 1:
+        raise UserError(f"--exposures must be >= 1, got {args.exposures}")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
+    try:
+        config = k_band_scenario(magnitude=args.magnitude, n_exposures=args.exposures)
+    except ValidationError as exc:
+        raise UserError(f"--magnitude: {exc.errors()[0]['msg']}") from None
+    plan = DatasetPlan(
+        scenario=config,
+        seed=args.seed,
+        n_exposures=args.exposures,
+        exposures_per_batch=config.exposures_per_batch,
+    )
+    try:
+        manifest = generate_dataset(
+            plan, Path(args.out), execution=execution_config(workers=args.workers, scheduler=None)
+        )
+    except DatasetError as exc:
+        raise UserError(str(exc)) from None
+    print(manifest)
+    return 0

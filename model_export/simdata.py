@@ -1,0 +1,83 @@
+"""Simulated data the estimator needs beyond ``sim-bench generate``/``ramp``.
+
+- The validity ramp: a focus ramp well beyond the sodium range (default
+  -1500..+1500 nm in 50 nm steps, 10 shots a step) seen by a scenario's own
+  camera, on which export measures the model's valid (monotonic) range.
+- The K-band training set: scenario S4 with TRICK in K at its real 50 mas
+  pixels (the on-bench ramps T1/T2 are in K), derived with
+  ``model_validate`` of an updated S4 configuration.
+
+Both go through the simulator's API (``sim_bench.scenarios``,
+``sim_bench.ramp``, ``sim_bench.dataset``) and write the ``fits-frames.md``
+layout, resumably. Run as ``python -m model_export.simdata``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from service.clitools import run_cli
+
+COMMANDS = ("model_export.commands.valid_ramp", "model_export.commands.kdata")
+
+# K-band TRICK: the ramps' camera (sim_bench.ramp): 50 mas pixels, warm-bench
+# thermal background; the magnitude sits between T1 (11.2) and T2 (12.3).
+K_PIXSCALE_ARCSEC = 0.05
+K_MAGNITUDE = 11.7
+K_BACKGROUND_E_PER_PX = 5.0
+
+
+def validity_ramp_config(
+    scenario_name: str,
+    *,
+    start_nm: float = -1500.0,
+    stop_nm: float = 1500.0,
+    step_nm: float = 50.0,
+    shots: int = 10,
+) -> Any:
+    """A ``sim_bench.ramp.RampConfig`` with ``scenario_name``'s camera and no bench NCPA/offset."""
+    from sim_bench.ramp import RampConfig
+    from sim_bench.scenarios import scenario
+
+    cam = scenario(scenario_name).camera
+    return RampConfig(
+        name=f"{scenario_name}-validity",
+        camera=cam,
+        start_nm=start_nm,
+        stop_nm=stop_nm,
+        step_nm=step_nm,
+        shots_per_step=shots,
+        ncpa_nm=(),
+        focus_offset_nm=0.0,
+    )
+
+
+def k_band_scenario(*, magnitude: float = K_MAGNITUDE, n_exposures: int | None = None) -> Any:
+    """S4 with TRICK in K at 50 mas (a ``sim_bench.scenarios.ScenarioConfig`` named 'K4')."""
+    from sim_bench.scenarios import CameraConfig, ScenarioConfig, scenario
+
+    s4 = scenario("S4")
+    cam = CameraConfig.model_validate(
+        {
+            **s4.camera.model_dump(),
+            "band": "K",
+            "magnitude": magnitude,
+            "sampling_nyquist": None,
+            "pixscale_arcsec": K_PIXSCALE_ARCSEC,
+            "background_e_per_px": K_BACKGROUND_E_PER_PX,
+        }
+    )
+    update: dict[str, Any] = {"name": "K4", "camera": cam.model_dump()}
+    if n_exposures is not None:
+        update["n_exposures"] = n_exposures
+    return ScenarioConfig.model_validate({**s4.model_dump(), **update})
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m model_export.simdata``."""
+    return run_cli("python -m model_export.simdata", __doc__ or "", COMMANDS, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,82 @@
+"""``sim-bench serve`` and ``sim-bench replay`` as commands: bad input, and the real S4 bench."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zmq
+from test_e2e_support import loopback
+
+from service.protocol import TOPIC_FRAME, FrameKind, decode_frame
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _sim_bench(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "sim_bench.cli", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("args", "flag"),
+    [
+        (["serve", "--rate", "0"], "--rate"),
+        (["serve", "--time-compression", "-2"], "--time-compression"),
+        (["serve", "--drift", "profile"], "--drift"),
+        (["serve", "--drift", "profile", "--profile", "/nonexistent.csv"], "--profile"),
+        (["serve", "--truth-log", "/nonexistent/dir/t.csv", "--duration-s", "1"], "--truth-log"),
+        (["replay", "/nonexistent"], "DIR"),
+        (["replay", ".", "--rate", "-1"], "--rate"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(args: list[str], flag: str) -> None:
+    r = _sim_bench(*args)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if "error" in ln]
+    assert len(lines) == 1 and flag in lines[0]
+
+
+def test_replay_of_a_directory_without_frames(tmp_path: Path) -> None:
+    r = _sim_bench("replay", str(tmp_path))
+    assert r.returncode == 2 and "no FITS frames" in r.stderr
+
+
+@pytest.mark.slow
+def test_real_s4_bench_publishes_frames(tmp_path: Path) -> None:
+    ep = loopback()
+    truth = tmp_path / "truth.csv"
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
+    sub.connect(ep)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bench.cli", "serve", "--rate", "5", "--frames-endpoint", ep,
+         "--offsets-endpoint", "none", "--control-endpoint", "none", "--duration-s", "40",
+         "--truth-log", str(truth), "--seed", "3", "--background-every-s", "100",
+         "--background-frames", "3"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    got = []
+    try:
+        t_end = time.monotonic() + 60
+        while len(got) < 8 and time.monotonic() < t_end:
+            if sub.poll(200):
+                got.append(decode_frame(sub.recv_multipart()))
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+        sub.close(0)
+        ctx.term()
+    assert proc.returncode == 0, out
+    assert len(got) == 8, out
+    assert [h.kind for h, _ in got[:3]] == [FrameKind.BACKGROUND] * 3
+    h, pix = got[-1]
+    assert h.kind is FrameKind.OBJECT and h.band == "H" and h.focus_nm is not None
+    assert 0.04 < h.pixscale_arcsec < 0.06 and pix.max() > pix.min()
+    assert "bench stopped" in out
