@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -173,11 +174,13 @@ class AOLoop:
         self._gain_recon = (config.gain * recon).astype(np.float32)
         self.noise_rad = slope_noise_rad(config, self.wfs)
         self._noise32 = np.tile(self.noise_rad, 2).astype(np.float32)
-        # Weighted least-squares fit of piston, tip and tilt as one dense
-        # (3, n^2) matrix (the same fit as sim_bench.zernike.ModeProjector).
-        flat = modes[:3].reshape(3, -1)
+        # Piston, tip and tilt from the joint weighted least-squares fit of
+        # Z1..Z4 (as sim_bench.zernike.ModeProjector does), as one dense
+        # (3, n^2) matrix: fitting PTT alone would take part of the focus with
+        # it (piston and focus overlap on the obscured pupil).
+        flat = modes.reshape(4, -1)
         gram = (flat * w.ravel()) @ flat.T
-        self._ptt_fit = np.linalg.solve(gram, flat * w.ravel()).astype(np.float32)
+        self._ptt_fit = np.linalg.solve(gram, flat * w.ravel())[:3].astype(np.float32)
         # Z1 = 1, Z2 = 2x/R, Z3 = 2y/R; removed as planes over the whole grid
         # (identical to the modes wherever the pupil transmits).
         coord = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m / (pupil.diameter_m / 2.0)
@@ -230,13 +233,17 @@ class AOLoop:
         return out
 
 
-def time_loop(n_px: int, n_steps: int, *, seed: int = 0) -> float:
-    """Measured wall time (s) per closed-loop step at pupil sampling ``n_px``.
+def time_loop(
+    n_px: int, n_steps: int, *, seed: int = 0, clock: Callable[[], float] = time.perf_counter
+) -> float:
+    """Measured time (s) per closed-loop step at pupil sampling ``n_px``.
 
     Builds the default atmosphere and loop on the Keck pupil (set-up not
     timed), runs 20 warm-up steps, then times ``n_steps`` steps of
-    :meth:`AOLoop.run`. Single-threaded BLAS is the caller's business
-    (``OPENBLAS_NUM_THREADS=1`` before Python starts).
+    :meth:`AOLoop.run` with ``clock`` (wall time by default; pass
+    ``time.process_time`` for CPU time on a shared machine). ``n_px`` must be
+    a multiple of 20 (80, 160, 320). Single-threaded BLAS is the caller's
+    business (``OPENBLAS_NUM_THREADS=1`` before Python starts).
     """
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
@@ -245,6 +252,6 @@ def time_loop(n_px: int, n_steps: int, *, seed: int = 0) -> float:
     atm = LayeredAtmosphere(AtmosphereConfig(), pupil_px=n_px, pixel_m=pupil.pixel_m, rng=rng)
     loop = AOLoop(AOLoopConfig(), atmosphere=atm, pupil=pupil, rng=rng)
     loop.run(20)
-    start = time.perf_counter()
+    start = clock()
     loop.run(n_steps)
-    return (time.perf_counter() - start) / n_steps
+    return (clock() - start) / n_steps

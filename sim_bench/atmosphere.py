@@ -444,19 +444,24 @@ class LayeredAtmosphere:
     def accumulate(self, t_s: float, out: npt.NDArray[np.float32]) -> None:
         """Write the total OPD (m) at ``t_s`` into the float32 (n, n) array ``out``."""
         row, tmp = self._row, self._tmp
-        out.fill(0.0)
-        for layer in self._layers:
+        for i, layer in enumerate(self._layers):
             block, dx, fy, fx = layer.window(t_s)
             # Bilinear, float32, in place: along x on n+1 rows, then along y.
+            # The first layer is written straight into ``out`` (no zeroing pass).
             np.multiply(dx, np.float32(fx), out=row)
             row += block
-            if layer.moves_y:
-                np.subtract(row[1:], row[:-1], out=tmp)
-                tmp *= np.float32(fy)
-                tmp += row[:-1]
+            if not layer.moves_y:
+                if i == 0:
+                    np.copyto(out, row[:-1])
+                else:
+                    out += row[:-1]
+                continue
+            target = out if i == 0 else tmp
+            np.subtract(row[1:], row[:-1], out=target)
+            target *= np.float32(fy)
+            target += row[:-1]
+            if i > 0:
                 out += tmp
-            else:
-                out += row[:-1]
 
     def opd_m(self, t_s: float) -> npt.NDArray[np.float64]:
         """Total OPD (m), (n, n) float64, at time ``t_s`` (s)."""

@@ -79,8 +79,8 @@ class DeformableMirror:
         )
         self.n_actuators = n_actuators
         self.basis_1d = b  # float64, for calibration
-        self._b32 = b.astype(np.float32)
-        self._b32_t = np.ascontiguousarray(self._b32.T)
+        self._b32: npt.NDArray[np.float32] = b.astype(np.float32)
+        self._b32_t: npt.NDArray[np.float32] = np.ascontiguousarray(self._b32.T)
 
     @property
     def n_commands(self) -> int:
@@ -90,7 +90,7 @@ class DeformableMirror:
     def surface_m(self, commands_m: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
         """OPD (m), (n_px, n_px) float32, for ``n_actuators^2`` commands (m) ordered [y, x]."""
         c = np.asarray(commands_m, dtype=np.float32).reshape(self.n_actuators, self.n_actuators)
-        return self._b32 @ c @ self._b32_t
+        return (self._b32 @ c @ self._b32_t).astype(np.float32, copy=False)
 
     def mode_overlaps(self, maps: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
         """``(k, n_actuators^2)`` inner products sum(map_k * influence_a) of maps (k, n, n)."""

@@ -102,13 +102,18 @@ class ExposureRenderer:
     def __init__(self, *, camera: CameraConfig, pupil: Pupil) -> None:
         self.camera = camera
         self.pupil = pupil
-        self.propagator = MFTPropagator(
-            pupil=pupil,
-            wavelength_m=camera.wavelength_m,
-            pixscale_arcsec=camera.pixel_arcsec,
-            frame_shape=camera.frame_shape,
-            subpixel_per_nyquist=camera.subpixel_per_nyquist,
-        )
+        self.propagators = [
+            MFTPropagator(
+                pupil=pupil,
+                wavelength_m=wl,
+                pixscale_arcsec=camera.pixel_arcsec,
+                frame_shape=camera.frame_shape,
+                subpixel_per_nyquist=camera.subpixel_per_nyquist,
+            )
+            for wl in camera.wavelengths_m
+        ]
+        # The band-centre propagator (the only one when monochromatic).
+        self.propagator = self.propagators[len(self.propagators) // 2]
         basis = zernike_basis(_REMOVED_MODES, n_px=pupil.n_px, diameter_m=pupil.diameter_m)
         self._projector = ModeProjector(basis=basis, weights=pupil.amplitude)
         self._z4 = basis[_REMOVED_MODES.index(4)].astype(np.float32)
@@ -129,9 +134,17 @@ class ExposureRenderer:
     def electrons(self, residual_m: npt.NDArray[Any], focus_nm: float) -> npt.NDArray[np.float32]:
         """Expected star electrons ``(ny, nx)`` of one exposure over the steps of ``residual_m``."""
         opd = self.aberrated_opd_m(residual_m, focus_nm)
-        # Each step carries an equal share of the exposure's photons.
-        scale = np.float32(self._photons / opd.shape[0])
-        return self.propagator.psf_sum(opd) * scale
+        # Each step and each wavelength carries an equal share of the photons.
+        scale = np.float32(self._photons / (opd.shape[0] * len(self.propagators)))
+        total = self.propagators[0].psf_sum(opd)
+        for prop in self.propagators[1:]:
+            total += prop.psf_sum(opd)
+        return total * scale
+
+    @property
+    def window_fraction(self) -> float:
+        """Fraction of a diffraction-limited exposure's light that falls in the window."""
+        return float(np.mean([p.window_fraction for p in self.propagators]))
 
 
 def detector_frames(

@@ -306,12 +306,12 @@ class LiveBench:
             return
         focus_nm = self.sodium_focus_nm - self.offset_nm
         pixels, _truth = self._stream.next_exposure(focus_nm)
-        seq = self.seq
-        self._publish(pixels, FrameKind.OBJECT, t, focus_nm)
         if self._truth is not None:
+            # logged before publishing: whoever sees the frame finds its row
             self._truth.write(
-                t=t, sodium_focus_nm=self.sodium_focus_nm, offset_nm=self.offset_nm, seq=seq
+                t=t, sodium_focus_nm=self.sodium_focus_nm, offset_nm=self.offset_nm, seq=self.seq
             )
+        self._publish(pixels, FrameKind.OBJECT, t, focus_nm)
 
     def run(self, stop: threading.Event) -> int:
         """Publish until ``stop`` is set or the duration is over; returns frames published."""

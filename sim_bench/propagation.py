@@ -17,9 +17,10 @@ that the PSF summed over one alias period lambda / dx (5 arcsec in H, far
 larger than any window) is exactly 1. :attr:`MFTPropagator.window_fraction`
 states the diffraction-limited energy inside the window.
 
-Monochromatic at the band centre (see docs/simulator.md). The optical axis
-falls on the centre of pixel ``(ny // 2, nx // 2)``, the pixel that
-:func:`service.window.extract_window` centres on.
+One wavelength per propagator (the camera may average several; see
+docs/simulator.md). The optical axis falls on the centre of pixel
+``(ny // 2, nx // 2)``, the pixel that :func:`service.window.extract_window`
+centres on.
 
 Speed: float32, precomputed matrices, the bounding box of the lit pupil
 only, the complex products done as 3 real GEMMs each (Gauss's trick, 25 %

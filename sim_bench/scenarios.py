@@ -71,6 +71,10 @@ class CameraConfig(BaseModel):
         Noll index of the diversity mode (6: Z6, cos 2 theta).
     subpixel_per_nyquist
         Pixel-integration sub-pixels are at most lambda/(2D) / this.
+    n_wavelengths
+        Wavelengths across the band (odd; the centres of equal sub-bands, flat
+        photon spectrum). 1 (default): monochromatic at the band centre; each
+        extra wavelength costs one more PSF per step.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -92,9 +96,12 @@ class CameraConfig(BaseModel):
     diversity_nm: float = 200.0
     diversity_mode: int = Field(default=6, ge=2)
     subpixel_per_nyquist: float = Field(default=1.0, gt=0.0, le=8.0)
+    n_wavelengths: int = Field(default=1, ge=1, le=15)
 
     @model_validator(mode="after")
     def _check(self) -> CameraConfig:
+        if self.n_wavelengths % 2 == 0:
+            raise ValueError(f"n_wavelengths must be odd, got {self.n_wavelengths}")
         if (self.sampling_nyquist is None) == (self.pixscale_arcsec is None):
             raise ValueError("give exactly one of sampling_nyquist and pixscale_arcsec")
         if self.frame_px is not None and self.frame_px * self.pixel_arcsec < MIN_FRAME_ARCSEC:
@@ -108,6 +115,13 @@ class CameraConfig(BaseModel):
     def wavelength_m(self) -> float:
         """Band-centre wavelength, m (the PSF's monochromatic wavelength)."""
         return band_data(self.band).centre_m
+
+    @property
+    def wavelengths_m(self) -> tuple[float, ...]:
+        """PSF wavelengths, m: centres of ``n_wavelengths`` equal parts of the band."""
+        band = band_data(self.band)
+        n = self.n_wavelengths
+        return tuple(band.centre_m + band.width_m * ((i + 0.5) / n - 0.5) for i in range(n))
 
     @property
     def pixel_arcsec(self) -> float:

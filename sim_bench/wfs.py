@@ -159,6 +159,6 @@ class ShackHartmann:
         return np.asarray(self._matrix32 @ opd_m.reshape(-1))
 
     def slopes_stack(self, opd_m: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
-        """Noise-free slopes (rad), float64 ``(k, n_slopes)``, of a stack (k, n, n) (calibration)."""
+        """Noise-free slopes (rad), float64 ``(k, n_slopes)``, of (k, n, n) maps (calibration)."""
         o = np.asarray(opd_m, dtype=np.float64)
         return np.asarray(self.matrix @ o.reshape(o.shape[0], -1).T).T

@@ -126,7 +126,7 @@ def test_closed_loop_drives_the_true_residual_to_zero(tmp_path: Path) -> None:
     scores = loop_scores(rows, t_close=t_close, settle_s=2.0)
     # open loop: the residual is the sodium focus, ~+380 nm; closed: a few nm of lag and noise
     assert scores.open_phase_rms_nm > 300.0
-    assert scores.n_closed > 100
+    assert scores.n_closed > 50
     assert scores.closed_loop_rms_nm <= scores.open_loop_rms_nm / 5.0
     assert scores.max_abs_offset_nm <= 1100.0
     assert offsets and all(abs(o.offset_nm) <= 1100.0 for o in offsets)

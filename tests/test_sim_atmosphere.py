@@ -25,9 +25,7 @@ D_M = 10.949
 LAGS_PX = np.array([1, 2, 4, 8, 16])
 
 
-def one_layer(
-    speed_m_s: float, direction_rad: float, *, r0_m: float = 0.165
-) -> AtmosphereConfig:
+def one_layer(speed_m_s: float, direction_rad: float, *, r0_m: float = 0.165) -> AtmosphereConfig:
     return AtmosphereConfig(
         r0_m=r0_m,
         fractions=(1.0,),
@@ -118,9 +116,7 @@ def test_low_order_zernike_variances_include_the_outer_scale() -> None:
     proj = ModeProjector(basis=zernike_basis(range(1, 7), n_px=n), weights=disk)
     coeffs = np.array(
         [
-            proj.coefficients(
-                fft_phase_screen(rng, n_px=n, pixel_m=D_M / n, r0_m=r0_m, L0_m=75.0)
-            )
+            proj.coefficients(fft_phase_screen(rng, n_px=n, pixel_m=D_M / n, r0_m=r0_m, L0_m=75.0))
             for _ in range(150)
         ]
     )

@@ -91,7 +91,7 @@ def test_frames_hold_the_photometric_flux() -> None:
     cam = cfg.camera
     assert res.frames.dtype == np.float32
     renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(cfg.pupil_px))
-    frac = renderer.propagator.window_fraction
+    frac = renderer.window_fraction
     flux_e = (res.frames.astype(np.float64) - cam.bias_adu).sum(axis=(1, 2)) * cam.gain_e_per_adu
     # Defocus moves a little light out of the window, never into it.
     assert np.all(flux_e <= cam.photons_per_exposure * 1.0001)
@@ -110,7 +110,7 @@ def test_noisy_photon_count_matches_formula() -> None:
     cam = cfg.camera
     flux_e = (res.frames.astype(np.float64) - res.backgrounds.mean()).sum(axis=(1, 2))
     flux_e *= cam.gain_e_per_adu
-    frac = ExposureRenderer(camera=cam, pupil=shared_pupil(160)).propagator.window_fraction
+    frac = ExposureRenderer(camera=cam, pupil=shared_pupil(160)).window_fraction
     # Poisson + read noise over 97^2 px: about 2 % per frame, 0.3 % on the mean of 40.
     assert abs(flux_e.mean() / (cam.photons_per_exposure * frac) - 1) < 0.03
 
@@ -129,6 +129,28 @@ def test_focus_substitution_replaces_residual_focus() -> None:
     # removed with tip/tilt (tip and tilt are removed from the simulation).
     np.testing.assert_allclose(coeffs[[0, 1, 3, 4, 5]], [0.0, 0.0, -150.0, 200.0, 40.0], atol=0.05)
     assert abs(coeffs[2]) > 1.0
+
+
+def test_polychromatic_fills_the_dark_ring() -> None:
+    # Over the H band the rings of the Airy-like pattern scale with lambda and
+    # blur: the first dark ring of the monochromatic PSF fills in, while the
+    # light in the window stays the star's.
+    mono = scenario("S1").camera
+    poly = mono.model_copy(update={"n_wavelengths": 5})
+    assert poly.wavelengths_m[2] == pytest.approx(mono.wavelength_m)
+    assert poly.wavelengths_m[-1] - poly.wavelengths_m[0] == pytest.approx(0.8 * 0.29e-6)
+    zeros = np.zeros((1, 160, 160), dtype=np.float32)
+    cuts = []
+    for cam in (mono, poly):
+        cam = cam.model_copy(update={"diversity_nm": 0.0})
+        img = ExposureRenderer(camera=cam, pupil=shared_pupil(160)).electrons(zeros, 0.0)
+        c = img.shape[0] // 2
+        cuts.append(img[c, c : c + 9] / img[c, c])  # along +x from the peak
+        assert img.sum() == pytest.approx(cam.photons_per_exposure, rel=0.02)
+    dark = 2 + int(np.argmin(cuts[0][2:]))  # the darkest pixel of the first rings
+    assert cuts[1][dark] > 2.0 * cuts[0][dark]
+    with pytest.raises(ValueError, match="odd"):
+        mono.model_validate(mono.model_dump() | {"n_wavelengths": 2})
 
 
 def test_ramp_presets_and_steps() -> None:
