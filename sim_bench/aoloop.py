@@ -10,7 +10,7 @@ shapes the DM from frame k + 2 (two frames of total delay, the usual
 
 The loop never corrects piston, tip, tilt or focus (see
 :mod:`sim_bench.reconstructor`): the atmospheric focus stays in the residual
-(engineer A's exposure code replaces it by the sodium focus). Piston, tip and
+(:mod:`sim_bench.exposure` replaces it by the sodium focus). Piston, tip and
 tilt are removed from the returned residual (tip/tilt are removed from the
 simulation, conventions.md).
 """
@@ -21,6 +21,8 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -113,6 +115,99 @@ def slope_noise_rad(config: AOLoopConfig, wfs: ShackHartmann) -> npt.NDArray[np.
     return sigma_spot_rad / np.sqrt(n_ph)
 
 
+# The AOLoopConfig fields a LoopCalibration depends on (gain, lag, noise and
+# rate do not enter it).
+CALIBRATION_FIELDS: Final = (
+    "n_lenslets",
+    "n_actuators",
+    "coupling",
+    "valid_threshold",
+    "svd_rcond",
+)
+
+
+@dataclass(frozen=True)
+class LoopCalibration:
+    """What the loop derives from its configuration and pupil alone.
+
+    Build it once with :func:`calibrate` and pass it to every :class:`AOLoop`
+    of the same configuration and pupil (e.g. one per simulated batch) to skip
+    the interaction matrix and its inversion (0.1-1 s, depending on how many
+    BLAS threads fight for the cores). All arrays are read-only by convention.
+    """
+
+    config: AOLoopConfig
+    amplitude: npt.NDArray[np.float32]
+    pixel_m: float
+    wfs: ShackHartmann
+    dm: DeformableMirror
+    interaction: npt.NDArray[np.float64]
+    reconstructor: npt.NDArray[np.float64]
+    n_modes_kept: int
+    ptt_fit: npt.NDArray[np.float32]
+    basis_1d_ptt: npt.NDArray[np.float32]
+
+
+def calibrate(config: AOLoopConfig, pupil: Pupil) -> LoopCalibration:
+    """Sensor, mirror, interaction matrix and reconstructor for ``config`` on ``pupil``."""
+    n = pupil.n_px
+    if n % config.n_lenslets:
+        raise ValueError(f"pupil n_px={n} must be a multiple of n_lenslets={config.n_lenslets}")
+    d_m = pupil.diameter_m / config.n_lenslets
+    wfs = ShackHartmann(
+        amplitude=pupil.amplitude,
+        pixel_m=pupil.pixel_m,
+        n_lenslets=config.n_lenslets,
+        valid_threshold=config.valid_threshold,
+    )
+    dm = DeformableMirror(
+        n_px=n,
+        pixel_m=pupil.pixel_m,
+        n_actuators=config.n_actuators,
+        pitch_m=d_m,
+        coupling=config.coupling,
+    )
+    w = pupil.amplitude.astype(np.float64)
+    modes = zernike_basis([1, 2, 3, 4], n_px=n, diameter_m=pupil.diameter_m)
+    interaction = interaction_matrix(wfs, dm)
+    recon, n_kept = filtered_reconstructor(
+        interaction,
+        slope_modes=wfs.slopes_stack(modes[1:]).T,
+        command_modes=dm.mode_overlaps(modes * w),
+        rcond=config.svd_rcond,
+    )
+    # Entries below 1e-9 of the largest (actuators outside the pupil) would
+    # be float32 denormals, which slow products down (~40x measured for the
+    # DM influence functions, see sim_bench.dm).
+    recon[np.abs(recon) < 1e-9 * np.abs(recon).max()] = 0.0
+    # Piston, tip and tilt from the joint weighted least-squares fit of
+    # Z1..Z4 (as sim_bench.zernike.ModeProjector does), as one dense (3, n^2)
+    # matrix: fitting PTT alone would take part of the focus with it (piston
+    # and focus overlap on the obscured pupil).
+    flat = modes.reshape(4, -1)
+    gram = (flat * w.ravel()) @ flat.T
+    ptt_fit = np.linalg.solve(gram, flat * w.ravel())[:3].astype(np.float32)
+    # Z1 = 1, Z2 = 2x/R, Z3 = 2y/R are planes wherever the pupil transmits.
+    # The DM is orthogonal to them, so the residual's PTT is the atmosphere's:
+    # the loop fits it on the atmosphere and subtracts it with the DM surface,
+    # in the same small matrix product, through two extra columns (1, 2x/R)
+    # of the separable 1-D influence basis.
+    coord = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m / (pupil.diameter_m / 2.0)
+    basis = np.concatenate([dm.basis_1d, np.ones((n, 1)), 2.0 * coord[:, None]], axis=1)
+    return LoopCalibration(
+        config=config,
+        amplitude=pupil.amplitude.copy(),
+        pixel_m=pupil.pixel_m,
+        wfs=wfs,
+        dm=dm,
+        interaction=interaction,
+        reconstructor=recon,
+        n_modes_kept=n_kept,
+        ptt_fit=ptt_fit,
+        basis_1d_ptt=basis.astype(np.float32),
+    )
+
+
 class AOLoop:
     """The closed loop, stepped one frame at a time.
 
@@ -126,6 +221,9 @@ class AOLoop:
         Pupil transmission and grid.
     rng
         Random generator for the WFS noise.
+    calibration
+        From :func:`calibrate` for the same pupil and the same
+        ``CALIBRATION_FIELDS`` of the config; built here when None.
     """
 
     def __init__(
@@ -135,60 +233,40 @@ class AOLoop:
         atmosphere: LayeredAtmosphere,
         pupil: Pupil,
         rng: np.random.Generator,
+        calibration: LoopCalibration | None = None,
     ) -> None:
         n = pupil.n_px
         if atmosphere.n_px != n or not math.isclose(atmosphere.pixel_m, pupil.pixel_m):
             raise ValueError("atmosphere and pupil grids differ")
-        if n % config.n_lenslets:
-            raise ValueError(f"pupil n_px={n} must be a multiple of n_lenslets")
+        if calibration is None:
+            calibration = calibrate(config, pupil)
+        elif any(getattr(calibration.config, f) != getattr(config, f) for f in CALIBRATION_FIELDS):
+            raise ValueError(f"calibration was built for other {', '.join(CALIBRATION_FIELDS)}")
+        elif calibration.amplitude.shape != pupil.amplitude.shape or not np.array_equal(
+            calibration.amplitude, pupil.amplitude
+        ):
+            raise ValueError("calibration was built for another pupil")
         self.config = config
         self.atmosphere = atmosphere
         self.pupil = pupil
         self.rng = rng
-        d_m = pupil.diameter_m / config.n_lenslets
-        self.wfs = ShackHartmann(
-            amplitude=pupil.amplitude,
-            pixel_m=pupil.pixel_m,
-            n_lenslets=config.n_lenslets,
-            valid_threshold=config.valid_threshold,
-        )
-        self.dm = DeformableMirror(
-            n_px=n,
-            pixel_m=pupil.pixel_m,
-            n_actuators=config.n_actuators,
-            pitch_m=d_m,
-            coupling=config.coupling,
-        )
-        w = pupil.amplitude.astype(np.float64)
-        modes = zernike_basis([1, 2, 3, 4], n_px=n, diameter_m=pupil.diameter_m)
-        self.interaction = interaction_matrix(self.wfs, self.dm)
-        recon, self.n_modes_kept = filtered_reconstructor(
-            self.interaction,
-            slope_modes=self.wfs.slopes_stack(modes[1:]).T,
-            command_modes=self.dm.mode_overlaps(modes * w),
-            rcond=config.svd_rcond,
-        )
-        # Entries below 1e-9 of the largest (actuators outside the pupil)
-        # would be float32 denormals, which make the product ~10x slower.
-        recon[np.abs(recon) < 1e-9 * np.abs(recon).max()] = 0.0
-        self._gain_recon = (config.gain * recon).astype(np.float32)
+        self.calibration = calibration
+        self.wfs = calibration.wfs
+        self.dm = calibration.dm
+        self.interaction = calibration.interaction
+        self.n_modes_kept = calibration.n_modes_kept
         self.noise_rad = slope_noise_rad(config, self.wfs)
+        self._gain_recon = (config.gain * calibration.reconstructor).astype(np.float32)
         self._noise32 = np.tile(self.noise_rad, 2).astype(np.float32)
-        # Piston, tip and tilt from the joint weighted least-squares fit of
-        # Z1..Z4 (as sim_bench.zernike.ModeProjector does), as one dense
-        # (3, n^2) matrix: fitting PTT alone would take part of the focus with
-        # it (piston and focus overlap on the obscured pupil).
-        flat = modes.reshape(4, -1)
-        gram = (flat * w.ravel()) @ flat.T
-        self._ptt_fit = np.linalg.solve(gram, flat * w.ravel())[:3].astype(np.float32)
-        # Z1 = 1, Z2 = 2x/R, Z3 = 2y/R; removed as planes over the whole grid
-        # (identical to the modes wherever the pupil transmits).
-        coord = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m / (pupil.diameter_m / 2.0)
-        self._two_rho = (2.0 * coord).astype(np.float32)
-        self._commands = np.zeros(self.dm.n_commands, dtype=np.float32)
+        self._ptt_fit = calibration.ptt_fit
+        self._basis_y = calibration.basis_1d_ptt
+        self._basis_x_t = np.ascontiguousarray(self._basis_y.T)
+        n_a = config.n_actuators
+        # [:n_a, :n_a] = commands; [n_a, n_a] piston; [n_a, n_a+1] tip; [n_a+1, n_a] tilt.
+        self._coef = np.zeros((n_a + 2, n_a + 2), dtype=np.float32)
+        self._commands = self._coef[:n_a, :n_a]  # a view: updated in place
         self._pending: deque[npt.NDArray[np.float32]] = deque()
         self._atm = np.empty((n, n), dtype=np.float32)
-        self._res = np.empty((n, n), dtype=np.float32)
         self.step_index = 0
 
     @property
@@ -198,28 +276,32 @@ class AOLoop:
 
     @property
     def commands_m(self) -> npt.NDArray[np.float32]:
-        """Current DM commands (m), ordered [y, x] (a copy)."""
-        return self._commands.copy()
+        """Current DM commands (m), ``(n_actuators^2,)`` ordered [y, x] (a copy)."""
+        return self._commands.ravel().copy()
 
     def _advance(self, out: npt.NDArray[np.float32]) -> None:
         """One loop step; the PTT-removed residual (m) goes into ``out`` (n, n) float32."""
         self.atmosphere.accumulate(self.step_index * self.dt_s, self._atm)
-        np.subtract(self._atm, self.dm.surface_m(self._commands), out=self._res)
-        slopes = self.wfs.slopes(self._res)
+        n_a = self.config.n_actuators
+        piston, tip, tilt = self._ptt_fit @ self._atm.reshape(-1)
+        self._coef[n_a, n_a] = piston
+        self._coef[n_a, n_a + 1] = tip
+        self._coef[n_a + 1, n_a] = tilt
+        # Residual = atmosphere - DM - (piston, tip, tilt), straight into out.
+        np.subtract(self._atm, self._basis_y @ self._coef @ self._basis_x_t, out=out)
+        # The WFS sees no difference: tip/tilt slopes are filtered out of R.
+        slopes = self.wfs.slopes(out)
         if self.config.wfs_noise:
             noise = self.rng.standard_normal(slopes.size, dtype=np.float32)
             slopes += noise * self._noise32
-        self._pending.append(self._gain_recon @ slopes)
+        self._pending.append((self._gain_recon @ slopes).reshape(n_a, n_a))
         if len(self._pending) > self.config.lag_steps:
             self._commands += self._pending.popleft()
-        piston, tip, tilt = self._ptt_fit @ self._res.reshape(-1)
-        np.subtract(self._res, (piston + tip * self._two_rho)[None, :], out=out)
-        out -= (tilt * self._two_rho)[:, None]
         self.step_index += 1
 
     def step(self) -> npt.NDArray[np.float64]:
         """Advance one step; the residual OPD (m), (n, n) float64, PTT removed."""
-        out = np.empty_like(self._res)
+        out = np.empty_like(self._atm)
         self._advance(out)
         return out.astype(np.float64)
 
@@ -227,7 +309,7 @@ class AOLoop:
         """Advance ``n_steps``; residuals (m), (n_steps, n, n) float32, PTT removed."""
         if n_steps < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps}")
-        out = np.empty((n_steps, *self._res.shape), dtype=np.float32)
+        out = np.empty((n_steps, *self._atm.shape), dtype=np.float32)
         for k in range(n_steps):
             self._advance(out[k])
         return out

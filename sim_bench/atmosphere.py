@@ -104,6 +104,10 @@ class AtmosphereConfig(BaseModel):
             )
         if any(v < 0 or not math.isfinite(v) for v in self.wind_speed_m_s):
             raise ValueError("wind_speed_m_s must be finite and >= 0")
+        if not all(math.isfinite(a) for a in self.wind_direction_rad):
+            raise ValueError("wind_direction_rad must be finite")
+        if any(h < 0 or not math.isfinite(h) for h in self.altitudes_m):
+            raise ValueError("altitudes_m must be finite and >= 0")
         return self
 
     @property

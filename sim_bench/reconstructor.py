@@ -5,8 +5,9 @@
 2. The LGS cannot measure piston, tip, tilt or focus, so their slope
    signatures S (tip, tilt and focus on the pupil; piston has none) are
    projected out of every measurement: F = I - S S^+.
-3. Truncated SVD of F D: singular values below ``rcond`` times the largest
-   are dropped (waffle, which Fried geometry cannot see, and the actuators
+3. Truncated SVD of F D (computed as an eigen-decomposition of
+   (F D)^T (F D)): singular values below ``rcond`` times the largest are
+   dropped (waffle, which Fried geometry cannot see, and the actuators
    outside the pupil, whose columns are ~0), giving R0 = V S^-1 U^T.
 4. The commands are kept out of the same modes: with Z (4 x n_actuators) the
    pupil-weighted inner products of each influence function with Z1..Z4,
@@ -67,9 +68,15 @@ def filtered_reconstructor(
         raise ValueError(f"rcond must be in (0, 1), got {rcond}")
     n_s = interaction.shape[0]
     filt = np.eye(n_s) - slope_modes @ np.linalg.pinv(slope_modes)
-    u, s, vt = np.linalg.svd(filt @ interaction, full_matrices=False)
-    keep = s > rcond * s[0]
-    r0 = (vt[keep].T / s[keep]) @ u[:, keep].T
+    fd = filt @ interaction
+    # Truncated SVD through the eigen-decomposition of (F D)^T (F D):
+    # singular values s = sqrt(eigenvalues), pinv = V S^-2 V^T (F D)^T. Twice
+    # as fast as an SVD here, and exact enough: the kept s^2 are >= rcond^2 =
+    # 1.6e-3 of the largest, far above the float64 rounding of the product.
+    evals, evecs = np.linalg.eigh(fd.T @ fd)
+    keep = evals > rcond**2 * evals.max()
+    v = evecs[:, keep]
+    r0 = (v / evals[keep]) @ (v.T @ fd.T)
     z = command_modes
     proj = np.eye(z.shape[1]) - z.T @ np.linalg.solve(z @ z.T, z)
     return proj @ r0 @ filt, int(keep.sum())

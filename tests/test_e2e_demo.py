@@ -122,3 +122,22 @@ def test_demo_cli_rejects_bad_values(capsys: pytest.CaptureFixture[str], tmp_pat
     assert main(["--model", str(tmp_path / "none.onnx"), "--out", str(tmp_path)]) == 2
     assert "--model" in capsys.readouterr().err
     assert sys.executable  # the children run with this interpreter
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_and_leaves_no_children(tmp_path: Path) -> None:
+    import subprocess
+
+    out = tmp_path / "demo"
+    r = subprocess.run(
+        [sys.executable, "-m", "sim_bench.demo", "--duration-s", "30", "--open-s", "5",
+         "--no-watch", "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "loop closed" in r.stderr and "wrote" in r.stderr
+    assert (out / "closed_loop.png").stat().st_size > 10_000
+    assert (out / "truth.csv").read_text().count("\n") > 20
+    assert "background_built" in (out / "daemon.log").read_text()
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert left.stdout.strip() == "", f"children left running: {left.stdout}"

@@ -48,8 +48,8 @@ def replay_through_daemon(
     model: Path | None,
     rate_hz: float,
     timeout_s: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Replay ``ramp`` into a daemon; returns (true focus, estimate) of the accepted frames."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Replay ``ramp`` into a daemon; returns (true focus, estimate, seq) of accepted frames."""
     frames = directory_frames(ramp)
     truth = [f.focus_nm for f in frames]
     n_bg = sum(f.n_frames for f in split_directory(ramp)[0])
@@ -102,10 +102,11 @@ def replay_through_daemon(
         sub.close(0)
         ctx.term()
     ok = [m for m in got.values() if m.accepted and m.estimate_nm is not None]
-    assert len(ok) >= 0.95 * n_obj, f"{len(ok)} of {n_obj} object frames accepted"
+    reasons = sorted({str(m.reason) for m in got.values() if not m.accepted})
+    assert len(ok) >= 0.95 * n_obj, f"{len(ok)} of {n_obj} accepted; rejected for {reasons}"
     true = np.array([truth[m.frame_seq] for m in ok], dtype=np.float64)
     est = np.array([m.estimate_nm for m in ok], dtype=np.float64)
-    return true, est
+    return true, est, np.array([m.frame_seq for m in ok], dtype=np.int64)
 
 
 def test_replayed_oracle_ramp_is_followed(tmp_path: Path) -> None:
@@ -113,18 +114,27 @@ def test_replayed_oracle_ramp_is_followed(tmp_path: Path) -> None:
     ramp.mkdir()
     steps = np.arange(-300.0, 301.0, 50.0)
     _oracle_ramp(ramp, steps, shots=10)
-    true, est = replay_through_daemon(
-        tmp_path,
-        ramp,
-        model=write_oracle_model(tmp_path / "oracle.onnx"),
-        rate_hz=200.0,
-        timeout_s=60.0,
+    model = write_oracle_model(tmp_path / "oracle.onnx")
+    true, est, seq = replay_through_daemon(
+        tmp_path, ramp, model=model, rate_hz=200.0, timeout_s=60.0
     )
     assert np.corrcoef(true, est)[0, 1] > 0.99
     slope = np.polyfit(true, est, 1)[0]
     assert 0.95 < slope < 1.05
     # the master background was built from the replayed background file first
     assert "background_built" in (tmp_path / "daemon.log").read_text()
+    # offline estimation (same preprocessing, same master) gives the daemon's numbers:
+    # object row i of the CSV is frame seq 20 + i (the 20 backgrounds go first)
+    out = tmp_path / "offline.csv"
+    r = subprocess.run(
+        [sys.executable, "-m", "service.cli", "estimate", str(ramp), "--model", str(model),
+         "--out", str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    offline = np.loadtxt(out, delimiter=",", skiprows=1, usecols=(2, 4))
+    np.testing.assert_allclose(est, offline[seq - 20, 0], atol=0.01)
+    np.testing.assert_array_equal(true, offline[seq - 20, 1])
 
 
 def _shipped_model_name() -> str:
@@ -147,7 +157,7 @@ def test_replayed_t1_ramp_is_followed_by_the_s4_model(tmp_path: Path) -> None:
          "--quiet"],
         cwd=REPO, check=True, timeout=3000,
     )  # fmt: skip
-    true, est = replay_through_daemon(tmp_path, ramp, model=None, rate_hz=100.0, timeout_s=600.0)
+    true, est, _ = replay_through_daemon(tmp_path, ramp, model=None, rate_hz=100.0, timeout_s=600.0)
     # the paper's on-bench scoring: one value per focus step (the mean of its shots)
     steps = np.unique(true)
     step_mean = np.array([est[true == s].mean() for s in steps])

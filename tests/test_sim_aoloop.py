@@ -10,7 +10,7 @@ import numpy.typing as npt
 import pytest
 from pydantic import ValidationError
 
-from sim_bench.aoloop import AOLoop, AOLoopConfig, slope_noise_rad, time_loop
+from sim_bench.aoloop import AOLoop, AOLoopConfig, calibrate, slope_noise_rad, time_loop
 from sim_bench.atmosphere import AtmosphereConfig, LayeredAtmosphere
 from sim_bench.dm import DeformableMirror
 from sim_bench.pupil import Pupil, keck_pupil
@@ -136,6 +136,7 @@ def test_reconstructor_inverts_dm_shapes_and_ignores_low_orders(run: ClosedLoopR
 
 def test_lag_one_applies_a_measurement_two_steps_later() -> None:
     pupil = keck_pupil(n_px=80)
+    calibration = calibrate(AOLoopConfig(), pupil)  # shared: lag is not part of it
     for lag, first_nonzero in ((0, 1), (1, 2), (3, 4)):
         atm = LayeredAtmosphere(
             AtmosphereConfig(), pupil_px=80, pixel_m=pupil.pixel_m, rng=np.random.default_rng(0)
@@ -145,6 +146,7 @@ def test_lag_one_applies_a_measurement_two_steps_later() -> None:
             atmosphere=atm,
             pupil=pupil,
             rng=np.random.default_rng(0),
+            calibration=calibration,
         )
         # commands_m after k steps are the commands the DM holds at step k.
         held: list[bool] = []
@@ -153,6 +155,28 @@ def test_lag_one_applies_a_measurement_two_steps_later() -> None:
             loop.step()
         held.append(bool(np.any(loop.commands_m != 0)))
         assert held.index(True) == first_nonzero
+
+
+def test_calibration_is_checked_against_config_and_pupil() -> None:
+    pupil = keck_pupil(n_px=80)
+    calibration = calibrate(AOLoopConfig(), pupil)
+    atm = LayeredAtmosphere(
+        AtmosphereConfig(), pupil_px=80, pixel_m=pupil.pixel_m, rng=np.random.default_rng(0)
+    )
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="svd_rcond"):
+        AOLoop(
+            AOLoopConfig(svd_rcond=0.1),
+            atmosphere=atm,
+            pupil=pupil,
+            rng=rng,
+            calibration=calibration,
+        )
+    other = Pupil(
+        amplitude=np.ones((80, 80), np.float32), pixel_m=pupil.pixel_m, diameter_m=pupil.diameter_m
+    )
+    with pytest.raises(ValueError, match="another pupil"):
+        AOLoop(AOLoopConfig(), atmosphere=atm, pupil=other, rng=rng, calibration=calibration)
 
 
 def test_slope_noise_follows_the_photon_budget() -> None:
@@ -177,7 +201,7 @@ def test_closed_loop_residual_rms_is_in_the_error_budget(run: ClosedLoopRun) -> 
     # 0.165 m); aliasing 40-60 nm; servo lag (f_G = 43 Hz at 500 nm vs a
     # ~40 Hz error-rejection bandwidth, only partly within the DM's band)
     # 40-85 nm; photon noise at magnitude 8, 20-30 nm. In quadrature: 120-160 nm;
-    # the test allows 105-175 nm. Measured: 137 nm.
+    # the test allows 105-175 nm. Measured: 134-137 nm (3 seeds, 900 steps).
     w = run.pupil.amplitude
     proj = ModeProjector(basis=zernike_basis([1, 2, 3, 4], n_px=N_PX), weights=w)
     closed = weighted_rms(proj.remove(run.residual_m[SETTLE:]), w)
@@ -209,7 +233,7 @@ def test_focus_is_left_uncorrected(run: ClosedLoopRun) -> None:
 def test_long_exposure_strehl_matches_marechal(run: ClosedLoopRun) -> None:
     # H-band PSF of the focus-free residual, 2x zero-padded FFT, 40 frames
     # spread over the run. Marechal exp(-(2 pi sigma / lambda)^2) with the
-    # mean phase variance; measured ratio 1.01, tolerance 8 %.
+    # mean phase variance; measured ratio 1.002-1.005 (3 seeds), tolerance 4 %.
     w = run.pupil.amplitude.astype(np.float64)
     proj = ModeProjector(basis=zernike_basis([1, 2, 3, 4], n_px=N_PX), weights=w)
     frames = proj.remove(run.residual_m[SETTLE::10].astype(np.float64))
@@ -223,7 +247,7 @@ def test_long_exposure_strehl_matches_marechal(run: ClosedLoopRun) -> None:
     sigma2_rad2 = (2 * np.pi * weighted_rms(frames, w) / H_BAND_M) ** 2
     marechal = math.exp(-sigma2_rad2)
     assert 0.3 < strehl < 0.9  # a partially corrected H-band PSF
-    assert strehl == pytest.approx(marechal, rel=0.08)
+    assert strehl == pytest.approx(marechal, rel=0.04)
 
 
 def test_time_loop_measures_a_positive_time_per_step() -> None:

@@ -220,3 +220,18 @@ def test_time_must_not_go_back_and_series_matches_single_calls() -> None:
         a.opd_m(0.1)
     # OPD is metres at every wavelength: r0 = 0.165 m over 11 m gives ~um RMS.
     assert 0.3e-6 < float(np.std(series[0])) < 5e-6
+
+
+def test_long_run_stays_stationary() -> None:
+    # 30,000 px (1.4 km at 48 px) of extension: the screen neither decays nor
+    # grows. The last 100 of 200 windows, 150 px apart, keep the von Karman
+    # structure function within 15 % at 2-16 px.
+    n = 48
+    pixel_m = D_M / n
+    atm = LayeredAtmosphere(
+        one_layer(150 * pixel_m, 0.0), pupil_px=n, pixel_m=pixel_m, rng=np.random.default_rng(21)
+    )
+    to_rad = 2 * math.pi / 500e-9
+    late = [structure_function(atm.opd_m(float(k)) * to_rad) for k in range(200)][100:]
+    theory = von_karman_structure_function(LAGS_PX * pixel_m, r0_m=0.165, L0_m=75.0)
+    np.testing.assert_allclose(np.mean(late, axis=0)[1:] / theory[1:], 1.0, atol=0.15)

@@ -22,7 +22,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data-root", type=Path, help="directory holding one data set per scenario")
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights")
     p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, history)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument(
+        "--resume", action="store_true",
+        help="continue from OUT/last.pt if it exists (else start afresh)",
+    )  # fmt: skip
     p.add_argument("--epochs", type=int, default=40, help="epochs per stage (default 40)")
     p.add_argument("--seed", type=int, default=0, help="torch/numpy seed (default 0)")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the batch split")
@@ -74,8 +77,6 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--data: {d} ({name}) is not a directory")
     if args.init is not None and not args.init.is_file():
         raise UserError(f"--init: {args.init} does not exist")
-    if args.resume and not (args.out / "last.pt").exists() and len(stages) == 1:
-        raise UserError(f"--resume: {args.out / 'last.pt'} does not exist")
     try:
         train_config = TrainConfig(
             epochs=args.epochs,
