@@ -104,8 +104,8 @@ def write_report(
     out.mkdir(parents=True, exist_ok=True)
     s = ev.scores
     title = (
-        f"{label}: model {meta.name} ({meta.scenario}); "
-        f"R$^2$ {s.r2:.3f}, RMSE {s.rmse_nm:.1f} nm (mean-removed {s.rmse_mean_removed_nm:.1f})"
+        f"{label}: model {meta.name}\n"
+        f"R$^2$ {s.r2:.3f}, RMSE {s.rmse_nm:.1f} nm (mean removed: {s.rmse_mean_removed_nm:.1f} nm)"
     )
     plot_prediction(
         ev.true_nm, ev.pred_nm, out / f"eval_{label}_prediction.png",

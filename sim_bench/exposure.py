@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from service.fitsfiles import FileHeader
 from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M, sodium_focus_nm
-from sim_bench.aoloop import AOLoop
+from sim_bench.aoloop import AOLoop, AOLoopConfig, LoopCalibration, calibrate
 from sim_bench.atmosphere import LayeredAtmosphere
 from sim_bench.detector import read_out
 from sim_bench.propagation import MFTPropagator
@@ -64,6 +64,17 @@ def shared_pupil(n_px: int) -> Pupil:
     return pupil
 
 
+@functools.lru_cache(maxsize=8)
+def shared_calibration(config: AOLoopConfig, n_px: int) -> LoopCalibration:
+    """The loop calibration for the shared pupil, built once per process.
+
+    The interaction matrix and reconstructor depend only on the AO
+    configuration and the pupil (no randomness), and building them costs
+    0.1-1 s, comparable to simulating a whole batch: cache them.
+    """
+    return calibrate(config, shared_pupil(n_px))
+
+
 class LoopResidual:
     """Residuals of the closed AO loop (:class:`sim_bench.aoloop.AOLoop`) on a fresh atmosphere."""
 
@@ -72,7 +83,12 @@ class LoopResidual:
         atmosphere = LayeredAtmosphere(
             config.atmosphere, pupil_px=pupil.n_px, pixel_m=pupil.pixel_m, rng=atm_rng
         )
-        self._loop = AOLoop(config.ao, atmosphere=atmosphere, pupil=pupil, rng=wfs_rng)
+        calibration = (
+            shared_calibration(config.ao, pupil.n_px) if pupil is shared_pupil(pupil.n_px) else None
+        )
+        self._loop = AOLoop(
+            config.ao, atmosphere=atmosphere, pupil=pupil, rng=wfs_rng, calibration=calibration
+        )
 
     def next_steps(self, n_steps: int) -> npt.NDArray[np.float32]:
         """``(n_steps, n, n)`` residual OPD (m) of the next loop steps."""

@@ -91,7 +91,7 @@ def test_psd_and_covariance_agree_with_kolmogorov_limit() -> None:
 def test_fft_screen_structure_function_matches_von_karman() -> None:
     # 80 screens of 64 px (17 cm pixels). Measured ratios to theory: 0.92 at
     # 1 px (power above the grid's Nyquist frequency is missing, as in any
-    # sampled screen), 0.98-1.03 at 2-16 px with ~2 % standard error.
+    # sampled screen), 0.99-1.03 at 2-16 px with ~2 % standard error.
     rng = np.random.default_rng(11)
     n, pixel_m = 64, D_M / 64
     acc = np.zeros(LAGS_PX.size)
@@ -106,8 +106,9 @@ def test_fft_screen_structure_function_matches_von_karman() -> None:
 
 def test_low_order_zernike_variances_include_the_outer_scale() -> None:
     # Tilt variance with L0 = 75 m is 0.128 (D/r0)^(5/3), 3.5x below Kolmogorov's
-    # 0.448; focus/astigmatism 0.0205 vs 0.0232. 150 screens give ~6 % (tilt) and
-    # ~5 % (n = 2) standard errors; the tolerance is 20 %.
+    # 0.448; focus/astigmatism 0.0205 vs 0.0232. Measured ratios to theory for 8
+    # seeds of 300 screens: tilt 0.87-1.04, n = 2 0.88-1.05 (this seed: 1.04,
+    # 0.88); the tolerance is 20 %.
     rng = np.random.default_rng(5)
     n = 64
     r0_m = 0.165
@@ -117,7 +118,7 @@ def test_low_order_zernike_variances_include_the_outer_scale() -> None:
     coeffs = np.array(
         [
             proj.coefficients(fft_phase_screen(rng, n_px=n, pixel_m=D_M / n, r0_m=r0_m, L0_m=75.0))
-            for _ in range(150)
+            for _ in range(300)
         ]
     )
     tilt = np.mean(coeffs[:, 1:3] ** 2)
@@ -134,7 +135,8 @@ def test_low_order_zernike_variances_include_the_outer_scale() -> None:
 def test_extended_screen_structure_function(direction_rad: float) -> None:
     # Sample the autoregressive extension far beyond the initial screen, at
     # integer-pixel shifts (no interpolation): 120 windows 40 px apart. Measured
-    # ratios 0.99-1.07 (1 px to 16 px) along x; the tolerance is 12 %.
+    # ratios 1.00-1.02 (direction 0) and 1.01-1.04 (pi/4) at 1-16 px; the
+    # tolerance is 12 %.
     rng = np.random.default_rng(7)
     n = 48
     pixel_m = D_M / n
@@ -223,9 +225,9 @@ def test_time_must_not_go_back_and_series_matches_single_calls() -> None:
 
 
 def test_long_run_stays_stationary() -> None:
-    # 30,000 px (1.4 km at 48 px) of extension: the screen neither decays nor
-    # grows. The last 100 of 200 windows, 150 px apart, keep the von Karman
-    # structure function within 15 % at 2-16 px.
+    # 30,000 px (6.8 km at 23 cm pixels) of extension: the screen neither
+    # decays nor grows. The last 100 of 200 windows, 150 px apart, keep the
+    # von Karman structure function within 15 % at 2-16 px (measured 1.02).
     n = 48
     pixel_m = D_M / n
     atm = LayeredAtmosphere(
