@@ -7,7 +7,12 @@ the 180 degree rotation leave cos 2 theta unchanged, so they keep the label;
 a transpose or a 90 degree rotation maps cos 2 theta to -cos 2 theta, which
 looks like the opposite focus, so they are never used. Besides the allowed
 flips: sub-pixel shifts (the window centre is only good to a pixel), flux
-scaling, and extra Gaussian read noise for the noisy scenarios.
+scaling, extra Gaussian read noise for the noisy scenarios, and the "fainter
+star" transform: scale the star's signal down by up to ``faint_max_mag``
+magnitudes and add the photon and read noise that the fainter star would
+have had on top of what the frame already carries, so that a model trained
+on one magnitude sees the noise of fainter ones, consistently with the
+scenario's detector (gain, read noise).
 
 Batched torch operations on ``(n, 1, w, w)`` windows; the random generator
 is injected.
@@ -36,6 +41,14 @@ class AugmentConfig(BaseModel):
         Maximum standard deviation of added Gaussian noise, ADU (0 for
         noiseless scenarios; for noisy ones a fraction of the read noise, so
         the data stay consistent with the scenario).
+    faint_probability
+        Fraction of windows made fainter (only where the data are noisy).
+    faint_max_mag
+        Largest magnitude offset of the fainter-star transform.
+    read_noise_adu
+        The data's read noise, ADU (0: noiseless data, no fainter-star transform).
+    gain_e_per_adu
+        The data's gain, e-/ADU (photon variance in ADU^2 is signal_adu / gain).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -44,6 +57,10 @@ class AugmentConfig(BaseModel):
     shift_px: float = Field(default=0.0, ge=0, le=2)
     flux_scale: tuple[float, float] = (0.8, 1.25)
     extra_read_noise_adu: float = Field(default=0.0, ge=0)
+    faint_probability: float = Field(default=0.5, ge=0, le=1)
+    faint_max_mag: float = Field(default=2.5, ge=0, le=5)
+    read_noise_adu: float = Field(default=0.0, ge=0)
+    gain_e_per_adu: float = Field(default=1.0, gt=0)
 
 
 def flip_x(x: Tensor) -> Tensor:
@@ -84,6 +101,21 @@ def subpixel_shift(x: Tensor, shift_yx_px: Tensor) -> Tensor:
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+def fainter(
+    x: Tensor, scale: Tensor, *, read_noise_adu: float, gain_e_per_adu: float, noise: Tensor
+) -> Tensor:
+    """The window of a star ``scale`` (<= 1) times as bright, with consistent noise.
+
+    ``x`` already holds photon noise of variance ``signal / gain`` and read
+    noise ``read_noise_adu``; after scaling both shrink, so the missing
+    variance ``s (1 - s) signal / gain + (1 - s^2) rn^2`` is added (``noise``
+    is standard normal, same shape as ``x``).
+    """
+    s = scale.view(-1, 1, 1, 1)
+    var = s * (1.0 - s) * x.clamp(min=0.0) / gain_e_per_adu + (1.0 - s**2) * read_noise_adu**2
+    return s * x + var.sqrt() * noise
+
+
 def augment(x: Tensor, config: AugmentConfig, generator: torch.Generator) -> Tensor:
     """One random augmentation per window of ``x`` ``(n, 1, w, w)``; labels unchanged."""
     n = x.shape[0]
@@ -100,6 +132,16 @@ def augment(x: Tensor, config: AugmentConfig, generator: torch.Generator) -> Ten
     if config.shift_px > 0:
         shift = (uniform(n, 2) * 2.0 - 1.0) * config.shift_px
         out = subpixel_shift(out, shift)
+    if config.faint_probability > 0 and config.read_noise_adu > 0 and config.faint_max_mag > 0:
+        dm = uniform(n) * config.faint_max_mag
+        dm = torch.where(uniform(n) < config.faint_probability, dm, torch.zeros_like(dm))
+        out = fainter(
+            out,
+            10.0 ** (-0.4 * dm),
+            read_noise_adu=config.read_noise_adu,
+            gain_e_per_adu=config.gain_e_per_adu,
+            noise=torch.randn(out.shape, generator=generator, dtype=x.dtype),
+        )
     lo, hi = config.flux_scale
     if hi > lo:
         # log-uniform, so that the scale is symmetric about 1

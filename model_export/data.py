@@ -56,6 +56,8 @@ class Dataset:
         Camera of the data set.
     read_noise_adu
         Read noise of the camera, ADU (0 for noiseless scenarios).
+    gain_e_per_adu
+        Gain of the camera, e-/ADU.
     scenario
         ``SCENARIO`` header keyword, if the writer gave one.
     source
@@ -70,6 +72,7 @@ class Dataset:
     band: str
     pixscale_arcsec: float
     read_noise_adu: float = 0.0
+    gain_e_per_adu: float = 1.0
     scenario: str | None = None
     source: str = ""
 
@@ -87,6 +90,7 @@ class Dataset:
             band=self.band,
             pixscale_arcsec=self.pixscale_arcsec,
             read_noise_adu=self.read_noise_adu,
+            gain_e_per_adu=self.gain_e_per_adu,
             scenario=self.scenario,
             source=self.source,
         )
@@ -173,6 +177,7 @@ def load_dataset(
         band=band,
         pixscale_arcsec=float(pixscale),
         read_noise_adu=float(rdn_adu),
+        gain_e_per_adu=float(h.gain_e_per_adu or 1.0),
         scenario=str(scen).strip() if scen is not None else None,
         source=str(d.resolve()),
     )

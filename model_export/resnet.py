@@ -39,7 +39,8 @@ class ResNetConfig(BaseModel):
         multiplies back so that it outputs nm RMS.
     flux_floor
         Lower clamp of the window's total flux (ADU) before dividing, so that
-        an empty window cannot produce inf or NaN.
+        an empty or noise-only window cannot blow up the activations (and the
+        batch-norm statistics); 50 ADU is a sixth of an S8 (H = 15) star.
     input_scale
         Fixed factor applied after flux normalisation, so that a window of
         ``w * w`` pixels has pixel values of order one.
@@ -53,7 +54,7 @@ class ResNetConfig(BaseModel):
     dropout: float = Field(default=0.05, ge=0.0, lt=1.0)
     n_outputs: int = Field(default=1, ge=1, le=2)
     target_scale_nm: float = Field(default=1000.0, gt=0)
-    flux_floor: float = Field(default=1.0, gt=0)
+    flux_floor: float = Field(default=50.0, gt=0)
     input_scale: float = Field(default=100.0, gt=0)
 
 

@@ -75,7 +75,11 @@ def run_stage(
         model = resnet18_focus(resnet_config)
     # The added noise follows each stage's data (0 for noiseless scenarios).
     augment_config = (augment_config or AugmentConfig()).model_copy(
-        update={"extra_read_noise_adu": extra_noise_fraction * ds.read_noise_adu}
+        update={
+            "extra_read_noise_adu": extra_noise_fraction * ds.read_noise_adu,
+            "read_noise_adu": ds.read_noise_adu,
+            "gain_e_per_adu": ds.gain_e_per_adu,
+        }
     )
     data_entry = {
         "scenario": scenario,

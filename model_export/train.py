@@ -61,6 +61,10 @@ class TrainConfig(BaseModel):
         Seeds torch (init, dropout, shuffling, augmentation) and numpy.
     threads
         ``torch.set_num_threads``: the machine has 2 cores.
+    bn_batches
+        Batches of augmented training windows over which the batch-norm
+        statistics are re-estimated after each epoch (0: keep the running
+        averages).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -75,6 +79,7 @@ class TrainConfig(BaseModel):
     patience: int = Field(default=0, ge=0)
     seed: int = 0
     threads: int = Field(default=2, ge=1)
+    bn_batches: int = Field(default=32, ge=0)
 
 
 @dataclass(frozen=True)
@@ -123,6 +128,38 @@ def _loss(pred: torch.Tensor, y: torch.Tensor, config: TrainConfig) -> torch.Ten
     if config.loss == "mse":
         return F.mse_loss(pred, y)
     return F.huber_loss(pred, y, delta=config.huber_delta)
+
+
+def recompute_batchnorm(
+    model: FocusResNet,
+    x_train: torch.Tensor,
+    *,
+    n_batches: int,
+    batch_size: int,
+    augment_config: AugmentConfig,
+    generator: torch.Generator,
+) -> None:
+    """Re-estimate every batch norm's statistics as plain averages ("precise BN").
+
+    The exponential running averages follow the last few batches; when the
+    augmentation mixes noise levels (the fainter-star transform), they
+    fluctuate from batch to batch and the eval-mode output with them. An
+    equal-weight average over many augmented batches is the population
+    statistic the network was trained against.
+    """
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative moving average: equal weight per batch
+    model.train()
+    with torch.no_grad():
+        for _ in range(n_batches):
+            idx = torch.randint(0, x_train.shape[0], (batch_size,), generator=generator)
+            model.forward_scaled(augment(x_train[idx], augment_config, generator))
+    for m, mom in zip(bns, saved, strict=True):
+        m.momentum = mom
+    model.eval()
 
 
 def _save(obj: dict[str, Any], path: Path) -> None:
@@ -224,6 +261,15 @@ def train(
             opt.step()
             total += float(loss.detach()) * idx.numel()
             count += idx.numel()
+        if config.bn_batches:
+            recompute_batchnorm(
+                model,
+                x_train,
+                n_batches=config.bn_batches,
+                batch_size=config.batch_size,
+                augment_config=augment_config,
+                generator=gen,
+            )
         pred_val = predict(model, val_ds.windows) / mcfg.target_scale_nm
         val_loss = float(_loss(torch.from_numpy(pred_val), torch.from_numpy(y_val), config))
         val_rmse = float(np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2)))

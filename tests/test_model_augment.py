@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+import pytest
 import torch
 
 from model_export.augment import (
@@ -70,3 +71,33 @@ def test_subpixel_shift_moves_the_centroid() -> None:
     c0 = (img[0, 0].numpy().sum(axis=0) * x).sum() / img.sum().item()
     c1 = (out.sum(axis=0) * x).sum() / out.sum()
     assert abs((c1 - c0) - 0.5) < 0.02
+
+
+def test_fainter_star_has_the_noise_of_a_fainter_star() -> None:
+    # A flat 400 e- signal seen with photon noise and 5 e- read noise, gain 2 e-/ADU,
+    # made 1.5 mag fainter, must have the variance of the fainter star's frame.
+    from model_export.augment import fainter
+
+    gen = torch.Generator().manual_seed(0)
+    gain, rn_e, signal_e, n = 2.0, 5.0, 400.0, 200_000
+    frame_e = torch.poisson(torch.full((n, 1, 1, 1), signal_e), generator=gen)
+    frame_e = frame_e + rn_e * torch.randn(frame_e.shape, generator=gen)
+    frame_adu = frame_e / gain
+    s = torch.full((n,), 10.0 ** (-0.4 * 1.5))
+    out = fainter(
+        frame_adu,
+        s,
+        read_noise_adu=rn_e / gain,
+        gain_e_per_adu=gain,
+        noise=torch.randn(frame_adu.shape, generator=gen),
+    )
+    expected_var_adu = (s[0] * signal_e + rn_e**2) / gain**2
+    assert float(out.mean()) == pytest.approx(float(s[0]) * signal_e / gain, rel=0.01)
+    assert float(out.var()) == pytest.approx(float(expected_var_adu), rel=0.03)
+
+
+def test_fainter_augmentation_only_for_noisy_data() -> None:
+    x = as_tensor(psf(300.0) * 1e4).repeat(4, 1, 1, 1)
+    cfg = AugmentConfig(flips=False, flux_scale=(1.0, 1.0), faint_probability=1.0)
+    out = augment(x, cfg, torch.Generator().manual_seed(0))
+    assert torch.equal(out, x)  # read_noise_adu = 0: noiseless data stay noiseless

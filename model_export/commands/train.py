@@ -47,6 +47,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--extra-noise", type=float, default=0.5,
         help="max added Gaussian noise, as a fraction of the data's read noise (default 0.5)",
     )  # fmt: skip
+    p.add_argument(
+        "--faint", type=float, default=0.5,
+        help="fraction of windows made up to --faint-mag fainter, with consistent noise "
+        "(noisy data only; default 0.5)",
+    )  # fmt: skip
+    p.add_argument("--faint-mag", type=float, default=2.5, help="max magnitude offset (2.5)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.set_defaults(func=run)
 
@@ -89,7 +95,12 @@ def run(args: argparse.Namespace) -> int:
         )
         resnet_config = ResNetConfig(width=args.width, dropout=args.dropout, n_outputs=args.outputs)
         split_config = SplitConfig(seed=args.split_seed)
-        augment_config = AugmentConfig(flips=not args.no_flips, shift_px=args.shift_px)
+        augment_config = AugmentConfig(
+            flips=not args.no_flips,
+            shift_px=args.shift_px,
+            faint_probability=args.faint,
+            faint_max_mag=args.faint_mag,
+        )
         if args.extra_noise < 0:
             raise UserError(f"--extra-noise must be >= 0, got {args.extra_noise}")
     except ValidationError as exc:
