@@ -35,6 +35,11 @@ class AugmentConfig(BaseModel):
         Random x-flip and y-flip (their product is the 180 degree rotation).
     shift_px
         Maximum sub-pixel shift along each axis, pixels (bilinear).
+    int_shift_px
+        Maximum whole-pixel shift of the window along each axis (zero fill,
+        exact: no interpolation). Faint stars are centred less well by
+        :func:`service.window.find_star`, so the model must tolerate windows
+        a few pixels off the star.
     flux_scale
         Range of the random flux factor.
     extra_read_noise_adu
@@ -55,10 +60,11 @@ class AugmentConfig(BaseModel):
 
     flips: bool = True
     shift_px: float = Field(default=0.0, ge=0, le=2)
+    int_shift_px: int = Field(default=2, ge=0, le=8)
     flux_scale: tuple[float, float] = (0.8, 1.25)
     extra_read_noise_adu: float = Field(default=0.0, ge=0)
     faint_probability: float = Field(default=0.5, ge=0, le=1)
-    faint_max_mag: float = Field(default=2.5, ge=0, le=5)
+    faint_max_mag: float = Field(default=2.0, ge=0, le=5)
     read_noise_adu: float = Field(default=0.0, ge=0)
     gain_e_per_adu: float = Field(default=1.0, gt=0)
 
@@ -85,6 +91,20 @@ def transpose(x: Tensor) -> Tensor:
 
 ALLOWED_TRANSFORMS = (flip_x, flip_y, rotate_180)
 FORBIDDEN_TRANSFORMS = (transpose,)
+
+
+def integer_shift(x: Tensor, shift_yx_px: Tensor) -> Tensor:
+    """Shift each window by whole pixels ``shift_yx_px[i] = (dy, dx)``, zero fill."""
+    n, _, h, w = x.shape
+    k = int(shift_yx_px.abs().max()) if shift_yx_px.numel() else 0
+    if k == 0:
+        return x
+    padded = F.pad(x, (k, k, k, k))
+    out = torch.empty_like(x)
+    for i in range(n):
+        dy, dx = int(shift_yx_px[i, 0]), int(shift_yx_px[i, 1])
+        out[i] = padded[i, :, k - dy : k - dy + h, k - dx : k - dx + w]
+    return out
 
 
 def subpixel_shift(x: Tensor, shift_yx_px: Tensor) -> Tensor:
@@ -129,6 +149,10 @@ def augment(x: Tensor, config: AugmentConfig, generator: torch.Generator) -> Ten
         fy = (uniform(n) < 0.5).view(n, 1, 1, 1)
         out = torch.where(fx, flip_x(out), out)
         out = torch.where(fy, flip_y(out), out)
+    if config.int_shift_px > 0:
+        k = config.int_shift_px
+        steps = torch.randint(-k, k + 1, (n, 2), generator=generator)
+        out = integer_shift(out, steps)
     if config.shift_px > 0:
         shift = (uniform(n, 2) * 2.0 - 1.0) * config.shift_px
         out = subpixel_shift(out, shift)

@@ -152,6 +152,8 @@ def run_benchmark(
     progress
         Called with a short message before each measurement.
     """
+    # Load from other processes skews every figure on a shared machine: record it.
+    load_before = os.getloadavg()[0]
     full_cfg = override(scenario_config, bench.steps, bench.pupil_px)
     n_exp = int(full_cfg.exposures_per_batch)
     full = functools.partial(time_batch, batch_fn, full_cfg, 1)
@@ -193,6 +195,8 @@ def run_benchmark(
         "scenario": bench.scenario,
         "cores": os.cpu_count(),
         "usable_cores": usable_cores(),
+        "load_average_1min_before": load_before,
+        "load_average_1min_after": os.getloadavg()[0],
         "workers": bench.workers,
         "blas_threads_per_worker": 1,
         "repeats": bench.repeats,

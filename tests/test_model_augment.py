@@ -98,6 +98,17 @@ def test_fainter_star_has_the_noise_of_a_fainter_star() -> None:
 
 def test_fainter_augmentation_only_for_noisy_data() -> None:
     x = as_tensor(psf(300.0) * 1e4).repeat(4, 1, 1, 1)
-    cfg = AugmentConfig(flips=False, flux_scale=(1.0, 1.0), faint_probability=1.0)
+    cfg = AugmentConfig(flips=False, int_shift_px=0, flux_scale=(1.0, 1.0), faint_probability=1.0)
     out = augment(x, cfg, torch.Generator().manual_seed(0))
     assert torch.equal(out, x)  # read_noise_adu = 0: noiseless data stay noiseless
+
+
+def test_integer_shift_moves_by_whole_pixels_with_zero_fill() -> None:
+    from model_export.augment import integer_shift
+
+    x = torch.arange(25.0).view(1, 1, 5, 5).repeat(2, 1, 1, 1)
+    out = integer_shift(x, torch.tensor([[1, -2], [0, 0]]))
+    # content moves down by 1 and left by 2: out[y, x] = in[y - 1, x + 2]
+    assert torch.equal(out[0, 0, 1:, :3], x[0, 0, :4, 2:])
+    assert torch.all(out[0, 0, 0] == 0) and torch.all(out[0, 0, :, 3:] == 0)
+    assert torch.equal(out[1], x[1])

@@ -42,6 +42,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="max random sub-pixel shift, px (bilinear; 0 = off, the default: interpolation "
         "blurs undersampled PSFs, which mimics focus)",
     )  # fmt: skip
+    p.add_argument(
+        "--int-shift-px", type=int, default=2,
+        help="max whole-pixel window shift, px (default 2; faint stars are centred worse)",
+    )  # fmt: skip
     p.add_argument("--no-flips", action="store_true", help="disable the x/y flips")
     p.add_argument(
         "--extra-noise", type=float, default=0.5,
@@ -52,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="fraction of windows made up to --faint-mag fainter, with consistent noise "
         "(noisy data only; default 0.5)",
     )  # fmt: skip
-    p.add_argument("--faint-mag", type=float, default=2.5, help="max magnitude offset (2.5)")
+    p.add_argument("--faint-mag", type=float, default=2.0, help="max magnitude offset (2.0)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.set_defaults(func=run)
 
@@ -98,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         augment_config = AugmentConfig(
             flips=not args.no_flips,
             shift_px=args.shift_px,
+            int_shift_px=args.int_shift_px,
             faint_probability=args.faint,
             faint_max_mag=args.faint_mag,
         )
