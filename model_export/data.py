@@ -29,6 +29,21 @@ WINDOW_NYQUIST_PX = 48
 NYQUIST_LIMIT_ARCSEC = 0.03
 
 
+def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
+    """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
+    import json
+
+    for name in ("dataset.json", "ramp.json"):
+        path = Path(directory) / name
+        if path.is_file():
+            try:
+                seed = json.loads(path.read_text()).get("seed")
+            except (OSError, ValueError):
+                return None
+            return int(seed) if isinstance(seed, int) else None
+    return None
+
+
 def default_window_px(pixscale_arcsec: float) -> int:
     """The model window for a detector pixel scale (arcsec/px)."""
     if pixscale_arcsec < NYQUIST_LIMIT_ARCSEC:

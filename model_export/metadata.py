@@ -8,6 +8,16 @@ from typing import Any
 from service.model_meta import ModelMetadata
 
 
+def _dataset_seed(entry: dict[str, Any]) -> int | None:
+    """The ``--seed`` a training data set was generated with (its manifest's)."""
+    seed = entry.get("dataset_seed")
+    if seed is None:
+        from model_export.data import manifest_seed
+
+        seed = manifest_seed(entry["source"])
+    return None if seed is None else int(seed)
+
+
 def metadata_from_checkpoint(
     ckpt: dict[str, Any],
     *,
@@ -24,6 +34,7 @@ def metadata_from_checkpoint(
     outputs = ("focus_nm", "astig_nm")[:n_out]
     last = info["data"][-1]
     recipe = {
+        "batch_seeds": sorted({int(s) for entry in info["data"] for s in entry["seeds"]}),
         "architecture": "ResNet18 (BasicBlock [2,2,2,2]), 3x3 stem, flux-normalised input",
         "resnet": ckpt["resnet_config"],
         "train": ckpt["train_config"],
@@ -42,7 +53,8 @@ def metadata_from_checkpoint(
         "test_keys": last["test_keys"],
         **(extra_recipe or {}),
     }
-    seeds = sorted({int(s) for entry in info["data"] for s in entry["seeds"]})
+    found = (_dataset_seed(entry) for entry in info["data"])
+    seeds = sorted({s for s in found if s is not None})
     return ModelMetadata(
         name=name,
         band=info["band"],

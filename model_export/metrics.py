@@ -60,9 +60,20 @@ def remove_mean(true_nm: Array, pred_nm: Array) -> npt.NDArray[np.float64]:
     return p - p.mean() + t.mean()
 
 
+# A "gross" error: a quarter of the sodium half-range; such estimates are
+# usually a sign confusion of a faint, strongly defocused PSF.
+GROSS_ERROR_NM = 250.0
+
+
+def gross_error_fraction(true_nm: Array, pred_nm: Array, limit_nm: float = GROSS_ERROR_NM) -> float:
+    """Fraction of estimates off by more than ``limit_nm``."""
+    t, p = _pair(true_nm, pred_nm)
+    return float(np.mean(np.abs(p - t) > limit_nm))
+
+
 @dataclass(frozen=True)
 class Scores:
-    """R^2, RMSE (nm), bias (nm) and slope, raw and mean-removed."""
+    """R^2, RMSE (nm), bias (nm) and slope, raw and mean-removed; robust extras."""
 
     n: int
     r2: float
@@ -71,6 +82,8 @@ class Scores:
     slope: float
     r2_mean_removed: float
     rmse_mean_removed_nm: float
+    median_abs_error_nm: float
+    gross_error_fraction: float
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -88,6 +101,8 @@ def score(true_nm: Array, pred_nm: Array) -> Scores:
         slope=slope(t, p),
         r2_mean_removed=r2(t, pm),
         rmse_mean_removed_nm=rmse(t, pm),
+        median_abs_error_nm=float(np.median(np.abs(p - t))),
+        gross_error_fraction=gross_error_fraction(t, p),
     )
 
 

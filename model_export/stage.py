@@ -19,7 +19,14 @@ import numpy as np
 import torch
 
 from model_export.augment import AugmentConfig
-from model_export.data import Dataset, SplitConfig, in_batches, load_dataset, split_batches
+from model_export.data import (
+    Dataset,
+    SplitConfig,
+    in_batches,
+    load_dataset,
+    manifest_seed,
+    split_batches,
+)
 from model_export.flops import count_macs
 from model_export.resnet import ResNetConfig, count_parameters, resnet18_focus
 from model_export.train import BEST, LAST, TrainConfig, load_checkpoint, train
@@ -86,6 +93,7 @@ def run_stage(
         "header_scenario": ds.scenario or "",
         "source": ds.source,
         "seeds": sorted({int(s) for s in ds.seed}),
+        "dataset_seed": manifest_seed(data_dir),
         "split": {"train": list(split.train), "val": list(split.val), "test": list(split.test)},
         "train_keys": _keys(train_ds),
         "val_keys": _keys(val_ds),

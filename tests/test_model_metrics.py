@@ -70,3 +70,13 @@ def test_monotonic_range_needs_zero_and_increase() -> None:
         monotonic_range([100.0, 200.0], [1.0, 2.0])
     with pytest.raises(ValueError, match="does not increase"):
         monotonic_range([-100.0, 100.0], [2.0, 1.0])
+
+
+def test_robust_scores_see_through_a_few_gross_errors() -> None:
+    t = np.linspace(-1000, 1000, 100)
+    p = t + 5.0
+    p[:3] = -t[:3]  # three sign confusions
+    s = score(t, p)
+    assert s.gross_error_fraction == pytest.approx(0.03)
+    assert s.median_abs_error_nm == pytest.approx(5.0)
+    assert s.rmse_nm > 100.0

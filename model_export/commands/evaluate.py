@@ -58,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{label}: n={s.n} (excluded {ev.n_excluded} training/validation exposures)  "
         f"R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}  "
-        f"| mean-removed R2 {s.r2_mean_removed:.4f} RMSE {s.rmse_mean_removed_nm:.1f} nm"
+        f"| mean-removed R2 {s.r2_mean_removed:.4f} RMSE {s.rmse_mean_removed_nm:.1f} nm "
+        f"| median |error| {s.median_abs_error_nm:.1f} nm, "
+        f"{100 * s.gross_error_fraction:.2f} % off by > 250 nm"
     )
     if ev.monotonic_range_nm is not None:
         lo, hi = ev.monotonic_range_nm
