@@ -247,6 +247,10 @@ def write_frame_file(
         hdus.append(fits.BinTableHDU.from_columns(cols, name=TABLE_NAME))
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     os.close(fd)
+    # mkstemp creates 0600; give the final file the permissions of a plain open()
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         fits.HDUList(hdus).writeto(tmp, overwrite=True, checksum=True)
         os.replace(tmp, dest)
@@ -265,6 +269,8 @@ def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
             if prim.data is None:
                 raise FitsLayoutError(f"{p.name}: primary HDU holds no image")
             data = np.asarray(prim.data)
+            # FITS is big-endian; hand out native arrays (as for the table)
+            data = data.astype(data.dtype.newbyteorder("="), copy=False)
             header = FileHeader.from_fits(prim.header, p.name)
             table: dict[str, npt.NDArray[Any]] = {}
             if TABLE_NAME in hdul:

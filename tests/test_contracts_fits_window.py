@@ -141,3 +141,15 @@ def test_model_metadata_round_trip_and_validation() -> None:
     with pytest.raises(M.ModelMetadataError, match=r"valid_range_nm|lo < hi"):
         M.parse_metadata({M.METADATA_KEY: M.ModelMetadata.model_construct(**bad).model_dump_json()})
     assert M.model_id("ab" * 32) == "ab" * 6
+
+
+def test_read_gives_native_byte_order_and_plain_permissions(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    p = F.write_frame_file(tmp_path / "f.fits", np.ones((2, 3), np.float32), _hdr())
+    f = F.read_frame_file(p)
+    assert f.data.dtype.isnative and f.data.dtype == np.float32
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
