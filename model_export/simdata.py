@@ -36,11 +36,14 @@ def validity_ramp_config(
     step_nm: float = 50.0,
     shots: int = 10,
 ) -> Any:
-    """A ``sim_bench.ramp.RampConfig`` with ``scenario_name``'s camera and no bench NCPA/offset."""
+    """A ``sim_bench.ramp.RampConfig`` with ``scenario_name``'s camera and no bench NCPA/offset.
+
+    ``scenario_name`` is one of the paper's S1..S8 or ``K4`` (:func:`k_band_scenario`).
+    """
     from sim_bench.ramp import RampConfig
     from sim_bench.scenarios import scenario
 
-    cam = scenario(scenario_name).camera
+    cam = k_band_scenario().camera if scenario_name == "K4" else scenario(scenario_name).camera
     return RampConfig(
         name=f"{scenario_name}-validity",
         camera=cam,

@@ -252,7 +252,9 @@ def write_frame_file(
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)
     try:
-        fits.HDUList(hdus).writeto(tmp, overwrite=True, checksum=True)
+        # No CHECKSUM cards: their comments carry the write time, and the same
+        # seed must give byte-identical files.
+        fits.HDUList(hdus).writeto(tmp, overwrite=True)
         os.replace(tmp, dest)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

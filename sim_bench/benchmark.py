@@ -1,7 +1,7 @@
 """How fast the simulator runs: closed-loop steps and exposures per second.
 
 Every timing runs in spawned worker processes with one BLAS thread each
-(:class:`sim_bench.dataset.Executor`), so "one core" means one core and "all
+(:class:`sim_bench.execution.Executor`), so "one core" means one core and "all
 cores" means one batch per core, as ``sim-bench generate`` runs them.
 
 What is timed (never file I/O):
@@ -30,7 +30,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from sim_bench.dataset import BatchFunction, ExecutionConfig, Executor, usable_cores
+from sim_bench.dataset import BatchFunction
+from sim_bench.execution import ExecutionConfig, Executor, usable_cores
 
 # (config, n_kept_steps, pupil_px) -> the config whose batch keeps that many
 # loop steps after the discarded ones, on that pupil grid.

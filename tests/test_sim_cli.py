@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from service.fitsfiles import read_frame_file, split_directory
+from sim_bench.arguments import resolve_scenario
 from sim_bench.benchmark import BenchConfig, run_benchmark
 from sim_bench.cli import main
-from sim_bench.dataset import DatasetPlan, ExecutionConfig, generate_dataset, resolve_scenario
+from sim_bench.dataset import DatasetPlan, generate_dataset
+from sim_bench.execution import ExecutionConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_sim_dataset import FakeScenario, contents, fake_batch

@@ -19,18 +19,13 @@ import pytest
 from pydantic import BaseModel, ConfigDict
 
 from service.fitsfiles import FileHeader, list_frame_files, read_frame_file, split_directory
-from sim_bench.dataset import (
-    DATASET_MANIFEST,
+from sim_bench.dataset import DATASET_MANIFEST, DatasetPlan, generate_dataset
+from sim_bench.execution import ExecutionConfig, Executor
+from sim_bench.planning import DatasetError, batch_sizes, derive_seed
+from sim_bench.ramp_writer import (
     RAMP_BACKGROUND,
     RAMP_MANIFEST,
-    DatasetError,
-    DatasetPlan,
-    ExecutionConfig,
-    Executor,
     RampPlan,
-    batch_sizes,
-    derive_seed,
-    generate_dataset,
     generate_ramp,
     step_file_name,
 )
@@ -142,6 +137,17 @@ def test_process_pool_output_equals_in_process(tmp_path: Path) -> None:
     with Executor(pool) as ex:
         envs = dict(ex.run([(i, blas_threads_env) for i in range(2)]))
     assert envs == {0: "1", 1: "1"}
+
+
+def test_same_seed_gives_byte_identical_files(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate_dataset(plan(10), a, execution=IN_PROCESS, batch_fn=fake_batch)
+    time.sleep(1.1)  # anything stamped with the write time would now differ
+    generate_dataset(plan(10), b, execution=IN_PROCESS, batch_fn=fake_batch)
+    files = list_frame_files(a)
+    assert [p.name for p in files] == [p.name for p in list_frame_files(b)]
+    for p in files:
+        assert p.read_bytes() == (b / p.name).read_bytes(), p.name
 
 
 def test_dask_local_cluster_equals_in_process(tmp_path: Path) -> None:

@@ -28,7 +28,9 @@ def run(args: argparse.Namespace) -> int:
 
     from model_export.simdata import k_band_scenario
     from service.clitools import UserError
-    from sim_bench.dataset import DatasetError, DatasetPlan, execution_config, generate_dataset
+    from sim_bench.dataset import DatasetPlan, generate_dataset
+    from sim_bench.execution import execution_config
+    from sim_bench.planning import DatasetError
 
     if args.exposures < 1:
         raise UserError(f"--exposures must be >= 1, got {args.exposures}")

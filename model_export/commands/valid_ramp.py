@@ -12,7 +12,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="simulate a ramp beyond the sodium range with a scenario's camera",
         description="Write a focus ramp (default -1500..1500 nm by 50 nm, 10 shots/step).",
     )
-    p.add_argument("--scenario", default="S4", help="camera of this scenario (default S4)")
+    p.add_argument("--scenario", default="S4", help="camera of this scenario: S1..S8 or K4")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--start-nm", type=float, default=-1500.0)
     p.add_argument("--stop-nm", type=float, default=1500.0)
@@ -31,7 +31,9 @@ def run(args: argparse.Namespace) -> int:
 
     from model_export.simdata import validity_ramp_config
     from service.clitools import UserError
-    from sim_bench.dataset import DatasetError, execution_config, generate_ramp, ramp_plan
+    from sim_bench.execution import execution_config
+    from sim_bench.planning import DatasetError
+    from sim_bench.ramp_writer import generate_ramp, ramp_plan
 
     if args.shots < 1:
         raise UserError(f"--shots must be >= 1, got {args.shots}")

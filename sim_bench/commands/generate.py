@@ -50,13 +50,10 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from service.clitools import UserError
-    from sim_bench.dataset import (
-        DatasetError,
-        dataset_plan,
-        execution_config,
-        generate_dataset,
-        resolve_scenario,
-    )
+    from sim_bench.arguments import resolve_scenario
+    from sim_bench.dataset import dataset_plan, generate_dataset
+    from sim_bench.execution import execution_config
+    from sim_bench.planning import DatasetError
 
     try:
         config = resolve_scenario(args.scenario, magnitude=args.magnitude, sampling=args.sampling)

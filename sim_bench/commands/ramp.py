@@ -38,13 +38,10 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from service.clitools import UserError
-    from sim_bench.dataset import (
-        DatasetError,
-        execution_config,
-        generate_ramp,
-        ramp_plan,
-        resolve_ramp,
-    )
+    from sim_bench.arguments import resolve_ramp
+    from sim_bench.execution import execution_config
+    from sim_bench.planning import DatasetError
+    from sim_bench.ramp_writer import generate_ramp, ramp_plan
 
     try:
         config = resolve_ramp(args.preset, step_nm=args.step_nm, magnitude=args.magnitude)

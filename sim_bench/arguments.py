@@ -1,0 +1,104 @@
+"""Command-line overrides of a scenario or ramp preset, validated.
+
+A bad value raises :class:`~sim_bench.planning.DatasetError` whose one-line
+message names the command-line flag, not the pydantic field.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+from pydantic import ValidationError
+
+from sim_bench.planning import DatasetError
+
+if TYPE_CHECKING:
+    from sim_bench.ramp import RampConfig
+    from sim_bench.scenarios import CameraConfig, ScenarioConfig
+
+# Largest simulated window side, px: beyond it a frame no longer fits the
+# Fourier grid of any pupil sampling we run (and its FFT takes minutes).
+MAX_FRAME_PX: Final = 1024
+# Smallest: the star's core and a ring of pixels around it for the background.
+MIN_FRAME_PX: Final = 5
+
+
+def _validation_message(exc: ValidationError, flags: Mapping[str, str]) -> str:
+    err = exc.errors()[0]
+    field = str(err["loc"][0]) if err["loc"] else ""
+    flag = flags.get(field, field or "configuration")
+    return f"{flag}: {err['msg']}"
+
+
+def resolve_camera(
+    camera: CameraConfig, *, magnitude: float | None, sampling: float | None
+) -> CameraConfig:
+    """``camera`` with the command line's overrides, validated (DatasetError names the flag)."""
+    update: dict[str, Any] = {}
+    if magnitude is not None:
+        # A star brighter than 0 mag saturates TRICK in one exposure and is no
+        # guide star for this loop; negative values are typing errors.
+        if not (np.isfinite(magnitude) and magnitude >= 0):
+            raise DatasetError(f"--magnitude must be a finite number >= 0, got {magnitude}")
+        update["magnitude"] = magnitude
+    if sampling is not None:
+        if not (np.isfinite(sampling) and sampling > 0):
+            raise DatasetError(f"--sampling must be > 0, got {sampling}")
+        update.update(sampling_nyquist=sampling, pixscale_arcsec=None)
+    flags = {"magnitude": "--magnitude", "sampling_nyquist": "--sampling"}
+    try:
+        out = type(camera).model_validate({**camera.model_dump(), **update})
+    except ValidationError as exc:
+        raise DatasetError(_validation_message(exc, flags)) from None
+    ny, nx = out.frame_shape
+    if max(ny, nx) > MAX_FRAME_PX:
+        raise DatasetError(
+            f"--sampling {sampling}: the 1.5 arcsec window would be {nx} px wide "
+            f"(at most {MAX_FRAME_PX})"
+        )
+    if min(ny, nx) < MIN_FRAME_PX:
+        raise DatasetError(
+            f"--sampling {sampling}: {out.pixel_arcsec:.3g} arcsec pixels leave a "
+            f"{nx} px window (at least {MIN_FRAME_PX})"
+        )
+    return out
+
+
+def resolve_scenario(
+    name: str, *, magnitude: float | None = None, sampling: float | None = None
+) -> ScenarioConfig:
+    """The scenario ``name`` with the command line's overrides (DatasetError names the flag)."""
+    from sim_bench.scenarios import SCENARIOS, scenario
+
+    if name not in SCENARIOS:
+        raise DatasetError(f"--scenario {name!r} is unknown; known: {', '.join(SCENARIOS)}")
+    config = scenario(name)
+    camera = resolve_camera(config.camera, magnitude=magnitude, sampling=sampling)
+    try:
+        return type(config).model_validate({**config.model_dump(), "camera": camera.model_dump()})
+    except ValidationError as exc:
+        raise DatasetError(_validation_message(exc, {})) from None
+
+
+def resolve_ramp(
+    name: str, *, step_nm: float | None = None, magnitude: float | None = None
+) -> RampConfig:
+    """The ramp preset ``name`` with the command line's overrides (DatasetError names the flag)."""
+    from sim_bench.ramp import ramp_preset
+
+    try:
+        config = ramp_preset(name)
+    except ValueError as exc:
+        raise DatasetError(f"--preset: {exc}") from None
+    camera = resolve_camera(config.camera, magnitude=magnitude, sampling=None)
+    update: dict[str, Any] = {"camera": camera.model_dump()}
+    if step_nm is not None:
+        if not (np.isfinite(step_nm) and step_nm > 0):
+            raise DatasetError(f"--step-nm must be > 0, got {step_nm}")
+        update["step_nm"] = step_nm
+    try:
+        return type(config).model_validate({**config.model_dump(), **update})
+    except ValidationError as exc:
+        raise DatasetError(_validation_message(exc, {"step_nm": "--step-nm"})) from None

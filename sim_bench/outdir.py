@@ -1,0 +1,183 @@
+"""The output directory of a run: manifest, resume, refusal, overwrite, cleanup.
+
+- Each file is written atomically (:func:`service.fitsfiles.write_frame_file`),
+  so a file that exists is complete. A killed run leaves only complete files
+  and perhaps hidden ``.tmp`` files, which the next run deletes; a restart
+  with the same arguments skips the files that exist.
+- The manifest is written before the first file. A restart whose manifest
+  differs (other scenario, seed, size or software version) is refused unless
+  ``overwrite``, so two runs never mix into one directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Final
+
+import numpy.typing as npt
+from astropy.io import fits
+
+from service.fitsfiles import FileHeader, is_fits_name
+from sim_bench.planning import DatasetError
+
+MANIFEST_FORMAT: Final = 1
+# Keys of a manifest that are not compared at a restart: progress, and the
+# source digest (an edit is warned about, not refused; see prepare_output_dir).
+_VOLATILE_KEYS: Final = frozenset({"complete", "source_sha256"})
+
+
+@dataclasses.dataclass(frozen=True)
+class FileContent:
+    """One file to write: pixels, keywords and the optional ``FRAMES`` table."""
+
+    data: npt.NDArray[Any]
+    header: FileHeader
+    table: Mapping[str, npt.NDArray[Any]] | None = None
+
+
+def software_version() -> str:
+    """The installed focusloop version (recorded in manifests)."""
+    try:
+        return metadata.version("focusloop")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def source_digest() -> str:
+    """SHA-256 over the simulator's Python sources (``sim_bench``, commands excluded).
+
+    Recorded in manifests so that resuming after an edit of the physics,
+    which the package version does not reveal, can be warned about.
+    """
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        rel = p.relative_to(root).as_posix()
+        if not rel.startswith("commands/"):
+            h.update(rel.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
+    """Write ``obj`` as JSON via a temporary file and a rename (never half-written)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        # mkstemp makes the file 0600; a manifest should be as readable as any file.
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "w") as fh:
+            json.dump(obj, fh, indent=2, sort_keys=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_output_dir(out_dir: Path) -> None:
+    """Refuse an output path that is not a directory or cannot be written to."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DatasetError(f"--out {out_dir} is not a directory")
+    probe = out_dir
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise DatasetError(f"--out {out_dir}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise DatasetError(f"--out {out_dir} is not writable")
+
+
+def _first_difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> str:
+    # The manifest's own key order puts the arguments before what derives from them.
+    for key in [*new, *(k for k in old if k not in new)]:
+        if old.get(key) != new.get(key):
+            return key
+    return ""
+
+
+def prepare_output_dir(
+    out_dir: Path,
+    manifest: Mapping[str, Any],
+    *,
+    manifest_name: str,
+    owned: Callable[[str], bool],
+    overwrite: bool,
+) -> None:
+    """Make ``out_dir`` ready for a run described by ``manifest``.
+
+    Deletes stray temporary files of a killed run. An existing manifest must
+    equal ``manifest`` (then the run resumes) unless ``overwrite``, which
+    deletes the files the run owns (``owned(name)``). FITS files the run does
+    not own would join the data set, so they are refused.
+    """
+    check_output_dir(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DatasetError(f"--out {out_dir}: cannot create ({exc.strerror})") from None
+    for p in out_dir.glob(".*.tmp"):
+        p.unlink(missing_ok=True)
+    path = out_dir / manifest_name
+    if path.exists() and not overwrite:
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            raise DatasetError(f"--out {out_dir}: {manifest_name} is unreadable") from None
+        ours = {k: v for k, v in manifest.items() if k not in _VOLATILE_KEYS}
+        theirs = {k: v for k, v in old.items() if k not in _VOLATILE_KEYS}
+        if ours != theirs:
+            key = _first_difference(theirs, ours)
+            raise DatasetError(
+                f"--out {out_dir} holds a run made with different arguments "
+                f"({key} differs from {manifest_name}); use --overwrite to replace it"
+            )
+        if old.get("source_sha256") != manifest.get("source_sha256"):
+            print(
+                f"warning: the simulator's source changed since {out_dir} was started; "
+                "resumed files may differ from the existing ones (--overwrite restarts)",
+                file=sys.stderr,
+            )
+    names = sorted(p.name for p in out_dir.iterdir() if p.is_file())
+    foreign = [n for n in names if is_fits_name(Path(n)) and not owned(n)]
+    if foreign:
+        # They would be read as part of the data set; never delete them for the user.
+        raise DatasetError(f"--out {out_dir} holds other FITS files ({foreign[0]}, ...)")
+    if overwrite:
+        for name in names:
+            if owned(name) or name == manifest_name:
+                (out_dir / name).unlink()
+    elif not path.exists() and any(owned(n) for n in names):
+        raise DatasetError(
+            f"--out {out_dir} holds frame files but no {manifest_name}; use --overwrite"
+        )
+    write_json_atomic(path, {**manifest, "complete": False})
+
+
+def is_complete(path: Path, n_frames: int) -> bool:
+    """Whether ``path`` is a finished file of ``n_frames`` frames.
+
+    Writes are atomic, so existence nearly suffices; the frame count also
+    catches a file left by a different plan.
+    """
+    if not path.is_file():
+        return False
+    try:
+        h = fits.getheader(path)
+    except (OSError, ValueError):
+        return False
+    return int(h.get("NAXIS3", 1) if h.get("NAXIS") == 3 else 1) == n_frames
+
+
+def mark_complete(out_dir: Path, manifest_name: str, manifest: Mapping[str, Any]) -> None:
+    """Record in the manifest that every file of the run exists."""
+    write_json_atomic(out_dir / manifest_name, {**manifest, "complete": True})

@@ -1,0 +1,224 @@
+"""Writing an on-bench focus ramp to disk, resumably and in parallel.
+
+A *ramp* is a directory of ``00_background.fits`` then one OBJECT cube per
+focus step (``step_000_m300nm.fits``, ...), and a ``ramp.json`` manifest.
+The directory is handled as :mod:`sim_bench.outdir` describes (atomic files,
+resume, refusal of a different ramp); step ``i`` is seeded from
+``(seed, 1, i)`` alone, so the files do not depend on the workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.fitsfiles import FileHeader, write_frame_file
+from sim_bench.execution import ExecutionConfig, Executor, progress_bar
+from sim_bench.outdir import (
+    MANIFEST_FORMAT,
+    FileContent,
+    is_complete,
+    mark_complete,
+    prepare_output_dir,
+    software_version,
+    source_digest,
+)
+from sim_bench.planning import DatasetError, derive_seed
+
+if TYPE_CHECKING:
+    from sim_bench.ramp import RampConfig
+
+RAMP_MANIFEST: Final = "ramp.json"
+RAMP_BACKGROUND: Final = "00_background.fits"
+
+
+RampStepFunction = Callable[..., tuple[npt.NDArray[Any], float]]
+"""``simulate_ramp_step(config, *, step_index, seed) -> (shots, focus_nm)``."""
+RampBackgroundFunction = Callable[..., npt.NDArray[Any]]
+"""``simulate_ramp_background(config, *, seed) -> frames``."""
+
+
+def step_file_name(index: int, focus_nm: float, n_steps: int) -> str:
+    """``step_000_m300nm.fits``: step order is sorted-name order; m/p is the focus sign."""
+    width = max(3, len(str(n_steps - 1)))
+    sign = "m" if focus_nm < 0 else "p"
+    value = f"{abs(focus_nm):g}".replace(".", "d")
+    return f"step_{index:0{width}d}_{sign}{value}nm.fits"
+
+
+def _owned_by_ramp(name: str) -> bool:
+    return name == RAMP_BACKGROUND or (name.startswith("step_") and name.endswith("nm.fits"))
+
+
+class RampPlan(BaseModel):
+    """What a ramp holds.
+
+    Attributes
+    ----------
+    ramp
+        The ramp's configuration (``sim_bench.ramp.RampConfig``).
+    seed
+        Seed of the ramp; step ``i`` uses ``derive_seed(seed, 1, i)``, the
+        background ``derive_seed(seed, 0)``.
+    focus_nm
+        Focus of each step, nm RMS (Noll Z4), in ramp order.
+    shots_per_step
+        Frames of each step's cube (recognises complete files at a restart).
+    header
+        Keywords shared by every file (band, exposure, pixel scale, ...).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    ramp: BaseModel
+    seed: int = Field(ge=0)
+    focus_nm: tuple[float, ...] = Field(min_length=1)
+    shots_per_step: int = Field(ge=1)
+    header: FileHeader
+
+    def file_name(self, index: int) -> str:
+        return step_file_name(index, self.focus_nm[index], len(self.focus_nm))
+
+    def step_seed(self, index: int) -> int:
+        return derive_seed(self.seed, 1, index)
+
+    @property
+    def background_seed(self) -> int:
+        return derive_seed(self.seed, 0)
+
+    def manifest(self) -> dict[str, Any]:
+        """The ``ramp.json`` content (also what a restart is compared with)."""
+        return {
+            "format": MANIFEST_FORMAT,
+            "kind": "ramp",
+            "software_version": software_version(),
+            "source_sha256": source_digest(),
+            "ramp": self.ramp.model_dump(mode="json"),
+            "seed": self.seed,
+            "shots_per_step": self.shots_per_step,
+            "background_file": RAMP_BACKGROUND,
+            "steps": [
+                {"index": i, "file": self.file_name(i), "focus_nm": f, "seed": self.step_seed(i)}
+                for i, f in enumerate(self.focus_nm)
+            ],
+        }
+
+
+def simulate_step_file(
+    step_fn: RampStepFunction, config: BaseModel, step_index: int, seed: int, header: FileHeader
+) -> FileContent:
+    """Simulate the shots of one ramp step as an OBJECT cube (runs in a worker)."""
+    shots, focus_nm = step_fn(config, step_index=step_index, seed=seed)
+    cube = np.asarray(shots)
+    if cube.ndim == 2:
+        cube = cube[np.newaxis]
+    n = cube.shape[0]
+    table = {
+        "FOCUSNM": np.full(n, float(focus_nm)),
+        "STEP": np.full(n, step_index),
+        "SHOT": np.arange(n),
+    }
+    extra = {**header.extra, "STEP": step_index, "SEED": seed}
+    h = dataclasses.replace(header, imagetyp="OBJECT", focus_nm=float(focus_nm), extra=extra)
+    return FileContent(cube, h, table)
+
+
+def simulate_background_file(
+    bg_fn: RampBackgroundFunction, config: BaseModel, seed: int, header: FileHeader
+) -> FileContent:
+    """Simulate the ramp's background cube (runs in a worker)."""
+    cube = np.asarray(bg_fn(config, seed=seed))
+    extra = {**header.extra, "SEED": seed}
+    h = dataclasses.replace(header, imagetyp="BACKGROUND", focus_nm=None, extra=extra)
+    return FileContent(cube, h)
+
+
+def _default_ramp_fns() -> tuple[RampStepFunction, RampBackgroundFunction]:
+    from sim_bench.ramp import simulate_ramp_background, simulate_ramp_step
+
+    return simulate_ramp_step, simulate_ramp_background
+
+
+_BACKGROUND_KEY: Final = -1
+
+
+def generate_ramp(
+    plan: RampPlan,
+    out_dir: Path,
+    *,
+    execution: ExecutionConfig,
+    overwrite: bool = False,
+    step_fn: RampStepFunction | None = None,
+    background_fn: RampBackgroundFunction | None = None,
+    progress: bool = True,
+) -> Path:
+    """Simulate and write the ramp ``plan`` into ``out_dir``; resumes a killed run.
+
+    Returns the manifest's path. Raises :class:`DatasetError` for an unusable
+    directory or a directory holding a different ramp.
+    """
+    if step_fn is None or background_fn is None:
+        default_step, default_bg = _default_ramp_fns()
+        step_fn = step_fn or default_step
+        background_fn = background_fn or default_bg
+    manifest = plan.manifest()
+    n_steps = len(plan.focus_nm)
+    with Executor(execution) as ex:
+        prepare_output_dir(
+            out_dir,
+            manifest,
+            manifest_name=RAMP_MANIFEST,
+            owned=_owned_by_ramp,
+            overwrite=overwrite,
+        )
+        tasks: list[tuple[int, Callable[[], FileContent]]] = []
+        if not (out_dir / RAMP_BACKGROUND).is_file():
+            bg_task = functools.partial(
+                simulate_background_file,
+                background_fn,
+                plan.ramp,
+                plan.background_seed,
+                plan.header,
+            )
+            tasks.append((_BACKGROUND_KEY, bg_task))
+        for i in range(n_steps):
+            if not is_complete(out_dir / plan.file_name(i), plan.shots_per_step):
+                task = functools.partial(
+                    simulate_step_file, step_fn, plan.ramp, i, plan.step_seed(i), plan.header
+                )
+                tasks.append((i, task))
+        total = n_steps + 1
+        name = str(getattr(plan.ramp, "name", "ramp"))
+        with progress_bar(total, total - len(tasks), name, "file", progress) as bar:
+            for key, content in ex.run(tasks):
+                fname = RAMP_BACKGROUND if key == _BACKGROUND_KEY else plan.file_name(key)
+                write_frame_file(
+                    out_dir / fname, content.data, content.header, content.table, overwrite=True
+                )
+                bar.update(1)
+    mark_complete(out_dir, RAMP_MANIFEST, manifest)
+    return out_dir / RAMP_MANIFEST
+
+
+def ramp_plan(config: RampConfig, *, seed: int) -> RampPlan:
+    """The plan of the ramp ``config``, its files sharing ``object_header``'s keywords."""
+    from sim_bench.exposure import object_header
+    from sim_bench.ramp import ramp_focus_values_nm
+
+    if seed < 0:
+        raise DatasetError(f"--seed must be >= 0, got {seed}")
+    focus = tuple(float(f) for f in ramp_focus_values_nm(config))
+    return RampPlan(
+        ramp=config,
+        seed=seed,
+        focus_nm=focus,
+        shots_per_step=config.shots_per_step,
+        header=object_header(config.camera, RAMP=config.name),
+    )
