@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test lint typecheck unit slow bench clean
+.PHONY: venv demo test lint typecheck unit slow bench model clean
 
 venv: $(STAMP)
 
@@ -37,6 +37,17 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/sim-bench bench
 	$(VENV)/bin/focusloop bench
+
+# The shipped default model from scratch (docs/model-card.md): S4 data set,
+# validity ramp, 60 epochs on the CPU, export with the measured valid range.
+# About 12 minutes on a 2-core machine; every step resumes if interrupted.
+DATA ?= data/model
+RUNS ?= runs
+model: $(STAMP)
+	$(VENV)/bin/sim-bench generate --scenario S4 --seed 1 --out $(DATA)/S4 --workers 2
+	$(VENV)/bin/model-export valid-ramp --scenario S4 --seed 7 --out $(DATA)/S4-validity
+	$(VENV)/bin/model-export train --scenario S4 --data $(DATA)/S4 --epochs 60 --seed 0 --out $(RUNS)/default-S4 --resume
+	$(VENV)/bin/model-export export --checkpoint $(RUNS)/default-S4/best.pt --data $(DATA)/S4 --ramp $(DATA)/S4-validity --out service/models/focus_default.onnx --time
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -10,6 +10,8 @@ COMMANDS = (
     "model_export.commands.train",
     "model_export.commands.evaluate",
     "model_export.commands.export",
+    "model_export.commands.valid_ramp",
+    "model_export.commands.kdata",
 )
 
 

@@ -37,8 +37,10 @@ def plot_prediction(
     lim = [min(t.min(), p.min()), max(t.max(), p.max())]
     ax.plot(lim, lim, "k--", lw=1, label="1:1")
     if valid_range_nm is not None:
+        # only the ends that fall inside the data, so a short ramp keeps its scale
         for v in valid_range_nm:
-            ax.axvline(v, color="C3", lw=0.8, ls=":")
+            if t.min() <= v <= t.max():
+                ax.axvline(v, color="C3", lw=0.8, ls=":")
     ax.set_xlabel("true focus [nm RMS]")
     ax.set_ylabel("estimated focus [nm RMS]")
     ax.set_title(title, fontsize=9)

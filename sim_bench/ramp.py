@@ -106,6 +106,10 @@ def _trick_k(magnitude: float) -> CameraConfig:
         photon_noise=True,
         read_noise_e=5.0,
         pixscale_arcsec=TRICK_PIXSCALE_ARCSEC,
+        # 41 px = 2.05 arcsec: the 1.5 arcsec minimum would give 31 px, smaller
+        # than the 32 px window of the shipped models, so the daemon would
+        # reject every ramp frame for its shape. Odd keeps the axis on a pixel.
+        frame_px=41,
         # Thermal background of the warm bench optics in K over 10 ms, per 50 mas pixel.
         background_e_per_px=5.0,
     )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -37,3 +39,22 @@ def test_k_band_scenario_is_s4_in_k_at_50_mas() -> None:
 def test_unknown_scenario_is_an_error() -> None:
     with pytest.raises(ValueError, match="unknown scenario"):
         validity_ramp_config("S9")
+
+
+def test_valid_ramp_command_writes_a_ramp_directory(tmp_path: Path) -> None:
+    from model_export.data import load_dataset
+    from model_export.simdata import main
+
+    out = tmp_path / "ramp"
+    args = ["valid-ramp", "--scenario", "S4", "--shots", "1", "--step-nm", "750"]
+    assert main([*args, "--seed", "3", "--workers", "1", "--out", str(out)]) == 0
+    ds = load_dataset(out)
+    np.testing.assert_allclose(np.sort(ds.focus_nm), [-1500, -750, 0, 750, 1500])
+    assert ds.windows.shape[-1] == 32
+
+
+def test_valid_ramp_command_rejects_a_ramp_without_zero(tmp_path: Path) -> None:
+    from model_export.simdata import main
+
+    args = ["valid-ramp", "--start-nm", "100", "--stop-nm", "500", "--out", str(tmp_path / "r")]
+    assert main(args) == 2
