@@ -152,7 +152,7 @@ def format_status(reply: dict[str, Any]) -> str:
         "uptime             "
         + (_fmt_duration(float(uptime)) if isinstance(uptime, int | float) else "?"),
         f"model              {model.get('id', '?')}  band {model.get('band', '?')}  "
-        f"pixscale {model.get('pixscale', '?')} arcsec/px  window {shape_s} px",
+        f"pixscale {_num(model, 'pixscale', '.4g')} arcsec/px  window {shape_s} px",
         f"valid range        {valid}",
     ]
     return "\n".join(lines)
