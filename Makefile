@@ -36,7 +36,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/sim-bench bench
-	$(VENV)/bin/focusloop bench
+	$(VENV)/bin/focusloop bench --start-daemon
 
 # The shipped default model from scratch (docs/model-card.md): S4 data set,
 # validity ramp, 60 epochs on the CPU, export with the measured valid range.
