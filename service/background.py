@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from service.window import master_background, preprocess
+from service.window import master_background, preprocess, preprocess_batch
 
 
 class BackgroundError(ValueError):
@@ -129,4 +129,10 @@ class BackgroundStore:
         """Background-subtracted model window around the star (``service.window.preprocess``)."""
         return preprocess(
             pixels, window_px=window_px, background=self.background, bad_pixel_mask=self.mask
+        )
+
+    def windows(self, stack: npt.NDArray[Any], window_px: int) -> npt.NDArray[np.float32]:
+        """:meth:`window` of each ``(n, ny, nx)`` frame, ``(n, 1, w, w)`` (``preprocess_batch``)."""
+        return preprocess_batch(
+            stack, window_px=window_px, background=self.background, bad_pixel_mask=self.mask
         )

@@ -74,6 +74,9 @@ class _Item:
     index: int  # row in the batch's window stack, -1 if rejected
 
 
+_DROPPED = -2  # _Item.index of a frame whose preprocessing failed: no estimate is published
+
+
 class Daemon:
     """The running daemon: sockets, model, loop and counters.
 
@@ -208,11 +211,10 @@ class Daemon:
         self.frames_received += len(batch)
         self.loop.touch()
         items: list[_Item] = []
-        windows: list[np.ndarray[Any, Any]] = []
-        w = self.criteria.window_px
+        pending: list[tuple[_Item, np.ndarray[Any, Any]]] = []
         for rec in batch:
             try:
-                item = self._prepare(rec, windows, w)
+                item = self._prepare(rec, pending)
             except Exception as exc:
                 # a frame that trips an unforeseen error is dropped, never the daemon
                 self._reject("internal")
@@ -220,6 +222,9 @@ class Daemon:
                 continue
             if item is not None:
                 items.append(item)
+        windows = self._windows(pending)
+        if len(windows) < len(pending):
+            items = [it for it in items if it.index != _DROPPED]
         if not items:
             return
         est, raw, clipped = self._infer(windows)
@@ -253,11 +258,15 @@ class Daemon:
         if est is not None and len(est):
             m.estimate_nm.set(float(est[-1]))
 
-    def _prepare(self, rec: Received, windows: list[np.ndarray[Any, Any]], w: int) -> _Item | None:
-        """Decode and check one message; appends its window when accepted.
+    def _prepare(
+        self, rec: Received, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
+    ) -> _Item | None:
+        """Decode and check one message; a frame that passes waits in ``pending``.
 
-        Returns the object frame's item (accepted or rejected), or None for a
-        background frame or a message without a valid header.
+        Returns the object frame's item (passed or rejected), or None for a
+        background frame or a message without a valid header. The window and
+        its flux check come later, in :meth:`_windows`, one batch call for
+        all frames of a shape.
         """
         try:
             header, pixels = decode_frame(rec.parts)
@@ -278,13 +287,64 @@ class Daemon:
         if reason is None:
             reason = check_saturation(pixels, self.criteria)
         if reason is None:
-            win = self.background.window(pixels, w)
-            reason = check_flux(win, self.criteria)
-            if reason is None:
-                windows.append(win)
-                return _Item(header.seq, rec.t_recv, None, len(windows) - 1)
+            item = _Item(header.seq, rec.t_recv, None, -1)
+            pending.append((item, pixels))
+            return item
         self._reject(reason)
         return _Item(header.seq, rec.t_recv, reason, -1)
+
+    def _windows(
+        self, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
+    ) -> list[np.ndarray[Any, Any]]:
+        """Model windows of the checked frames, flux-checked, in arrival order.
+
+        Frames of one shape and dtype go through ``preprocess_batch`` in one
+        call (bit-identical to ``preprocess`` per frame). Sets each item's
+        ``index`` (its row in the returned list), its flux rejection, or
+        ``_DROPPED`` for a frame whose preprocessing failed ("internal", as a
+        failure in :meth:`_prepare`).
+        """
+        w = self.criteria.window_px
+        wins: list[np.ndarray[Any, Any] | None] = [None] * len(pending)
+        groups: dict[tuple[tuple[int, ...], str], list[int]] = {}
+        for i, (_, px) in enumerate(pending):
+            groups.setdefault((px.shape, px.dtype.str), []).append(i)
+        for rows in groups.values():
+            if len(rows) == 1:
+                # a lone frame (the usual case when the daemon keeps up): the
+                # per-frame path has less fixed overhead than the batched one
+                try:
+                    wins[rows[0]] = self.background.window(pending[rows[0]][1], w)
+                except Exception as exc:
+                    self._reject("internal")
+                    self.log.error("frame_failed", error=repr(exc)[:200])
+                continue
+            try:
+                stack = self.background.windows(np.stack([pending[i][1] for i in rows]), w)
+            except Exception:
+                # one bad frame must not cost the group: redo it frame by frame
+                for i in rows:
+                    try:
+                        wins[i] = self.background.window(pending[i][1], w)
+                    except Exception as exc:
+                        self._reject("internal")
+                        self.log.error("frame_failed", error=repr(exc)[:200])
+                continue
+            for k, i in enumerate(rows):
+                wins[i] = stack[k, 0]
+        windows: list[np.ndarray[Any, Any]] = []
+        for (item, _), win in zip(pending, wins, strict=True):
+            if win is None:
+                item.index = _DROPPED
+                continue
+            reason = check_flux(win, self.criteria)
+            if reason is None:
+                item.index = len(windows)
+                windows.append(win)
+            else:
+                item.reason = reason
+                self._reject(reason)
+        return windows
 
     def _infer(self, windows: list[np.ndarray[Any, Any]]) -> tuple[Any, Any, Any]:
         if not windows:

@@ -72,17 +72,19 @@ def find_star(image: FloatImage, *, smooth_px: int = 3) -> tuple[int, int]:
     pixels and to photon noise at faint magnitudes.
     """
     sm = uniform_filter(image, size=smooth_px, mode="constant") if smooth_px > 1 else image
-    iy, ix = np.unravel_index(int(np.argmax(sm)), sm.shape)
+    iy, ix = divmod(int(np.argmax(sm)), sm.shape[1])
     # Refine to the rounded centroid of the positive flux around the peak, so
     # that ties in the smoothed image do not bias the centre by a pixel.
     r = max(smooth_px // 2 + 1, 1)
-    y0, y1 = max(int(iy) - r, 0), min(int(iy) + r + 1, image.shape[0])
-    x0, x1 = max(int(ix) - r, 0), min(int(ix) + r + 1, image.shape[1])
+    y0, y1 = max(iy - r, 0), min(iy + r + 1, image.shape[0])
+    x0, x1 = max(ix - r, 0), min(ix + r + 1, image.shape[1])
     box = np.clip(image[y0:y1, x0:x1], 0.0, None)
     total = float(box.sum())
     if total <= 0.0:
-        return int(iy), int(ix)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
+        return iy, ix
+    # int64 coordinates times float32 flux: float64 products, as np.mgrid gave
+    yy = np.arange(y0, y1)[:, np.newaxis]
+    xx = np.arange(x0, x1)[np.newaxis, :]
     return round(float((yy * box).sum()) / total), round(float((xx * box).sum()) / total)
 
 
@@ -139,14 +141,101 @@ def preprocess_batch(
     window_px: int,
     background: npt.NDArray[Any] | None = None,
     bad_pixel_mask: npt.NDArray[np.bool_] | None = None,
+    smooth_px: int = 3,
 ) -> FloatImage:
-    """:func:`preprocess` over ``(n, ny, nx)``; returns ``(n, 1, w, w)`` float32 for the model."""
-    cube = np.asarray(images)
+    """:func:`preprocess` over ``(n, ny, nx)``; returns ``(n, 1, w, w)`` float32 for the model.
+
+    The same steps as :func:`preprocess` with array operations over the
+    stack, and bit-identical results (tested): the per-frame border median,
+    the scipy box filter (run once over the stack with size 1 along the frame
+    axis), the first maximum in C order, and the centroid sums over the same
+    contiguous boxes in the same dtypes, so every float rounds as it does
+    per frame.
+    """
+    if window_px < 1:
+        raise ValueError(f"window size must be >= 1 px, got {window_px}")
+    cube = np.asarray(images, dtype=np.float32)
     if cube.ndim == 2:
         cube = cube[np.newaxis]
-    out = np.empty((cube.shape[0], 1, window_px, window_px), dtype=np.float32)
-    for i in range(cube.shape[0]):
-        out[i, 0] = preprocess(
-            cube[i], window_px=window_px, background=background, bad_pixel_mask=bad_pixel_mask
+    if cube.ndim != 3:
+        raise ValueError(f"frames must be (n, ny, nx), got shape {cube.shape}")
+    sub = _subtract_batch(cube, background, bad_pixel_mask)
+    cy, cx = _find_stars(sub, smooth_px)
+    return _extract_windows(sub, window_px, cy, cx)[:, np.newaxis]
+
+
+def _subtract_batch(
+    cube: FloatImage,
+    background: npt.NDArray[Any] | None,
+    bad_pixel_mask: npt.NDArray[np.bool_] | None,
+) -> FloatImage:
+    """:func:`subtract_background` of every frame of a float32 stack."""
+    if background is not None:
+        bg = np.asarray(background, dtype=np.float32)
+        if bg.shape != cube.shape[1:]:
+            raise ValueError(f"background shape {bg.shape} does not match frame {cube.shape[1:]}")
+        out = cube - bg
+    else:
+        border = np.concatenate(
+            [cube[:, 0], cube[:, -1], cube[:, 1:-1, 0], cube[:, 1:-1, -1]], axis=1
         )
+        # float32 median per row, as np.median of each frame's border
+        out = cube - np.median(border, axis=1).astype(np.float32)[:, np.newaxis, np.newaxis]
+    if bad_pixel_mask is not None:
+        out[:, bad_pixel_mask] = 0.0
+    return out
+
+
+def _find_stars(sub: FloatImage, smooth_px: int) -> tuple[npt.NDArray[np.int64], ...]:
+    """:func:`find_star` of every frame of a stack: ``(cy, cx)`` int arrays."""
+    n, ny, nx = sub.shape
+    sm = (
+        uniform_filter(sub, size=(1, smooth_px, smooth_px), mode="constant")
+        if smooth_px > 1
+        else sub
+    )
+    iy, ix = np.divmod(sm.reshape(n, -1).argmax(axis=1), nx)
+    r = max(smooth_px // 2 + 1, 1)
+    y0, y1 = np.maximum(iy - r, 0), np.minimum(iy + r + 1, ny)
+    x0, x1 = np.maximum(ix - r, 0), np.minimum(ix + r + 1, nx)
+    cy, cx = iy.copy(), ix.copy()
+    # Boxes clipped by the frame edge are smaller; each box size is one group
+    # so that every box is a contiguous (h, w) array summed as per frame.
+    h, w = y1 - y0, x1 - x0
+    for hh, ww in set(zip(h.tolist(), w.tolist(), strict=True)):
+        sel = np.flatnonzero((h == hh) & (w == ww))
+        ys = y0[sel, np.newaxis] + np.arange(hh)
+        xs = x0[sel, np.newaxis] + np.arange(ww)
+        box = np.clip(sub[sel[:, None, None], ys[:, :, None], xs[:, None, :]], 0.0, None)
+        total = box.reshape(len(sel), -1).sum(axis=1)
+        pos = ~(total <= 0.0)  # NaN goes on, to fail below as round(nan) does per frame
+        if not pos.any():
+            continue
+        sel, box, ys, xs, tot = sel[pos], box[pos], ys[pos], xs[pos], total[pos].astype(np.float64)
+        # int64 coordinates times float32 flux: float64 products, as in find_star
+        my = (ys[:, :, None] * box).reshape(len(sel), -1).sum(axis=1) / tot
+        mx = (xs[:, None, :] * box).reshape(len(sel), -1).sum(axis=1) / tot
+        if not (np.isfinite(my).all() and np.isfinite(mx).all()):
+            raise ValueError("frame with non-finite pixels: cannot centre the star")
+        # np.rint rounds half to even, as Python's round()
+        cy[sel], cx[sel] = np.rint(my).astype(np.int64), np.rint(mx).astype(np.int64)
+    return cy, cx
+
+
+def _extract_windows(
+    sub: FloatImage, size_px: int, cy: npt.NDArray[np.int64], cx: npt.NDArray[np.int64]
+) -> FloatImage:
+    """:func:`extract_window` of every frame: ``(n, size_px, size_px)``, zero outside."""
+    n, ny, nx = sub.shape
+    out = np.zeros((n, size_px, size_px), dtype=np.float32)
+    # Frames whose star sits on the same pixel share one slice copy; a steady
+    # star gives a handful of groups per batch, far cheaper than a gather.
+    centres = cy * nx + cx
+    for c in np.unique(centres).tolist():
+        sel = np.flatnonzero(centres == c)
+        y0, x0 = c // nx - size_px // 2, c % nx - size_px // 2
+        sy0, sx0 = max(y0, 0), max(x0, 0)
+        sy1, sx1 = min(y0 + size_px, ny), min(x0 + size_px, nx)
+        if sy1 > sy0 and sx1 > sx0:
+            out[sel, sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = sub[sel, sy0:sy1, sx0:sx1]
     return out
