@@ -59,10 +59,30 @@ def subtract_background(
         out = img - bg
     else:
         border = np.concatenate([img[0], img[-1], img[1:-1, 0], img[1:-1, -1]])
-        out = img - np.float32(np.median(border))
+        out = img - _median_f32(border)
     if bad_pixel_mask is not None:
         out[bad_pixel_mask] = 0.0
     return out
+
+
+def _median_f32(values: FloatImage) -> np.float32:
+    """``np.float32(np.median(values))`` of a 1-d float32 array, bit for bit.
+
+    The same partition and the same float32 mean of the middle pair as
+    ``np.median`` (numpy 2's float32 mean starts from +0, so a -0 median is +0), NaN
+    when any value is NaN; without its general-purpose overhead, which is
+    most of the cost on a small frame's border (tested against ``np.median``).
+    """
+    n = values.size
+    if n == 0:
+        return np.float32(np.median(values))  # NaN with numpy's warning
+    k = n // 2
+    part = np.partition(values, [k, n - 1] if n % 2 else [k - 1, k, n - 1])
+    if np.isnan(part[-1]):
+        return np.float32(np.nan)
+    if n % 2:
+        return np.float32(np.float32(0.0) + part[k])  # the mean's 0 start: -0 becomes +0
+    return np.float32((part[k - 1] + (np.float32(0.0) + part[k])) / np.float32(2.0))
 
 
 def find_star(image: FloatImage, *, smooth_px: int = 3) -> tuple[int, int]:

@@ -102,6 +102,11 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
                 raise RuntimeError("unexpected")
             return real(pixels, window_px)
 
+        def broken_batch(stack: Any, window_px: int) -> Any:
+            raise RuntimeError("unexpected in the batch")
+
+        # the batched call fails, so the daemon redoes the group frame by frame
+        d.background.windows = broken_batch  # type: ignore[method-assign]
         d.background.window = flaky  # type: ignore[method-assign]
         d.process(rest)
         assert session.batches[-1] == 7

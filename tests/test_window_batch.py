@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import uniform_filter
 
-from service.window import find_star, preprocess, preprocess_batch
+from service.window import find_star, preprocess, preprocess_batch, subtract_background
 
 
 def _star(rng: np.random.Generator, ny: int, nx: int, cy: float, cx: float) -> np.ndarray:
@@ -137,3 +137,24 @@ def test_batch_with_other_smoothing(smooth_px: int) -> None:
                 if 0 <= y0 + j < 30 and 0 <= x0 + i < 30:
                     want[j, i] = f[y0 + j, x0 + i]
         np.testing.assert_array_equal(got[k, 0], want)
+
+
+def test_border_median_is_numpys_median_bit_for_bit() -> None:
+    rng = np.random.default_rng(21)
+    specials = np.array([0.0, -0.0, 1.0, -1.0, 3.4e38, -3.4e38, 1e-45, np.inf, -np.inf], np.float32)
+    for t in range(3000):
+        n = int(rng.integers(3, 40))
+        img = (
+            rng.choice(specials, (n, n + t % 3))
+            if t % 2
+            else rng.normal(0, 1, (n, n + t % 3)).astype(np.float32) * np.float32(10 ** (t % 9))
+        )
+        border = np.concatenate([img[0], img[-1], img[1:-1, 0], img[1:-1, -1]])
+        with np.errstate(invalid="ignore", over="ignore"):  # +-3.4e38 sums overflow
+            want = img - np.float32(np.median(border))
+            got = subtract_background(img)
+        assert np.array_equal(got, want, equal_nan=True)
+        assert np.array_equal(np.signbit(got), np.signbit(want))
+    bad = np.ones((5, 5), np.float32)
+    bad[0, 2] = np.nan
+    assert np.isnan(subtract_background(bad)).all()
