@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from service.sodium import sodium_focus_nm
+from service.window import preprocess
 from sim_bench.exposure import ExposureRenderer, shared_pupil, simulate_batch
 from sim_bench.ramp import (
     ramp_focus_values_nm,
@@ -165,10 +166,10 @@ def test_ramp_presets_and_steps() -> None:
     cfg = t1.model_copy(update={"shots_per_step": 3})
     shots, focus = simulate_ramp_step(cfg, step_index=0, seed=2)
     again, _ = simulate_ramp_step(cfg, step_index=0, seed=2)
-    assert shots.shape == (3, 31, 31) and shots.dtype == np.uint16 and focus == -300.0
+    assert shots.shape == (3, 41, 41) and shots.dtype == np.uint16 and focus == -300.0
     np.testing.assert_array_equal(shots, again)
     bg = simulate_ramp_background(cfg, seed=2)
-    assert bg.shape == (30, 31, 31)
+    assert bg.shape == (30, 41, 41)
     # Background: bias + 5 e- / 2 e-/ADU.
     assert abs(bg.mean() - (1000 + 2.5)) < 0.1
     with pytest.raises(ValueError, match="step_index"):
@@ -181,7 +182,9 @@ def test_ramp_ends_elongate_perpendicular() -> None:
 
     def moments(step: int) -> tuple[float, float]:
         img = simulate_ramp_step(cfg, step_index=step, seed=0)[0].astype(np.float64).mean(0)
-        img = np.clip(img - bg, 0, None)
+        # moments within the central 1.5 arcsec (31 px), where the star is:
+        # clipped noise of the outer pixels would swamp the elongation
+        img = np.clip(preprocess(img, window_px=31, background=bg), 0, None).astype(np.float64)
         yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
         w = img / img.sum()
         cy, cx = (w * yy).sum(), (w * xx).sum()
