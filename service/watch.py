@@ -10,7 +10,6 @@ the accumulated offset) as a PNG with matplotlib's Agg backend.
 from __future__ import annotations
 
 import collections
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +19,7 @@ from rich.console import Group, RenderableType
 from rich.panel import Panel
 from rich.table import Table
 
+from service.figures import save_figure_atomic
 from service.protocol import EstimateMsg, OffsetMsg
 
 RATE_WINDOW_S = 10.0
@@ -174,12 +174,4 @@ def plot(state: WatchState, path: Path, *, title: str = "focusloop") -> Path:
     ax.set_title(title)
     if times:
         ax.legend(loc="best", fontsize="small")
-    # write next to the destination, then rename: no half-written PNG on a crash
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
-    return path
+    return save_figure_atomic(fig, path, dpi=120)

@@ -39,6 +39,7 @@ from typing import IO, Any, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.figures import save_figure_atomic
 from sim_bench.live import TruthRows, read_truth_log
 
 T = TypeVar("T")
@@ -367,14 +368,7 @@ def closed_loop_figure(
         )
     ax2.legend(loc="best", fontsize="small")
     fig.suptitle(title)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
-    return path
+    return save_figure_atomic(fig, path, dpi=120)
 
 
 # ----------------------------------------------------------------------------- the run
