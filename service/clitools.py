@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from typing import Final
 
@@ -51,3 +53,20 @@ def run_cli(
         # the reader (e.g. `| head`) went away: not an error of ours
         sys.stderr.close()
         return 0
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, for the main loop of a long-running command.
+
+    Installs the handlers (call it from the main thread, in the command's
+    ``func``, never at import time), so Ctrl-C and ``systemctl stop`` end the
+    loop cleanly instead of raising inside it.
+    """
+    stop = threading.Event()
+
+    def _stop(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    return stop

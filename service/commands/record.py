@@ -28,16 +28,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import signal
     import sys
-    import threading
     import time
     from pathlib import Path
 
     import zmq
     from pydantic import ValidationError
 
-    from service.clitools import UserError
+    from service.clitools import UserError, stop_on_signals
     from service.fitsfiles import FitsLayoutError
     from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame
     from service.record import RecordConfig, Recorder
@@ -72,13 +70,7 @@ def _run(args: argparse.Namespace) -> int:
         ctx.term()
         raise UserError(f"--endpoint: cannot connect {args.endpoint} ({exc})") from None
 
-    stop = threading.Event()
-
-    def _stop(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
+    stop = stop_on_signals()
     invalid: dict[str, int] = {}
     t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
     next_report = time.monotonic() + 5.0

@@ -31,8 +31,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import signal
-    import threading
     import time
     from pathlib import Path
 
@@ -41,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
     from rich.live import Live
 
     from service.client import ControlClient, ControlClientConfig
-    from service.clitools import UserError
+    from service.clitools import UserError, stop_on_signals
     from service.protocol import TOPIC_ESTIMATE, TOPIC_OFFSET, ProtocolError, decode_published
     from service.watch import WatchState, plot, render
 
@@ -68,13 +66,7 @@ def _run(args: argparse.Namespace) -> int:
             ControlClientConfig(endpoint=args.control_endpoint, timeout_s=0.5), context=ctx
         )
 
-    stop = threading.Event()
-
-    def _stop(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
+    stop = stop_on_signals()
     state = WatchState()
     t_end = None if args.duration_s is None else time.monotonic() + args.duration_s
     next_status = time.monotonic()

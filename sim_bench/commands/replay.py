@@ -34,16 +34,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     import logging
-    import signal
     import sys
-    import threading
     from pathlib import Path
 
     import zmq
     from pydantic import ValidationError
     from tqdm import tqdm
 
-    from service.clitools import UserError
+    from service.clitools import UserError, stop_on_signals
     from service.fitsfiles import FitsLayoutError
     from sim_bench.replay import ReplayConfig, directory_frames, replay
 
@@ -79,13 +77,7 @@ def _run(args: argparse.Namespace) -> int:
         ctx.term()
         raise UserError(f"--endpoint: cannot bind {config.endpoint} ({exc})") from None
 
-    stop = threading.Event()
-
-    def _stop(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
+    stop = stop_on_signals()
     bar = tqdm(
         total=None if config.loop else len(frames),
         unit="frame",

@@ -85,15 +85,13 @@ def _none(endpoint: str) -> str | None:
 
 def _run(args: argparse.Namespace) -> int:
     import logging
-    import signal
-    import threading
     from pathlib import Path
 
     import numpy as np
     import zmq
     from pydantic import ValidationError
 
-    from service.clitools import UserError
+    from service.clitools import UserError, stop_on_signals
     from sim_bench.drift import DriftConfig, make_drift
     from sim_bench.live import LiveBench, LiveConfig, TruthLog, open_sockets
 
@@ -168,13 +166,7 @@ def _run(args: argparse.Namespace) -> int:
             truth_file.close()
         raise UserError(f"endpoint: cannot bind or connect ({exc})") from None
 
-    stop = threading.Event()
-
-    def _stop(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
+    stop = stop_on_signals()
     try:
         bench = LiveBench(
             config=config,
