@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,6 +36,7 @@ import numpy.typing as npt
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.loopback import free_port
 from service.model_meta import ModelMetadata
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
@@ -427,13 +427,6 @@ def raw_onnxruntime(
 # --------------------------------------------------------------------------- daemon subprocess
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @dataclass(frozen=True)
 class DaemonEndpoints:
     """Where a started daemon listens."""
@@ -445,13 +438,16 @@ class DaemonEndpoints:
 
 def daemon_toml(model_path: Path, state_path: Path, ep: DaemonEndpoints) -> str:
     """A minimal ``focusloop serve`` config on the given loopback endpoints."""
-    return (
-        "[endpoints]\n"
-        f'frames = "{ep.frames}"\npublish = "{ep.publish}"\ncontrol = "{ep.control}"\n'
-        "[metrics]\nport = 0\n"
-        f'[model]\npath = "{model_path}"\n'
-        f'[state]\npath = "{state_path}"\n'
-        '[logging]\nlevel = "warning"\n'
+    from service.config import render_toml
+
+    return render_toml(
+        {
+            "endpoints": {"frames": ep.frames, "publish": ep.publish, "control": ep.control},
+            "metrics": {"port": 0},
+            "model": {"path": model_path},
+            "state": {"path": state_path},
+            "logging": {"level": "warning"},
+        }
     )
 
 

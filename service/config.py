@@ -328,3 +328,27 @@ def load_config(path: str | os.PathLike[str] | None) -> DaemonConfig:
         return DaemonConfig(**values)
     except ValidationError as exc:
         raise ConfigError(_one_line(exc)) from None
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str | Path):
+        return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def render_toml(sections: Mapping[str, Mapping[str, Any]]) -> str:
+    """A configuration file's text from ``{section: {key: value}}``, for :func:`load_config`.
+
+    Values may be str, Path, bool, int, float, or lists of those. Used by the
+    tools that start a daemon (the demo, the benchmark) and by the tests.
+    """
+    lines: list[str] = []
+    for name, sec in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in sec.items()]
+        lines.append("")
+    return "\n".join(lines)

@@ -39,7 +39,9 @@ from typing import IO, Any, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.config import render_toml
 from service.figures import save_figure_atomic
+from service.loopback import free_endpoint
 from sim_bench.live import TruthRows, read_truth_log
 
 T = TypeVar("T")
@@ -184,15 +186,6 @@ def wait_for(
     raise RuntimeError(f"{what}: no answer within {timeout_s:.0f} s")
 
 
-def free_endpoint() -> str:
-    """``tcp://127.0.0.1:PORT`` on a port that was free a moment ago."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
-
-
 # ----------------------------------------------------------------------------- configuration
 
 
@@ -208,16 +201,6 @@ class Endpoints:
     @classmethod
     def free(cls) -> Endpoints:
         return cls(free_endpoint(), free_endpoint(), free_endpoint(), free_endpoint())
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str | Path):
-        return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(v)
 
 
 def daemon_toml(
@@ -254,12 +237,7 @@ def daemon_toml(
         },
         "state": {"path": state_path.resolve()},
     }
-    lines: list[str] = []
-    for name, sec in sections.items():
-        lines.append(f"[{name}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in sec.items()]
-        lines.append("")
-    return "\n".join(lines)
+    return render_toml(sections)
 
 
 def daemon_argv(config_path: Path) -> list[str]:

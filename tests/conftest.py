@@ -8,26 +8,14 @@ its output: ``focus_nm = scale_nm_per_adu * sum(window) + bias_nm``.
 
 from __future__ import annotations
 
-import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
+from service.loopback import free_endpoint
 from service.model_meta import ModelMetadata
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_endpoint() -> str:
-    """``tcp://127.0.0.1:PORT`` on a free port."""
-    return f"tcp://127.0.0.1:{free_port()}"
 
 
 @dataclass(frozen=True)

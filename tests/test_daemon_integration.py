@@ -16,7 +16,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from conftest import TinyModel, free_endpoint, free_port
+from conftest import TinyModel
 from test_daemon_support import (
     Bench,
     DaemonProcess,
@@ -27,6 +27,7 @@ from test_daemon_support import (
 )
 
 from service import protocol as P
+from service.loopback import free_endpoint, free_port
 from service.sodium import sodium_change_km
 
 GAIN = 0.5

@@ -10,10 +10,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import TinyModel, free_endpoint, free_port, write_tiny_model
+from conftest import TinyModel, write_tiny_model
 from test_daemon_support import Endpoints, run_cli, write_config
 
 from service.cli import main
+from service.loopback import free_endpoint, free_port
 from service.model_meta import sha256_file
 
 

@@ -24,6 +24,7 @@ import numpy.typing as npt
 import zmq
 
 from service import protocol as P
+from service.config import render_toml
 from service.window import preprocess
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,20 +72,7 @@ def header(seq: int, **over: Any) -> dict[str, Any]:
 def write_config(path: Path, sections: dict[str, dict[str, Any]]) -> Path:
     """Write a TOML file from nested dicts (str, bool, int, float, lists of str/num)."""
 
-    def val(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str | Path):
-            return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list | tuple):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-
-    lines: list[str] = []
-    for name, sec in sections.items():
-        lines.append(f"[{name}]")
-        lines += [f"{k} = {val(v)}" for k, v in sec.items()]
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(render_toml(sections))
     return path
 
 

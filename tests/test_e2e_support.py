@@ -10,13 +10,13 @@ without the trained ResNet. The tests at the bottom check the fakes.
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from service.loopback import free_port
 from service.model_meta import ModelMetadata
 from service.window import master_background, preprocess_batch
 
@@ -106,13 +106,6 @@ def write_oracle_model(path: Path, valid_range_nm: tuple[float, float] = (-1100.
         entry.key, entry.value = key, value
     onnx.save(model, str(path))
     return path
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def loopback() -> str:
