@@ -72,7 +72,10 @@ class BenchConfig(BaseModel):
     results_endpoint
         The daemon's results PUB endpoint (the benchmark connects).
     inflight
-        Closed-loop mode only: most frames sent but not yet estimated.
+        Closed-loop mode only: most frames sent but not yet estimated. The
+        default, 256, is 8 batches of 32: enough to keep a batch in the
+        daemon's model, the next one being decoded and the estimates of the
+        last one on their way back, with frames to spare in transit.
     warmup_s
         Frames sent after the first estimate arrives and before measuring, s.
     connect_timeout_s
@@ -96,7 +99,7 @@ class BenchConfig(BaseModel):
     duration_s: float = Field(default=60.0, gt=0.0)
     frames_endpoint: str = Field(default=DEFAULT_FRAME_ENDPOINT, min_length=1)
     results_endpoint: str = Field(default=DEFAULT_PUB_ENDPOINT, min_length=1)
-    inflight: int = Field(default=64, ge=1, le=100_000)
+    inflight: int = Field(default=256, ge=1, le=100_000)
     warmup_s: float = Field(default=1.0, ge=0.0)
     connect_timeout_s: float = Field(default=15.0, gt=0.0)
     drain_s: float = Field(default=2.0, ge=0.0)

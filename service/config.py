@@ -124,6 +124,13 @@ class ModelConfig(BaseModel):
     max_batch: int = Field(
         default=32, ge=1, le=4096, description="Most frames drained and run in one session call"
     )
+    pipeline: bool = Field(
+        default=True,
+        description=(
+            "Run the model in a worker thread, overlapping the next batch's decoding and "
+            "the last batch's publishing (false: everything in the main thread)"
+        ),
+    )
 
     @field_validator("accept_bands")
     @classmethod

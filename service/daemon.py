@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -31,12 +32,22 @@ from service.background import BackgroundError, BackgroundStore, load_background
 from service.config import DaemonConfig
 from service.control import CommandRefusedError, ControlServer
 from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
-from service.frames import BACKGROUND, FrameCriteria, check_flux, check_header, check_saturation
+from service.frames import (
+    BACKGROUND,
+    SATURATED,
+    FrameCriteria,
+    check_header,
+    flux_reason,
+    saturated_rows,
+    window_totals_adu,
+)
 from service.guard import range_guard
+from service.inference import Inference, InferenceWorker, run_timed
 from service.logs import RejectionSummary, make_logger
 from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
+from service.persist import StateWriter
 from service.protocol import (
     EstimateMsg,
     FrameKind,
@@ -49,7 +60,7 @@ from service.protocol import (
 from service.publish import Publisher
 from service.sodium import sodium_change_km
 from service.source import FrameSource, Received, SequenceTracker
-from service.state import PersistedState, StateFileError, load_state, save_state
+from service.state import PersistedState, StateFileError, load_state
 
 
 class DaemonStartError(RuntimeError):
@@ -75,6 +86,30 @@ class _Item:
 
 
 _DROPPED = -2  # _Item.index of a frame whose preprocessing failed: no estimate is published
+
+
+@dataclass
+class _Prepared:
+    """A decoded, checked micro-batch: its object frames and the accepted ones' windows."""
+
+    items: list[_Item]
+    stack: np.ndarray[Any, Any] | None  # (n, 1, w, w) float32, row = _Item.index; None if n = 0
+
+
+@dataclass(frozen=True)
+class _InFlight:
+    """A batch whose windows are in the inference thread."""
+
+    prep: _Prepared
+    future: Future[Inference]
+
+
+def _outcome(future: Future[Inference]) -> Inference | Exception:
+    """The finished session call, or the exception the model raised."""
+    try:
+        return future.result()
+    except Exception as exc:  # a model failing at run time must not stop the daemon
+        return exc
 
 
 class Daemon:
@@ -135,6 +170,9 @@ class Daemon:
         else:
             self.loop = FocusLoop(params, clock=clocks.mono, state=LoopState(lc.initial_state))
         self.seq = SequenceTracker()
+        path = cfg.state.path
+        # fsync at every update would stall the loop: a thread writes the newest state
+        self.state_writer = StateWriter(path, self._state_save_failed) if path is not None else None
         self.summary = RejectionSummary(log, cfg.logging.rejection_summary_s, clocks.mono)
         self.frames_received = 0
         self.frames_rejected = 0
@@ -167,18 +205,32 @@ class Daemon:
         """Serve until ``should_stop()``; then the final offset, state and exit code 0."""
         poll_ms = max(1, round(self.cfg.runtime.poll_interval_s * 1e3))  # s -> ms for zmq
         max_batch = self.cfg.model.max_batch
+        worker = InferenceWorker(self.estimator.estimate) if self.cfg.model.pipeline else None
+        inflight: _InFlight | None = None
         self.notifier.ready()
         self.log.info("ready", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
-        while not should_stop():
-            events = dict(self.poller.poll(poll_ms))
-            if self.source.socket in events:
-                batch = self.source.drain(max_batch)
-                if batch:
-                    self.process(batch)
-            if self.control.socket in events:
-                self.control.serve_pending(self)
-                self._after_change("command")
-            self.housekeeping()
+        try:
+            while not should_stop():
+                # with a batch in the model, only look for what is already waiting
+                events = dict(self.poller.poll(0 if inflight is not None else poll_ms))
+                prep = None
+                if self.source.socket in events:
+                    batch = self.source.drain(max_batch)
+                    if batch:
+                        prep = self._prepare_batch(batch)
+                if worker is not None:
+                    inflight = self._advance(worker, inflight, prep)
+                elif prep is not None:
+                    self._finish(prep, self._infer_now(prep))
+                if self.control.socket in events:
+                    self.control.serve_pending(self)
+                    self._after_change("command")
+                self.housekeeping()
+        finally:
+            if worker is not None:
+                if inflight is not None:  # frames already in the model get their estimates
+                    self._finish(inflight.prep, _outcome(inflight.future))
+                worker.close()
         return self.shutdown()
 
     def housekeeping(self) -> None:
@@ -196,6 +248,8 @@ class Daemon:
         self.notifier.stopping()
         self.summary.flush()
         self._publish_update(self.loop.final())
+        if self.state_writer is not None and not self.state_writer.close(timeout_s=1.0):
+            self.log.error("state_save_timeout", path=str(self.state_writer.path))
         self.source.close()
         self.control.close()
         self.publisher.close()
@@ -205,9 +259,18 @@ class Daemon:
     # ------------------------------------------------------------------ frames
 
     def process(self, batch: list[Received]) -> None:
-        """Decode, check, estimate (one session call) and feed the loop, in arrival order."""
-        m = self.metrics
-        m.frames_received.inc(len(batch))
+        """Decode, check, estimate (one session call) and feed the loop, in arrival order.
+
+        The synchronous path: :meth:`run` does the same with the session call
+        in the inference thread (``model.pipeline``).
+        """
+        prep = self._prepare_batch(batch)
+        if prep is not None:
+            self._finish(prep, self._infer_now(prep))
+
+    def _prepare_batch(self, batch: list[Received]) -> _Prepared | None:
+        """Decode and check a micro-batch and cut its windows (everything before the model)."""
+        self.metrics.frames_received.inc(len(batch))
         self.frames_received += len(batch)
         self.loop.touch()
         items: list[_Item] = []
@@ -222,17 +285,63 @@ class Daemon:
                 continue
             if item is not None:
                 items.append(item)
-        windows = self._windows(pending)
-        if len(windows) < len(pending):
-            items = [it for it in items if it.index != _DROPPED]
+        stack = self._windows(pending)
+        items = [it for it in items if it.index != _DROPPED]
         if not items:
-            return
-        est, raw, clipped = self._infer(windows)
-        if est is None:
+            return None
+        return _Prepared(items=items, stack=stack)
+
+    def _infer_now(self, prep: _Prepared) -> Inference | Exception | None:
+        """The session call in this thread: the result, the model's exception, or None."""
+        if prep.stack is None:
+            return None
+        try:
+            return run_timed(self.estimator.estimate, prep.stack)
+        except Exception as exc:  # a model failing at run time must not stop the daemon
+            return exc
+
+    def _advance(
+        self, worker: InferenceWorker, inflight: _InFlight | None, prep: _Prepared | None
+    ) -> _InFlight | None:
+        """One pipeline step: collect the batch in the model, start ``prep``, publish.
+
+        The batch in flight is awaited first (its windows were cut while the
+        previous one ran), the new batch goes to the model at once, and only
+        then are the finished batch's estimates published, so publishing
+        overlaps the next session call. Batches are published in arrival order.
+        """
+        done: tuple[_Prepared, Inference | Exception | None] | None = None
+        if inflight is not None:
+            done = (inflight.prep, _outcome(inflight.future))
+        nxt = None
+        if prep is not None and prep.stack is not None:
+            nxt = _InFlight(prep, worker.submit(prep.stack))
+        if done is not None:
+            self._finish(*done)
+        if prep is not None and prep.stack is None:
+            self._finish(prep, None)  # every frame rejected: nothing for the model
+        return nxt
+
+    def _finish(self, prep: _Prepared, result: Inference | Exception | None) -> None:
+        """Guard the estimates, publish one ``focus.estimate`` per frame and feed the loop."""
+        m = self.metrics
+        items = prep.items
+        est = raw = clipped = None
+        if isinstance(result, Exception):
+            first = str(result).splitlines()[0] if str(result) else type(result).__name__
+            self.log.error("inference_failed", error=first)
             for it in items:
                 if it.reason is None:
                     it.reason = "inference"
                     self._reject("inference")
+        elif result is not None:
+            raw = result.raw_nm
+            m.inference_latency.observe(result.duration_s)
+            m.batch_size.observe(len(raw))
+            est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
+            n_clip = int(clipped.sum())
+            if n_clip:
+                m.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
         for it in items:
             ok = it.reason is None and est is not None
             e = float(est[it.index]) if ok and est is not None else None
@@ -264,9 +373,9 @@ class Daemon:
         """Decode and check one message; a frame that passes waits in ``pending``.
 
         Returns the object frame's item (passed or rejected), or None for a
-        background frame or a message without a valid header. The window and
-        its flux check come later, in :meth:`_windows`, one batch call for
-        all frames of a shape.
+        background frame or a message without a valid header. The pixel
+        checks (saturation, then the window's flux) and the window come later,
+        in :meth:`_windows`, with array operations over all frames of a shape.
         """
         try:
             header, pixels = decode_frame(rec.parts)
@@ -285,8 +394,6 @@ class Daemon:
         if reason is None and not self.background.usable_for(header.shape):
             reason = BACKGROUND
         if reason is None:
-            reason = check_saturation(pixels, self.criteria)
-        if reason is None:
             item = _Item(header.seq, rec.t_recv, None, -1)
             pending.append((item, pixels))
             return item
@@ -295,14 +402,17 @@ class Daemon:
 
     def _windows(
         self, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
-    ) -> list[np.ndarray[Any, Any]]:
-        """Model windows of the checked frames, flux-checked, in arrival order.
+    ) -> np.ndarray[Any, Any] | None:
+        """Saturation check, windows and flux check of the header-checked frames.
 
-        Frames of one shape and dtype go through ``preprocess_batch`` in one
-        call (bit-identical to ``preprocess`` per frame). Sets each item's
-        ``index`` (its row in the returned list), its flux rejection, or
-        ``_DROPPED`` for a frame whose preprocessing failed ("internal", as a
-        failure in :meth:`_prepare`).
+        Frames of one shape and dtype are checked for saturation in one array
+        operation and go through ``preprocess_batch`` in one call
+        (bit-identical to ``preprocess`` per frame); a lone frame takes the
+        per-frame path, which has less fixed overhead. Sets each item's
+        ``index`` (its row in the returned ``(n, 1, w, w)`` stack, in arrival
+        order), its rejection reason, or ``_DROPPED`` for a frame whose
+        preprocessing failed ("internal", as a failure in :meth:`_prepare`).
+        Returns None when no window passes.
         """
         w = self.criteria.window_px
         wins: list[np.ndarray[Any, Any] | None] = [None] * len(pending)
@@ -310,59 +420,53 @@ class Daemon:
         for i, (_, px) in enumerate(pending):
             groups.setdefault((px.shape, px.dtype.str), []).append(i)
         for rows in groups.values():
-            if len(rows) == 1:
-                # a lone frame (the usual case when the daemon keeps up): the
-                # per-frame path has less fixed overhead than the batched one
+            stack = np.stack([pending[i][1] for i in rows])
+            sat = saturated_rows(stack, self.criteria)
+            live = []
+            for i, is_sat in zip(rows, sat.tolist(), strict=True):
+                if is_sat:
+                    pending[i][0].reason = SATURATED
+                    self._reject(SATURATED)
+                else:
+                    live.append(i)
+            if len(live) > 1:
                 try:
-                    wins[rows[0]] = self.background.window(pending[rows[0]][1], w)
+                    out = self.background.windows(stack[~sat], w)
+                except Exception:
+                    pass  # one bad frame must not cost the group: redo it frame by frame
+                else:
+                    for k, i in enumerate(live):
+                        wins[i] = out[k, 0]
+                    continue
+            for i in live:
+                try:
+                    wins[i] = self.background.window(pending[i][1], w)
                 except Exception as exc:
                     self._reject("internal")
                     self.log.error("frame_failed", error=repr(exc)[:200])
-                continue
-            try:
-                stack = self.background.windows(np.stack([pending[i][1] for i in rows]), w)
-            except Exception:
-                # one bad frame must not cost the group: redo it frame by frame
-                for i in rows:
-                    try:
-                        wins[i] = self.background.window(pending[i][1], w)
-                    except Exception as exc:
-                        self._reject("internal")
-                        self.log.error("frame_failed", error=repr(exc)[:200])
-                continue
-            for k, i in enumerate(rows):
-                wins[i] = stack[k, 0]
-        windows: list[np.ndarray[Any, Any]] = []
-        for (item, _), win in zip(pending, wins, strict=True):
-            if win is None:
-                item.index = _DROPPED
-                continue
-            reason = check_flux(win, self.criteria)
+        for item, _ in pending:
+            if item.reason is None:
+                item.index = _DROPPED  # unless its window is found below
+        found = [(j, win) for j, win in enumerate(wins) if win is not None]
+        if not found:
+            return None
+        arr = np.stack([win for _, win in found])
+        keep: list[int] = []
+        for k, ((j, _), total) in enumerate(
+            zip(found, window_totals_adu(arr).tolist(), strict=True)
+        ):
+            item = pending[j][0]
+            reason = flux_reason(total, self.criteria)
             if reason is None:
-                item.index = len(windows)
-                windows.append(win)
+                item.index = len(keep)
+                keep.append(k)
             else:
                 item.reason = reason
+                item.index = -1
                 self._reject(reason)
-        return windows
-
-    def _infer(self, windows: list[np.ndarray[Any, Any]]) -> tuple[Any, Any, Any]:
-        if not windows:
-            return np.empty(0), np.empty(0), np.empty(0, dtype=bool)
-        stack = np.stack(windows)[:, np.newaxis]
-        t0 = time.perf_counter()
-        try:
-            raw = self.estimator.estimate(stack)
-        except Exception as exc:  # a model failing at run time must not stop the daemon
-            self.log.error("inference_failed", error=str(exc).splitlines()[0] if str(exc) else "")
-            return None, None, None
-        self.metrics.inference_latency.observe(time.perf_counter() - t0)
-        self.metrics.batch_size.observe(len(windows))
-        est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
-        n_clip = int(clipped.sum())
-        if n_clip:
-            self.metrics.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
-        return est, raw, clipped
+        if not keep:
+            return None
+        return arr[keep][:, np.newaxis] if len(keep) < len(arr) else arr[:, np.newaxis]
 
     def _reject(self, reason: str) -> None:
         self.frames_rejected += 1
@@ -412,7 +516,7 @@ class Daemon:
         m.updates.inc()
         m.offset_nm.set(upd.offset_nm)
         for g in upd.guards:
-            if g != RANGE_CLIP:  # range_clip is counted per frame in _infer
+            if g != RANGE_CLIP:  # range_clip is counted per frame in _finish
                 m.guard_actions.labels(guard=g).inc()
         self._after_change(self.loop.auto_hold or "update")
         self._persist()
@@ -432,19 +536,20 @@ class Daemon:
             self.notifier.status(f"state {state}, offset {self.loop.offset_nm:.1f} nm")
 
     def _persist(self) -> None:
-        path = self.cfg.state.path
-        if path is None:
+        if self.state_writer is None:
             return
-        st = PersistedState(
-            offset_nm=self.loop.offset_nm,
-            state=self.loop.commanded_state,
-            update_seq=self.loop.update_seq,
+        self.state_writer.submit(
+            PersistedState(
+                offset_nm=self.loop.offset_nm,
+                state=self.loop.commanded_state,
+                update_seq=self.loop.update_seq,
+            )
         )
-        try:
-            save_state(path, st)
-        except OSError as exc:
-            # the loop keeps running; the operator sees the event and the next save retries
-            self.log.error("state_save_failed", path=str(path), error=exc.strerror)
+
+    def _state_save_failed(self, path: Path, exc: Exception) -> None:
+        # the loop keeps running; the operator sees the event and the next save retries
+        error = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        self.log.error("state_save_failed", path=str(path), error=error)
 
     # ------------------------------------------------------------------ control (ControlTarget)
 

@@ -69,15 +69,30 @@ def check_header(header: FrameHeader, crit: FrameCriteria) -> str | None:
 
 def check_saturation(pixels: npt.NDArray[Any], crit: FrameCriteria) -> str | None:
     """Reject a frame with any raw pixel at or above the saturation level."""
-    # max() of the raw dtype is cheap and avoids a float copy of the frame
-    return SATURATED if float(pixels.max()) >= crit.saturation_adu else None
+    return SATURATED if bool(saturated_rows(pixels[np.newaxis], crit)[0]) else None
+
+
+def saturated_rows(stack: npt.NDArray[Any], crit: FrameCriteria) -> npt.NDArray[np.bool_]:
+    """Per frame of an ``(n, ny, nx)`` raw stack: is any pixel at or above saturation?"""
+    # max() of the raw dtype is cheap and avoids a float copy of the frames
+    peak = stack.reshape(stack.shape[0], -1).max(axis=1)
+    return np.asarray(peak >= crit.saturation_adu)
 
 
 def check_flux(window: npt.NDArray[np.float32], crit: FrameCriteria) -> str | None:
     """Reject a window without the star: no flux at all, or too little."""
-    total = float(window.sum(dtype=np.float64))
-    if total <= 0.0:
+    return flux_reason(float(window.sum(dtype=np.float64)), crit)
+
+
+def window_totals_adu(windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
+    """Sum of each window of an ``(n, w, w)`` stack, ADU above background (float64)."""
+    return windows.reshape(windows.shape[0], -1).sum(axis=1, dtype=np.float64)
+
+
+def flux_reason(total_adu: float, crit: FrameCriteria) -> str | None:
+    """The flux rejection of a window whose sum above background is ``total_adu``."""
+    if total_adu <= 0.0:
         return ZERO_FLUX
-    if total < crit.min_flux_adu:
+    if total_adu < crit.min_flux_adu:
         return LOW_FLUX
     return None

@@ -194,51 +194,115 @@ class FrameHeader:
     @classmethod
     def from_wire(cls, m: Mapping[str, Any]) -> FrameHeader:
         """Validate a decoded header map; raises :class:`ProtocolError`."""
-        v = _req(m, "v", int)
-        if v != PROTOCOL_VERSION:
-            raise ProtocolError("version", f"protocol version {v} is not supported (want 1)")
-        seq = _req(m, "seq", int)
-        if seq < 0:
-            raise ProtocolError("value", f"seq must be >= 0, got {seq}")
-        t = float(_req(m, "t", _NUM))
-        exptime = float(_req(m, "exptime", _NUM))
-        if not exptime > 0 or not math.isfinite(exptime):
-            raise ProtocolError("value", f"exptime must be > 0, got {exptime}")
-        shape = _req(m, "shape", (list, tuple))
-        if (
-            len(shape) != 2
-            or not all(isinstance(s, int) and not isinstance(s, bool) for s in shape)
-            or min(shape) < 1
-        ):
-            raise ProtocolError("shape", f"shape must be [ny, nx] of positive ints, got {shape!r}")
-        dtype = _req(m, "dtype", str)
-        if dtype not in WIRE_DTYPES:
-            raise ProtocolError("dtype", f"dtype {dtype!r} is not one of {sorted(WIRE_DTYPES)}")
-        kind_s = _req(m, "kind", str)
-        try:
-            kind = FrameKind(kind_s)
-        except ValueError:
-            raise ProtocolError("kind", f"kind {kind_s!r} is not object or background") from None
-        band = _req(m, "band", str)
-        if band not in BANDS:
-            raise ProtocolError("band", f"band {band!r} is not H, K or Ks")
-        pixscale = float(_req(m, "pixscale", _NUM))
-        if not pixscale > 0 or not math.isfinite(pixscale):
-            raise ProtocolError("value", f"pixscale must be > 0, got {pixscale}")
-        focus = _opt(m, "focus_nm", _NUM)
-        source = _opt(m, "source", str)
-        return cls(
-            seq=seq,
-            t=t,
-            exptime_s=exptime,
-            shape=(int(shape[0]), int(shape[1])),
-            dtype=dtype,
-            kind=kind,
-            band=band,
-            pixscale_arcsec=pixscale,
-            focus_nm=None if focus is None else float(focus),
-            source=source,
-        )
+        fast = _header_fast(m)
+        return fast if fast is not None else _header_checked(m)
+
+
+def _header_checked(m: Mapping[str, Any]) -> FrameHeader:
+    """The general header checks, each failure a :class:`ProtocolError` with its reason."""
+    v = _req(m, "v", int)
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError("version", f"protocol version {v} is not supported (want 1)")
+    seq = _req(m, "seq", int)
+    if seq < 0:
+        raise ProtocolError("value", f"seq must be >= 0, got {seq}")
+    t = float(_req(m, "t", _NUM))
+    exptime = float(_req(m, "exptime", _NUM))
+    if not exptime > 0 or not math.isfinite(exptime):
+        raise ProtocolError("value", f"exptime must be > 0, got {exptime}")
+    shape = _req(m, "shape", (list, tuple))
+    if (
+        len(shape) != 2
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in shape)
+        or min(shape) < 1
+    ):
+        raise ProtocolError("shape", f"shape must be [ny, nx] of positive ints, got {shape!r}")
+    dtype = _req(m, "dtype", str)
+    if dtype not in WIRE_DTYPES:
+        raise ProtocolError("dtype", f"dtype {dtype!r} is not one of {sorted(WIRE_DTYPES)}")
+    kind_s = _req(m, "kind", str)
+    try:
+        kind = FrameKind(kind_s)
+    except ValueError:
+        raise ProtocolError("kind", f"kind {kind_s!r} is not object or background") from None
+    band = _req(m, "band", str)
+    if band not in BANDS:
+        raise ProtocolError("band", f"band {band!r} is not H, K or Ks")
+    pixscale = float(_req(m, "pixscale", _NUM))
+    if not pixscale > 0 or not math.isfinite(pixscale):
+        raise ProtocolError("value", f"pixscale must be > 0, got {pixscale}")
+    focus = _opt(m, "focus_nm", _NUM)
+    source = _opt(m, "source", str)
+    return FrameHeader(
+        seq=seq,
+        t=t,
+        exptime_s=exptime,
+        shape=(int(shape[0]), int(shape[1])),
+        dtype=dtype,
+        kind=kind,
+        band=band,
+        pixscale_arcsec=pixscale,
+        focus_nm=None if focus is None else float(focus),
+        source=source,
+    )
+
+
+_KIND_BY_NAME: Final[dict[str, FrameKind]] = {k.value: k for k in FrameKind}
+
+
+def _header_fast(m: Mapping[str, Any]) -> FrameHeader | None:
+    """:meth:`FrameHeader.from_wire` for the usual header, in a few exact type tests.
+
+    The daemon decodes every frame, so the common case (msgpack floats for
+    ``t``, ``exptime`` and ``pixscale``, ints in a list for ``shape``) skips the
+    general checks. It returns a header only where the general checks would
+    accept the same map with the same values, and None in every other case
+    (ints for floats, tuples, anything invalid), which then goes through the
+    general checks and gets their precise rejection reason.
+    """
+    get = m.get
+    v, seq, t, exptime, shape = get("v"), get("seq"), get("t"), get("exptime"), get("shape")
+    dtype, kind, band, pixscale = get("dtype"), get("kind"), get("band"), get("pixscale")
+    focus, source = get("focus_nm"), get("source")
+    # type(x) is int rejects bool (an int subclass), as the general checks do
+    if not (
+        type(v) is int
+        and v == PROTOCOL_VERSION
+        and type(seq) is int
+        and seq >= 0
+        and type(t) is float
+        and type(exptime) is float
+        and 0.0 < exptime < math.inf
+        and type(pixscale) is float
+        and 0.0 < pixscale < math.inf
+        and type(shape) is list
+        and len(shape) == 2
+        and type(shape[0]) is int
+        and type(shape[1]) is int
+        and shape[0] >= 1
+        and shape[1] >= 1
+        and type(dtype) is str
+        and dtype in WIRE_DTYPES
+        and type(kind) is str
+        and kind in _KIND_BY_NAME
+        and type(band) is str
+        and band in BANDS
+        and (focus is None or type(focus) is float)
+        and (source is None or type(source) is str)
+    ):
+        return None
+    return FrameHeader(
+        seq=seq,
+        t=t,
+        exptime_s=exptime,
+        shape=(shape[0], shape[1]),
+        dtype=dtype,
+        kind=_KIND_BY_NAME[kind],
+        band=band,
+        pixscale_arcsec=pixscale,
+        focus_nm=focus,
+        source=source,
+    )
 
 
 def encode_frame(header: FrameHeader, pixels: npt.NDArray[Any]) -> list[bytes]:

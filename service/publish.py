@@ -41,9 +41,11 @@ class Publisher:
         self._send(encode_offset(msg))
 
     def _send(self, parts: list[bytes]) -> None:
-        # PUB drops at HWM by design; never stall the loop for a subscriber
+        # PUB drops at HWM by design; never stall the loop for a subscriber.
+        # copy=True: for messages of a few hundred bytes a copy is cheaper than
+        # zero-copy's frame bookkeeping (pyzmq's own advice).
         with contextlib.suppress(zmq.Again):
-            self.socket.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+            self.socket.send_multipart(parts, flags=zmq.NOBLOCK, copy=True)
 
     def close(self) -> None:
         """Close the socket (waits up to the linger for queued messages)."""

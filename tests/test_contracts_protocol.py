@@ -180,3 +180,54 @@ def test_reply_has_error_only_when_not_ok() -> None:
     err = P.decode_reply(P.encode_reply(False, "gain out of range"))
     assert err == {"ok": False, "error": "gain out of range"}
     assert math.isfinite(1.0)
+
+
+def _header_variants() -> list[dict[str, object]]:
+    base = _wire(focus_nm=12.5, source="cam")
+    out: list[dict[str, object]] = [base, _wire()]
+    bad: dict[str, list[object]] = {
+        "v": [2, True, 1.0, "1", None],
+        "seq": [-1, True, 1.5, "3", None],
+        "t": [1700000000, True, "x", None, math.nan],
+        "exptime": [0.0, -1.0, math.inf, math.nan, 1, True, None],
+        "shape": [(4, 6), [4], [4, 6, 1], [0, 6], [4.0, 6], [True, 6], "4x6", None],
+        "dtype": ["<u8", ">u2", b"<u2", ["<u2"], None],
+        "kind": ["dark", b"object", None],
+        "band": ["J", "h", None],
+        "pixscale": [0.0, -0.05, math.inf, math.nan, 1, None],
+        "focus_nm": [None, 3, True, "1.0", math.nan],
+        "source": [None, 5, b"cam"],
+    }
+    for key, values in bad.items():
+        for value in values:
+            m = dict(base)
+            if value is None:
+                m.pop(key)
+            else:
+                m[key] = value
+            out.append(m)
+    return out
+
+
+@pytest.mark.parametrize("m", _header_variants())
+def test_the_fast_header_path_agrees_with_the_general_checks(m: dict[str, object]) -> None:
+    # the daemon's fast path may only accept what the general checks accept, equal
+    fast = P._header_fast(m)
+    try:
+        general: P.FrameHeader | None = P._header_checked(m)
+    except P.ProtocolError:
+        general = None
+    if fast is not None:
+        # repr, not ==: a NaN focus_nm is not equal to itself
+        assert general is not None and repr(fast) == repr(general)
+    # and from_wire gives the general answer either way
+    if general is None:
+        with pytest.raises(P.ProtocolError):
+            P.FrameHeader.from_wire(m)
+    else:
+        assert repr(P.FrameHeader.from_wire(m)) == repr(general)
+
+
+def test_the_fast_header_path_takes_the_usual_header() -> None:
+    m = msgpack.unpackb(msgpack.packb(_wire(focus_nm=1.0, source="sim")), raw=False)
+    assert P._header_fast(m) == P._header_checked(m)

@@ -410,3 +410,19 @@ def test_control_server_survives_a_failing_command() -> None:
                 assert replies == {"ok": True, "state": "closed"}
     finally:
         ctx.destroy(linger=0)
+
+
+def test_batched_pixel_checks_agree_with_the_per_frame_ones() -> None:
+    rng = np.random.default_rng(3)
+    stack = rng.integers(0, 1000, size=(6, 8, 8)).astype("<u2")
+    stack[2, 3, 4] = 65535
+    stack[5, 0, 0] = int(CRIT.saturation_adu)  # at the level counts as saturated
+    sat = F.saturated_rows(stack, CRIT)
+    assert sat.tolist() == [F.check_saturation(f, CRIT) == "saturated" for f in stack]
+    assert sat.tolist() == [False, False, True, False, False, True]
+    wins = np.zeros((3, 4, 4), np.float32)
+    wins[1] += CRIT.min_flux_adu / 32.0  # half the floor
+    wins[2] += CRIT.min_flux_adu / 8.0  # twice the floor
+    totals = F.window_totals_adu(wins)
+    assert [F.flux_reason(t, CRIT) for t in totals] == [F.check_flux(w, CRIT) for w in wins]
+    assert [F.flux_reason(t, CRIT) for t in totals] == ["zero_flux", "low_flux", None]

@@ -49,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="start 'focusloop serve' on free loopback ports for the run",
     )
     p.add_argument(
-        "--inflight", type=int, default=64, help="closed-loop mode: most frames outstanding"
+        "--inflight", type=int, default=256, help="closed-loop mode: most frames outstanding"
     )
     p.add_argument("--ort-batch", type=int, default=32, help="batch of the raw onnxruntime timing")
     p.add_argument(

@@ -1,0 +1,89 @@
+"""The background state writer: newest state wins, flush, errors reported, close."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from service.persist import StateWriter
+from service.protocol import LoopState
+from service.state import PersistedState, load_state, save_state
+
+
+def _st(offset_nm: float, seq: int = 0) -> PersistedState:
+    return PersistedState(offset_nm=offset_nm, state=LoopState.CLOSED, update_seq=seq)
+
+
+def test_flush_leaves_the_last_submitted_state_on_disk(tmp_path: Path) -> None:
+    path = tmp_path / "state.json"
+    errors: list[Exception] = []
+    w = StateWriter(path, lambda p, e: errors.append(e))
+    try:
+        for i in range(50):
+            w.submit(_st(float(i), i))
+        assert w.flush(timeout_s=5.0)
+        st = load_state(path)
+        assert st is not None and st.offset_nm == 49.0 and st.update_seq == 49
+    finally:
+        assert w.close()
+    assert errors == []
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]  # no temporary left
+
+
+def test_a_slow_disk_coalesces_to_the_newest_state(tmp_path: Path) -> None:
+    gate, busy = threading.Event(), threading.Event()
+    written: list[float] = []
+
+    def slow_save(path: Path, st: PersistedState) -> None:
+        busy.set()
+        gate.wait(5.0)
+        written.append(st.offset_nm)
+
+    w = StateWriter(tmp_path / "s.json", lambda p, e: None, save=slow_save)
+    w.submit(_st(1.0))  # the thread takes this one and blocks in the save
+    assert busy.wait(5.0)
+    assert not w.flush(timeout_s=0.01)  # still on disk
+    for v in (2.0, 3.0, 4.0):
+        w.submit(_st(v))  # while the disk is busy: only the newest is kept
+    gate.set()
+    assert w.flush(timeout_s=5.0)
+    assert w.close()
+    assert written == [1.0, 4.0]
+
+
+def test_a_failed_save_is_reported_and_the_next_one_retries(tmp_path: Path) -> None:
+    calls: list[float] = []
+    errors: list[str] = []
+
+    def flaky(path: Path, st: PersistedState) -> None:
+        calls.append(st.offset_nm)
+        if len(calls) == 1:
+            raise OSError(28, "No space left on device")
+        save_state(path, st)
+
+    path = tmp_path / "s.json"
+    w = StateWriter(path, lambda p, e: errors.append(f"{p.name}: {e}"), save=flaky)
+    w.submit(_st(1.0))
+    assert w.flush(timeout_s=5.0)  # a failure also completes the flush
+    assert errors == ["s.json: [Errno 28] No space left on device"]
+    assert load_state(path) is None
+    w.submit(_st(2.0))
+    assert w.flush(timeout_s=5.0)
+    st = load_state(path)
+    assert st is not None and st.offset_nm == 2.0
+    w.close()
+
+
+def test_close_writes_what_is_pending_and_stops(tmp_path: Path) -> None:
+    path = tmp_path / "s.json"
+    w = StateWriter(path, lambda p, e: None)
+    w.submit(_st(-7.5, 3))
+    assert w.close(timeout_s=5.0)
+    st = load_state(path)
+    assert st is not None and st.offset_nm == -7.5
+    try:
+        w.submit(_st(0.0))
+    except RuntimeError as exc:
+        assert "closed" in str(exc)
+    else:
+        raise AssertionError("submit after close must fail")
