@@ -217,6 +217,15 @@ class StateConfig(BaseModel):
     path: Path | None = Field(
         default=None, description="JSON state file, written atomically; unset: not persisted"
     )
+    min_interval_s: float = Field(
+        default=0.02,
+        ge=0.0,
+        le=10.0,
+        description=(
+            "Least time between two writes of the state file, s (newer states supersede "
+            "waiting ones; shutdown writes at once)"
+        ),
+    )
 
 
 class LoggingConfig(BaseModel):

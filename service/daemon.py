@@ -172,7 +172,11 @@ class Daemon:
         self.seq = SequenceTracker()
         path = cfg.state.path
         # fsync at every update would stall the loop: a thread writes the newest state
-        self.state_writer = StateWriter(path, self._state_save_failed) if path is not None else None
+        self.state_writer = (
+            StateWriter(path, self._state_save_failed, min_interval_s=cfg.state.min_interval_s)
+            if path is not None
+            else None
+        )
         self.summary = RejectionSummary(log, cfg.logging.rejection_summary_s, clocks.mono)
         self.frames_received = 0
         self.frames_rejected = 0
@@ -218,9 +222,13 @@ class Daemon:
                     batch = self.source.drain(max_batch)
                     if batch:
                         prep = self._prepare_batch(batch)
-                if worker is not None:
+                if worker is not None and (
+                    inflight is not None or (prep is not None and self.source.waiting())
+                ):
                     inflight = self._advance(worker, inflight, prep)
                 elif prep is not None:
+                    # nothing else waiting: a hand-off to the worker would only add
+                    # two thread wake-ups to this batch's latency
                     self._finish(prep, self._infer_now(prep))
                 if self.control.socket in events:
                     self.control.serve_pending(self)
@@ -342,6 +350,7 @@ class Daemon:
             n_clip = int(clipped.sum())
             if n_clip:
                 m.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
+        latencies: list[float] = []
         for it in items:
             ok = it.reason is None and est is not None
             e = float(est[it.index]) if ok and est is not None else None
@@ -360,10 +369,11 @@ class Daemon:
                     latency_s=latency,
                 )
             )
-            m.end_to_end_latency.observe(latency)
+            latencies.append(latency)
             upd = self.loop.add(it.seq, e, reason=it.reason, clipped=c)
             if upd is not None:
                 self._publish_update(upd)
+        m.end_to_end_latency.observe_many(latencies)
         if est is not None and len(est):
             m.estimate_nm.set(float(est[-1]))
 

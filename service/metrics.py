@@ -1,8 +1,9 @@
 """Prometheus metrics of the daemon, on an injected ``CollectorRegistry``.
 
-The per-frame hot path only increments counters; histograms are observed
-per frame for end-to-end latency and per batch for inference latency, which
-are both cheap compared to the inference itself.
+The per-frame hot path only increments counters. The end-to-end latency of
+a micro-batch's frames goes into :class:`~service.histogram.BatchHistogram`
+in one array operation; the inference latency and the batch size are
+observed once per session call.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from typing import Any, Final
 
 from prometheus_client import CollectorRegistry, Counter, Enum, Gauge, Histogram, Info
 
+from service.histogram import BatchHistogram
 from service.protocol import GUARDS, LoopState
 
 # millisecond-scale buckets: a batch of 32 windows runs in a few ms on 2 cores
@@ -65,7 +67,7 @@ class Metrics:
             buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
             registry=registry,
         )
-        self.end_to_end_latency = Histogram(
+        self.end_to_end_latency = BatchHistogram(
             "focusloop_end_to_end_latency_seconds",
             "From frame receipt to publish of its estimate, s",
             buckets=_LATENCY_BUCKETS_S,

@@ -8,13 +8,17 @@ newest state to :class:`StateWriter` and goes on. The writer keeps the
 newest state only (an older one that has not been written yet is
 superseded: the file must end with the latest offset, not with every
 intermediate one), and :meth:`StateWriter.flush` waits until the file holds
-what was last submitted, which the daemon calls at shutdown and after
-operator commands.
+what was last submitted. Writes are at least ``min_interval_s`` apart:
+each costs about a millisecond of CPU in system calls, and at the
+daemon's full capacity (several thousand frames/s, an update every few
+milliseconds) writing every one would take a tenth of a core; at the
+nominal 1 kHz and 30 frames per update (33 ms) every update is written.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -34,14 +38,32 @@ class StateWriter:
     on_error
         Called (in the writer thread) with the path and the exception when a
         save fails (usually an ``OSError``); the next submitted state retries.
+    min_interval_s
+        Least time between the starts of two writes, s; a state submitted
+        sooner waits (and may be superseded). Closing does not wait.
     save
         The writing function (injected for tests); :func:`service.state.save_state`.
+    clock
+        Monotonic clock, s (injected for tests).
     """
 
-    def __init__(self, path: Path, on_error: ErrorFn, *, save: SaveFn = save_state) -> None:
+    def __init__(
+        self,
+        path: Path,
+        on_error: ErrorFn,
+        *,
+        min_interval_s: float = 0.0,
+        save: SaveFn = save_state,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if min_interval_s < 0:
+            raise ValueError(f"min_interval_s must be >= 0, got {min_interval_s}")
         self.path = path
         self._on_error = on_error
+        self._min_interval_s = min_interval_s
         self._save = save
+        self._clock = clock
+        self._next_write_s = -float("inf")
         self._cond = threading.Condition()
         self._pending: PersistedState | None = None
         self._submitted = 0  # counters, so flush() knows when its state is on disk
@@ -77,10 +99,15 @@ class StateWriter:
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._pending is not None or self._closing)
+                wait_s = self._next_write_s - self._clock()
+                if wait_s > 0 and not self._closing:
+                    # too soon after the last write: let newer states supersede this one
+                    self._cond.wait_for(lambda: self._closing, timeout=wait_s)
                 state, self._pending = self._pending, None
                 seen = self._submitted
                 if state is None:  # closing with nothing left to write
                     return
+            self._next_write_s = self._clock() + self._min_interval_s
             try:
                 self._save(self.path, state)
             except Exception as exc:  # the thread must outlive any failed save

@@ -42,10 +42,15 @@ class Publisher:
 
     def _send(self, parts: list[bytes]) -> None:
         # PUB drops at HWM by design; never stall the loop for a subscriber.
-        # copy=True: for messages of a few hundred bytes a copy is cheaper than
-        # zero-copy's frame bookkeeping (pyzmq's own advice).
+        # Plain copying sends, one per part: for messages of a few hundred bytes
+        # that is cheaper than zero-copy's frame bookkeeping and than
+        # send_multipart's wrapper (a PUB socket queues a multipart message
+        # whole or drops it whole, so NOBLOCK cannot split one).
+        send = self.socket.send
+        last = len(parts) - 1
         with contextlib.suppress(zmq.Again):
-            self.socket.send_multipart(parts, flags=zmq.NOBLOCK, copy=True)
+            for i, part in enumerate(parts):
+                send(part, zmq.NOBLOCK | (zmq.SNDMORE if i < last else 0))
 
     def close(self) -> None:
         """Close the socket (waits up to the linger for queued messages)."""

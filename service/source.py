@@ -63,6 +63,10 @@ class FrameSource:
             out.append(Received(parts=parts, t_recv=self._clock()))
         return out
 
+    def waiting(self) -> bool:
+        """Is a message already waiting (after a drain: is the daemon behind)?"""
+        return bool(int(self.socket.get(zmq.EVENTS)) & zmq.POLLIN)
+
     def close(self) -> None:
         """Close the socket."""
         self.socket.close(linger=0)

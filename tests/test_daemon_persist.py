@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
+
+import numpy as np
 
 from service.persist import StateWriter
 from service.protocol import LoopState
@@ -87,3 +90,36 @@ def test_close_writes_what_is_pending_and_stops(tmp_path: Path) -> None:
         assert "closed" in str(exc)
     else:
         raise AssertionError("submit after close must fail")
+
+
+def test_writes_are_spaced_by_the_minimum_interval_and_close_does_not_wait(
+    tmp_path: Path,
+) -> None:
+    starts: list[float] = []
+
+    def record(path: Path, st: PersistedState) -> None:
+        starts.append(time.monotonic())
+
+    w = StateWriter(tmp_path / "s.json", lambda p, e: None, min_interval_s=0.05, save=record)
+    t0 = time.monotonic()
+    for i in range(40):  # 40 states in about 0.2 s
+        w.submit(_st(float(i)))
+        time.sleep(0.005)
+    assert w.flush(timeout_s=5.0)
+    gaps = np.diff(starts)
+    assert len(starts) <= 1 + (time.monotonic() - t0) / 0.05 + 1
+    assert (gaps >= 0.05 - 1e-3).all()
+    w.submit(_st(99.0))
+    t1 = time.monotonic()
+    assert w.close(timeout_s=5.0)
+    assert time.monotonic() - t1 < 0.04  # the pending state is written without the wait
+    assert len(starts) >= 3
+
+
+def test_a_negative_interval_is_refused(tmp_path: Path) -> None:
+    try:
+        StateWriter(tmp_path / "s.json", lambda p, e: None, min_interval_s=-1.0)
+    except ValueError as exc:
+        assert "min_interval_s" in str(exc)
+    else:
+        raise AssertionError("a negative interval must be refused")
