@@ -249,27 +249,36 @@ class EstimateCollector:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            if not self._sock.poll(20):
+            if self._sock.poll(20):
+                self.receive_ready()
+
+    def receive_ready(self) -> int:
+        """Record every message already waiting; returns how many estimates came.
+
+        The thread calls it; so does the closed-loop run, in its own thread,
+        after :meth:`stop` (a ZeroMQ socket belongs to one thread at a time).
+        """
+        n = 0
+        while True:
+            try:
+                parts = self._sock.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return n
+            now = self._clock()
+            try:
+                msg = decode_published(parts)
+            except ProtocolError:
+                self.invalid += 1
                 continue
-            while True:
-                try:
-                    parts = self._sock.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
-                now = self._clock()
-                try:
-                    msg = decode_published(parts)
-                except ProtocolError:
-                    self.invalid += 1
-                    continue
-                if not isinstance(msg, EstimateMsg):
-                    continue
-                self.recv_s[msg.frame_seq] = now
-                self.latency_s[msg.frame_seq] = msg.latency_s
-                self.reason[msg.frame_seq] = None if msg.accepted else (msg.reason or "?")
-                self.first.set()
-                if self._on_estimate is not None:
-                    self._on_estimate()
+            if not isinstance(msg, EstimateMsg):
+                continue
+            self.recv_s[msg.frame_seq] = now
+            self.latency_s[msg.frame_seq] = msg.latency_s
+            self.reason[msg.frame_seq] = None if msg.accepted else (msg.reason or "?")
+            self.first.set()
+            n += 1
+            if self._on_estimate is not None:
+                self._on_estimate()
 
 
 # --------------------------------------------------------------------------- send
@@ -425,6 +434,44 @@ def raw_onnxruntime(
         "batch_size": batch,
         "batch_fps": batch * n_calls / elapsed,
     }
+
+
+def round_summaries(
+    results: Sequence[dict[str, Any]], raws: Sequence[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """One line per measured run: its rates, losses and ratio to the raw timings around it.
+
+    ``raws`` has one more entry than ``results``: the raw onnxruntime timing
+    before the first run, then one after each run. A run's ratio is its
+    estimated frames/s over the mean batch throughput of the timings just
+    before and just after it, so a drift of the machine's speed during a
+    session affects both sides alike.
+    """
+    if len(raws) != len(results) + 1:
+        raise ValueError(f"want {len(results) + 1} raw timings, got {len(raws)}")
+    out = []
+    for i, res in enumerate(results):
+        before, after = raws[i]["batch_fps"], raws[i + 1]["batch_fps"]
+        ref = 0.5 * (before + after)
+        est = res["estimated_fps"]
+        out.append(
+            {
+                "estimated_fps": est,
+                "frames_lost": res["frames_lost"],
+                "raw_batch_fps_before": before,
+                "raw_batch_fps_after": after,
+                "throughput_ratio": est / ref if est and ref > 0 else None,
+                "latency_daemon_p99_ms": res["latency_daemon"]["p99_ms"],
+            }
+        )
+    return out
+
+
+def median_round(rounds: Sequence[dict[str, Any]]) -> int:
+    """Index of the round whose throughput ratio is the median (the lower one if even)."""
+    ratios = [r["throughput_ratio"] if r["throughput_ratio"] is not None else -1.0 for r in rounds]
+    order = sorted(range(len(ratios)), key=ratios.__getitem__)
+    return order[(len(order) - 1) // 2]
 
 
 # --------------------------------------------------------------------------- daemon subprocess
@@ -591,9 +638,16 @@ def run_bench(
                     rate_hz=rate,
                     progress=lambda i: say(f"sent {i}/{n}") if i and i % (10 * 1000) == 0 else None,
                 )
+                _drain(collector, seq, send_s.size, cfg.drain_s)
             else:
-                send_s, late = _closed_loop(pub, templates, seq, cfg.duration_s, permits, say)
-            _drain(collector, seq, send_s.size, cfg.drain_s)
+                # one thread from here on: two threads handing permits to each
+                # other would cost the machine the CPU the daemon is measured on
+                collector.stop()
+                send_s = _closed_loop(
+                    pub, sub, collector, templates, seq, cfg.duration_s, cfg.inflight, say
+                )
+                late = 0
+                _drain_here(collector, sub, seq + send_s.size - 1, cfg.drain_s)
         finally:
             collector.stop()
         result = summarise(seq0=seq, send_s=send_s, collector=collector, late=late)
@@ -607,28 +661,51 @@ def run_bench(
 
 def _closed_loop(
     pub: zmq.Socket[Any],
+    sub: zmq.Socket[Any],
+    collector: EstimateCollector,
     templates: Sequence[FrameTemplate],
     seq0: int,
     duration_s: float,
-    permits: threading.Semaphore,
+    inflight: int,
     say: Callable[[str], None],
-) -> tuple[npt.NDArray[np.float64], int]:
+) -> npt.NDArray[np.float64]:
+    """Keep ``inflight`` frames outstanding for ``duration_s``; their send times.
+
+    One thread sends and receives. If no estimate comes for 50 ms, one more
+    frame is let through, so a lost frame cannot stall the run.
+    """
     times: list[float] = []
+    outstanding = 0
+    next_note = 10_000
     end = time.monotonic() + duration_s
-    chunk = 200  # the duration is checked between chunks
     while time.monotonic() < end:
-        if times and len(times) % 10_000 == 0:
-            say(f"sent {len(times)} frames, {end - time.monotonic():.0f} s left")
-        s, _ = publish_paced(
-            pub,
-            templates,
-            seq0=seq0 + len(times),
-            n_frames=chunk,
-            rate_hz=0.0,
-            permits=permits,
-        )
-        times.extend(s.tolist())
-    return np.asarray(times, dtype=np.float64), 0
+        while outstanding < inflight:
+            i = len(times)
+            parts = frame_parts(templates[i % len(templates)], seq0 + i, time.time())
+            times.append(time.monotonic())
+            pub.send_multipart(parts)
+            outstanding += 1
+        if sub.poll(50):
+            outstanding -= collector.receive_ready()
+        else:
+            outstanding -= 1
+        outstanding = max(outstanding, 0)
+        if len(times) >= next_note:
+            say(f"sent {len(times)} frames, {max(end - time.monotonic(), 0):.0f} s left")
+            next_note += 10_000
+    return np.asarray(times, dtype=np.float64)
+
+
+def _drain_here(
+    collector: EstimateCollector, sub: zmq.Socket[Any], last_seq: int, drain_s: float
+) -> None:
+    """Receive in this thread until ``last_seq``'s estimate is in, or ``drain_s`` passes."""
+    deadline = time.monotonic() + drain_s
+    while time.monotonic() < deadline and last_seq not in collector.recv_s:
+        if sub.poll(10):
+            collector.receive_ready()
+    if sub.poll(50):  # estimates come in frame order: what is not here now is lost
+        collector.receive_ready()
 
 
 def _drain(collector: EstimateCollector, seq0: int, n: int, drain_s: float) -> None:

@@ -19,6 +19,7 @@ and returns.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -98,18 +99,22 @@ class _Prepared:
 
 @dataclass(frozen=True)
 class _InFlight:
-    """A batch whose windows are in the inference thread."""
+    """A batch handed to the inference thread (``future`` None: no windows, nothing to run)."""
 
     prep: _Prepared
-    future: Future[Inference]
+    future: Future[Inference] | None
 
+    def done(self) -> bool:
+        return self.future is None or self.future.done()
 
-def _outcome(future: Future[Inference]) -> Inference | Exception:
-    """The finished session call, or the exception the model raised."""
-    try:
-        return future.result()
-    except Exception as exc:  # a model failing at run time must not stop the daemon
-        return exc
+    def outcome(self) -> Inference | Exception | None:
+        """The finished session call (waits for it), the model's exception, or None."""
+        if self.future is None:
+            return None
+        try:
+            return self.future.result()
+        except Exception as exc:  # a model failing at run time must not stop the daemon
+            return exc
 
 
 class Daemon:
@@ -210,22 +215,22 @@ class Daemon:
         poll_ms = max(1, round(self.cfg.runtime.poll_interval_s * 1e3))  # s -> ms for zmq
         max_batch = self.cfg.model.max_batch
         worker = InferenceWorker(self.estimator.estimate) if self.cfg.model.pipeline else None
-        inflight: _InFlight | None = None
+        inflight: deque[_InFlight] = deque()
         self.notifier.ready()
         self.log.info("ready", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
         try:
             while not should_stop():
                 # with a batch in the model, only look for what is already waiting
-                events = dict(self.poller.poll(0 if inflight is not None else poll_ms))
+                events = dict(self.poller.poll(0 if inflight else poll_ms))
                 prep = None
                 if self.source.socket in events:
                     batch = self.source.drain(max_batch)
                     if batch:
                         prep = self._prepare_batch(batch)
                 if worker is not None and (
-                    inflight is not None or (prep is not None and self.source.waiting())
+                    inflight or (prep is not None and self.source.waiting())
                 ):
-                    inflight = self._advance(worker, inflight, prep)
+                    self._advance(worker, inflight, prep)
                 elif prep is not None:
                     # nothing else waiting: a hand-off to the worker would only add
                     # two thread wake-ups to this batch's latency
@@ -235,9 +240,10 @@ class Daemon:
                     self._after_change("command")
                 self.housekeeping()
         finally:
+            while inflight:  # frames already in the model get their estimates
+                done = inflight.popleft()
+                self._finish(done.prep, done.outcome())
             if worker is not None:
-                if inflight is not None:  # frames already in the model get their estimates
-                    self._finish(inflight.prep, _outcome(inflight.future))
                 worker.close()
         return self.shutdown()
 
@@ -309,26 +315,24 @@ class Daemon:
             return exc
 
     def _advance(
-        self, worker: InferenceWorker, inflight: _InFlight | None, prep: _Prepared | None
-    ) -> _InFlight | None:
-        """One pipeline step: collect the batch in the model, start ``prep``, publish.
+        self, worker: InferenceWorker, inflight: deque[_InFlight], prep: _Prepared | None
+    ) -> None:
+        """One pipeline step: queue ``prep`` behind the running batch, publish the oldest.
 
-        The batch in flight is awaited first (its windows were cut while the
-        previous one ran), the new batch goes to the model at once, and only
-        then are the finished batch's estimates published, so publishing
-        overlaps the next session call. Batches are published in arrival order.
+        The new batch is queued in the worker before anything is awaited, so
+        the model starts it the moment the running one ends, without waiting
+        for this thread. Then the oldest batch is awaited and published while
+        the model runs the next; at most two are in flight. When no new
+        batch came, the one in flight is awaited (there is nothing else to
+        do). Batches are published in arrival order; one without windows
+        (all its frames rejected) waits its turn.
         """
-        done: tuple[_Prepared, Inference | Exception | None] | None = None
-        if inflight is not None:
-            done = (inflight.prep, _outcome(inflight.future))
-        nxt = None
-        if prep is not None and prep.stack is not None:
-            nxt = _InFlight(prep, worker.submit(prep.stack))
-        if done is not None:
-            self._finish(*done)
-        if prep is not None and prep.stack is None:
-            self._finish(prep, None)  # every frame rejected: nothing for the model
-        return nxt
+        if prep is not None:
+            fut = worker.submit(prep.stack) if prep.stack is not None else None
+            inflight.append(_InFlight(prep, fut))
+        while len(inflight) > 1 or (inflight and (prep is None or inflight[0].done())):
+            done = inflight.popleft()
+            self._finish(done.prep, done.outcome())
 
     def _finish(self, prep: _Prepared, result: Inference | Exception | None) -> None:
         """Guard the estimates, publish one ``focus.estimate`` per frame and feed the loop."""

@@ -286,6 +286,40 @@ def test_bench_cli_closed_loop(
     assert report["throughput_ratio"] is not None
 
 
+def test_bench_cli_rounds_bracket_each_run_with_raw_timings(
+    echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    frames_endpoint, daemon = echo
+    rc = bench_cli(
+        "--rate", "0", "--duration-s", "0.3", "--model", str(model_path), "--inflight", "4",
+        "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
+        "--ort-time-s", "0.05", "--rounds", "3",
+    )  # fmt: skip
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out)
+    rounds = report["rounds"]
+    assert len(rounds) == 3 and all(r["estimated_fps"] > 0 for r in rounds)
+    # consecutive rounds share the raw timing between them
+    assert [r["raw_batch_fps_after"] for r in rounds[:-1]] == [
+        r["raw_batch_fps_before"] for r in rounds[1:]
+    ]
+    ratios = sorted(r["throughput_ratio"] for r in rounds)
+    assert report["throughput_ratio"] == ratios[1]
+
+
+def test_round_summaries_and_the_median_round() -> None:
+    def res(fps: float) -> dict[str, Any]:
+        return {"estimated_fps": fps, "frames_lost": 0, "latency_daemon": {"p99_ms": 1.0}}
+
+    raws = [{"batch_fps": v} for v in (1000.0, 3000.0, 1000.0, 1000.0)]
+    rounds = bm.round_summaries([res(1000.0), res(1500.0), res(0.0)], raws)
+    assert [r["throughput_ratio"] for r in rounds] == [0.5, 0.75, None]
+    assert bm.median_round(rounds) == 0  # None sorts lowest; median of (None, 0.5, 0.75)
+    assert bm.median_round(rounds[:2]) == 0  # even count: the lower of the two middle ones
+    with pytest.raises(ValueError, match="raw timings"):
+        bm.round_summaries([res(1.0)], raws)
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
@@ -373,7 +407,9 @@ def test_bench_cli_endpoint_in_use_is_one_line(
     try:
         assert bench_cli("--model", str(model_path), "--frames-endpoint",
                          f"tcp://127.0.0.1:{port}") == 2  # fmt: skip
-        err = capsys.readouterr().err.strip().splitlines()
+        # progress lines ("bench: ...") may come first; the error is one line
+        lines = capsys.readouterr().err.strip().splitlines()
+        err = [ln for ln in lines if not ln.startswith("bench: ")]
         assert len(err) == 1 and "--frames-endpoint" in err[0]
     finally:
         taken.close(linger=0)

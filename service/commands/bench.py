@@ -9,6 +9,7 @@ stdout; progress goes to stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -60,6 +61,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--ort-time-s", type=float, default=2.0, help="seconds per raw timing")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic frames")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help=(
+            "measured runs, each bracketed by raw onnxruntime timings; the ratio is "
+            "the median over rounds (a shared machine's speed drifts)"
+        ),
+    )
     p.set_defaults(func=_run)
 
 
@@ -122,27 +132,46 @@ def _run(args: argparse.Namespace) -> int:
     except bm.BenchError as exc:
         raise UserError(str(exc)) from None
 
-    load_before = os.getloadavg()[0]
-    try:
-        if args.start_daemon:
-            _say(f"starting a daemon with {model_path}")
-            with bm.started_daemon(model_path) as ep:
-                run_cfg = cfg.model_copy(
-                    update={"frames_endpoint": ep.frames, "results_endpoint": ep.publish}
-                )
-                result = bm.run_bench(run_cfg, templates, progress=_say)
-        else:
-            result = bm.run_bench(cfg, templates, progress=_say)
-    except bm.BenchError as exc:
-        raise UserError(str(exc)) from None
-
-    _say("timing raw onnxruntime")
+    if args.rounds < 1:
+        raise UserError(f"--rounds: must be >= 1, got {args.rounds}")
     windows = preprocess_batch(
         np.stack([t.pixels for t in templates[:64]]), window_px=meta.window_px
     )
-    raw = bm.raw_onnxruntime(
-        model_path, windows, batch=cfg.ort_batch, threads=cfg.ort_threads, time_s=cfg.ort_time_s
-    )
+
+    def time_raw() -> dict[str, Any]:
+        _say("timing raw onnxruntime")
+        return bm.raw_onnxruntime(
+            model_path,
+            windows,
+            batch=cfg.ort_batch,
+            threads=cfg.ort_threads,
+            time_s=cfg.ort_time_s,
+        )
+
+    load_before = os.getloadavg()[0]
+    # The machine's speed drifts (it is shared): each measured run is
+    # bracketed by two raw timings and compared with their mean.
+    raws = [time_raw()]
+    results: list[dict[str, Any]] = []
+    try:
+        with contextlib.ExitStack() as stack:
+            run_cfg = cfg
+            if args.start_daemon:
+                _say(f"starting a daemon with {model_path}")
+                ep = stack.enter_context(bm.started_daemon(model_path))
+                run_cfg = cfg.model_copy(
+                    update={"frames_endpoint": ep.frames, "results_endpoint": ep.publish}
+                )
+            for r in range(args.rounds):
+                if args.rounds > 1:
+                    _say(f"round {r + 1} of {args.rounds}")
+                results.append(bm.run_bench(run_cfg, templates, progress=_say))
+                raws.append(time_raw())
+    except bm.BenchError as exc:
+        raise UserError(str(exc)) from None
+    rounds = bm.round_summaries(results, raws)
+    pick = bm.median_round(rounds)
+    result, raw = results[pick], raws[pick + 1]
     est = result["estimated_fps"]
     report: dict[str, Any] = {
         "target_rate_hz": cfg.rate_hz,
@@ -152,7 +181,8 @@ def _run(args: argparse.Namespace) -> int:
         "started_daemon": bool(args.start_daemon),
         **result,
         "onnxruntime": raw,
-        "throughput_ratio": (est / raw["batch_fps"]) if est else None,
+        "throughput_ratio": rounds[pick]["throughput_ratio"] if est else None,
+        "rounds": rounds,
         "model": {
             "path": str(model_path),
             "id": model_id(sha256_file(model_path)),
