@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import time
 from pathlib import Path
 from typing import Any
@@ -10,17 +9,10 @@ from typing import Any
 import numpy as np
 import zmq
 from conftest import TinyModel
-from prometheus_client import CollectorRegistry
-from test_daemon_support import header, star_frame
+from test_daemon_support import header, inproc_daemon, star_frame
 
 from service import protocol as P
-from service.background import BackgroundStore
 from service.config import DaemonConfig
-from service.daemon import Clocks, Daemon
-from service.estimator import LoadedModel
-from service.logs import make_logger
-from service.metrics import Metrics
-from service.notify import SystemdNotifier
 
 
 class CountingSession:
@@ -49,20 +41,9 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         }
     )
     session = CountingSession()
-    model = LoadedModel(session=session, meta=tiny_model.meta, sha256="ab" * 32, path=tmp_path)
     pub = ctx.socket(zmq.PUB)
     pub.bind("inproc://frames")
-    d = Daemon(
-        cfg,
-        model,
-        context=ctx,
-        metrics=Metrics(CollectorRegistry()),
-        log=make_logger("info", io.StringIO()),
-        notifier=SystemdNotifier({}, time.monotonic),
-        background=BackgroundStore(),
-        restored=None,
-        clocks=Clocks(),
-    )
+    d = inproc_daemon(cfg, session, tiny_model.meta, ctx, tmp_path)
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"")
     sub.connect("inproc://out")

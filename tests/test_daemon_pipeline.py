@@ -6,7 +6,6 @@ In-process daemon on inproc sockets with fake sessions, driven through
 
 from __future__ import annotations
 
-import io
 import threading
 import time
 from collections.abc import Iterator
@@ -17,18 +16,11 @@ import numpy as np
 import pytest
 import zmq
 from conftest import TinyModel
-from prometheus_client import CollectorRegistry
-from test_daemon_support import header, star_frame
+from test_daemon_support import header, inproc_daemon, star_frame
 
 from service import protocol as P
-from service.background import BackgroundStore
 from service.config import DaemonConfig
-from service.daemon import Clocks, Daemon
-from service.estimator import LoadedModel
 from service.inference import InferenceWorker
-from service.logs import make_logger
-from service.metrics import Metrics
-from service.notify import SystemdNotifier
 
 Interval = tuple[float, float]
 
@@ -76,18 +68,7 @@ class Rig:
         )
         self.pub = self.ctx.socket(zmq.PUB)
         self.pub.bind(f"inproc://frames{tag}")
-        model = LoadedModel(session=session, meta=tiny.meta, sha256="cd" * 32, path=tmp)
-        self.d = Daemon(
-            cfg,
-            model,
-            context=self.ctx,
-            metrics=Metrics(CollectorRegistry()),
-            log=make_logger("info", io.StringIO()),
-            notifier=SystemdNotifier({}, time.monotonic),
-            background=BackgroundStore(),
-            restored=None,
-            clocks=Clocks(),
-        )
+        self.d = inproc_daemon(cfg, session, tiny.meta, self.ctx, tmp)
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")
         self.sub.connect(f"inproc://out{tag}")

@@ -295,3 +295,34 @@ class Bench:
             if m:
                 return float(m.group(1))
         return 0.0
+
+
+def inproc_daemon(cfg: Any, session: Any, meta: Any, context: zmq.Context[Any], path: Path) -> Any:
+    """A :class:`service.daemon.Daemon` on ``cfg``'s endpoints with a fake ``session``.
+
+    Fresh metrics, a log into a string buffer, no systemd, no background:
+    for in-process tests that drive the daemon's methods or its ``run`` loop.
+    """
+    import io
+
+    from prometheus_client import CollectorRegistry
+
+    from service.background import BackgroundStore
+    from service.daemon import Clocks, Daemon
+    from service.estimator import LoadedModel
+    from service.logs import make_logger
+    from service.metrics import Metrics
+    from service.notify import SystemdNotifier
+
+    model = LoadedModel(session=session, meta=meta, sha256="ab" * 32, path=path)
+    return Daemon(
+        cfg,
+        model,
+        context=context,
+        metrics=Metrics(CollectorRegistry()),
+        log=make_logger("info", io.StringIO()),
+        notifier=SystemdNotifier({}, time.monotonic),
+        background=BackgroundStore(),
+        restored=None,
+        clocks=Clocks(),
+    )

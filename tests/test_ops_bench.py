@@ -271,17 +271,27 @@ def test_bench_cli_prints_json_report(
     assert report["frames_published"] == report["frames_estimated"] + report["frames_lost"]
 
 
-def test_bench_cli_closed_loop(
-    echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def _closed_loop_report(
+    echo: tuple[str, EchoDaemon],
+    model_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    *extra: str,
+) -> dict[str, Any]:
     frames_endpoint, daemon = echo
     rc = bench_cli(
         "--rate", "0", "--duration-s", "0.3", "--model", str(model_path), "--inflight", "4",
         "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
-        "--ort-time-s", "0.05",
+        "--ort-time-s", "0.05", *extra,
     )  # fmt: skip
     assert rc == 0
-    report = json.loads(capsys.readouterr().out)
+    report: dict[str, Any] = json.loads(capsys.readouterr().out)
+    return report
+
+
+def test_bench_cli_closed_loop(
+    echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    report = _closed_loop_report(echo, model_path, capsys)
     assert report["mode"].startswith("closed-loop") and report["frames_published"] > 0
     assert report["throughput_ratio"] is not None
 
@@ -289,14 +299,7 @@ def test_bench_cli_closed_loop(
 def test_bench_cli_rounds_bracket_each_run_with_raw_timings(
     echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    frames_endpoint, daemon = echo
-    rc = bench_cli(
-        "--rate", "0", "--duration-s", "0.3", "--model", str(model_path), "--inflight", "4",
-        "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
-        "--ort-time-s", "0.05", "--rounds", "3",
-    )  # fmt: skip
-    assert rc == 0
-    report = json.loads(capsys.readouterr().out)
+    report = _closed_loop_report(echo, model_path, capsys, "--rounds", "3")
     rounds = report["rounds"]
     assert len(rounds) == 3 and all(r["estimated_fps"] > 0 for r in rounds)
     # consecutive rounds share the raw timing between them
