@@ -436,6 +436,16 @@ def raw_onnxruntime(
     }
 
 
+def lower_priority(increment: int) -> None:
+    """Lower this process's CPU priority (``nice``) by ``increment``; cannot be undone.
+
+    On a machine with few cores the closed-loop load generator competes with
+    the daemon it measures; at a lower priority it only takes what the daemon
+    leaves, as a camera on another machine would.
+    """
+    os.nice(increment)
+
+
 def round_summaries(
     results: Sequence[dict[str, Any]], raws: Sequence[dict[str, Any]]
 ) -> list[dict[str, Any]]:

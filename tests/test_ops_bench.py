@@ -277,6 +277,8 @@ def _closed_loop_report(
     capsys: pytest.CaptureFixture[str],
     *extra: str,
 ) -> dict[str, Any]:
+    if "--nice" not in extra:
+        extra = (*extra, "--nice", "0")  # never renice the test process itself
     frames_endpoint, daemon = echo
     rc = bench_cli(
         "--rate", "0", "--duration-s", "0.3", "--model", str(model_path), "--inflight", "4",
@@ -417,3 +419,17 @@ def test_bench_cli_endpoint_in_use_is_one_line(
     finally:
         taken.close(linger=0)
         ctx.term()
+
+
+def test_closed_loop_lowers_the_bench_priority_once(
+    echo: tuple[str, EchoDaemon],
+    model_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[int] = []
+    monkeypatch.setattr(bm, "lower_priority", calls.append)
+    report = _closed_loop_report(echo, model_path, capsys, "--nice", "7", "--rounds", "2")
+    assert calls == [7] and report["bench_nice"] == 7
+    assert bench_cli("--nice", "25", "--model", str(model_path)) == 2
+    assert "--nice" in capsys.readouterr().err

@@ -62,6 +62,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ort-time-s", type=float, default=2.0, help="seconds per raw timing")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic frames")
     p.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help=(
+            "closed-loop mode: lower this process's CPU priority by this much once the "
+            "daemon runs, so the load generator yields the cores to the daemon "
+            "(0: off; a real camera is another machine)"
+        ),
+    )
+    p.add_argument(
         "--rounds",
         type=int,
         default=1,
@@ -134,6 +144,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.rounds < 1:
         raise UserError(f"--rounds: must be >= 1, got {args.rounds}")
+    if not 0 <= args.nice <= 19:
+        raise UserError(f"--nice: must be 0 to 19, got {args.nice}")
     windows = preprocess_batch(
         np.stack([t.pixels for t in templates[:64]]), window_px=meta.window_px
     )
@@ -162,6 +174,11 @@ def _run(args: argparse.Namespace) -> int:
                 run_cfg = cfg.model_copy(
                     update={"frames_endpoint": ep.frames, "results_endpoint": ep.publish}
                 )
+            if cfg.rate_hz == 0 and args.nice > 0:
+                # after the daemon was started, so that it keeps its priority;
+                # the raw timings run with nothing else busy, where it does not matter
+                bm.lower_priority(args.nice)
+                _say(f"closed loop: bench at nice +{args.nice}")
             for r in range(args.rounds):
                 if args.rounds > 1:
                     _say(f"round {r + 1} of {args.rounds}")
@@ -177,6 +194,7 @@ def _run(args: argparse.Namespace) -> int:
         "target_rate_hz": cfg.rate_hz,
         "duration_s": cfg.duration_s,
         "mode": "paced" if cfg.rate_hz > 0 else f"closed-loop (inflight {cfg.inflight})",
+        "bench_nice": args.nice if cfg.rate_hz == 0 else 0,
         "source": f"data:{args.data}" if args.data is not None else "synthetic",
         "started_daemon": bool(args.start_daemon),
         **result,
