@@ -293,9 +293,7 @@ class Daemon:
             try:
                 item = self._prepare(rec, pending)
             except Exception as exc:
-                # a frame that trips an unforeseen error is dropped, never the daemon
-                self._reject("internal")
-                self.log.error("frame_failed", error=repr(exc)[:200])
+                self._frame_failed(exc)
                 continue
             if item is not None:
                 items.append(item)
@@ -445,7 +443,9 @@ class Daemon:
                     live.append(i)
             if len(live) > 1:
                 try:
-                    out = self.background.windows(stack[~sat], w)
+                    out = self.background.windows(
+                        stack[~sat] if len(live) < len(rows) else stack, w
+                    )
                 except Exception:
                     pass  # one bad frame must not cost the group: redo it frame by frame
                 else:
@@ -456,8 +456,7 @@ class Daemon:
                 try:
                     wins[i] = self.background.window(pending[i][1], w)
                 except Exception as exc:
-                    self._reject("internal")
-                    self.log.error("frame_failed", error=repr(exc)[:200])
+                    self._frame_failed(exc)
         for item, _ in pending:
             if item.reason is None:
                 item.index = _DROPPED  # unless its window is found below
@@ -481,6 +480,11 @@ class Daemon:
         if not keep:
             return None
         return arr[keep][:, np.newaxis] if len(keep) < len(arr) else arr[:, np.newaxis]
+
+    def _frame_failed(self, exc: Exception) -> None:
+        # a frame that trips an unforeseen error is dropped, never the daemon
+        self._reject("internal")
+        self.log.error("frame_failed", error=repr(exc)[:200])
 
     def _reject(self, reason: str) -> None:
         self.frames_rejected += 1
