@@ -33,7 +33,10 @@ def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
     """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
     import json
 
-    for name in ("dataset.json", "ramp.json"):
+    from sim_bench.dataset import DATASET_MANIFEST
+    from sim_bench.ramp_writer import RAMP_MANIFEST
+
+    for name in (DATASET_MANIFEST, RAMP_MANIFEST):
         path = Path(directory) / name
         if path.is_file():
             try:

@@ -631,12 +631,7 @@ def run_bench(
                     pub, templates, seq0=seq, n_frames=n_warm, rate_hz=rate, permits=permits
                 )
                 seq += n_warm
-            time.sleep(0.2)
-            # permits released by warm-up estimates would let a burst through
-            while permits.acquire(blocking=False):
-                pass
-            for _ in range(cfg.inflight):
-                permits.release()
+            time.sleep(0.2)  # the warm-up's last estimates arrive before measuring
             n = max(2, round(cfg.duration_s * cfg.rate_hz)) if rate else 10**9
             say(f"measuring for {cfg.duration_s:g} s")
             if rate:

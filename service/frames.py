@@ -1,9 +1,9 @@
 """Frame checks before estimation: what the model cannot take, and bad exposures.
 
-Each check returns a rejection reason (a short token, also the Prometheus
-label of ``focusloop_frames_rejected_total``) or None. The header checks run
-before any pixel work; the saturation check looks at the raw pixels; the flux
-checks look at the background-subtracted model window.
+The reasons are short tokens, also the Prometheus label of
+``focusloop_frames_rejected_total``. The header check runs before any pixel
+work; the saturation check looks at the raw pixels and the flux check at the
+background-subtracted model windows, both over a batch's stack at once.
 """
 
 from __future__ import annotations
@@ -67,21 +67,11 @@ def check_header(header: FrameHeader, crit: FrameCriteria) -> str | None:
     return None
 
 
-def check_saturation(pixels: npt.NDArray[Any], crit: FrameCriteria) -> str | None:
-    """Reject a frame with any raw pixel at or above the saturation level."""
-    return SATURATED if bool(saturated_rows(pixels[np.newaxis], crit)[0]) else None
-
-
 def saturated_rows(stack: npt.NDArray[Any], crit: FrameCriteria) -> npt.NDArray[np.bool_]:
     """Per frame of an ``(n, ny, nx)`` raw stack: is any pixel at or above saturation?"""
     # max() of the raw dtype is cheap and avoids a float copy of the frames
     peak = stack.reshape(stack.shape[0], -1).max(axis=1)
     return np.asarray(peak >= crit.saturation_adu)
-
-
-def check_flux(window: npt.NDArray[np.float32], crit: FrameCriteria) -> str | None:
-    """Reject a window without the star: no flux at all, or too little."""
-    return flux_reason(float(window.sum(dtype=np.float64)), crit)
 
 
 def window_totals_adu(windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:

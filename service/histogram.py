@@ -76,10 +76,6 @@ class BatchHistogram:
             self._counts += counts
             self._sum += total
 
-    def observe(self, value: float) -> None:
-        """Add one value."""
-        self.observe_many([value])
-
     def snapshot(self) -> tuple[list[int], float]:
         """Cumulative counts per bucket (``+Inf`` last) and the sum."""
         with self._lock:

@@ -44,7 +44,7 @@ def test_nan_and_empty_batches_change_nothing_and_bad_buckets_are_refused() -> N
     h = BatchHistogram("x_seconds", "d", buckets=(1.0, 2.0), registry=reg)
     h.observe_many([])
     h.observe_many([float("nan")])
-    h.observe(1.5)
+    h.observe_many([1.5])
     assert h.snapshot() == ([0, 1, 1], 1.5)
     with pytest.raises(ValueError, match="increase"):
         BatchHistogram("y", "d", buckets=(2.0, 1.0), registry=CollectorRegistry())

@@ -81,16 +81,20 @@ def test_header_checks() -> None:
 
 
 def test_pixel_and_flux_checks() -> None:
-    px = np.full((32, 32), 1000, dtype="<u2")
-    assert F.check_saturation(px, CRIT) is None
-    px[3, 3] = 60000
-    assert F.check_saturation(px, CRIT) == "saturated"
-    w = np.zeros((16, 16), np.float32)
-    assert F.check_flux(w, CRIT) == "zero_flux"
-    w[8, 8] = 99.0
-    assert F.check_flux(w, CRIT) == "low_flux"
-    w[8, 9] = 2.0
-    assert F.check_flux(w, CRIT) is None
+    px = np.full((1, 32, 32), 1000, dtype="<u2")
+    assert not F.saturated_rows(px, CRIT)[0]
+    px[0, 3, 3] = 60000
+    assert F.saturated_rows(px, CRIT)[0]
+    w = np.zeros((1, 16, 16), np.float32)
+
+    def flux(windows: np.ndarray) -> str | None:
+        return F.flux_reason(float(F.window_totals_adu(windows)[0]), CRIT)
+
+    assert flux(w) == "zero_flux"
+    w[0, 8, 8] = 99.0
+    assert flux(w) == "low_flux"
+    w[0, 8, 9] = 2.0
+    assert flux(w) is None
 
 
 def test_sequence_tracker() -> None:
@@ -418,11 +422,13 @@ def test_batched_pixel_checks_agree_with_the_per_frame_ones() -> None:
     stack[2, 3, 4] = 65535
     stack[5, 0, 0] = int(CRIT.saturation_adu)  # at the level counts as saturated
     sat = F.saturated_rows(stack, CRIT)
-    assert sat.tolist() == [F.check_saturation(f, CRIT) == "saturated" for f in stack]
+    # per frame as a one-frame stack: the same answer
+    assert sat.tolist() == [bool(F.saturated_rows(f[np.newaxis], CRIT)[0]) for f in stack]
     assert sat.tolist() == [False, False, True, False, False, True]
     wins = np.zeros((3, 4, 4), np.float32)
     wins[1] += CRIT.min_flux_adu / 32.0  # half the floor
     wins[2] += CRIT.min_flux_adu / 8.0  # twice the floor
     totals = F.window_totals_adu(wins)
-    assert [F.flux_reason(t, CRIT) for t in totals] == [F.check_flux(w, CRIT) for w in wins]
+    # each window's float64 sum, as a single window's
+    assert totals.tolist() == [float(w.sum(dtype=np.float64)) for w in wins]
     assert [F.flux_reason(t, CRIT) for t in totals] == ["zero_flux", "low_flux", None]
