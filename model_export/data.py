@@ -19,6 +19,8 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.fitsfiles import FrameFile, split_directory
+from service.model_meta import ModelMetadata
+from service.sampling import SamplingError, resampling_for
 from service.window import master_background, preprocess_batch
 
 # Windows: 1.5 arcsec at 1/3 Nyquist in H (32 px of 46.7 mas), as the daemon's
@@ -80,6 +82,10 @@ class Dataset:
         ``SCENARIO`` header keyword, if the writer gave one.
     source
         Resolved path of the directory.
+    focus_scale
+        Factor from the model's focus to nm at this data set's band, when the
+        windows were rebinned to another model's sampling
+        (:func:`service.sampling.resampling_for`); 1 otherwise.
     """
 
     windows: npt.NDArray[np.float32]
@@ -93,6 +99,7 @@ class Dataset:
     gain_e_per_adu: float = 1.0
     scenario: str | None = None
     source: str = ""
+    focus_scale: float = 1.0
 
     def __len__(self) -> int:
         return int(self.focus_nm.shape[0])
@@ -111,6 +118,7 @@ class Dataset:
             gain_e_per_adu=self.gain_e_per_adu,
             scenario=self.scenario,
             source=self.source,
+            focus_scale=self.focus_scale,
         )
 
     def keys(self) -> npt.NDArray[np.int64]:
@@ -139,7 +147,11 @@ def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
 
 
 def load_dataset(
-    directory: str | os.PathLike[str], *, window_px: int | None = None, average_cubes: bool = False
+    directory: str | os.PathLike[str],
+    *,
+    window_px: int | None = None,
+    average_cubes: bool = False,
+    resample_to: ModelMetadata | None = None,
 ) -> Dataset:
     """Read a ``fits-frames.md`` directory and preprocess every object frame.
 
@@ -153,6 +165,11 @@ def load_dataset(
         Replace each object file by the average of its frames (the paper's
         on-bench ramp method: one estimate per focus step from the
         background-removed average of its shots).
+    resample_to
+        A model whose sampling the windows are rebinned to when the data
+        set's band or pixel scale differ (:mod:`service.sampling`); its
+        window size replaces ``window_px``. The returned
+        :attr:`Dataset.focus_scale` converts the model's focus to this band.
     """
     d = Path(directory)
     if not d.is_dir():
@@ -165,6 +182,19 @@ def load_dataset(
         if f.header.band != band or not np.isclose(f.header.pixscale_arcsec, pixscale):
             raise DataError(f"{f.path.name}: band/pixel scale differ from {objs[0].path.name}")
     w = window_px or default_window_px(pixscale)
+    resampling = None
+    if resample_to is not None:
+        w = resample_to.window_px
+        try:
+            resampling = resampling_for(
+                model_band=resample_to.band,
+                model_pixscale_arcsec=resample_to.pixscale_arcsec,
+                frame_band=band,
+                frame_pixscale_arcsec=pixscale,
+                window_px=w,
+            )
+        except SamplingError as exc:
+            raise DataError(f"{d}: {exc}") from None
     background = None
     if bgs:
         background = master_background(np.concatenate([b.data for b in bgs], axis=0))
@@ -178,7 +208,9 @@ def load_dataset(
         if average_cubes:
             data = data.mean(axis=0, keepdims=True)
             truth, a, bt, sd = truth.mean(keepdims=True), a.mean(keepdims=True), bt[:1], sd[:1]
-        windows.append(preprocess_batch(data, window_px=w, background=background))
+        windows.append(
+            preprocess_batch(data, window_px=w, background=background, resampling=resampling)
+        )
         focus.append(truth)
         astig.append(a)
         batch.append(bt)
@@ -198,6 +230,7 @@ def load_dataset(
         gain_e_per_adu=float(h.gain_e_per_adu or 1.0),
         scenario=str(scen).strip() if scen is not None else None,
         source=str(d.resolve()),
+        focus_scale=resampling.focus_scale if resampling is not None else 1.0,
     )
 
 

@@ -68,16 +68,27 @@ def evaluate(
     data_dir: str | os.PathLike[str],
     *,
     average_cubes: bool = False,
+    resample: bool = False,
     threads: int = 2,
 ) -> tuple[Evaluation, ModelMetadata, Dataset]:
-    """Estimate every exposure (or step average) of ``data_dir`` and score it."""
+    """Estimate every exposure (or step average) of ``data_dir`` and score it.
+
+    With ``resample``, frames of another band or pixel scale are rebinned to
+    the model's sampling and its focus converted to nm at the data's band
+    (:mod:`service.sampling`), as the daemon does with ``model.resample``.
+    """
     sess = onnx_session(model_path, threads=threads)
     meta = read_metadata(sess, where=str(model_path))
-    ds = load_dataset(data_dir, window_px=meta.window_px, average_cubes=average_cubes)
+    ds = load_dataset(
+        data_dir,
+        window_px=meta.window_px,
+        average_cubes=average_cubes,
+        resample_to=meta if resample else None,
+    )
     ds, n_excluded = exclude_training(ds, meta)
     if len(ds) == 0:
         raise ValueError(f"{data_dir}: every exposure was used in training or validation")
-    pred = predict_onnx(sess, ds.windows)[:, 0]
+    pred = predict_onnx(sess, ds.windows)[:, 0] * ds.focus_scale
     steps, means = step_means(ds.focus_nm, pred)
     mono: tuple[float, float] | None = None
     is_ramp = average_cubes or steps.size < len(ds)  # repeated focus steps
@@ -120,6 +131,7 @@ def write_report(
         "model_pixscale_arcsec": meta.pixscale_arcsec,
         "data_band": ds.band,
         "data_pixscale_arcsec": ds.pixscale_arcsec,
+        "focus_scale": ds.focus_scale,
         "n_excluded_training": ev.n_excluded,
         "scores": s.as_dict(),
         "monotonic_range_nm": list(ev.monotonic_range_nm) if ev.monotonic_range_nm else None,

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from service.sampling import Resampling
 from service.window import master_background, preprocess, preprocess_batch
 
 
@@ -125,14 +126,26 @@ class BackgroundStore:
         mask_ok = self.mask is None or self.mask.shape == shape
         return bg_ok and mask_ok
 
-    def window(self, pixels: npt.NDArray[Any], window_px: int) -> npt.NDArray[np.float32]:
+    def window(
+        self, pixels: npt.NDArray[Any], window_px: int, resampling: Resampling | None = None
+    ) -> npt.NDArray[np.float32]:
         """Background-subtracted model window around the star (``service.window.preprocess``)."""
         return preprocess(
-            pixels, window_px=window_px, background=self.background, bad_pixel_mask=self.mask
+            pixels,
+            window_px=window_px,
+            background=self.background,
+            bad_pixel_mask=self.mask,
+            resampling=resampling,
         )
 
-    def windows(self, stack: npt.NDArray[Any], window_px: int) -> npt.NDArray[np.float32]:
+    def windows(
+        self, stack: npt.NDArray[Any], window_px: int, resampling: Resampling | None = None
+    ) -> npt.NDArray[np.float32]:
         """:meth:`window` of each ``(n, ny, nx)`` frame, ``(n, 1, w, w)`` (``preprocess_batch``)."""
         return preprocess_batch(
-            stack, window_px=window_px, background=self.background, bad_pixel_mask=self.mask
+            stack,
+            window_px=window_px,
+            background=self.background,
+            bad_pixel_mask=self.mask,
+            resampling=resampling,
         )

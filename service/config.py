@@ -118,6 +118,13 @@ class ModelConfig(BaseModel):
     pixscale_rtol: float = Field(
         default=0.10, ge=0.0, lt=1.0, description="Allowed relative pixel-scale mismatch"
     )
+    resample: bool = Field(
+        default=False,
+        description=(
+            "Rebin frames of another band or pixel scale to the model's sampling and convert "
+            "its focus to the frame's band (replaces pixscale_rtol; widen accept_bands too)"
+        ),
+    )
     intra_op_threads: int = Field(default=1, ge=0, description="onnxruntime intra-op threads")
     inter_op_threads: int = Field(default=1, ge=0, description="onnxruntime inter-op threads")
     warmup_runs: int = Field(default=5, ge=0, description="Inference runs before READY")

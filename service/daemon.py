@@ -59,6 +59,7 @@ from service.protocol import (
     peek_frame_header,
 )
 from service.publish import Publisher
+from service.sampling import Resampling, SamplingError, resampling_for
 from service.sodium import sodium_change_km
 from service.source import FrameSource, Received, SequenceTracker
 from service.state import PersistedState, StateFileError, load_state
@@ -84,6 +85,7 @@ class _Item:
     t_recv: float
     reason: str | None
     index: int  # row in the batch's window stack, -1 if rejected
+    resampling: Resampling | None = None  # model.resample: the frame camera's
 
 
 _DROPPED = -2  # _Item.index of a frame whose preprocessing failed: no estimate is published
@@ -152,7 +154,10 @@ class Daemon:
             pixscale_rtol=cfg.model.pixscale_rtol,
             saturation_adu=cfg.checks.saturation_adu,
             min_flux_adu=cfg.checks.min_flux_adu,
+            resample=cfg.model.resample,
         )
+        # model.resample: each camera's rebinning, found once (None: refused)
+        self._resamplings: dict[tuple[str, float], Resampling | None] = {}
         lc = cfg.loop
         params = LoopParams(
             gain=lc.gain,
@@ -348,7 +353,10 @@ class Daemon:
             raw = result.raw_nm
             m.inference_latency.observe(result.duration_s)
             m.batch_size.observe(len(raw))
+            # the guard acts in the model's own units: its valid range is measured there
             est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
+            if self.criteria.resample:
+                raw, est = _to_frame_band(items, raw, est)
             n_clip = int(clipped.sum())
             if n_clip:
                 m.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
@@ -402,15 +410,53 @@ class Daemon:
         if header.kind is FrameKind.BACKGROUND:
             self._background_frame(pixels)
             return None
-        reason = check_header(header, self.criteria)
+        res = (
+            self._resampling(header.band, header.pixscale_arcsec)
+            if self.criteria.resample
+            else None
+        )
+        reason = check_header(header, self.criteria, res)
         if reason is None and not self.background.usable_for(header.shape):
             reason = BACKGROUND
         if reason is None:
-            item = _Item(header.seq, rec.t_recv, None, -1)
+            item = _Item(header.seq, rec.t_recv, None, -1, res)
             pending.append((item, pixels))
             return item
         self._reject(reason)
         return _Item(header.seq, rec.t_recv, reason, -1)
+
+    def _resampling(self, band: str, pixscale_arcsec: float) -> Resampling | None:
+        """The rebinning of frames from ``band`` at ``pixscale_arcsec`` (None: refused)."""
+        key = (band, pixscale_arcsec)
+        if key in self._resamplings:
+            return self._resamplings[key]
+        meta = self.model.meta
+        res: Resampling | None
+        try:
+            res = resampling_for(
+                model_band=meta.band,
+                model_pixscale_arcsec=meta.pixscale_arcsec,
+                frame_band=band,
+                frame_pixscale_arcsec=pixscale_arcsec,
+                window_px=meta.window_px,
+            )
+        except SamplingError as exc:
+            res = None
+            self.log.warning(
+                "resampling_refused", band=band, pixscale_arcsec=pixscale_arcsec, error=str(exc)
+            )
+        else:
+            self.log.info(
+                "resampling",
+                band=band,
+                pixscale_arcsec=pixscale_arcsec,
+                zoom=res.zoom,
+                focus_scale=res.focus_scale,
+            )
+        if len(self._resamplings) >= 64:  # a camera whose scale wanders: keep the memo small
+            self._resamplings.clear()
+        self._resamplings[key] = res
+        return res
 
     def _windows(
         self, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
@@ -428,10 +474,10 @@ class Daemon:
         """
         w = self.criteria.window_px
         wins: list[np.ndarray[Any, Any] | None] = [None] * len(pending)
-        groups: dict[tuple[tuple[int, ...], str], list[int]] = {}
-        for i, (_, px) in enumerate(pending):
-            groups.setdefault((px.shape, px.dtype.str), []).append(i)
-        for rows in groups.values():
+        groups: dict[tuple[tuple[int, ...], str, Resampling | None], list[int]] = {}
+        for i, (it, px) in enumerate(pending):
+            groups.setdefault((px.shape, px.dtype.str, it.resampling), []).append(i)
+        for (_, _, res), rows in groups.items():
             stack = np.stack([pending[i][1] for i in rows])
             sat = saturated_rows(stack, self.criteria)
             live = []
@@ -444,7 +490,7 @@ class Daemon:
             if len(live) > 1:
                 try:
                     out = self.background.windows(
-                        stack[~sat] if len(live) < len(rows) else stack, w
+                        stack[~sat] if len(live) < len(rows) else stack, w, res
                     )
                 except Exception:
                     pass  # one bad frame must not cost the group: redo it frame by frame
@@ -454,7 +500,7 @@ class Daemon:
                     continue
             for i in live:
                 try:
-                    wins[i] = self.background.window(pending[i][1], w)
+                    wins[i] = self.background.window(pending[i][1], w, res)
                 except Exception as exc:
                     self._frame_failed(exc)
         for item, _ in pending:
@@ -627,6 +673,17 @@ class Daemon:
         self.background.start(frames, self.clocks.mono() + self.cfg.runtime.background_timeout_s)
         self.log.info("background_started", frames=frames)
         return {"frames": frames}
+
+
+def _to_frame_band(
+    items: list[_Item], raw: np.ndarray[Any, Any], est: np.ndarray[Any, Any]
+) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
+    """Raw and guarded estimates times each frame's ``focus_scale`` (nm at its band)."""
+    scale = np.ones(len(raw), dtype=np.float64)
+    for it in items:
+        if it.index >= 0 and it.reason is None and it.resampling is not None:
+            scale[it.index] = it.resampling.focus_scale
+    return raw * scale, est * scale
 
 
 def _bind(make: Callable[[], Any], key: str, endpoint: str) -> Any:

@@ -8,6 +8,7 @@ background-subtracted model windows, both over a batch's stack at once.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Final
 
 import numpy as np
@@ -15,6 +16,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.protocol import FrameHeader
+from service.sampling import Resampling
 
 SHAPE: Final = "shape"
 BAND: Final = "band"
@@ -42,6 +44,10 @@ class FrameCriteria(BaseModel):
         A raw pixel at or above this is saturated (``saturated``), ADU.
     min_flux_adu
         Least window sum above background (``low_flux``), ADU.
+    resample
+        Frames of another pixel scale or band are rebinned to the model's
+        sampling (:mod:`service.sampling`) instead of being held to
+        ``pixscale_rtol``.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -52,11 +58,27 @@ class FrameCriteria(BaseModel):
     pixscale_rtol: float = Field(ge=0)
     saturation_adu: float
     min_flux_adu: float = Field(ge=0)
+    resample: bool = False
 
 
-def check_header(header: FrameHeader, crit: FrameCriteria) -> str | None:
-    """Reject a frame the model cannot take: too small, wrong band or pixel scale."""
+def check_header(
+    header: FrameHeader, crit: FrameCriteria, resampling: Resampling | None = None
+) -> str | None:
+    """Reject a frame the model cannot take: too small, wrong band or pixel scale.
+
+    With ``crit.resample``, ``resampling`` is the frame camera's
+    :class:`~service.sampling.Resampling` (None: it cannot be brought to the
+    model's sampling, ``pixscale``), and the frame must hold the window's
+    span in its own pixels.
+    """
     ny, nx = header.shape
+    if crit.resample:
+        if header.band not in crit.accept_bands:
+            return BAND
+        if resampling is None:
+            return PIXSCALE
+        span = math.ceil(resampling.window_px * resampling.zoom - 1e-9)
+        return SHAPE if ny < span or nx < span else None
     if ny < crit.window_px or nx < crit.window_px:
         return SHAPE
     if header.band not in crit.accept_bands:

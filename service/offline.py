@@ -34,6 +34,7 @@ import numpy.typing as npt
 from service.fitsfiles import FrameFile, is_fits_name, list_frame_files, read_frame_file
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
+from service.sampling import SamplingError, resampling_for
 from service.window import master_background, preprocess_batch
 
 CSV_COLUMNS = ("file", "index", "estimate_nm", "raw_estimate_nm", "focus_nm")
@@ -165,11 +166,19 @@ def estimate_files(
     estimator: OnnxEstimator,
     *,
     average_cubes: bool = False,
+    resample: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> list[EstimateRow]:
-    """Estimate every object frame (or cube average) of ``files``; backgrounds are skipped."""
+    """Estimate every object frame (or cube average) of ``files``; backgrounds are skipped.
+
+    With ``resample``, frames of another band or pixel scale are rebinned to
+    the model's sampling and the focus converted to nm at their band, as the
+    daemon does with ``model.resample`` (:mod:`service.sampling`; a camera
+    it cannot convert raises :class:`~service.sampling.SamplingError`).
+    """
     masters = Masters()
-    window_px = estimator.metadata.window_px
+    meta = estimator.metadata
+    window_px = meta.window_px
     rows: list[EstimateRow] = []
     for path in files:
         f = read_frame_file(path)
@@ -185,8 +194,23 @@ def estimate_files(
             else:
                 images = f.data
                 labels, indices = list(truth), list(range(f.n_frames))
-            raw = estimator.raw(preprocess_batch(images, window_px=window_px, background=bg))
-            est = estimator.clip(raw)
+            res = None
+            if resample:
+                try:
+                    res = resampling_for(
+                        model_band=meta.band,
+                        model_pixscale_arcsec=meta.pixscale_arcsec,
+                        frame_band=f.header.band,
+                        frame_pixscale_arcsec=f.header.pixscale_arcsec,
+                        window_px=window_px,
+                    )
+                except SamplingError as exc:
+                    raise SamplingError(f"{path.name}: {exc}") from None
+            wins = preprocess_batch(images, window_px=window_px, background=bg, resampling=res)
+            raw = estimator.raw(wins)
+            est = estimator.clip(raw)  # the guard acts in the model's units
+            if res is not None:
+                raw, est = raw * res.focus_scale, est * res.focus_scale
             rows += [
                 EstimateRow(
                     file=path.name,

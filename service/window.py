@@ -16,6 +16,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.ndimage import uniform_filter
 
+from service.sampling import Resampling, SamplingError, rebin_windows
+
 FloatImage = npt.NDArray[np.float32]
 
 
@@ -133,6 +135,7 @@ def preprocess(
     window_px: int,
     background: npt.NDArray[Any] | None = None,
     bad_pixel_mask: npt.NDArray[np.bool_] | None = None,
+    resampling: Resampling | None = None,
 ) -> FloatImage:
     """Background-subtract a frame and cut the model's window around the star.
 
@@ -146,13 +149,28 @@ def preprocess(
         Master background, same shape, ADU; see :func:`master_background`.
     bad_pixel_mask
         True where a pixel is bad; those pixels are zeroed.
+    resampling
+        For a frame of another band or pixel scale than the model's: cut
+        ``resampling.source_px`` around the star and rebin it to the model's
+        sampling (:mod:`service.sampling`). None or identity: no rebinning.
 
     Returns
     -------
     ``(window_px, window_px)`` float32, ADU above background.
     """
     sub = subtract_background(image, background, bad_pixel_mask=bad_pixel_mask)
-    return extract_window(sub, window_px, find_star(sub))
+    if resampling is None or resampling.is_identity:
+        return extract_window(sub, window_px, find_star(sub))
+    _check_resampling(window_px, resampling)
+    cut = extract_window(sub, resampling.source_px, find_star(sub))
+    return rebin_windows(cut[np.newaxis], resampling)[0]
+
+
+def _check_resampling(window_px: int, resampling: Resampling) -> None:
+    if resampling.window_px != window_px:
+        raise SamplingError(
+            f"resampling is for a {resampling.window_px} px window, not {window_px} px"
+        )
 
 
 def preprocess_batch(
@@ -162,6 +180,7 @@ def preprocess_batch(
     background: npt.NDArray[Any] | None = None,
     bad_pixel_mask: npt.NDArray[np.bool_] | None = None,
     smooth_px: int = 3,
+    resampling: Resampling | None = None,
 ) -> FloatImage:
     """:func:`preprocess` over ``(n, ny, nx)``; returns ``(n, 1, w, w)`` float32 for the model.
 
@@ -170,7 +189,7 @@ def preprocess_batch(
     the scipy box filter (run once over the stack with size 1 along the frame
     axis), the first maximum in C order, and the centroid sums over the same
     contiguous boxes in the same dtypes, so every float rounds as it does
-    per frame.
+    per frame. ``resampling`` as in :func:`preprocess`.
     """
     if window_px < 1:
         raise ValueError(f"window size must be >= 1 px, got {window_px}")
@@ -181,7 +200,11 @@ def preprocess_batch(
         raise ValueError(f"frames must be (n, ny, nx), got shape {cube.shape}")
     sub = _subtract_batch(cube, background, bad_pixel_mask)
     cy, cx = _find_stars(sub, smooth_px)
-    return _extract_windows(sub, window_px, cy, cx)[:, np.newaxis]
+    if resampling is None or resampling.is_identity:
+        return _extract_windows(sub, window_px, cy, cx)[:, np.newaxis]
+    _check_resampling(window_px, resampling)
+    cut = _extract_windows(sub, resampling.source_px, cy, cx)
+    return rebin_windows(cut, resampling)[:, np.newaxis]
 
 
 def _subtract_batch(

@@ -20,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final, Literal
 
+from service.sampling import BAND_CENTRE_M
+
 Band = Literal["H", "K", "Ks"]
 
 KECK_COLLECTING_AREA_M2: Final = 72.05
@@ -35,11 +37,13 @@ class BandData:
     zero_point_photons_s_m2: float
 
 
-# conventions.md gives um; converted to m here, at the boundary.
+# conventions.md gives um; converted to m here, at the boundary. The centres
+# are the shared contract's (service.sampling), which the daemon's resampling uses.
+_C = BAND_CENTRE_M
 BANDS: Final[dict[str, BandData]] = {
-    "H": BandData(centre_m=1.654e-6, width_m=0.29e-6, zero_point_photons_s_m2=2.85e9),
-    "K": BandData(centre_m=2.179e-6, width_m=0.41e-6, zero_point_photons_s_m2=1.90e9),
-    "Ks": BandData(centre_m=2.157e-6, width_m=0.32e-6, zero_point_photons_s_m2=1.49e9),
+    "H": BandData(centre_m=_C["H"], width_m=0.29e-6, zero_point_photons_s_m2=2.85e9),
+    "K": BandData(centre_m=_C["K"], width_m=0.41e-6, zero_point_photons_s_m2=1.90e9),
+    "Ks": BandData(centre_m=_C["Ks"], width_m=0.32e-6, zero_point_photons_s_m2=1.49e9),
 }
 
 

@@ -77,13 +77,13 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         calls = {"n": 0}
         real = d.background.window
 
-        def flaky(pixels: Any, window_px: int) -> Any:
+        def flaky(pixels: Any, window_px: int, resampling: Any = None) -> Any:
             calls["n"] += 1
             if calls["n"] == 3:
                 raise RuntimeError("unexpected")
-            return real(pixels, window_px)
+            return real(pixels, window_px, resampling)
 
-        def broken_batch(stack: Any, window_px: int) -> Any:
+        def broken_batch(stack: Any, window_px: int, resampling: Any = None) -> Any:
             raise RuntimeError("unexpected in the batch")
 
         # the batched call fails, so the daemon redoes the group frame by frame

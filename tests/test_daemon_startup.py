@@ -107,6 +107,12 @@ def test_check_config_summary_and_env_override(
     assert "sha256 pin matches" in out
     assert "gain 0.125" in out
     assert sha256_file(tiny_model.path)[:12] in out
+    assert "pixscale +-10%, saturation" in out
+    monkeypatch.setenv("FOCUSLOOP_MODEL__RESAMPLE", "true")
+    rc, out, err = _main(capsys, "check-config", str(cfg))
+    assert rc == 0, err
+    assert "other pixel scales and bands resampled to the model's" in out
+    assert "pixscale +-" not in out
 
 
 def test_port_in_use_is_one_line(

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TinyModel
+from test_daemon_support import star_frame
 from test_e2e_support import BAND, PIXSCALE_ARCSEC, OracleStream, write_oracle_model
 
 from service.clitools import run_cli
@@ -114,4 +116,55 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert rc == 2 and "--model" in capsys.readouterr().err
     rc = _cli(str(tmp_path), "--model", str(model), "--out", str(out))
     assert rc == 2 and "no FITS" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_resample_reads_another_camera_as_the_daemon_does(
+    tiny_model: TinyModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An H file for the tiny K model: rebinned windows, focus times lambda_H / lambda_K."""
+    import onnxruntime as ort
+
+    from service.offline import OnnxEstimator, estimate_files
+    from service.sampling import BAND_CENTRE_M, resampling_for
+    from service.window import preprocess
+
+    pixscale = 0.025 * BAND_CENTRE_M["H"] / BAND_CENTRE_M["K"]  # zoom 2
+    frames = np.stack([star_frame(f, shape=(40, 40), sigma_px=2.5) for f in (4000.0, 9000.0)])
+    hdr = dict(exptime_s=0.01, band="H", pixscale_arcsec=pixscale)
+    path = tmp_path / "h.fits"
+    write_frame_file(path, frames, FileHeader(imagetyp="OBJECT", **hdr))  # type: ignore[arg-type]
+    session = ort.InferenceSession(str(tiny_model.path), providers=["CPUExecutionProvider"])
+    est = OnnxEstimator(session, tiny_model.meta)
+    rows = estimate_files([path], est, resample=True)
+    res = resampling_for(
+        model_band="K",
+        model_pixscale_arcsec=0.05,
+        frame_band="H",
+        frame_pixscale_arcsec=pixscale,
+        window_px=16,
+    )
+    want = [
+        tiny_model.predict_nm(float(preprocess(f, window_px=16, resampling=res).sum()))
+        * res.focus_scale
+        for f in frames
+    ]
+    # 9000 ADU reads 90 nm in the model's units, inside its +-600 nm range: no clip
+    assert [r.raw_estimate_nm for r in rows] == pytest.approx(want, rel=1e-5)
+    assert [r.estimate_nm for r in rows] == pytest.approx(want, rel=1e-5)
+    plain = estimate_files([path], est)
+    assert plain[0].raw_estimate_nm != pytest.approx(want[0], rel=1e-3)
+    # a camera too far from the model's sampling: one line naming the zoom, no CSV
+    (tmp_path / "far").mkdir()
+    write_frame_file(
+        tmp_path / "far" / "x.fits",
+        frames,
+        FileHeader(imagetyp="OBJECT", exptime_s=0.01, band="H", pixscale_arcsec=0.5),
+    )
+    out = tmp_path / "x.csv"
+    argv = [str(tmp_path / "far"), "--model", str(tiny_model.path), "--resample", "--out", str(out)]
+    rc = _cli(*argv)
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
+    assert rc == 2 and err.startswith("focusloop: error: PATH: x.fits: frame (H, 0.5")
+    assert "zoom of 0.0759" in err
     assert not out.exists()

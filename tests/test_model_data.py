@@ -63,3 +63,56 @@ def test_missing_directory(tmp_path: Path) -> None:
         load_dataset(tmp_path / "nope")
     with pytest.raises(DataError, match="no OBJECT"):
         load_dataset(tmp_path)
+
+
+def test_rebinned_nyquist_psf_is_the_third_nyquist_psf() -> None:
+    """Physics of the resampling: 3 x 3 binning of a Nyquist PSF is the 1/3-Nyquist PSF."""
+    from model_export.synthetic import LAMBDA_OVER_2D_ARCSEC_H, psf
+    from service.sampling import rebin_windows, resampling_for
+
+    res = resampling_for(
+        model_band="H",
+        model_pixscale_arcsec=3 * LAMBDA_OVER_2D_ARCSEC_H,
+        frame_band="H",
+        frame_pixscale_arcsec=LAMBDA_OVER_2D_ARCSEC_H,
+        window_px=32,
+    )
+    assert res.zoom == pytest.approx(3.0) and res.source_px == 98
+    for focus_nm in (-700.0, 0.0, 450.0):
+        fine = psf(focus_nm, frame_px=99, bin_factor=1, extra_nm=(15.0, -10.0, 5.0))
+        coarse = psf(focus_nm, frame_px=33, bin_factor=3, extra_nm=(15.0, -10.0, 5.0))
+        # both centred on the optical axis: fine pixel 49, coarse pixel 16
+        got = rebin_windows(fine[np.newaxis, :98, :98].astype(np.float32), res)[0]
+        np.testing.assert_allclose(got, coarse[:32, :32], rtol=1e-4, atol=1e-7)
+
+
+def test_load_dataset_resampled_to_a_model(tmp_path: Path) -> None:
+    from model_export.synthetic import LAMBDA_OVER_2D_ARCSEC_H
+    from service.model_meta import ModelMetadata
+
+    d = write_dataset(
+        tmp_path / "nyq",
+        SyntheticConfig(frame_px=99, bin_factor=1),
+        n_batches=2,
+        per_batch=2,
+        seed=1,
+    )
+    meta = ModelMetadata(
+        name="m",
+        band="H",
+        pixscale_arcsec=3 * LAMBDA_OVER_2D_ARCSEC_H,
+        input_shape=(32, 32),
+        scenario="S4",
+        valid_range_nm=(-1000.0, 1000.0),
+    )
+    ds = load_dataset(d, resample_to=meta)
+    assert ds.windows.shape == (4, 1, 32, 32) and ds.focus_scale == 1.0
+    plain = load_dataset(d, window_px=96)
+    # 3 x 3 binning keeps the flux of its 96 px span (centred on the star pixel,
+    # one pixel off the even 96 px window's span: the far wings differ)
+    np.testing.assert_allclose(
+        ds.windows.sum(axis=(1, 2, 3)), plain.windows.sum(axis=(1, 2, 3)), rtol=1e-3
+    )
+    far = meta.model_copy(update={"pixscale_arcsec": 0.5})
+    with pytest.raises(DataError, match="zoom of"):
+        load_dataset(d, resample_to=far)

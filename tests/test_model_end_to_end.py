@@ -102,6 +102,11 @@ def test_evaluate_ramp_one_estimate_per_step(run: dict[str, Path]) -> None:
     assert main([*args, "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["scores"]["n"] == 5
+    # the model's own camera: --resample changes nothing
+    same = run["root"] / "ramp_report_resampled"
+    assert main([*args, "--resample", "--out", str(same)]) == 0
+    again = json.loads((same / "report.json").read_text())
+    assert again["focus_scale"] == 1.0 and again["scores"] == report["scores"]
 
 
 def test_bad_input_is_one_line_exit_2(

@@ -23,6 +23,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--average-cubes", action="store_true",
         help="estimate each file once from its background-removed average",
     )  # fmt: skip
+    p.add_argument(
+        "--resample", action="store_true",
+        help=(
+            "rebin frames of another band or pixel scale to the model's sampling and "
+            "convert its focus to the data's band (docs/model-card.md, 'Another band or "
+            "pixel scale')"
+        ),
+    )  # fmt: skip
     p.add_argument("--label", help="name used in the plots' file names (default: data dir name)")
     p.add_argument("--out", type=Path, required=True, help="report directory")
     p.set_defaults(func=run)
@@ -42,12 +50,19 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--data: {args.data} is not a directory")
     average = bool(args.ramp or args.average_cubes)
     try:
-        ev, meta, ds = evaluate(args.model, args.data, average_cubes=average)
+        ev, meta, ds = evaluate(
+            args.model, args.data, average_cubes=average, resample=bool(args.resample)
+        )
     except ModelMetadataError as exc:
         raise UserError(f"--model: {exc}") from None
     except (DataError, FitsLayoutError, ValueError) as exc:
         raise UserError(f"--data: {exc}") from None
-    if ds.band != meta.band or abs(ds.pixscale_arcsec - meta.pixscale_arcsec) > 1e-3:
+    if ds.focus_scale != 1.0 or args.resample:
+        print(
+            f"resampled: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px to the model's "
+            f"{meta.band} {meta.pixscale_arcsec:.4f} arcsec/px, focus x {ds.focus_scale:.4f}"
+        )
+    elif ds.band != meta.band or abs(ds.pixscale_arcsec - meta.pixscale_arcsec) > 1e-3:
         print(
             f"note: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px, model {meta.band} "
             f"{meta.pixscale_arcsec:.4f} arcsec/px"

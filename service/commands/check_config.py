@@ -54,8 +54,14 @@ def _run(args: argparse.Namespace) -> int:
         f"model io    band {meta.band} pixscale {meta.pixscale_arcsec:g} arcsec/px "
         f"window {meta.input_shape[0]}x{meta.input_shape[1]} valid range "
         f"{meta.valid_range_nm[0]:g}..{meta.valid_range_nm[1]:g} nm",
-        f"accept      bands {bands}, pixscale +-{cfg.model.pixscale_rtol:.0%}, "
-        f"saturation {cfg.checks.saturation_adu:g} ADU, min flux {cfg.checks.min_flux_adu:g} ADU",
+        f"accept      bands {bands}, "
+        + (
+            "other pixel scales and bands resampled to the model's, "
+            if cfg.model.resample
+            else f"pixscale +-{cfg.model.pixscale_rtol:.0%}, "
+        )
+        + f"saturation {cfg.checks.saturation_adu:g} ADU, "
+        f"min flux {cfg.checks.min_flux_adu:g} ADU",
         f"loop        gain {lc.gain:g}, {lc.frames_per_update} frames/update, step limit "
         f"{lc.step_limit_nm:g} nm, offset limit {lc.offset_limit_nm:g} nm, "
         f"start {lc.initial_state}",

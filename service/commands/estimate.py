@@ -23,6 +23,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="estimate each cube once from its background-removed average (the paper's ramps)",
     )
+    p.add_argument(
+        "--resample",
+        action="store_true",
+        help=(
+            "rebin frames of another band or pixel scale to the model's sampling and "
+            "convert the focus to their band (as the daemon's model.resample)"
+        ),
+    )
     p.add_argument("--out", required=True, help="CSV file to write")
     p.set_defaults(func=_run)
 
@@ -38,6 +46,7 @@ def _run(args: argparse.Namespace) -> int:
     from service.fitsfiles import FitsLayoutError
     from service.model_meta import ModelMetadataError, default_model_path, read_metadata
     from service.offline import OnnxEstimator, estimate_files, expand_paths, score_rows, write_csv
+    from service.sampling import SamplingError
 
     out = Path(args.out)
     if not out.parent.is_dir():
@@ -62,9 +71,13 @@ def _run(args: argparse.Namespace) -> int:
     with tqdm(total=len(files), unit="file", desc="estimate", file=sys.stderr) as bar:
         try:
             rows = estimate_files(
-                files, estimator, average_cubes=args.average_cubes, progress=bar.update
+                files,
+                estimator,
+                average_cubes=args.average_cubes,
+                resample=args.resample,
+                progress=bar.update,
             )
-        except FitsLayoutError as exc:
+        except (FitsLayoutError, SamplingError) as exc:
             raise UserError(f"PATH: {exc}") from None
     if not rows:
         raise UserError("PATH: no object frames found")
