@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.fitsfiles import FrameFile, split_directory
 from service.model_meta import ModelMetadata
-from service.sampling import SamplingError, resampling_for
+from service.sampling import SamplingError, resampling_to_model
 from service.window import master_background, preprocess_batch
 
 # Windows: 1.5 arcsec at 1/3 Nyquist in H (32 px of 46.7 mas), as the daemon's
@@ -186,12 +186,8 @@ def load_dataset(
     if resample_to is not None:
         w = resample_to.window_px
         try:
-            resampling = resampling_for(
-                model_band=resample_to.band,
-                model_pixscale_arcsec=resample_to.pixscale_arcsec,
-                frame_band=band,
-                frame_pixscale_arcsec=pixscale,
-                window_px=w,
+            resampling = resampling_to_model(
+                resample_to, frame_band=band, frame_pixscale_arcsec=pixscale
             )
         except SamplingError as exc:
             raise DataError(f"{d}: {exc}") from None

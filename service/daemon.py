@@ -59,7 +59,7 @@ from service.protocol import (
     peek_frame_header,
 )
 from service.publish import Publisher
-from service.sampling import Resampling, SamplingError, resampling_for
+from service.sampling import Resampling, SamplingError, resampling_to_model
 from service.sodium import sodium_change_km
 from service.source import FrameSource, Received, SequenceTracker
 from service.state import PersistedState, StateFileError, load_state
@@ -430,15 +430,10 @@ class Daemon:
         key = (band, pixscale_arcsec)
         if key in self._resamplings:
             return self._resamplings[key]
-        meta = self.model.meta
         res: Resampling | None
         try:
-            res = resampling_for(
-                model_band=meta.band,
-                model_pixscale_arcsec=meta.pixscale_arcsec,
-                frame_band=band,
-                frame_pixscale_arcsec=pixscale_arcsec,
-                window_px=meta.window_px,
+            res = resampling_to_model(
+                self.model.meta, frame_band=band, frame_pixscale_arcsec=pixscale_arcsec
             )
         except SamplingError as exc:
             res = None

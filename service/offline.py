@@ -34,7 +34,7 @@ import numpy.typing as npt
 from service.fitsfiles import FrameFile, is_fits_name, list_frame_files, read_frame_file
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
-from service.sampling import SamplingError, resampling_for
+from service.sampling import SamplingError, resampling_to_model
 from service.window import master_background, preprocess_batch
 
 CSV_COLUMNS = ("file", "index", "estimate_nm", "raw_estimate_nm", "focus_nm")
@@ -197,12 +197,10 @@ def estimate_files(
             res = None
             if resample:
                 try:
-                    res = resampling_for(
-                        model_band=meta.band,
-                        model_pixscale_arcsec=meta.pixscale_arcsec,
+                    res = resampling_to_model(
+                        meta,
                         frame_band=f.header.band,
                         frame_pixscale_arcsec=f.header.pixscale_arcsec,
-                        window_px=window_px,
                     )
                 except SamplingError as exc:
                     raise SamplingError(f"{path.name}: {exc}") from None

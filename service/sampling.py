@@ -29,10 +29,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from service.model_meta import ModelMetadata
 
 # conventions.md, band centres in um, converted to m here (the boundary)
 BAND_CENTRE_M: Final[dict[str, float]] = {"H": 1.654e-6, "K": 2.179e-6, "Ks": 2.157e-6}
@@ -127,6 +130,19 @@ def resampling_for(
         source += 1
     return Resampling(
         zoom=zoom, focus_scale=lam_frame / lam_model, window_px=window_px, source_px=source
+    )
+
+
+def resampling_to_model(
+    meta: ModelMetadata, *, frame_band: str, frame_pixscale_arcsec: float
+) -> Resampling:
+    """:func:`resampling_for` a model's band, pixel scale and window (from its metadata)."""
+    return resampling_for(
+        model_band=meta.band,
+        model_pixscale_arcsec=meta.pixscale_arcsec,
+        frame_band=frame_band,
+        frame_pixscale_arcsec=frame_pixscale_arcsec,
+        window_px=meta.window_px,
     )
 
 

@@ -20,18 +20,23 @@ from service.window import preprocess, preprocess_batch
 H_MODEL_PIXSCALE = 0.04673878749648791  # the shipped model: 1/3 Nyquist in H, arcsec/px
 
 
-def test_band_centres_are_the_conventions() -> None:
-    assert BAND_CENTRE_M == {"H": 1.654e-6, "K": 2.179e-6, "Ks": 2.157e-6}
-
-
-def test_k_frames_for_the_h_model() -> None:
-    res = resampling_for(
+def _k_frames_for_h_model() -> Resampling:
+    """TRICK's K frames (50 mas) for the shipped H model (46.7 mas, 32 px)."""
+    return resampling_for(
         model_band="H",
         model_pixscale_arcsec=H_MODEL_PIXSCALE,
         frame_band="K",
         frame_pixscale_arcsec=0.05,
         window_px=32,
     )
+
+
+def test_band_centres_are_the_conventions() -> None:
+    assert BAND_CENTRE_M == {"H": 1.654e-6, "K": 2.179e-6, "Ks": 2.157e-6}
+
+
+def test_k_frames_for_the_h_model() -> None:
+    res = _k_frames_for_h_model()
     # one model pixel is 1.5 lambda_H/D; in K at 50 mas that is 1.2315 frame pixels
     assert res.zoom == pytest.approx(H_MODEL_PIXSCALE * 2.179 / (0.05 * 1.654), rel=1e-12)
     assert res.zoom == pytest.approx(1.2315, abs=1e-4)
@@ -116,13 +121,7 @@ def test_a_diffraction_scaled_spot_lands_at_the_models_size() -> None:
     """
     lam_over_d_h_arcsec = BAND_CENTRE_M["H"] / 10.949 * 206264.80625
     lam_over_d_k_arcsec = BAND_CENTRE_M["K"] / 10.949 * 206264.80625
-    res = resampling_for(
-        model_band="H",
-        model_pixscale_arcsec=H_MODEL_PIXSCALE,
-        frame_band="K",
-        frame_pixscale_arcsec=0.05,
-        window_px=32,
-    )
+    res = _k_frames_for_h_model()
     width = 1.3 * 4  # four times wider than a core, so pixel integration is a small part
     h = _spot(32, width * lam_over_d_h_arcsec / H_MODEL_PIXSCALE)
     k = _spot(res.source_px, width * lam_over_d_k_arcsec / 0.05)
@@ -152,13 +151,7 @@ def test_refusals_name_the_problem() -> None:
 
 def test_preprocess_batch_resampled_matches_per_frame() -> None:
     rng = np.random.default_rng(7)
-    res = resampling_for(
-        model_band="H",
-        model_pixscale_arcsec=H_MODEL_PIXSCALE,
-        frame_band="K",
-        frame_pixscale_arcsec=0.05,
-        window_px=32,
-    )
+    res = _k_frames_for_h_model()
     frames = rng.poisson(20.0, size=(6, 48, 48)).astype(np.float32)
     frames[:, 20:27, 18:26] += 500.0 * rng.random((6, 7, 8)).astype(np.float32)
     bg = np.full((48, 48), 20.0, np.float32)

@@ -12,7 +12,7 @@ from test_daemon_support import header, inproc_daemon, star_frame
 
 from service import protocol as P
 from service.config import DaemonConfig
-from service.sampling import BAND_CENTRE_M, resampling_for
+from service.sampling import BAND_CENTRE_M, resampling_to_model
 from service.window import preprocess
 
 # an H frame whose pixel is half the tiny K model's pixel in lambda/D: zoom 2
@@ -80,13 +80,7 @@ def test_frames_of_another_band_are_rebinned_and_scaled(
     tiny_model: TinyModel, tmp_path: Path
 ) -> None:
     cfg = _config(tiny_model, resample=True, accept_bands=["K", "H"])
-    res = resampling_for(
-        model_band="K",
-        model_pixscale_arcsec=0.05,
-        frame_band="H",
-        frame_pixscale_arcsec=H_PIXSCALE,
-        window_px=16,
-    )
+    res = resampling_to_model(tiny_model.meta, frame_band="H", frame_pixscale_arcsec=H_PIXSCALE)
     assert res.zoom == pytest.approx(2.0)
     h_frame = star_frame(8000.0, shape=(40, 40), sigma_px=2.5)
     k_frame = star_frame(8000.0, shape=(16, 16))

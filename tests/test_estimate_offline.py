@@ -126,7 +126,7 @@ def test_resample_reads_another_camera_as_the_daemon_does(
     import onnxruntime as ort
 
     from service.offline import OnnxEstimator, estimate_files
-    from service.sampling import BAND_CENTRE_M, resampling_for
+    from service.sampling import BAND_CENTRE_M, resampling_to_model
     from service.window import preprocess
 
     pixscale = 0.025 * BAND_CENTRE_M["H"] / BAND_CENTRE_M["K"]  # zoom 2
@@ -137,13 +137,7 @@ def test_resample_reads_another_camera_as_the_daemon_does(
     session = ort.InferenceSession(str(tiny_model.path), providers=["CPUExecutionProvider"])
     est = OnnxEstimator(session, tiny_model.meta)
     rows = estimate_files([path], est, resample=True)
-    res = resampling_for(
-        model_band="K",
-        model_pixscale_arcsec=0.05,
-        frame_band="H",
-        frame_pixscale_arcsec=pixscale,
-        window_px=16,
-    )
+    res = resampling_to_model(tiny_model.meta, frame_band="H", frame_pixscale_arcsec=pixscale)
     want = [
         tiny_model.predict_nm(float(preprocess(f, window_px=16, resampling=res).sum()))
         * res.focus_scale
