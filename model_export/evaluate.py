@@ -34,6 +34,7 @@ class Evaluation:
     scores: Scores
     n_excluded: int
     monotonic_range_nm: tuple[float, float] | None
+    astig_scores: Scores | None = None  # a model with an astigmatism output, on labelled data
 
 
 def training_keys(meta: ModelMetadata, ds: Dataset) -> npt.NDArray[np.int64]:
@@ -88,7 +89,8 @@ def evaluate(
     ds, n_excluded = exclude_training(ds, meta)
     if len(ds) == 0:
         raise ValueError(f"{data_dir}: every exposure was used in training or validation")
-    pred = predict_onnx(sess, ds.windows)[:, 0] * ds.focus_scale
+    out = predict_onnx(sess, ds.windows) * ds.focus_scale
+    pred = out[:, 0]
     steps, means = step_means(ds.focus_nm, pred)
     mono: tuple[float, float] | None = None
     is_ramp = average_cubes or steps.size < len(ds)  # repeated focus steps
@@ -97,7 +99,10 @@ def evaluate(
             mono = monotonic_range(steps, means)
         except ValueError:
             mono = None  # not increasing across 0: no valid interval
-    ev = Evaluation(ds.focus_nm, pred, score(ds.focus_nm, pred), n_excluded, mono)
+    astig = None
+    if "astig_nm" in meta.outputs[1:2] and np.isfinite(ds.astig_nm).all():
+        astig = score(ds.astig_nm, out[:, meta.outputs.index("astig_nm")])
+    ev = Evaluation(ds.focus_nm, pred, score(ds.focus_nm, pred), n_excluded, mono, astig)
     return ev, meta, ds
 
 
@@ -134,6 +139,7 @@ def write_report(
         "focus_scale": ds.focus_scale,
         "n_excluded_training": ev.n_excluded,
         "scores": s.as_dict(),
+        "astig_scores": ev.astig_scores.as_dict() if ev.astig_scores is not None else None,
         "monotonic_range_nm": list(ev.monotonic_range_nm) if ev.monotonic_range_nm else None,
         "valid_range_nm": list(meta.valid_range_nm),
         **(extra or {}),

@@ -34,6 +34,9 @@ class SyntheticConfig(BaseModel):
         Wavelength of the monochromatic PSF, m.
     astig_nm
         Z6 diversity, nm RMS.
+    astig_rms_nm
+        RMS of a random per-exposure Z6 added to the diversity, nm; labelled
+        in ``ASTIGNM`` (diversity plus it), for training an astigmatism output.
     focus_range_nm
         Labels are drawn uniformly in this interval, nm RMS.
     static_rms_nm
@@ -52,6 +55,7 @@ class SyntheticConfig(BaseModel):
     bin_factor: int = Field(default=3, ge=1, le=4)
     wavelength_m: float = Field(default=1.654e-6, gt=0)
     astig_nm: float = 200.0
+    astig_rms_nm: float = Field(default=0.0, ge=0)
     focus_range_nm: tuple[float, float] = (-1100.0, 1100.0)
     static_rms_nm: float = Field(default=20.0, ge=0)
     photons: float = Field(default=0.0, ge=0)
@@ -135,11 +139,14 @@ def write_dataset(
     for b in range(n_batches):
         extra = tuple(rng.normal(0.0, config.static_rms_nm, 3))
         focus = rng.uniform(*config.focus_range_nm, per_batch)
+        astig = np.full(per_batch, config.astig_nm)
+        if config.astig_rms_nm > 0:  # drawn only when asked: other data sets stay as they were
+            astig = astig + rng.normal(0.0, config.astig_rms_nm, per_batch)
         frames = np.empty((per_batch, n, n), dtype=np.float32)
         for i, f in enumerate(focus):
             p = psf(
                 float(f),
-                astig_nm=config.astig_nm,
+                astig_nm=float(astig[i]),
                 extra_nm=(float(extra[0]), float(extra[1]), float(extra[2])),
                 frame_px=n,
                 bin_factor=config.bin_factor,
@@ -148,7 +155,7 @@ def write_dataset(
             frames[i] = detector(flux * p)
         table = {
             "FOCUSNM": focus,
-            "ASTIGNM": np.full(per_batch, config.astig_nm),
+            "ASTIGNM": astig,
             "BATCH": np.full(per_batch, b, dtype=np.int64),
             "SEED": np.full(per_batch, seed, dtype=np.int64),
         }

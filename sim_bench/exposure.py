@@ -137,6 +137,11 @@ class ExposureRenderer:
         # nm at the configuration boundary -> m inside.
         self._diversity_m = (div[0] * camera.diversity_nm / NM_PER_M).astype(np.float32)
         self._photons = camera.photons_per_exposure
+        # The residual's own part of the diversity mode, fitted with the removed
+        # modes (they are not orthogonal on the segmented, obscured pupil).
+        label_modes = (*_REMOVED_MODES, camera.diversity_mode)
+        label_basis = zernike_basis(label_modes, n_px=pupil.n_px, diameter_m=pupil.diameter_m)
+        self._label_projector = ModeProjector(basis=label_basis, weights=pupil.amplitude)
 
     def aberrated_opd_m(
         self, residual_m: npt.NDArray[Any], focus_nm: float
@@ -146,6 +151,16 @@ class ExposureRenderer:
         opd = self._projector.remove(res)
         opd += self._z4 * np.float32(focus_nm / NM_PER_M) + self._diversity_m
         return opd
+
+    def diversity_mode_nm(self, residual_m: npt.NDArray[Any]) -> float:
+        """The exposure's coefficient of the diversity mode, nm RMS (the ``ASTIGNM`` label).
+
+        The diversity plus the residual's coefficient of that mode, averaged
+        over the exposure's steps ``(k, n, n)`` (m): the astigmatism the
+        camera sees, which an astigmatism output would estimate.
+        """
+        c = self._label_projector.coefficients(np.asarray(residual_m, dtype=np.float64))
+        return float(self.camera.diversity_nm + np.mean(c[:, -1]) * NM_PER_M)
 
     def electrons(self, residual_m: npt.NDArray[Any], focus_nm: float) -> npt.NDArray[np.float32]:
         """Expected star electrons ``(ny, nx)`` of one exposure over the steps of ``residual_m``."""
@@ -205,7 +220,8 @@ class BatchResult:
         ``(n_bg, ny, nx)`` star-free frames of the same detector model.
     table
         Per-exposure truth: ``FOCUSNM`` (the label, sodium focus, nm RMS Z4),
-        ``ASTIGNM`` (diversity coefficient, nm RMS), ``SODIUMKM`` (km),
+        ``ASTIGNM`` (the diversity mode's coefficient: the diversity plus the
+        residual's, mean over the exposure, nm RMS), ``SODIUMKM`` (km),
         ``BATCH``, ``SEED``, ``STEP`` (first loop step, counted from the
         batch start) and ``TIME`` (s since the batch start).
     header
@@ -248,15 +264,18 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     focus_nm = sodium_focus_nm(altitude_m)
     source.next_steps(config.discard_steps)
     electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)
+    astig_nm = np.empty(n_exp, dtype=np.float64)
     for i in range(n_exp):
-        electrons[i] = renderer.electrons(source.next_steps(k), float(focus_nm[i]))
+        steps = source.next_steps(k)
+        electrons[i] = renderer.electrons(steps, float(focus_nm[i]))
+        astig_nm[i] = renderer.diversity_mode_nm(steps)
     frames = detector_frames(cam, electrons, np.random.default_rng(ss_obj))
     bg_e = np.zeros((config.backgrounds_per_batch, *cam.frame_shape), dtype=np.float32)
     backgrounds = detector_frames(cam, bg_e, np.random.default_rng(ss_bg))
     step = config.discard_steps + k * np.arange(n_exp)
     table = {
         "FOCUSNM": focus_nm.astype(np.float64),
-        "ASTIGNM": np.full(n_exp, cam.diversity_nm, dtype=np.float64),
+        "ASTIGNM": astig_nm,
         "SODIUMKM": altitude_m / 1e3,  # m -> km at the table boundary
         "BATCH": np.full(n_exp, batch_index, dtype=np.int64),
         "SEED": np.full(n_exp, seed, dtype=np.int64),

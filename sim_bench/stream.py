@@ -88,7 +88,8 @@ class ExposureStream:
         frame
             ``(ny, nx)`` ADU (uint16; float32 for a noiseless camera).
         truth
-            ``focus_nm``, ``astig_nm`` (diversity), ``time_s`` (start of the
+            ``focus_nm``, ``astig_nm`` (the diversity mode's coefficient, as the
+            data sets' ``ASTIGNM``), ``time_s`` (start of the
             exposure since the loop started) and ``step`` (its first loop step).
         """
         if not np.isfinite(focus_nm):
@@ -99,7 +100,7 @@ class ExposureStream:
         frame = detector_frames(self._camera, electrons, self._det_rng)
         truth = {
             "focus_nm": float(focus_nm),
-            "astig_nm": float(self._camera.diversity_nm),
+            "astig_nm": self._renderer.diversity_mode_nm(residual),
             "time_s": start * self._config.loop_dt_s,
             "step": float(start),
         }

@@ -134,3 +134,40 @@ def test_bad_input_is_one_line_exit_2(
     args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--out", str(bad)]
     assert main([*args, "--valid-range", "5", "-5"]) == 2
     assert not bad.exists() and not list(tmp_path.glob(".m.onnx*"))
+
+
+def test_astigmatism_output_end_to_end(tmp_path: Path) -> None:
+    """``--outputs 2``: trained on ASTIGNM, exported with both columns, scored, daemon-read."""
+    from service.estimator import Estimator
+
+    cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0, astig_rms_nm=20.0)
+    data = write_dataset(tmp_path / "data", cfg, n_batches=6, per_batch=8, seed=7)
+    ds = load_dataset(data, window_px=32)
+    assert ds.astig_nm.std() > 5.0  # the label varies around the 200 nm diversity
+    rundir = tmp_path / "run"
+    args = ["train", "--scenario", "S4", "--data", str(data), "--out", str(rundir), "--outputs"]
+    args += ["2", "--epochs", "2", "--batch-size", "8", "--width", "8", "--threads", "1"]
+    assert main(args) == 0
+    model_path = tmp_path / "astig.onnx"
+    args = ["export", "--checkpoint", str(rundir / "best.pt"), "--data", str(data)]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(model_path)]) == 0
+    sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    meta = read_metadata(sess)
+    assert meta.outputs == ("focus_nm", "astig_nm")
+    ckpt = load_checkpoint(rundir / "best.pt")
+    net = model_from_checkpoint(ckpt).eval()
+    with torch.no_grad():
+        ref = net(torch.from_numpy(ds.windows[:16])).numpy()
+    got = sess.run(None, {meta.input_name: ds.windows[:16]})[0]
+    assert got.shape == (16, 2)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+    # the daemon reads column 0 of a two-output model
+    np.testing.assert_allclose(Estimator(sess, meta).estimate(ds.windows[:16]), got[:, 0])
+    out = tmp_path / "report"
+    assert (
+        main(["evaluate", "--model", str(model_path), "--data", str(data), "--out", str(out)]) == 0
+    )
+    report = json.loads((out / "report.json").read_text())
+    astig = report["astig_scores"]
+    assert astig is not None and astig["n"] == report["scores"]["n"]
+    assert np.isfinite(astig["rmse_nm"]) and astig["rmse_nm"] > 0

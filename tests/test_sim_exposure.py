@@ -85,6 +85,30 @@ def test_batch_labels_and_determinism() -> None:
     assert h.mag == 13.0 and h.rdnoise_e == 5.0 and h.gain_e_per_adu == 2.0
 
 
+def test_astig_label_is_the_diversity_plus_the_residuals_own() -> None:
+    """ASTIGNM: the diversity mode's coefficient seen by the camera, mean over the steps."""
+    cfg = scenario("S4")
+    pupil = shared_pupil(cfg.pupil_px)
+    renderer = ExposureRenderer(camera=cfg.camera, pupil=pupil)
+    k = cfg.camera.steps_per_exposure
+    z = zernike_basis([1, 3, 4, 6, 7], n_px=pupil.n_px, diameter_m=pupil.diameter_m)
+    zero = np.zeros((k, pupil.n_px, pupil.n_px))
+    assert renderer.diversity_mode_nm(zero) == pytest.approx(200.0, abs=1e-9)
+    # 30 nm of Z6 on average (ramping 0..60 nm over the steps) with piston, tilt,
+    # focus and coma beside it: only the Z6 part counts
+    steps = np.stack(
+        [
+            (60e-9 * i / (k - 1)) * z[3] + 1e-7 * z[0] + 5e-8 * z[1] + 2e-7 * z[2] + 4e-8 * z[4]
+            for i in range(k)
+        ]
+    )
+    assert renderer.diversity_mode_nm(steps) == pytest.approx(230.0, abs=0.05)
+    # on a closed-loop batch the label scatters around the diversity
+    res = simulate_batch(cfg.model_copy(update={"steps_per_batch": 230}), batch_index=0, seed=2)
+    astig = res.table["ASTIGNM"]
+    assert astig.std() > 1.0 and abs(astig.mean() - 200.0) < 30.0
+
+
 def test_frames_hold_the_photometric_flux() -> None:
     # Noiseless: frame - bias, in e-, sums to photons * window fraction.
     cfg = _perfect("S3")

@@ -77,6 +77,12 @@ def run(args: argparse.Namespace) -> int:
         f"| median |error| {s.median_abs_error_nm:.1f} nm, "
         f"{100 * s.gross_error_fraction:.2f} % off by > 250 nm"
     )
+    if ev.astig_scores is not None:
+        a = ev.astig_scores
+        print(
+            f"astigmatism output: R2 {a.r2:.4f}  RMSE {a.rmse_nm:.1f} nm  bias {a.bias_nm:.1f} nm  "
+            f"slope {a.slope:.3f}"
+        )
     if ev.monotonic_range_nm is not None:
         lo, hi = ev.monotonic_range_nm
         print(f"monotonic over {lo:.0f} .. {hi:.0f} nm")
