@@ -67,7 +67,11 @@ def resolve_camera(
 
 
 def resolve_scenario(
-    name: str, *, magnitude: float | None = None, sampling: float | None = None
+    name: str,
+    *,
+    magnitude: float | None = None,
+    sampling: float | None = None,
+    sodium_range_km: tuple[float, float] | None = None,
 ) -> ScenarioConfig:
     """The scenario ``name`` with the command line's overrides (DatasetError names the flag)."""
     from sim_bench.scenarios import SCENARIOS, scenario
@@ -76,10 +80,21 @@ def resolve_scenario(
         raise DatasetError(f"--scenario {name!r} is unknown; known: {', '.join(SCENARIOS)}")
     config = scenario(name)
     camera = resolve_camera(config.camera, magnitude=magnitude, sampling=sampling)
+    update: dict[str, Any] = {"camera": camera.model_dump()}
+    if sodium_range_km is not None:
+        lo_km, hi_km = sodium_range_km
+        # a sodium layer outside 70-110 km is a typing error, not a layer
+        if not (np.isfinite([lo_km, hi_km]).all() and 70.0 <= lo_km < hi_km <= 110.0):
+            raise DatasetError(
+                f"--sodium-range-km must be LO HI with 70 <= LO < HI <= 110, got {lo_km} {hi_km}"
+            )
+        update["sodium_range_m"] = (lo_km * 1e3, hi_km * 1e3)  # km -> m at the boundary
     try:
-        return type(config).model_validate({**config.model_dump(), "camera": camera.model_dump()})
+        return type(config).model_validate({**config.model_dump(), **update})
     except ValidationError as exc:
-        raise DatasetError(_validation_message(exc, {})) from None
+        raise DatasetError(
+            _validation_message(exc, {"sodium_range_m": "--sodium-range-km"})
+        ) from None
 
 
 def resolve_ramp(

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.fitsfiles import FileHeader
-from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M, sodium_focus_nm
+from service.sodium import sodium_focus_nm
 from sim_bench.aoloop import AOLoop, AOLoopConfig, LoopCalibration, calibrate
 from sim_bench.atmosphere import LayeredAtmosphere
 from sim_bench.detector import read_out
@@ -260,7 +260,8 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
     n_exp, k = config.exposures_per_batch, cam.steps_per_exposure
     # km -> m at the boundary of service.sodium.
-    altitude_m = np.random.default_rng(ss_sodium).uniform(SODIUM_MIN_M, SODIUM_MAX_M, size=n_exp)
+    lo_m, hi_m = config.sodium_range_m
+    altitude_m = np.random.default_rng(ss_sodium).uniform(lo_m, hi_m, size=n_exp)
     focus_nm = sodium_focus_nm(altitude_m)
     source.next_steps(config.discard_steps)
     electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)

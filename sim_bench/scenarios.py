@@ -15,6 +15,7 @@ from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M
 from sim_bench.aoloop import AOLoopConfig
 from sim_bench.atmosphere import AtmosphereConfig
 from sim_bench.photometry import (
@@ -185,6 +186,10 @@ class ScenarioConfig(BaseModel):
         ``"aoloop"``: residuals of the closed loop; ``"none"``: a perfect loop
         (zero residual, diffraction-limited apart from focus and diversity),
         for fast tests and checks of the optics alone.
+    sodium_range_m
+        Sodium altitudes drawn per exposure, m: conventions.md's 88-92 km.
+        A wider range gives training labels beyond the sodium range
+        (87.28-92.90 km is -1500..+1500 nm).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -199,9 +204,15 @@ class ScenarioConfig(BaseModel):
     atmosphere: AtmosphereConfig = Field(default_factory=AtmosphereConfig)
     ao: AOLoopConfig = Field(default_factory=AOLoopConfig)
     residual: Literal["aoloop", "none"] = "aoloop"
+    sodium_range_m: tuple[float, float] = (SODIUM_MIN_M, SODIUM_MAX_M)
 
     @model_validator(mode="after")
     def _check(self) -> ScenarioConfig:
+        lo_m, hi_m = self.sodium_range_m
+        if not 0.0 < lo_m < hi_m:
+            raise ValueError(
+                f"sodium_range_m must be (lo, hi) with 0 < lo < hi, got {lo_m}, {hi_m}"
+            )
         kept = self.steps_per_batch - self.discard_steps
         if kept < self.camera.steps_per_exposure:
             raise ValueError(

@@ -41,6 +41,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="override the sampling factor: 1 = pixel of lambda/(2D), 0.333 = 3 lambda/(2D)",
     )
+    p.add_argument(
+        "--sodium-range-km",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=None,
+        help=(
+            "sodium altitudes drawn per exposure, km (default 88 92); 87.28 92.90 gives "
+            "focus labels over -1500..+1500 nm, beyond the sodium range"
+        ),
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a different data set")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -56,7 +67,12 @@ def _run(args: argparse.Namespace) -> int:
     from sim_bench.planning import DatasetError
 
     try:
-        config = resolve_scenario(args.scenario, magnitude=args.magnitude, sampling=args.sampling)
+        config = resolve_scenario(
+            args.scenario,
+            magnitude=args.magnitude,
+            sampling=args.sampling,
+            sodium_range_km=tuple(args.sodium_range_km) if args.sodium_range_km else None,
+        )
         plan = dataset_plan(config, n_exposures=args.exposures, seed=args.seed)
         execution = execution_config(workers=args.workers, scheduler=args.scheduler)
         manifest = generate_dataset(
