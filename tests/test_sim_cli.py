@@ -31,6 +31,9 @@ BAD_GENERATE = [
     (["--scenario", "S4", "--exposures", "0"], "--exposures"),
     (["--scenario", "S4", "--workers", "0"], "--workers"),
     (["--scenario", "S4", "--seed", "-3"], "--seed"),
+    (["--scenario", "S4", "--sodium-range-km", "92", "88"], "--sodium-range-km"),
+    (["--scenario", "S4", "--sodium-range-km", "10", "92"], "--sodium-range-km"),
+    (["--scenario", "S4", "--sodium-range-km", "nan", "92"], "--sodium-range-km"),
 ]
 BAD_RAMP = [
     (["--preset", "T9"], "--preset"),
@@ -124,6 +127,23 @@ def test_generate_small_real_dataset(tmp_path: Path) -> None:
     assert first.header.pixscale_arcsec == pytest.approx(3 * 0.0156, rel=0.05)
     focus = np.concatenate([o.table["FOCUSNM"] for o in objs])
     assert np.all((focus > -1100) & (focus < 1150))
+
+
+def test_sodium_range_widens_the_labels() -> None:
+    """``--sodium-range-km 87.28 92.90``: labels over about -1500..+1500 nm, as drawn."""
+    from service.sodium import sodium_focus_nm
+    from sim_bench.exposure import simulate_batch
+
+    cfg = resolve_scenario("S3", sodium_range_km=(87.28, 92.90))
+    assert cfg.sodium_range_m == (87280.0, 92900.0)
+    assert resolve_scenario("S3").sodium_range_m == (88000.0, 92000.0)
+    small = cfg.model_copy(update={"residual": "none", "steps_per_batch": 400, "discard_steps": 0})
+    t = simulate_batch(small, batch_index=0, seed=4).table
+    assert np.all((t["SODIUMKM"] >= 87.28) & (t["SODIUMKM"] <= 92.90))
+    assert t["SODIUMKM"].min() < 88.0 or t["SODIUMKM"].max() > 92.0  # 40 draws: some outside
+    np.testing.assert_allclose(t["FOCUSNM"], sodium_focus_nm(t["SODIUMKM"] * 1e3))
+    assert sodium_focus_nm(87280.0) == pytest.approx(1498, abs=2)
+    assert sodium_focus_nm(92900.0) == pytest.approx(-1500, abs=2)
 
 
 def test_generate_cli_tiny(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
