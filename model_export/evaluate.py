@@ -100,8 +100,8 @@ def evaluate(
         except ValueError:
             mono = None  # not increasing across 0: no valid interval
     astig = None
-    if "astig_nm" in meta.outputs[1:2] and np.isfinite(ds.astig_nm).all():
-        astig = score(ds.astig_nm, out[:, meta.outputs.index("astig_nm")])
+    if meta.outputs[1:2] == ("astig_nm",) and np.isfinite(ds.astig_nm).all():
+        astig = score(ds.astig_nm, out[:, 1])
     ev = Evaluation(ds.focus_nm, pred, score(ds.focus_nm, pred), n_excluded, mono, astig)
     return ev, meta, ds
 

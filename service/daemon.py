@@ -412,7 +412,7 @@ class Daemon:
             return None
         res = (
             self._resampling(header.band, header.pixscale_arcsec)
-            if self.criteria.resample
+            if self.criteria.resample and header.band in self.criteria.accept_bands
             else None
         )
         reason = check_header(header, self.criteria, res)

@@ -8,7 +8,6 @@ background-subtracted model windows, both over a batch's stack at once.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Final
 
 import numpy as np
@@ -77,7 +76,7 @@ def check_header(
             return BAND
         if resampling is None:
             return PIXSCALE
-        span = math.ceil(resampling.window_px * resampling.zoom - 1e-9)
+        span = resampling.span_px
         return SHAPE if ny < span or nx < span else None
     if ny < crit.window_px or nx < crit.window_px:
         return SHAPE

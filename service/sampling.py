@@ -27,6 +27,7 @@ window's centre pixel. Pure functions: arrays in, arrays out.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
@@ -77,6 +78,16 @@ class Resampling:
         """True when nothing changes (same band and pixel scale)."""
         return self.zoom == 1.0 and self.focus_scale == 1.0
 
+    @property
+    def span_px(self) -> int:
+        """Frame pixels the model window covers, along each axis (rounded up)."""
+        return _span_px(self.window_px, self.zoom)
+
+
+def _span_px(window_px: int, zoom: float) -> int:
+    # the tolerance keeps a whole-number span (3 x 32 = 96) from rounding up to 97
+    return math.ceil(window_px * zoom - 1e-9)
+
 
 def band_centre_m(band: str) -> float:
     """Centre wavelength of ``band`` (H, K or Ks), m."""
@@ -125,7 +136,7 @@ def resampling_for(
     # the window's span in frame pixels, a pixel of margin each side for the
     # half-pixel offset of even sizes, and the same parity as the window so
     # that centre pixels line up
-    source = math.ceil(window_px * zoom) + 2
+    source = _span_px(window_px, zoom) + 2
     if (source - window_px) % 2:
         source += 1
     return Resampling(
@@ -146,6 +157,7 @@ def resampling_to_model(
     )
 
 
+@functools.lru_cache(maxsize=16)
 def rebin_matrix(n_out: int, n_in: int, zoom: float) -> npt.NDArray[np.float64]:
     """``(n_out, n_in)`` overlap weights: output pixel j integrates ``zoom`` input pixels.
 
@@ -154,12 +166,17 @@ def rebin_matrix(n_out: int, n_in: int, zoom: float) -> npt.NDArray[np.float64]:
     input pixel ``n_in // 2`` share a centre. A weight is the overlapped
     length in input pixels, so each row sums to ``zoom`` where it lies inside
     the input, and the rebinned image keeps the flux it covers.
+
+    Cached (the daemon rebins every frame of a camera with the same
+    weights); the returned array is read-only.
     """
     edges = np.arange(n_in + 1, dtype=np.float64) - 0.5
     lo = n_in // 2 + (np.arange(n_out, dtype=np.float64) - n_out // 2 - 0.5) * zoom
     hi = lo + zoom
     overlap = np.minimum(edges[1:], hi[:, None]) - np.maximum(edges[:-1], lo[:, None])
-    return np.clip(overlap, 0.0, None)
+    weights = np.clip(overlap, 0.0, None)
+    weights.flags.writeable = False
+    return weights
 
 
 def rebin_windows(

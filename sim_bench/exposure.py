@@ -159,8 +159,10 @@ class ExposureRenderer:
         over the exposure's steps ``(k, n, n)`` (m): the astigmatism the
         camera sees, which an astigmatism output would estimate.
         """
-        c = self._label_projector.coefficients(np.asarray(residual_m, dtype=np.float64))
-        return float(self.camera.diversity_nm + np.mean(c[:, -1]) * NM_PER_M)
+        # the fit is linear: the mean map's coefficient is the mean of the steps'
+        mean_m = np.asarray(residual_m).mean(axis=0, dtype=np.float64)
+        c = self._label_projector.coefficients(mean_m)
+        return float(self.camera.diversity_nm + c[-1] * NM_PER_M)
 
     def electrons(self, residual_m: npt.NDArray[Any], focus_nm: float) -> npt.NDArray[np.float32]:
         """Expected star electrons ``(ny, nx)`` of one exposure over the steps of ``residual_m``."""
