@@ -24,6 +24,7 @@ from typing import Any, Final
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from service.loop import MAX_FRAMES_PER_UPDATE
 from service.model_meta import default_model_path
 from service.protocol import (
     BANDS,
@@ -192,7 +193,7 @@ class LoopConfig(BaseModel):
 
     gain: float = Field(default=0.3, gt=0.0, le=1.0, description="Integrator gain, 0 < g <= 1")
     frames_per_update: int = Field(
-        default=30, ge=1, le=100_000, description="Accepted frames per loop update"
+        default=30, ge=1, le=MAX_FRAMES_PER_UPDATE, description="Accepted frames per loop update"
     )
     step_limit_nm: float = Field(
         default=100.0, gt=0, description="Largest offset change per update, nm RMS"

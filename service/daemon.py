@@ -88,7 +88,7 @@ class _Item:
     resampling: Resampling | None = None  # model.resample: the frame camera's
 
 
-_DROPPED = -2  # _Item.index of a frame whose preprocessing failed: no estimate is published
+INTERNAL = "internal"  # rejection reason of a frame that tripped an unforeseen error
 
 
 @dataclass
@@ -158,6 +158,7 @@ class Daemon:
         )
         # model.resample: each camera's rebinning, found once (None: refused)
         self._resamplings: dict[tuple[str, float], Resampling | None] = {}
+        self._failures_logged: set[str] = set()  # frame_failed: once per distinct error
         lc = cfg.loop
         params = LoopParams(
             gain=lc.gain,
@@ -299,11 +300,10 @@ class Daemon:
                 item = self._prepare(rec, pending)
             except Exception as exc:
                 self._frame_failed(exc)
-                continue
+                item = _failed_item(rec)
             if item is not None:
                 items.append(item)
         stack = self._windows(pending)
-        items = [it for it in items if it.index != _DROPPED]
         if not items:
             return None
         return _Prepared(items=items, stack=stack)
@@ -463,8 +463,8 @@ class Daemon:
         (bit-identical to ``preprocess`` per frame); a lone frame takes the
         per-frame path, which has less fixed overhead. Sets each item's
         ``index`` (its row in the returned ``(n, 1, w, w)`` stack, in arrival
-        order), its rejection reason, or ``_DROPPED`` for a frame whose
-        preprocessing failed ("internal", as a failure in :meth:`_prepare`).
+        order) or its rejection reason (``internal`` for a frame whose
+        preprocessing failed, as for a failure in :meth:`_prepare`).
         Returns None when no window passes.
         """
         w = self.criteria.window_px
@@ -498,9 +498,7 @@ class Daemon:
                     wins[i] = self.background.window(pending[i][1], w, res)
                 except Exception as exc:
                     self._frame_failed(exc)
-        for item, _ in pending:
-            if item.reason is None:
-                item.index = _DROPPED  # unless its window is found below
+                    pending[i][0].reason = INTERNAL
         found = [(j, win) for j, win in enumerate(wins) if win is not None]
         if not found:
             return None
@@ -523,9 +521,14 @@ class Daemon:
         return arr[keep][:, np.newaxis] if len(keep) < len(arr) else arr[:, np.newaxis]
 
     def _frame_failed(self, exc: Exception) -> None:
-        # a frame that trips an unforeseen error is dropped, never the daemon
-        self._reject("internal")
-        self.log.error("frame_failed", error=repr(exc)[:200])
+        # a frame that trips an unforeseen error is rejected, never the daemon stopped
+        self._reject(INTERNAL)
+        error = repr(exc)[:200]
+        # a systematic fault would fail every frame: log each distinct error once, and
+        # leave the counting to the rejection summary (never one line per frame)
+        if error not in self._failures_logged and len(self._failures_logged) < 100:
+            self._failures_logged.add(error)
+            self.log.error("frame_failed", error=error)
 
     def _reject(self, reason: str) -> None:
         self.frames_rejected += 1
@@ -668,6 +671,17 @@ class Daemon:
         self.background.start(frames, self.clocks.mono() + self.cfg.runtime.background_timeout_s)
         self.log.info("background_started", frames=frames)
         return {"frames": frames}
+
+
+def _failed_item(rec: Received) -> _Item | None:
+    """The rejected item of an object frame whose handling raised (None if not one)."""
+    try:
+        h = peek_frame_header(rec.parts)
+    except Exception:
+        return None
+    if h is None or h.kind is not FrameKind.OBJECT:
+        return None
+    return _Item(h.seq, rec.t_recv, INTERNAL, -1)
 
 
 def _to_frame_band(

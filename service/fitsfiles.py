@@ -208,6 +208,9 @@ def write_frame_file(
     data
         ``(ny, nx)`` frame or ``(n, ny, nx)`` cube. ``uint16`` is stored as
         BITPIX 16 with BZERO 32768; int32 as 32; float32/64 as -32/-64.
+        8-bit integers are widened to int16, float16 to float32; uint32 and
+        int64 to int32, or to float64 where a value does not fit (exact up to
+        2**53).
     header
         The keywords.
     table
@@ -221,12 +224,15 @@ def write_frame_file(
         raise FitsLayoutError(f"{dest.name}: data must be 2-D or 3-D, got {arr.ndim}-D")
     if arr.dtype.kind not in "uif":
         raise FitsLayoutError(f"{dest.name}: data dtype {arr.dtype} is not numeric")
-    if arr.dtype.kind == "u" and arr.dtype.itemsize > 2:
-        arr = arr.astype(np.int32) if int(arr.max(initial=0)) < 2**31 else arr.astype(np.float64)
-    if arr.dtype.kind == "i" and arr.dtype.itemsize < 2:
+    # fits-frames.md allows BITPIX 16 (uint16 via BZERO), 32, -32 and -64 only:
+    # every other integer type is widened, never wrapped
+    if arr.dtype.kind in "ui" and arr.dtype.itemsize == 1:
         arr = arr.astype(np.int16)
-    if arr.dtype == np.int64:
-        arr = arr.astype(np.int32)
+    elif arr.dtype.kind == "f" and arr.dtype.itemsize < 4:
+        arr = arr.astype(np.float32)
+    elif (arr.dtype.kind == "u" and arr.dtype.itemsize > 2) or arr.dtype == np.int64:
+        fits_int32 = arr.size == 0 or (int(arr.min()) >= -(2**31) and int(arr.max()) < 2**31)
+        arr = arr.astype(np.int32) if fits_int32 else arr.astype(np.float64)
     if not dest.parent.is_dir():
         raise FitsLayoutError(f"output directory {dest.parent} does not exist")
     if dest.exists() and not overwrite:

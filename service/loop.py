@@ -37,6 +37,9 @@ LOW_FLUX_GUARD = "low_flux"
 SATURATED_GUARD = "saturated"
 STALE = "stale"
 
+# the window's values are held in memory; the config file and ``set`` share the bound
+MAX_FRAMES_PER_UPDATE = 100_000
+
 
 class LoopParams(BaseModel):
     """Parameters of the loop (see ``service.config.LoopConfig`` for meanings and units)."""
@@ -44,7 +47,7 @@ class LoopParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     gain: float = Field(gt=0.0, le=1.0)
-    frames_per_update: int = Field(ge=1)
+    frames_per_update: int = Field(ge=1, le=MAX_FRAMES_PER_UPDATE)
     step_limit_nm: float = Field(gt=0)
     offset_limit_nm: float = Field(gt=0)
     min_valid_fraction: float = Field(gt=0.0, le=1.0)

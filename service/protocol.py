@@ -111,9 +111,24 @@ def _req(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
 
 
 def _opt(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
-    if m.get(key) is None:
+    """An optional key: None when absent; present, it must have its type (nil has not)."""
+    if key not in m:
         return None
     return _req(m, key, types)
+
+
+def _nullable(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
+    """A required key whose value may be nil (the protocol's "X or nil")."""
+    if key not in m:
+        raise ProtocolError("missing", f"required key {key!r} is missing")
+    return None if m[key] is None else _req(m, key, types)
+
+
+def _version(m: Mapping[str, Any]) -> int:
+    v: int = _req(m, "v", int)
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError("version", f"protocol version {v} is not supported (want 1)")
+    return v
 
 
 def _names(types: type | tuple[type, ...]) -> str:
@@ -200,9 +215,7 @@ class FrameHeader:
 
 def _header_checked(m: Mapping[str, Any]) -> FrameHeader:
     """The general header checks, each failure a :class:`ProtocolError` with its reason."""
-    v = _req(m, "v", int)
-    if v != PROTOCOL_VERSION:
-        raise ProtocolError("version", f"protocol version {v} is not supported (want 1)")
+    _version(m)
     seq = _req(m, "seq", int)
     if seq < 0:
         raise ProtocolError("value", f"seq must be >= 0, got {seq}")
@@ -287,8 +300,9 @@ def _header_fast(m: Mapping[str, Any]) -> FrameHeader | None:
         and kind in _KIND_BY_NAME
         and type(band) is str
         and band in BANDS
-        and (focus is None or type(focus) is float)
-        and (source is None or type(source) is str)
+        # an explicit nil is a wrong type: the general checks give its reason
+        and (type(focus) is float or (focus is None and "focus_nm" not in m))
+        and (type(source) is str or (source is None and "source" not in m))
     ):
         return None
     return FrameHeader(
@@ -388,14 +402,14 @@ class EstimateMsg:
 
     @classmethod
     def from_wire(cls, m: Mapping[str, Any]) -> EstimateMsg:
-        est = _opt(m, "estimate_nm", _NUM)
-        raw = _opt(m, "raw_estimate_nm", _NUM)
+        est = _nullable(m, "estimate_nm", _NUM)
+        raw = _nullable(m, "raw_estimate_nm", _NUM)
         return cls(
-            v=_req(m, "v", int),
+            v=_version(m),
             frame_seq=_req(m, "frame_seq", int),
             t=float(_req(m, "t", _NUM)),
             accepted=_req(m, "accepted", bool),
-            reason=_opt(m, "reason", str),
+            reason=_nullable(m, "reason", str),
             estimate_nm=None if est is None else float(est),
             raw_estimate_nm=None if raw is None else float(raw),
             latency_s=float(_req(m, "latency_s", _NUM)),
@@ -452,7 +466,7 @@ class OffsetMsg:
         if not all(isinstance(g, str) for g in guards):
             raise ProtocolError("type", "guards must be a list of str")
         return cls(
-            v=_req(m, "v", int),
+            v=_version(m),
             seq=_req(m, "seq", int),
             t=float(_req(m, "t", _NUM)),
             state=state,

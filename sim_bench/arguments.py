@@ -25,6 +25,21 @@ MAX_FRAME_PX: Final = 1024
 MIN_FRAME_PX: Final = 5
 
 
+def sampling_factor(text: str) -> float:
+    """Parse ``--sampling``: a number or an exact fraction such as ``1/3``.
+
+    The paper's undersampled camera is 1/3 Nyquist; 0.333 is a different,
+    slightly coarser camera (another pixel scale and sub-pixel count), so the
+    fraction is the way to ask for it exactly. Raises DatasetError.
+    """
+    from fractions import Fraction
+
+    try:
+        return float(Fraction(text.strip())) if "/" in text else float(text)
+    except (ValueError, ZeroDivisionError):
+        raise DatasetError(f"--sampling {text!r} is not a number or a fraction like 1/3") from None
+
+
 def _validation_message(exc: ValidationError, flags: Mapping[str, str]) -> str:
     err = exc.errors()[0]
     field = str(err["loc"][0]) if err["loc"] else ""

@@ -2,8 +2,8 @@
 
 A *data set* is a directory in the layout of ``fits-frames.md``: one OBJECT
 cube per simulation batch (``batch_00000.fits``, ...), with the per-frame
-truth (``FOCUSNM``, ``ASTIGNM``, ``SODIUMKM``, ``BATCH``, ``SEED``, ``TIME``)
-in its ``FRAMES`` table, one ``background.fits`` (the backgrounds of batch 0;
+truth (``FOCUSNM``, ``ASTIGNM``, ``SODIUMKM``, ``BATCH``, ``SEED``, ``STEP``,
+``TIME``) in its ``FRAMES`` table, one ``background.fits`` (the backgrounds of batch 0;
 the camera background is the same for every batch), and a ``dataset.json``
 manifest.
 

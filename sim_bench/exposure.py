@@ -261,7 +261,7 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     renderer = ExposureRenderer(camera=cam, pupil=pupil)
     source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
     n_exp, k = config.exposures_per_batch, cam.steps_per_exposure
-    # km -> m at the boundary of service.sodium.
+    # uniform in altitude, as conventions.md draws it (so the focus labels are not quite flat)
     lo_m, hi_m = config.sodium_range_m
     altitude_m = np.random.default_rng(ss_sodium).uniform(lo_m, hi_m, size=n_exp)
     focus_nm = sodium_focus_nm(altitude_m)

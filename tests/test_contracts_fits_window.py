@@ -76,6 +76,29 @@ def test_write_is_atomic_and_refuses_overwrite(tmp_path: Path) -> None:
     assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]  # no temporaries left
 
 
+@pytest.mark.parametrize(
+    ("data", "bitpix"),
+    [
+        (np.array([[0, 255]], np.uint8), 16),
+        (np.array([[-128, 127]], np.int8), 16),
+        (np.array([[0.5, -2.0]], np.float16), -32),
+        (np.array([[0, 2**31 - 1]], np.uint32), 32),
+        (np.array([[-(2**31), 7]], np.int64), 32),
+        (np.array([[0, 2**32 + 5]], np.uint64), -64),
+        (np.array([[-(2**40), 3]], np.int64), -64),
+    ],
+)
+def test_other_dtypes_are_widened_never_wrapped(
+    tmp_path: Path, data: np.ndarray, bitpix: int
+) -> None:
+    # fits-frames.md has BITPIX 16, 32, -32 and -64 only; values must survive
+    p = F.write_frame_file(tmp_path / "w.fits", data, _hdr())
+    with fits.open(p) as hdul:
+        assert hdul[0].header["BITPIX"] == bitpix
+    got = F.read_frame_file(p).data.astype(np.float64)
+    np.testing.assert_array_equal(got.ravel(), data.astype(np.float64).ravel())
+
+
 def test_window_is_centred_on_the_star_and_background_removed() -> None:
     rng = np.random.default_rng(1)
     img = 1000.0 + rng.normal(0, 1, (40, 50))

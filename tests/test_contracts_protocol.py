@@ -10,6 +10,8 @@ import pytest
 
 from service import protocol as P
 
+_DROP = object()  # marks a key to delete
+
 
 def _header(**kw: object) -> P.FrameHeader:
     base: dict[str, object] = {
@@ -93,6 +95,9 @@ def test_structural_rejections(parts: list[bytes], reason: str) -> None:
         ({"pixscale": -0.05}, "value"),
         ({"pixscale": True}, "type"),
         ({"focus_nm": "12"}, "type"),
+        # "float, optional": absent is fine, an explicit nil is a wrong type
+        ({"focus_nm": None}, "type"),
+        ({"source": None}, "type"),
     ],
 )
 def test_header_rejections(override: dict[str, object], reason: str) -> None:
@@ -155,6 +160,37 @@ def test_published_messages_round_trip() -> None:
     assert set(off.to_wire()) >= {"first_frame_seq", "last_frame_seq", "sodium_km", "guards"}
 
 
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"v": 7}, "version"),
+        ({"reason": _DROP}, "missing"),  # "str or nil" is required, nil or not
+        ({"estimate_nm": _DROP}, "missing"),
+        ({"raw_estimate_nm": _DROP}, "missing"),
+        ({"estimate_nm": "1.0"}, "type"),
+        ({"accepted": 1}, "type"),
+    ],
+)
+def test_published_estimate_rejections(change: dict[str, object], reason: str) -> None:
+    m = P.EstimateMsg(
+        frame_seq=3,
+        t=10.0,
+        accepted=False,
+        reason="low_flux",
+        estimate_nm=None,
+        raw_estimate_nm=None,
+        latency_s=0.001,
+    ).to_wire()
+    for key, value in change.items():
+        if value is _DROP:
+            del m[key]
+        else:
+            m[key] = value
+    with pytest.raises(P.ProtocolError) as exc:
+        P.decode_published([P.TOPIC_ESTIMATE, msgpack.packb(m)])
+    assert exc.value.reason == reason
+
+
 def test_control_requests() -> None:
     req = P.decode_request(P.encode_request(P.ControlRequest(cmd=P.Command.SET, gain=0.5)))
     assert req.cmd is P.Command.SET and req.gain == 0.5 and req.frames_per_update is None
@@ -167,6 +203,7 @@ def test_control_requests() -> None:
         msgpack.packb({"cmd": "set", "gain": 0.0}),
         msgpack.packb({"cmd": "set", "gain": 1.5}),
         msgpack.packb({"cmd": "set", "frames_per_update": 0}),
+        msgpack.packb({"cmd": "set", "gain": None, "frames_per_update": 3}),
         msgpack.packb({"cmd": "background"}),
         msgpack.packb({"cmd": "background", "frames": 0}),
     ]

@@ -76,6 +76,7 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         # a frame that trips an unexpected error is dropped and counted; the rest go on
         calls = {"n": 0}
         real = d.background.window
+        real_batch = d.background.windows
 
         def flaky(pixels: Any, window_px: int, resampling: Any = None) -> Any:
             calls["n"] += 1
@@ -92,6 +93,61 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         d.process(rest)
         assert session.batches[-1] == 7
         assert d.metrics.frames_rejected.labels(reason="internal")._value.get() == 1
+        # protocol.md: one focus.estimate per object frame, the failed one rejected
+        est = []
+        while sub.poll(100):
+            m = P.decode_published(sub.recv_multipart())
+            if isinstance(m, P.EstimateMsg):
+                est.append(m)
+        assert [m.frame_seq for m in est] == list(range(33, 41))
+        failed = [m for m in est if not m.accepted]
+        assert [(m.frame_seq, m.reason, m.estimate_nm) for m in failed] == [(35, "internal", None)]
+        # and an error in the header checks rejects that frame alone, with its seq
+        import service.daemon as D
+
+        real_check = D.check_header
+
+        def flaky_check(h: Any, *args: Any) -> Any:
+            if h.seq in (42, 44):
+                raise RuntimeError("unexpected in the checks")
+            return real_check(h, *args)
+
+        events: list[str] = []
+        real_log = d.log
+
+        class Recorder:
+            def __getattr__(self, level: str) -> Any:
+                def record(event: str, **kw: Any) -> None:
+                    events.append(event)
+                    getattr(real_log, level)(event, **kw)
+
+                return record
+
+        d.log = Recorder()
+
+        D.check_header = flaky_check  # type: ignore[assignment]
+        try:
+            d.background.windows = real_batch  # type: ignore[method-assign]
+            d.background.window = real  # type: ignore[method-assign]
+            for seq in (41, 42, 43, 44):
+                pub.send_multipart([P.TOPIC_FRAME, P._pack(header(seq)), frame.tobytes()])
+            time.sleep(0.05)
+            d.process(d.source.drain(cfg.model.max_batch))
+        finally:
+            D.check_header = real_check  # type: ignore[assignment]
+        est = []
+        while sub.poll(100):
+            m = P.decode_published(sub.recv_multipart())
+            if isinstance(m, P.EstimateMsg):
+                est.append(m)
+        assert [(m.frame_seq, m.accepted, m.reason) for m in est] == [
+            (41, True, None),
+            (42, False, "internal"),
+            (43, True, None),
+            (44, False, "internal"),
+        ]
+        assert d.metrics.frames_rejected.labels(reason="internal")._value.get() == 3
+        assert events.count("frame_failed") == 1  # the same error again is only counted
     finally:
         d.shutdown()
         ctx.destroy(linger=0)

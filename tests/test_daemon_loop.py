@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from service.loop import FocusLoop, LoopParams, Update, sigma_clipped_mean
+from service.config import LoopConfig
+from service.loop import (
+    MAX_FRAMES_PER_UPDATE,
+    FocusLoop,
+    LoopParams,
+    Update,
+    sigma_clipped_mean,
+)
 from service.protocol import LoopState
 
 
@@ -168,6 +175,12 @@ def test_set_params_refuses_and_keeps_old_values() -> None:
     with pytest.raises(ValidationError):
         loop.set_params(gain=0.2, frames_per_update=0)
     assert (loop.params.gain, loop.params.frames_per_update) == (0.5, 5)
+    # the same bound as the config file's, so `set` cannot reach what a restart refuses
+    with pytest.raises(ValidationError):
+        loop.set_params(frames_per_update=MAX_FRAMES_PER_UPDATE + 1)
+    assert loop.params.frames_per_update == 5
+    with pytest.raises(ValidationError):
+        LoopConfig(frames_per_update=MAX_FRAMES_PER_UPDATE + 1)
     loop.set_params(frames_per_update=2)
     assert len(_feed(loop, [1.0] * 4)) == 2
 

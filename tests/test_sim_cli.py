@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.fitsfiles import read_frame_file, split_directory
-from sim_bench.arguments import resolve_scenario
+from sim_bench.arguments import resolve_scenario, sampling_factor
 from sim_bench.benchmark import BenchConfig, run_benchmark
 from sim_bench.cli import main
 from sim_bench.dataset import DatasetPlan, generate_dataset
@@ -28,6 +28,8 @@ BAD_GENERATE = [
     (["--scenario", "S4", "--sampling", "0"], "--sampling"),
     (["--scenario", "S4", "--sampling", "200"], "--sampling"),
     (["--scenario", "S4", "--sampling", "0.02"], "--sampling"),
+    (["--scenario", "S4", "--sampling", "1/0"], "--sampling"),
+    (["--scenario", "S4", "--sampling", "one third"], "--sampling"),
     (["--scenario", "S4", "--exposures", "0"], "--exposures"),
     (["--scenario", "S4", "--workers", "0"], "--workers"),
     (["--scenario", "S4", "--seed", "-3"], "--seed"),
@@ -66,6 +68,15 @@ def test_ramp_bad_input(
     assert main(["ramp", *argv, "--out", str(out)]) == 2
     assert flag in one_line_error(capsys)
     assert not out.exists()
+
+
+def test_sampling_takes_an_exact_fraction() -> None:
+    # 1/3 is the paper's camera (S3/S4); 0.333 is a coarser one with 4 sub-pixels
+    exact = resolve_scenario("S5", sampling=sampling_factor("1/3")).camera
+    s4 = resolve_scenario("S4").camera
+    assert exact.pixel_arcsec == pytest.approx(s4.pixel_arcsec, rel=1e-12)
+    near = resolve_scenario("S5", sampling=sampling_factor("0.333")).camera
+    assert near.pixel_arcsec / s4.pixel_arcsec == pytest.approx(1 / 0.999, rel=1e-9)
 
 
 def test_unusable_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -37,9 +37,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--sampling",
-        type=float,
+        metavar="S",
         default=None,
-        help="override the sampling factor: 1 = pixel of lambda/(2D), 0.333 = 3 lambda/(2D)",
+        help=(
+            "override the sampling factor: 1 = pixel of lambda/(2D), 1/3 = 3 lambda/(2D) "
+            "(a fraction is exact; 0.333 is a slightly coarser camera)"
+        ),
     )
     p.add_argument(
         "--sodium-range-km",
@@ -61,7 +64,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from service.clitools import UserError
-    from sim_bench.arguments import resolve_scenario
+    from sim_bench.arguments import resolve_scenario, sampling_factor
     from sim_bench.dataset import dataset_plan, generate_dataset
     from sim_bench.execution import execution_config
     from sim_bench.planning import DatasetError
@@ -70,7 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         config = resolve_scenario(
             args.scenario,
             magnitude=args.magnitude,
-            sampling=args.sampling,
+            sampling=None if args.sampling is None else sampling_factor(args.sampling),
             sodium_range_km=tuple(args.sodium_range_km) if args.sodium_range_km else None,
         )
         plan = dataset_plan(config, n_exposures=args.exposures, seed=args.seed)
