@@ -56,7 +56,7 @@ class AugmentConfig(BaseModel):
         The data's gain, e-/ADU (photon variance in ADU^2 is signal_adu / gain).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     flips: bool = True
     shift_px: float = Field(default=0.0, ge=0, le=2)

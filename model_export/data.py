@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import FrameFile, split_directory
+from service.fitsfiles import MANIFEST_NAMES, FrameFile, split_directory, unfinished_manifest
 from service.model_meta import ModelMetadata
 from service.sampling import SamplingError, resampling_to_model
 from service.window import master_background, preprocess_batch
@@ -35,10 +35,7 @@ def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
     """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
     import json
 
-    from sim_bench.dataset import DATASET_MANIFEST
-    from sim_bench.ramp_writer import RAMP_MANIFEST
-
-    for name in (DATASET_MANIFEST, RAMP_MANIFEST):
+    for name in MANIFEST_NAMES:
         path = Path(directory) / name
         if path.is_file():
             try:
@@ -174,6 +171,12 @@ def load_dataset(
     d = Path(directory)
     if not d.is_dir():
         raise DataError(f"data directory {d} does not exist")
+    unfinished = unfinished_manifest(d)
+    if unfinished is not None:
+        raise DataError(
+            f"{d}: {unfinished.name} says the run that wrote it was interrupted "
+            "(complete: false); rerun the same command to finish it"
+        )
     bgs, objs = split_directory(d)
     if not objs:
         raise DataError(f"{d}: no OBJECT frames")

@@ -19,10 +19,11 @@ import numpy as np
 import numpy.typing as npt
 
 from model_export.data import Dataset, load_dataset
-from model_export.export import onnx_session, predict_onnx
+from model_export.export import predict_onnx
 from model_export.metrics import Scores, monotonic_range, score, step_means
 from model_export.plots import plot_prediction, plot_residuals
-from service.model_meta import ModelMetadata, read_metadata
+from service.atomic import write_atomic, write_text_atomic
+from service.model_meta import ModelMetadata, ModelMetadataError
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,33 @@ def exclude_training(ds: Dataset, meta: ModelMetadata) -> tuple[Dataset, int]:
     return ds.subset(~used), int(used.sum())
 
 
+def open_model(
+    model_path: str | os.PathLike[str], *, threads: int = 2
+) -> tuple[Any, ModelMetadata]:
+    """An onnxruntime session of a focusloop model, checked as the daemon checks it.
+
+    The same checks as :func:`service.estimator.load_model` (a loadable ONNX
+    file, valid metadata, the input and output the metadata names), so that
+    a model that evaluates is one the daemon accepts, and a bad one is
+    refused before any data is loaded.
+
+    Raises
+    ------
+    ModelMetadataError
+        One line naming the file.
+    """
+    from service.estimator import ModelLoadError, load_model
+
+    try:
+        loaded = load_model(
+            Path(model_path), sha256_pin=None, intra_op_threads=threads, inter_op_threads=1
+        )
+    except ModelLoadError as exc:
+        # load_model names the daemon's config key; here the file is a flag's
+        raise ModelMetadataError(str(exc).removeprefix("model.path: ")) from None
+    return loaded.session, loaded.meta
+
+
 def evaluate(
     model_path: str | os.PathLike[str],
     data_dir: str | os.PathLike[str],
@@ -78,8 +106,7 @@ def evaluate(
     the model's sampling and its focus converted to nm at the data's band
     (:mod:`service.sampling`), as the daemon does with ``model.resample``.
     """
-    sess = onnx_session(model_path, threads=threads)
-    meta = read_metadata(sess, where=str(model_path))
+    sess, meta = open_model(model_path, threads=threads)
     ds = load_dataset(
         data_dir,
         window_px=meta.window_px,
@@ -145,6 +172,13 @@ def write_report(
         **(extra or {}),
     }
     path = out / "report.json"
-    path.write_text(json.dumps(report, indent=2))
-    np.savez(out / "predictions.npz", true_nm=ev.true_nm, pred_nm=ev.pred_nm)
+    write_atomic(out / "predictions.npz", lambda tmp: _savez(tmp, ev))
+    # last and atomic: a report.json means the whole report is there
+    write_text_atomic(path, json.dumps(report, indent=2))
     return path
+
+
+def _savez(path: Path, ev: Evaluation) -> None:
+    # through a file object: np.savez would append .npz to the temporary name
+    with open(path, "wb") as f:
+        np.savez(f, true_nm=ev.true_nm, pred_nm=ev.pred_nm)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy.typing as npt
 import torch
 
 from model_export.resnet import FocusResNet
+from service.atomic import write_atomic
 from service.model_meta import ModelMetadata, read_metadata
 
 OPSET = 17
@@ -51,10 +51,8 @@ def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: Mode
         raise FileNotFoundError(f"output directory {dest.parent} does not exist")
     model = model.eval()
     ny, nx = meta.input_shape
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+
+    def write(tmp: Path) -> None:
         with warnings.catch_warnings():
             # The TorchScript exporter is deprecated in favour of dynamo, which
             # needs onnxscript (not installed); it is still the supported path here.
@@ -77,11 +75,8 @@ def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: Mode
         proto.producer_name = "focusloop model-export"
         onnx.checker.check_model(proto)
         onnx.save(proto, str(tmp))
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return dest
+
+    return write_atomic(dest, write)
 
 
 def onnx_session(path: str | os.PathLike[str], threads: int = 1) -> object:

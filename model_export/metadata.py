@@ -28,9 +28,12 @@ def metadata_from_checkpoint(
     extra_recipe: dict[str, Any] | None = None,
 ) -> ModelMetadata:
     """Metadata of a trained checkpoint: camera, window, recipe, seeds, metrics, range."""
+    from model_export.resnet import ResNetConfig
+
     info = ckpt["info"]
     w = int(info["window_px"])
-    n_out = int(ckpt["resnet_config"]["n_outputs"])
+    # validated, not indexed: the field has a default a hand-made config may omit
+    n_out = ResNetConfig.model_validate(ckpt["resnet_config"]).n_outputs
     outputs = ("focus_nm", "astig_nm")[:n_out]
     last = info["data"][-1]
     recipe = {

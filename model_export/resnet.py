@@ -46,7 +46,7 @@ class ResNetConfig(BaseModel):
         ``w * w`` pixels has pixel values of order one.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     width: int = Field(default=16, ge=4, le=128)
     layers: tuple[int, int, int, int] = (2, 2, 2, 2)

@@ -29,7 +29,14 @@ from model_export.data import (
 )
 from model_export.flops import count_macs
 from model_export.resnet import ResNetConfig, count_parameters, resnet18_focus
-from model_export.train import BEST, LAST, TrainConfig, load_checkpoint, train
+from model_export.train import (
+    BEST,
+    LAST,
+    TrainConfig,
+    load_checkpoint,
+    model_from_checkpoint,
+    train,
+)
 
 # Default added read noise for augmentation, as a fraction of the scenario's
 # read noise: keeps noisy-scenario windows statistically close to the simulated ones.
@@ -73,9 +80,8 @@ def run_stage(
     torch.manual_seed(train_config.seed)
     if init is not None:
         prev = load_checkpoint(init)
-        resnet_config = ResNetConfig.model_validate(prev["resnet_config"])
-        model = resnet18_focus(resnet_config)
-        model.load_state_dict(prev["model"])
+        # the previous stage's network, whatever resnet_config was asked for
+        model = model_from_checkpoint(prev, where=str(init))
         lineage = list(prev["info"].get("data", []))
         log(f"[{scenario}] initialised from {init}")
     else:

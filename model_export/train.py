@@ -29,11 +29,51 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
 from model_export.augment import AugmentConfig, augment
-from model_export.data import Dataset
+from model_export.data import DataError, Dataset
 from model_export.resnet import FocusResNet, ResNetConfig, resnet18_focus
+from service.atomic import remove_stale_temps, write_atomic, write_text_atomic
 
 LAST: str = "last.pt"
 BEST: str = "best.pt"
+HISTORY: str = "history.json"
+
+# What :func:`train` writes in every checkpoint, and what export, ``--init``
+# and ``--resume`` read from it (``info`` is the stage's provenance).
+CHECKPOINT_KEYS: tuple[str, ...] = (
+    "model",
+    "optimizer",
+    "epoch",
+    "best_val_rmse_nm",
+    "best_epoch",
+    "history",
+    "resnet_config",
+    "train_config",
+    "augment_config",
+    "info",
+)
+INFO_KEYS: tuple[str, ...] = (
+    "scenario",
+    "curriculum",
+    "band",
+    "pixscale_arcsec",
+    "window_px",
+    "split_config",
+    "data",
+    "params",
+    "mflops_per_window",
+)
+DATA_ENTRY_KEYS: tuple[str, ...] = (
+    "scenario",
+    "source",
+    "seeds",
+    "train_keys",
+    "val_keys",
+    "test_keys",
+)
+
+
+class CheckpointError(ValueError):
+    """A file that is not a usable checkpoint of :func:`train` (one line, naming the file)."""
 
 
 class TrainConfig(BaseModel):
@@ -67,7 +107,7 @@ class TrainConfig(BaseModel):
         averages).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     epochs: int = Field(default=40, ge=1)
     batch_size: int = Field(default=128, ge=2)
@@ -109,7 +149,7 @@ def targets(ds: Dataset, model_config: ResNetConfig) -> npt.NDArray[np.float32]:
     cols = [ds.focus_nm]
     if model_config.n_outputs == 2:
         if np.any(np.isnan(ds.astig_nm)):
-            raise ValueError("two outputs need the ASTIGNM column for every exposure")
+            raise DataError("two outputs (--outputs 2) need the ASTIGNM column for every exposure")
         cols.append(ds.astig_nm)
     return (np.stack(cols, axis=1) / model_config.target_scale_nm).astype(np.float32)
 
@@ -163,22 +203,78 @@ def recompute_batchnorm(
 
 
 def _save(obj: dict[str, Any], path: Path) -> None:
-    # atomic: a killed run never leaves a truncated checkpoint
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    # atomic: an interrupted or killed run never leaves a truncated checkpoint
+    write_atomic(path, lambda tmp: torch.save(obj, tmp))
+
+
+def _missing_keys(ckpt: dict[str, Any]) -> list[str]:
+    """Dotted names of the :data:`CHECKPOINT_KEYS` (and nested keys) that ``ckpt`` lacks."""
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
+    info = ckpt.get("info")
+    if isinstance(info, dict):
+        missing += [f"info.{k}" for k in INFO_KEYS if k not in info]
+        data = info.get("data")
+        if isinstance(data, list) and data and all(isinstance(e, dict) for e in data):
+            missing += [f"info.data.{k}" for k in DATA_ENTRY_KEYS if any(k not in e for e in data)]
+        elif "data" in info:
+            missing.append("info.data (a non-empty list)")
+    elif "info" in ckpt:
+        missing.append("info (a dict)")
+    return missing
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`train` (weights only: no code runs)."""
-    ckpt: dict[str, Any] = torch.load(Path(path), map_location="cpu", weights_only=True)
-    return ckpt
+    """Load a checkpoint written by :func:`train` (weights only: no code runs).
+
+    Raises
+    ------
+    CheckpointError
+        The file is unreadable, not a torch file, or lacks what :func:`train` writes.
+    """
+    where = Path(path)
+    try:
+        empty = where.stat().st_size == 0
+        ckpt: Any = None if empty else torch.load(where, map_location="cpu", weights_only=True)
+    except OSError as exc:
+        raise CheckpointError(f"{where}: cannot read ({exc.strerror})") from None
+    except Exception as exc:
+        # torch's unpickler raises whatever the bytes provoke (EOFError,
+        # KeyError, UnpicklingError, RuntimeError, ...): all mean "not ours".
+        raise CheckpointError(
+            f"{where}: not a checkpoint of model-export train ({type(exc).__name__})"
+        ) from None
+    if empty:  # torch would say EOFError
+        raise CheckpointError(f"{where}: empty file, not a checkpoint")
+    if not isinstance(ckpt, dict):  # e.g. a bare tensor or list saved with torch.save
+        raise CheckpointError(
+            f"{where}: not a checkpoint of model-export train (holds a {type(ckpt).__name__})"
+        )
+    missing = _missing_keys(ckpt)
+    if missing:
+        shown = ", ".join(missing[:3]) + (", ..." if len(missing) > 3 else "")
+        raise CheckpointError(f"{where}: not a checkpoint of model-export train (lacks {shown})")
+    return dict(ckpt)
 
 
-def model_from_checkpoint(ckpt: dict[str, Any]) -> FocusResNet:
-    """The network of a checkpoint, in eval mode."""
-    model = resnet18_focus(ResNetConfig.model_validate(ckpt["resnet_config"]))
-    model.load_state_dict(ckpt["model"])
+def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") -> FocusResNet:
+    """The network of a checkpoint, in eval mode.
+
+    Raises
+    ------
+    CheckpointError
+        Its ``resnet_config`` is invalid or its weights do not fit that network.
+    """
+    try:
+        model = resnet18_focus(ResNetConfig.model_validate(ckpt["resnet_config"]))
+    except ValueError as exc:  # pydantic's ValidationError included
+        raise CheckpointError(f"{where}: invalid resnet_config ({type(exc).__name__})") from None
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        # the weights of another architecture, or not a state dict at all
+        raise CheckpointError(
+            f"{where}: its weights do not fit its resnet_config ({type(exc).__name__})"
+        ) from None
     return model.eval()
 
 
@@ -209,6 +305,7 @@ def train(
     """
     torch.set_num_threads(config.threads)
     run_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(run_dir, (LAST, BEST, HISTORY))
     mcfg = model.config
     x_train = torch.from_numpy(train_ds.windows)
     y_train = torch.from_numpy(targets(train_ds, mcfg))
@@ -220,8 +317,13 @@ def train(
     start_epoch, best_rmse, best_epoch = 0, math.inf, -1
     if resume and (run_dir / LAST).exists():
         last = load_checkpoint(run_dir / LAST)
-        model.load_state_dict(last["model"])
-        opt.load_state_dict(last["optimizer"])
+        try:
+            model.load_state_dict(last["model"])
+            opt.load_state_dict(last["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise CheckpointError(
+                f"{run_dir / LAST}: made by a run with another network ({type(exc).__name__})"
+            ) from None
         start_epoch, history = int(last["epoch"]), list(last["history"])
         best_rmse, best_epoch = float(last["best_val_rmse_nm"]), int(last["best_epoch"])
         log(f"resuming {run_dir} after epoch {start_epoch}")
@@ -286,7 +388,7 @@ def train(
         if improved:
             _save(ck, run_dir / BEST)
         _save(ck, run_dir / LAST)
-        (run_dir / "history.json").write_text(json.dumps(history, indent=1))
+        write_text_atomic(run_dir / HISTORY, json.dumps(history, indent=1))
         log(
             f"epoch {epoch + 1}/{config.epochs}  train {entry.train_loss:.5f}  "
             f"val {val_loss:.5f}  val RMSE {val_rmse:.1f} nm{' *' if improved else ''}  "

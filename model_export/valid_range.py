@@ -34,10 +34,10 @@ def test_split(ckpt: dict[str, Any], data_dir: str | os.PathLike[str]) -> Datase
     entry = ckpt["info"]["data"][-1]
     ds = load_dataset(data_dir, window_px=int(ckpt["info"]["window_px"]))
     if ds.source != entry["source"] and not set(entry["seeds"]) & set(ds.seed.tolist()):
-        raise DataError(f"--data {data_dir} is not the data set the checkpoint was trained on")
+        raise DataError(f"{data_dir} is not the data set the checkpoint was trained on")
     keys = np.asarray(entry["test_keys"], dtype=np.int64).reshape(-1, 2)
     k = ds.keys()
     mask = (k[:, None, :] == keys[None, :, :]).all(axis=2).any(axis=1)
     if not mask.any():
-        raise DataError(f"--data {data_dir}: none of the checkpoint's test batches found")
+        raise DataError(f"{data_dir}: none of the checkpoint's test batches found")
     return ds.subset(mask)

@@ -80,9 +80,22 @@ class ControlClient:
             sock = self._ctx.socket(zmq.REQ)
             # linger 0: a request nobody took must not keep the process alive
             sock.setsockopt(zmq.LINGER, 0)
-            sock.connect(self.config.endpoint)
+            try:
+                sock.connect(self.config.endpoint)
+            except zmq.ZMQError:
+                # a socket left open here would block the owner's context.term() forever
+                sock.close(linger=0)
+                raise
             self._sock = sock
         return self._sock
+
+    def connect(self) -> None:
+        """Open the socket now, so a malformed endpoint fails here (``zmq.ZMQError``).
+
+        Requests connect on first use anyway; a tool calls this at start to
+        report a bad endpoint before its main loop.
+        """
+        self._socket()
 
     def _discard(self) -> None:
         if self._sock is not None:

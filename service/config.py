@@ -3,7 +3,8 @@
 :func:`load_config` reads the TOML file, then applies environment variables
 named ``FOCUSLOOP_<SECTION>__<KEY>`` (e.g. ``FOCUSLOOP_LOOP__GAIN=0.3``),
 which take precedence over the file. Everything is validated once at start:
-an unknown key or an invalid value raises :class:`ConfigError` whose message
+an unknown key (in the file, or a ``FOCUSLOOP_*`` variable that names none),
+an invalid or non-finite value raises :class:`ConfigError` whose message
 is one line naming the key (``loop.gain: ...``), so ``focusloop serve`` and
 ``focusloop check-config`` can report it and exit with code 2.
 
@@ -13,7 +14,7 @@ nm RMS (Noll Z4) as everywhere at the project's boundaries.
 
 from __future__ import annotations
 
-import math
+import difflib
 import os
 import tomllib
 from collections.abc import Mapping
@@ -35,8 +36,13 @@ from service.protocol import (
 
 ENV_PREFIX: Final = "FOCUSLOOP_"
 ENV_NESTED_DELIMITER: Final = "__"
+#: ``FOCUSLOOP_*`` variables the project documents for purposes other than config
+#: keys, exempt from :func:`check_environment` (none so far: grep docs/ and deploy/).
+ENV_OTHER_USES: Final[frozenset[str]] = frozenset()
 
-_SECTION = ConfigDict(frozen=True, extra="forbid")
+# allow_inf_nan=False: an infinite limit (TOML ``inf``) would silently disable its
+# guard, and NaN compares false with every bound; every float key must be finite.
+_SECTION = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class ConfigError(ValueError):
@@ -60,9 +66,13 @@ class LogLevel(StrEnum):
     ERROR = "error"
 
 
-def _check_endpoint(value: str) -> str:
-    # ZeroMQ accepts many transports; the daemon only needs these, and a typo
-    # (e.g. a missing "tcp://") should fail at start rather than at bind time.
+def check_endpoint(value: str) -> str:
+    """``value`` if it is a ZeroMQ endpoint the daemon and its tools use; else ``ValueError``.
+
+    ZeroMQ accepts many transports; the daemon only needs these, and a typo
+    (e.g. a missing ``tcp://``) should fail at start rather than at bind or
+    connect time. ``focusloop watch`` and ``record`` check their flags with it.
+    """
     if not value.startswith(("tcp://", "ipc://", "inproc://")):
         raise ValueError(f"endpoint {value!r} must start with tcp://, ipc:// or inproc://")
     return value
@@ -89,7 +99,7 @@ class EndpointsConfig(BaseModel):
         default=100_000, ge=1, description="Send high-water mark of the publish PUB, messages"
     )
 
-    _frames = field_validator("frames", "publish", "control")(_check_endpoint)
+    _frames = field_validator("frames", "publish", "control")(check_endpoint)
 
 
 class MetricsConfig(BaseModel):
@@ -177,13 +187,6 @@ class ChecksConfig(BaseModel):
     min_flux_adu: float = Field(
         default=100.0, ge=0, description="Least background-subtracted window sum, ADU"
     )
-
-    @field_validator("saturation_adu", "min_flux_adu")
-    @classmethod
-    def _finite(cls, value: float) -> float:
-        if not math.isfinite(value):
-            raise ValueError("must be finite")
-        return value
 
 
 class LoopConfig(BaseModel):
@@ -311,6 +314,46 @@ def _resolve_paths(values: dict[str, Any], base: Path) -> dict[str, Any]:
     return out
 
 
+def env_names() -> frozenset[str]:
+    """Upper-case names of the environment variables that set a config section or key."""
+    names: set[str] = set()
+    for section, info in DaemonConfig.model_fields.items():
+        names.add(f"{ENV_PREFIX}{section}".upper())
+        model = info.annotation
+        if isinstance(model, type) and issubclass(model, BaseModel):
+            names.update(
+                f"{ENV_PREFIX}{section}{ENV_NESTED_DELIMITER}{key}".upper()
+                for key in model.model_fields
+            )
+    return frozenset(names)
+
+
+def check_environment(environ: Mapping[str, str]) -> None:
+    """Refuse a ``FOCUSLOOP_*`` variable that names no config key.
+
+    pydantic-settings ignores such variables, so a typo (``FOCUSLOOP_LOOPS__GAIN``,
+    one underscore in ``FOCUSLOOP_LOOP_GAIN``) would leave the setting at its
+    file value without a word, while the same typo in the file is an error.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the first unknown variable, with the closest valid name.
+    """
+    known = env_names()
+    for name in sorted(environ):
+        upper = name.upper()  # the settings are read case-insensitively
+        if not upper.startswith(ENV_PREFIX) or upper in known or upper in ENV_OTHER_USES:
+            continue
+        close = difflib.get_close_matches(upper, sorted(known), n=1, cutoff=0.85)
+        hint = (
+            f"did you mean {close[0]}?"
+            if close
+            else f"use {ENV_PREFIX}<SECTION>{ENV_NESTED_DELIMITER}<KEY>"
+        )
+        raise ConfigError(f"environment variable {name}: names no config key ({hint})")
+
+
 def _one_line(exc: ValidationError) -> str:
     first = exc.errors()[0]
     loc = ".".join(str(p) for p in first["loc"]) or "config"
@@ -333,7 +376,8 @@ def load_config(path: str | os.PathLike[str] | None) -> DaemonConfig:
     Raises
     ------
     ConfigError
-        One line naming the file or the first invalid key.
+        One line naming the file, the first invalid key or an environment
+        variable that names no key (:func:`check_environment`).
     """
     values: dict[str, Any] = {}
     if path is not None:
@@ -345,9 +389,13 @@ def load_config(path: str | os.PathLike[str] | None) -> DaemonConfig:
             raise ConfigError(f"config file {p} does not exist") from None
         except OSError as exc:
             raise ConfigError(f"config file {p}: cannot read ({exc.strerror})") from None
+        except UnicodeDecodeError:
+            # tomllib decodes before parsing: a binary file (e.g. a FITS file) ends here
+            raise ConfigError(f"config file {p}: not a UTF-8 TOML file") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {p}: not valid TOML ({exc})") from None
         values = _resolve_paths(values, p.resolve().parent)
+    check_environment(os.environ)
     try:
         return DaemonConfig(**values)
     except ValidationError as exc:

@@ -18,6 +18,7 @@ and returns.
 
 from __future__ import annotations
 
+import datetime as dt
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -62,7 +63,13 @@ from service.publish import Publisher
 from service.sampling import Resampling, SamplingError, resampling_to_model
 from service.sodium import sodium_change_km
 from service.source import FrameSource, Received, SequenceTracker
-from service.state import PersistedState, StateFileError, load_state
+from service.state import (
+    PersistedState,
+    StateFileError,
+    load_state,
+    set_aside,
+    state_path_problem,
+)
 
 
 class DaemonStartError(RuntimeError):
@@ -730,14 +737,41 @@ def load_background(cfg: DaemonConfig) -> BackgroundStore:
     return BackgroundStore(bg, mask)
 
 
-def restore_state(path: Path | None, log: Any) -> PersistedState | None:
-    """The persisted state, or None (no file, or a corrupt one: logged and ignored)."""
+def check_state_path(path: Path | None) -> None:
+    """Refuse a ``state.path`` the daemon could never write; raises :class:`DaemonStartError`.
+
+    Without this check the daemon would serve and log ``state_save_failed`` at
+    every update, and a restart would lose the offset.
+    """
+    if path is None:
+        return
+    problem = state_path_problem(path)
+    if problem is not None:
+        raise DaemonStartError(f"state.path: {problem}")
+
+
+def restore_state(
+    path: Path | None, log: Any, *, wall: Callable[[], float] = time.time
+) -> PersistedState | None:
+    """The persisted state, or None (no file, or an unusable one: set aside and logged).
+
+    An unusable file is renamed (:func:`service.state.set_aside`, stamped with
+    ``wall``) before the first save could replace it, and ``state_file_ignored``
+    names the new path. If even the rename fails the daemon refuses to start
+    rather than destroy the file.
+    """
     if path is None:
         return None
     try:
         st = load_state(path)
     except StateFileError as exc:
-        log.error("state_file_ignored", path=str(path), error=str(exc))
+        try:
+            aside = set_aside(path, dt.datetime.fromtimestamp(wall(), tz=dt.UTC))
+        except OSError as err:
+            raise DaemonStartError(
+                f"state.path: {exc}; cannot set it aside ({err.strerror or err})"
+            ) from None
+        log.error("state_file_ignored", path=str(path), error=str(exc), moved_to=str(aside))
         return None
     if st is not None:
         log.info("state_restored", offset_nm=st.offset_nm, state=str(st.state))
@@ -756,15 +790,16 @@ def start(
     Raises
     ------
     DaemonStartError
-        A model, background, endpoint or metrics problem (one line).
+        A state path, model, background, endpoint or metrics problem (one line).
     """
     from prometheus_client import CollectorRegistry, start_http_server
 
     clocks = clocks or Clocks()
     log = make_logger(str(cfg.logging.level), stdout)
+    check_state_path(cfg.state.path)  # before the model's load and warm-up, the slow part
     model, _ = load_checked_model(cfg)
     background = load_background(cfg)
-    restored = restore_state(cfg.state.path, log)
+    restored = restore_state(cfg.state.path, log, wall=clocks.wall)
     registry = CollectorRegistry()
     metrics = Metrics(registry)
     server: Any = None

@@ -4,7 +4,8 @@
 before the daemon serves: missing or unreadable file, a sha256 that differs
 from the configuration's pin, missing or invalid focusloop metadata, an input
 or output the metadata does not name. Each is a :class:`ModelLoadError` with
-one line, so ``serve`` and ``check-config`` exit with code 2 and no traceback.
+one line, so ``serve``, ``check-config`` and ``estimate`` (which name the
+model's source with ``key``) exit with code 2 and no traceback.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ def load_model(
     sha256_pin: str | None,
     intra_op_threads: int,
     inter_op_threads: int,
+    key: str = "model.path",
 ) -> LoadedModel:
     """Load and verify the model file.
 
@@ -67,13 +69,16 @@ def load_model(
         Expected sha256 (config ``model.sha256``) or None.
     intra_op_threads, inter_op_threads
         onnxruntime thread pools (0: onnxruntime's default).
+    key
+        What the error messages name as the model's source: the config key,
+        or a command-line flag (``focusloop estimate --model``).
     """
     if not path.is_file():
-        raise ModelLoadError(f"model.path: {path} does not exist")
+        raise ModelLoadError(f"{key}: {path} does not exist")
     try:
         digest = sha256_file(path)
     except OSError as exc:
-        raise ModelLoadError(f"model.path: {path}: cannot read ({exc.strerror})") from None
+        raise ModelLoadError(f"{key}: {path}: cannot read ({exc.strerror})") from None
     if sha256_pin is not None and digest != sha256_pin:
         raise ModelLoadError(
             f"model.sha256: {path.name} has sha256 {digest[:12]}..., the config pins "
@@ -91,17 +96,15 @@ def load_model(
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own unrelated exception types
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelLoadError(
-            f"model.path: {path.name} is not a loadable ONNX model ({first})"
-        ) from None
+        raise ModelLoadError(f"{key}: {path.name} is not a loadable ONNX model ({first})") from None
     try:
-        meta = read_metadata(session, where=f"model.path: {path.name}")
+        meta = read_metadata(session, where=f"{key}: {path.name}")
     except ModelMetadataError as exc:
         raise ModelLoadError(str(exc)) from None
     inputs = {i.name: i for i in session.get_inputs()}
     if meta.input_name not in inputs:
         raise ModelLoadError(
-            f"model.path: {path.name} has no input {meta.input_name!r} (has {sorted(inputs)})"
+            f"{key}: {path.name} has no input {meta.input_name!r} (has {sorted(inputs)})"
         )
     shape = list(inputs[meta.input_name].shape)
     want = [1, meta.input_shape[0], meta.input_shape[1]]
@@ -109,15 +112,15 @@ def load_model(
         isinstance(s, int) and s != w for s, w in zip(shape[1:], want, strict=True)
     ):
         raise ModelLoadError(
-            f"model.path: {path.name} input shape {shape} does not take (batch, {want[0]}, "
+            f"{key}: {path.name} input shape {shape} does not take (batch, {want[0]}, "
             f"{want[1]}, {want[2]}) windows"
         )
     if meta.input_shape[0] != meta.input_shape[1]:
-        raise ModelLoadError(f"model.path: {path.name} window {meta.input_shape} is not square")
+        raise ModelLoadError(f"{key}: {path.name} window {meta.input_shape} is not square")
     outputs = [o.name for o in session.get_outputs()]
     if meta.output_name not in outputs:
         raise ModelLoadError(
-            f"model.path: {path.name} has no output {meta.output_name!r} (has {outputs})"
+            f"{key}: {path.name} has no output {meta.output_name!r} (has {outputs})"
         )
     return LoadedModel(session=session, meta=meta, sha256=digest, path=path)
 
@@ -153,11 +156,12 @@ class Estimator:
             raise ValueError(f"model output has shape {arr.shape}, want ({windows.shape[0]}, n)")
         return arr[:, 0]
 
-    def warm_up(self, runs: int, max_batch: int) -> None:
+    def warm_up(self, runs: int, max_batch: int, *, key: str = "model.path") -> None:
         """Run the model a few times so the first real frame does not pay for allocation.
 
         Alternates batch sizes 1 and ``max_batch``: both paths are exercised.
-        Raises ``ModelLoadError`` if the model does not run.
+        Raises ``ModelLoadError`` (naming ``key``, as :func:`load_model`) if the
+        model does not run.
         """
         w = self.window_px
         rng = np.random.default_rng(0)  # fixed: warm-up input content is irrelevant
@@ -167,8 +171,6 @@ class Estimator:
             try:
                 out = self.estimate(x)
             except Exception as exc:
-                raise ModelLoadError(f"model.path: the model does not run ({exc})") from None
+                raise ModelLoadError(f"{key}: the model does not run ({exc})") from None
             if not np.isfinite(out).all():
-                raise ModelLoadError(
-                    "model.path: the model returns non-finite values on test input"
-                )
+                raise ModelLoadError(f"{key}: the model returns non-finite values on test input")

@@ -12,8 +12,9 @@ so a killed writer never leaves a half-written ``.fits`` behind.
 
 from __future__ import annotations
 
+import json
 import os
-import tempfile
+import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 from astropy.io import fits
 
+from service.atomic import write_atomic
 from service.protocol import BANDS, FrameKind
 
 FITS_SUFFIXES: Final = (".fits", ".fit", ".fts", ".fits.gz")
@@ -251,26 +253,33 @@ def write_frame_file(
                 fmt = {"f": "D", "i": "K", "u": "K", "b": "L"}[col.dtype.kind]
             cols.append(fits.Column(name=name.upper(), format=fmt, array=col))
         hdus.append(fits.BinTableHDU.from_columns(cols, name=TABLE_NAME))
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
-    os.close(fd)
-    # mkstemp creates 0600; give the final file the permissions of a plain open()
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    try:
-        # No CHECKSUM cards: their comments carry the write time, and the same
-        # seed must give byte-identical files.
-        fits.HDUList(hdus).writeto(tmp, overwrite=True)
-        os.replace(tmp, dest)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return dest
+    # No CHECKSUM cards: their comments carry the write time, and the same
+    # seed must give byte-identical files.
+    return write_atomic(dest, lambda tmp: fits.HDUList(hdus).writeto(tmp, overwrite=True))
 
 
 def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
     """Read one file of the layout; raises :class:`FitsLayoutError` (one line)."""
     p = Path(path)
+    error: FitsLayoutError | None = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            frame = _read_frame_file(p)
+        except FitsLayoutError as exc:
+            error = exc
+    # astropy only warns about a short file (and may pad it): a truncated file is an
+    # error of this layout, reported in the one line, not on a line of its own
+    if any("truncated" in str(w.message) for w in caught):
+        raise FitsLayoutError(f"{p.name}: truncated (shorter than its header says)")
+    if error is not None:
+        raise error
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return frame
+
+
+def _read_frame_file(p: Path) -> FrameFile:
     try:
         with fits.open(p, memmap=False, uint=True) as hdul:
             prim = hdul[0]
@@ -321,6 +330,33 @@ def iter_directory(directory: str | os.PathLike[str]) -> Iterator[FrameFile]:
     """Read each file of a directory in sorted name order."""
     for p in list_frame_files(directory):
         yield read_frame_file(p)
+
+
+# Manifests the simulator's writers keep beside their files (``sim_bench.outdir``):
+# ``"complete": false`` marks a run that was interrupted and can be resumed.
+DATASET_MANIFEST: Final = "dataset.json"
+RAMP_MANIFEST: Final = "ramp.json"
+MANIFEST_NAMES: Final = (DATASET_MANIFEST, RAMP_MANIFEST)
+
+
+def unfinished_manifest(directory: str | os.PathLike[str]) -> Path | None:
+    """The manifest of ``directory`` that says its run is incomplete, if any.
+
+    fits-frames.md needs no manifest, and every file present is complete (the
+    writers rename finished files into place), so a reader may replay such a
+    directory. Scoring one is another matter: a half-written data set or ramp
+    gives a score, or a valid range, of the part that happens to exist.
+    """
+    d = Path(directory)
+    for name in MANIFEST_NAMES:
+        path = d / name
+        try:
+            manifest = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue  # absent or not ours: nothing to say
+        if isinstance(manifest, dict) and manifest.get("complete") is False:
+            return path
+    return None
 
 
 def split_directory(

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +29,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from service.atomic import write_atomic
 from service.fitsfiles import FrameFile, is_fits_name, list_frame_files, read_frame_file
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
@@ -83,7 +82,8 @@ class OnnxEstimator:
     Parameters
     ----------
     session
-        An ``onnxruntime.InferenceSession`` of the model.
+        An ``onnxruntime.InferenceSession`` of the model, checked against its
+        metadata by :func:`service.estimator.load_model`.
     metadata
         Its metadata (:func:`service.model_meta.read_metadata`).
     batch_size
@@ -93,7 +93,9 @@ class OnnxEstimator:
     def __init__(self, session: Any, metadata: ModelMetadata, *, batch_size: int = 256) -> None:
         self._session = session
         self.metadata = metadata
-        self._input = session.get_inputs()[0].name
+        # the names the metadata declares, as the daemon's Estimator uses
+        self._input = metadata.input_name
+        self._output = metadata.output_name
         self._batch = batch_size
 
     def raw(self, windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
@@ -101,7 +103,8 @@ class OnnxEstimator:
         out = []
         for i in range(0, windows.shape[0], self._batch):
             chunk = np.ascontiguousarray(windows[i : i + self._batch], dtype=np.float32)
-            out.append(np.asarray(self._session.run(None, {self._input: chunk})[0])[:, 0])
+            (res,) = self._session.run([self._output], {self._input: chunk})
+            out.append(np.asarray(res)[:, 0])
         return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
 
     def clip(self, raw_nm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -228,9 +231,9 @@ def write_csv(rows: Sequence[EstimateRow], path: Path) -> None:
     """Write the estimates atomically; ``focus_nm`` only when some row knows it."""
     with_truth = any(r.focus_nm is not None for r in rows)
     columns = CSV_COLUMNS if with_truth else CSV_COLUMNS[:-1]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(columns)
             for r in rows:
@@ -243,10 +246,8 @@ def write_csv(rows: Sequence[EstimateRow], path: Path) -> None:
                 if with_truth:
                     line.append("" if r.focus_nm is None else f"{r.focus_nm:.3f}")
                 w.writerow(line)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    write_atomic(path, write)
 
 
 def score_rows(rows: Sequence[EstimateRow]) -> tuple[Scores, Scores] | None:

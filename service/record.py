@@ -8,7 +8,8 @@ band, pixel scale, exposure time) or when recording stops. Each file carries
 a ``FRAMES`` table with the wire ``SEQ`` and exposure start ``TIME`` (s since
 the epoch) and, when every frame of the file knew it, the true ``FOCUSNM``.
 
-File names are ``<prefix>_<counter>_<kind>.fits`` with one counter for both
+The directory is created with the first file. File names are
+``<prefix>_<counter>_<kind>.fits`` with one counter for both
 kinds, so sorted name order is the order in which the files were closed.
 """
 
@@ -32,7 +33,7 @@ class RecordConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    out_dir: Path = Field(description="Directory the files go to (must exist)")
+    out_dir: Path = Field(description="Directory the files go to (created with the first file)")
     frames_per_file: int = Field(default=100, ge=1, le=100_000, description="Frames per cube")
     max_frames: int | None = Field(default=None, ge=1, description="Stop after this many frames")
     prefix: str = Field(default="rec", pattern=r"^[A-Za-z0-9_.-]+$", description="File prefix")
@@ -60,7 +61,7 @@ class Recorder:
     """
 
     def __init__(self, config: RecordConfig) -> None:
-        if not config.out_dir.is_dir():
+        if config.out_dir.exists() and not config.out_dir.is_dir():
             raise ValueError(f"out_dir {config.out_dir} is not a directory")
         self.config = config
         self._cubes: dict[FrameKind, _Cube] = {k: _Cube() for k in FrameKind}
@@ -127,6 +128,8 @@ class Recorder:
         if all(f is not None for f in focus):
             table["FOCUSNM"] = np.array(focus, dtype=np.float64)
         data = np.stack(cube.pixels).astype(np.dtype(first.dtype).newbyteorder("="))
+        # created only now, so a recording that never got a frame leaves no empty directory
+        self.config.out_dir.mkdir(parents=True, exist_ok=True)
         write_frame_file(path, data, header, table)
         self._cubes[kind] = _Cube()
         self.files.append(path)

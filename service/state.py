@@ -4,17 +4,22 @@ Written atomically (temporary file in the same directory, fsync, rename) at
 every loop update and at shutdown, and read back at start, so a restart or a
 crash resumes with the focus offset the bench already has applied. A missing
 file is a fresh start; an unreadable or invalid one is reported by the caller
-and ignored (start from 0): the daemon never fails to start because of it.
+and ignored (start from 0), after :func:`set_aside` has renamed it out of the
+way so that the first save does not destroy what may be an operator's file.
+The daemon never fails to start because of its content, only because of a
+location it could never write (:func:`state_path_problem`).
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import os
-import tempfile
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.atomic import write_text_atomic
+from service.paths import output_file_problem
 from service.protocol import LoopState
 
 
@@ -47,24 +52,9 @@ class StateFileError(ValueError):
 
 
 def save_state(path: Path, state: PersistedState) -> None:
-    """Write ``state`` to ``path`` atomically (tmp, fsync, rename, fsync dir)."""
+    """Write ``state`` to ``path`` atomically and durably (fsync file and directory)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(state.model_dump_json())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    # fsync the directory so the rename itself survives a power cut
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+    write_text_atomic(path, state.model_dump_json(), durable=True)
 
 
 def load_state(path: Path) -> PersistedState | None:
@@ -87,3 +77,41 @@ def load_state(path: Path) -> PersistedState | None:
         first = exc.errors()[0]
         loc = ".".join(str(p) for p in first["loc"]) or "file"
         raise StateFileError(f"{path}: invalid state ({loc}: {first['msg']})") from None
+
+
+def state_path_problem(path: Path) -> str | None:
+    """Why the daemon could never save its state at ``path`` (None: it can).
+
+    A directory, a device, or a location whose closest existing directory
+    does not take new files; missing parent directories are fine, as
+    :func:`save_state` creates them.
+    """
+    return output_file_problem(path, create_parents=True)
+
+
+def aside_path(path: Path, when: dt.datetime) -> Path:
+    """A free name for an unusable state file: ``state.json.bad-YYYYmmddTHHMMSSZ``.
+
+    A counter is appended if that name is taken (two bad starts in one second),
+    so an older set-aside file is never replaced.
+    """
+    stamp = when.astimezone(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    candidate = path.with_name(f"{path.name}.bad-{stamp}")
+    n = 1
+    while os.path.lexists(candidate):
+        candidate = path.with_name(f"{path.name}.bad-{stamp}-{n}")
+        n += 1
+    return candidate
+
+
+def set_aside(path: Path, when: dt.datetime) -> Path:
+    """Rename the unusable state file at ``path`` to :func:`aside_path`; returns the new path.
+
+    Raises
+    ------
+    OSError
+        The rename failed (the file is then still at ``path``).
+    """
+    target = aside_path(path, when)
+    os.rename(path, target)
+    return target

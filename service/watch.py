@@ -4,16 +4,20 @@
 messages (and optionally the control ``status`` reply) and keeps counters,
 rates and the time series; :func:`render` turns it into a rich renderable;
 :func:`plot` writes the time series (per-frame estimates, update means and
-the accumulated offset) as a PNG with matplotlib's Agg backend.
+the accumulated offset) as a PNG with matplotlib's Agg backend, and
+:func:`save_series` as CSV (where ``watch`` keeps them when the plot fails).
 """
 
 from __future__ import annotations
 
 import collections
+import csv
+import os
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from rich.console import Group, RenderableType
 from rich.panel import Panel
@@ -23,6 +27,7 @@ from service.figures import save_figure_atomic
 from service.protocol import EstimateMsg, OffsetMsg
 
 RATE_WINDOW_S = 10.0
+SERIES_COLUMNS: Final = ("kind", "t", "estimate_nm", "offset_nm", "state")
 
 
 @dataclass
@@ -175,3 +180,32 @@ def plot(state: WatchState, path: Path, *, title: str = "focusloop") -> Path:
     if times:
         ax.legend(loc="best", fontsize="small")
     return save_figure_atomic(fig, path, dpi=120)
+
+
+def series_rows(state: WatchState) -> list[tuple[str, float, float, float | None, str]]:
+    """The time series in time order: ``frame`` and ``update`` rows (:data:`SERIES_COLUMNS`)."""
+    rows: list[tuple[str, float, float, float | None, str]] = [
+        ("frame", t, e, None, "") for t, e in zip(state.est_t, state.est_nm, strict=True)
+    ]
+    rows += [
+        ("update", t, e, o, st)
+        for t, e, o, st in zip(
+            state.upd_t, state.upd_estimate_nm, state.upd_offset_nm, state.upd_state, strict=True
+        )
+    ]
+    return sorted(rows, key=lambda r: r[1])
+
+
+def save_series(state: WatchState, directory: Path | None = None) -> Path:
+    """Write the time series to a new CSV file in ``directory`` (default: the temp dir).
+
+    The file gets a fresh unique name (``focusloop-watch-*.csv``), so it never
+    replaces anything; returns its path.
+    """
+    fd, name = tempfile.mkstemp(prefix="focusloop-watch-", suffix=".csv", dir=directory)
+    with os.fdopen(fd, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(SERIES_COLUMNS)
+        for kind, t, est, off, st in series_rows(state):
+            w.writerow([kind, f"{t:.6f}", f"{est:.3f}", "" if off is None else f"{off:.3f}", st])
+    return Path(name)

@@ -116,7 +116,7 @@ def resolve_ramp(
     name: str, *, step_nm: float | None = None, magnitude: float | None = None
 ) -> RampConfig:
     """The ramp preset ``name`` with the command line's overrides (DatasetError names the flag)."""
-    from sim_bench.ramp import ramp_preset
+    from sim_bench.ramp import check_ramp_size, ramp_preset
 
     try:
         config = ramp_preset(name)
@@ -126,7 +126,12 @@ def resolve_ramp(
     update: dict[str, Any] = {"camera": camera.model_dump()}
     if step_nm is not None:
         if not (np.isfinite(step_nm) and step_nm > 0):
-            raise DatasetError(f"--step-nm must be > 0, got {step_nm}")
+            raise DatasetError(f"--step-nm must be a finite number > 0, got {step_nm}")
+        try:
+            # counted before the ramp is built: a tiny step would allocate TiB
+            check_ramp_size(config.start_nm, config.stop_nm, step_nm)
+        except ValueError as exc:
+            raise DatasetError(f"--step-nm {step_nm:g}: {exc}") from None
         update["step_nm"] = step_nm
     try:
         return type(config).model_validate({**config.model_dump(), **update})

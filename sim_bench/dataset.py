@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import DATASET_MANIFEST, FileHeader, write_frame_file
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.outdir import (
     MANIFEST_FORMAT,
@@ -42,7 +42,6 @@ from sim_bench.planning import DatasetError, batch_sizes, derive_seed
 if TYPE_CHECKING:
     from sim_bench.scenarios import ScenarioConfig
 
-DATASET_MANIFEST: Final = "dataset.json"
 DATASET_BACKGROUND: Final = "background.fits"
 
 

@@ -149,6 +149,13 @@ class RandomWalkDrift:
         return float(sodium_focus_nm(self.altitude_m(t_s)))
 
 
+# The altitudes a profile may hold, m: the 80-100 km that --drift-start-km
+# allows and the random walk is confined to. Outside it a value is a typing
+# error (a profile in m, not km), and near 0 km the focus becomes infinite.
+PROFILE_MIN_M = 80.0 * _M_PER_KM
+PROFILE_MAX_M = 100.0 * _M_PER_KM
+
+
 @dataclass(frozen=True)
 class ProfileDrift:
     """A recorded profile of sodium focus, interpolated in time."""
@@ -161,6 +168,9 @@ class ProfileDrift:
             raise ValueError("profile time and focus must be 1-D arrays of equal length")
         if self.time_s.size < 1:
             raise ValueError("profile has no rows")
+        # NaN compares false, so it would slip through the ordering check below
+        if not (np.isfinite(self.time_s).all() and np.isfinite(self.focus_values_nm).all()):
+            raise ValueError("profile times and focus values must be finite")
         if np.any(np.diff(self.time_s) <= 0):
             raise ValueError("profile time_s must be strictly increasing")
 
@@ -168,10 +178,61 @@ class ProfileDrift:
         return float(np.interp(t_s, self.time_s, self.focus_values_nm))
 
 
+def _focus_limits_nm() -> tuple[float, float]:
+    """Focus of the highest and of the lowest allowed profile altitude, nm RMS."""
+    return float(sodium_focus_nm(PROFILE_MAX_M)), float(sodium_focus_nm(PROFILE_MIN_M))
+
+
+def _cell(row: dict[str, str | None], column: str, where: str) -> float:
+    """The finite number in ``column`` of ``row``; ValueError naming ``where`` otherwise."""
+    text = row.get(column)
+    if text is None or not text.strip():
+        raise ValueError(f"{where}: {column} is empty")
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{where}: {column} {text.strip()!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{where}: {column} is {text.strip()}, must be finite")
+    return value
+
+
+def _profile_row(
+    row: dict[str, str | None], where: str, *, in_focus: bool, previous_t: float | None
+) -> tuple[float, float]:
+    """``(time_s, focus_nm)`` of one checked profile row."""
+    t = _cell(row, "time_s", where)
+    if previous_t is not None and t <= previous_t:
+        raise ValueError(
+            f"{where}: time_s {t:g} is not after {previous_t:g} (times must be strictly increasing)"
+        )
+    if in_focus:
+        focus = _cell(row, "focus_nm", where)
+        lo_nm, hi_nm = _focus_limits_nm()
+        if not lo_nm <= focus <= hi_nm:
+            raise ValueError(
+                f"{where}: focus_nm {focus:g} is outside {lo_nm:.0f}..{hi_nm:.0f} nm "
+                "(the 80-100 km layer)"
+            )
+        return t, focus
+    alt_km = _cell(row, "altitude_km", where)
+    if not PROFILE_MIN_M <= alt_km * _M_PER_KM <= PROFILE_MAX_M:  # km -> m at the file boundary
+        raise ValueError(f"{where}: altitude_km {alt_km:g} is outside 80..100 km")
+    return t, float(sodium_focus_nm(alt_km * _M_PER_KM))
+
+
 def read_profile(path: Path) -> ProfileDrift:
     """Read a CSV profile with columns ``time_s`` and ``altitude_km`` or ``focus_nm``.
 
-    Raises ``ValueError`` with one line naming the problem.
+    Every row is checked here, not when the bench reaches it: times finite and
+    strictly increasing, altitudes finite within 80-100 km (focus values within
+    the focus of that range).
+
+    Raises
+    ------
+    ValueError
+        One line naming the file, and the row (data rows count from 1; the
+        file line is given too) and column at fault.
     """
     try:
         with path.open(newline="") as f:
@@ -181,20 +242,24 @@ def read_profile(path: Path) -> ProfileDrift:
                 raise ValueError(
                     f"profile {path}: needs columns time_s and altitude_km or focus_nm, got {names}"
                 )
-            rows = [{k.strip(): v for k, v in row.items() if k is not None} for row in reader]
+            in_focus = "focus_nm" in names
+            times: list[float] = []
+            focus: list[float] = []
+            for i, raw in enumerate(reader, start=1):
+                row = {k.strip(): v for k, v in raw.items() if k is not None}
+                where = f"profile {path}, row {i} (line {reader.line_num})"
+                t, value = _profile_row(
+                    row, where, in_focus=in_focus, previous_t=times[-1] if times else None
+                )
+                times.append(t)
+                focus.append(value)
     except OSError as exc:
         raise ValueError(f"profile {path}: cannot read ({exc.strerror})") from None
-    try:
-        t = np.array([float(r["time_s"]) for r in rows])
-        if "focus_nm" in names:
-            focus = np.array([float(r["focus_nm"]) for r in rows])
-        else:
-            # km -> m at the file boundary
-            alt_m = np.array([float(r["altitude_km"]) * _M_PER_KM for r in rows])
-            focus = sodium_focus_nm(alt_m)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"profile {path}: bad number ({exc})") from None
-    return ProfileDrift(time_s=t, focus_values_nm=np.asarray(focus, dtype=np.float64))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"profile {path}: not a CSV text file ({exc})") from None
+    if not times:
+        raise ValueError(f"profile {path}: has a header but no rows")
+    return ProfileDrift(time_s=np.array(times), focus_values_nm=np.array(focus))
 
 
 def make_drift(config: DriftConfig, *, rng: np.random.Generator) -> Drift:

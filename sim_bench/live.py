@@ -3,7 +3,10 @@
 Each tick the bench
 
 1. applies the newest ``focus.offset`` from the daemon (the focus in the
-   frames is the sodium focus minus the applied offset, conventions.md),
+   frames is the sodium focus minus the applied offset, conventions.md);
+   an offset that is not finite or beyond :data:`MAX_OFFSET_NM`, or a
+   message that cannot be decoded, is ignored and counted, with one warning
+   per kind of problem, so that no message can stop the bench,
 2. answers its small control socket (``background``: publish N background
    frames next; ``status``), a bench extension documented in docs/bench.md,
 3. asks the drift model for the sodium focus at the compressed drift time,
@@ -23,9 +26,10 @@ import csv
 import logging
 import math
 import threading
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Protocol
+from typing import IO, Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -52,6 +56,15 @@ log = logging.getLogger("sim_bench.live")
 
 DEFAULT_BENCH_CONTROL_ENDPOINT = "tcp://127.0.0.1:5558"
 TRUTH_COLUMNS = ("t", "sodium_focus_nm", "offset_nm", "residual_focus_nm", "seq")
+
+# Largest |offset_nm| the bench applies, nm RMS. The 88-92 km sodium range the
+# model was trained on is about +-1100 nm and the whole 80-100 km layer -4800..+6000 nm, so a
+# real loop never asks for more. Beyond about 15,000 nm of focus the simulated
+# PSF (160 px pupil, H band) aliases on its Fourier grid: the window's flux,
+# which falls steadily up to there, rises again as light wraps back in; and
+# beyond ~3e47 nm the float32 OPD overflows and the photon draw raises. 10,000 nm
+# is nine times the sodium range and still short of the aliasing.
+MAX_OFFSET_NM: Final = 10_000.0
 
 
 class ExposureSource(Protocol):
@@ -113,24 +126,76 @@ class BenchSockets:
                 s.close(linger=0)
 
 
+class EndpointError(zmq.ZMQError):
+    """A bench socket could not bind or connect.
+
+    A ``zmq.ZMQError`` (so callers that catch that keep working) that also
+    says which endpoint failed, so the command line can name its flag.
+
+    Attributes
+    ----------
+    field
+        The :class:`LiveConfig` field: ``frames_endpoint``, ``offsets_endpoint``
+        or ``control_endpoint``.
+    endpoint
+        The endpoint as configured.
+    reason
+        ZeroMQ's one-line reason, e.g. ``Address already in use``.
+    """
+
+    def __init__(self, field: str, endpoint: str, action: str, exc: zmq.ZMQError) -> None:
+        self.field = field
+        self.endpoint = endpoint
+        self.reason = str(exc.strerror)
+        super().__init__(exc.errno, f"{endpoint}: cannot {action} ({self.reason})")
+
+
+def _attach(sock: zmq.Socket[Any], field: str, endpoint: str, *, bind: bool) -> None:
+    try:
+        if bind:
+            sock.bind(endpoint)
+        else:
+            sock.connect(endpoint)
+    except zmq.ZMQError as exc:
+        raise EndpointError(field, endpoint, "bind" if bind else "connect", exc) from None
+
+
 def open_sockets(ctx: zmq.Context[Any], config: LiveConfig) -> BenchSockets:
-    """Bind and connect the bench's sockets; raises ``zmq.ZMQError`` naming the endpoint."""
+    """Bind and connect the bench's sockets.
+
+    Raises
+    ------
+    EndpointError
+        An endpoint is malformed, in use or unreachable; nothing stays bound.
+    """
     frames = ctx.socket(zmq.PUB)
     frames.setsockopt(zmq.SNDHWM, 10_000)
     offsets = control = None
     try:
-        frames.bind(config.frames_endpoint)
+        _attach(frames, "frames_endpoint", config.frames_endpoint, bind=True)
         if config.offsets_endpoint is not None:
             offsets = ctx.socket(zmq.SUB)
             offsets.setsockopt(zmq.SUBSCRIBE, TOPIC_OFFSET)
-            offsets.connect(config.offsets_endpoint)
+            _attach(offsets, "offsets_endpoint", config.offsets_endpoint, bind=False)
         if config.control_endpoint is not None:
             control = ctx.socket(zmq.REP)
-            control.bind(config.control_endpoint)
+            _attach(control, "control_endpoint", config.control_endpoint, bind=True)
     except zmq.ZMQError:
         BenchSockets(frames, offsets, control).close()
         raise
     return BenchSockets(frames=frames, offsets=offsets, control=control)
+
+
+def offset_problem(offset_nm: float) -> str | None:
+    """Why the bench must not apply ``offset_nm`` (the kind of problem), or None if it may.
+
+    Returns ``"non-finite"`` or ``"out-of-range"`` (beyond +-:data:`MAX_OFFSET_NM`).
+    """
+    if not math.isfinite(offset_nm):
+        return "non-finite"
+    if abs(offset_nm) > MAX_OFFSET_NM:
+        return "out-of-range"
+    return None
 
 
 class TruthLog:
@@ -220,25 +285,58 @@ class LiveBench:
         self.sodium_focus_nm = drift.focus_nm(0.0)
         self.pending_backgrounds = 0
         self.offsets_received = 0
+        self.offsets_ignored: Counter[str] = Counter()
         self._warned_range = False
 
     # ----------------------------------------------------------------- inputs
 
     def poll_offsets(self) -> None:
-        """Apply the newest ``focus.offset`` waiting on the SUB socket."""
+        """Apply the newest ``focus.offset`` waiting on the SUB socket.
+
+        A message that cannot be used is ignored (the offset stays as it was)
+        and counted in :attr:`offsets_ignored` by kind; the first of each kind
+        is logged, so that a daemon sending nonsense at 100 Hz does not flood
+        the log. Nothing a message holds stops the bench.
+        """
         sock = self._sockets.offsets
         if sock is None:
             return
         while sock.poll(0):
             parts = sock.recv_multipart()
             try:
-                msg = decode_offset(parts)
-            except ProtocolError as exc:
-                log.warning("ignoring invalid focus.offset: %s", exc)
-                continue
-            if math.isfinite(msg.offset_nm):
-                self.offset_nm = msg.offset_nm
-                self.offsets_received += 1
+                self._handle_offset(parts)
+            except Exception as exc:  # a live bench must outlive any one message
+                kind = type(exc).__name__
+                self._ignore_offset(kind, f"cannot handle a focus.offset ({kind}: {exc})")
+
+    def _handle_offset(self, parts: list[bytes]) -> None:
+        """Decode one message and apply its offset if it is usable (state changes last)."""
+        try:
+            msg = decode_offset(parts)
+        except ProtocolError as exc:
+            self._ignore_offset("invalid", f"invalid focus.offset: {exc}")
+            return
+        problem = offset_problem(msg.offset_nm)
+        if problem is not None:
+            self._ignore_offset(
+                problem,
+                f"focus.offset seq {msg.seq}: offset_nm {msg.offset_nm:g} is not a finite "
+                f"number within +-{MAX_OFFSET_NM:g} nm",
+            )
+            return
+        self.offset_nm = float(msg.offset_nm)
+        self.offsets_received += 1
+
+    def _ignore_offset(self, kind: str, message: str) -> None:
+        """Count an unusable message under ``kind``; log ``message`` for the first of a kind."""
+        self.offsets_ignored[kind] += 1
+        if self.offsets_ignored[kind] == 1:
+            log.warning(
+                "%s; not applied, the offset stays %.1f nm (further %r offsets are only counted)",
+                message,
+                self.offset_nm,
+                kind,
+            )
 
     def poll_control(self) -> None:
         """Answer at most one waiting control request."""
@@ -263,6 +361,7 @@ class LiveBench:
                     sodium_focus_nm=self.sodium_focus_nm,
                     rate_hz=self.config.rate_hz,
                     pending_backgrounds=self.pending_backgrounds,
+                    offsets_ignored=sum(self.offsets_ignored.values()),
                 )
             )
         else:
@@ -343,12 +442,14 @@ class LiveBench:
             self.step((now - t0) * cfg.time_compression)
             if now >= next_progress:
                 log.info(
-                    "seq %d, sodium %.1f nm, offset %.1f nm, residual %.1f nm, %d offsets",
+                    "seq %d, sodium %.1f nm, offset %.1f nm, residual %.1f nm, "
+                    "%d offsets applied, %d ignored",
                     self.seq,
                     self.sodium_focus_nm,
                     self.offset_nm,
                     self.sodium_focus_nm - self.offset_nm,
                     self.offsets_received,
+                    sum(self.offsets_ignored.values()),
                 )
                 next_progress += cfg.progress_every_s
             next_tick += period_s
@@ -367,4 +468,7 @@ class LiveBench:
             elif clk.sleep(wait_s, stop):
                 break
         log.info("bench stopped after %d frames", self.seq)
+        if self.offsets_ignored:
+            kinds = ", ".join(f"{k} {n}" for k, n in sorted(self.offsets_ignored.items()))
+            log.warning("ignored focus.offset messages: %s", kinds)
         return self.seq

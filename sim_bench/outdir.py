@@ -15,7 +15,6 @@ import dataclasses
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Callable, Mapping
 from importlib import metadata
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any, Final
 import numpy.typing as npt
 from astropy.io import fits
 
+from service.atomic import write_text_atomic
 from service.fitsfiles import FileHeader, is_fits_name
 from sim_bench.planning import DatasetError
 
@@ -69,19 +69,7 @@ def source_digest() -> str:
 
 def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
     """Write ``obj`` as JSON via a temporary file and a rename (never half-written)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        # mkstemp makes the file 0600; a manifest should be as readable as any file.
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def check_output_dir(out_dir: Path) -> None:

@@ -38,6 +38,11 @@ DEFAULT_NCPA_NM: Final = (
 )
 _RESIDUAL_MODES: Final = tuple(range(5, 22))
 NM_PER_M: Final = 1e9
+# Most focus steps in one ramp. The paper's ramps have 61; 10,000 steps of 30
+# shots of 41x41 px are already 1 GB of FITS files and hours of simulation,
+# while a typing slip such as a 1e-9 nm step would ask for 6e11 steps (TiB of
+# memory just for the list of focus values).
+MAX_RAMP_STEPS: Final = 10_000
 
 
 class RampConfig(BaseModel):
@@ -65,7 +70,8 @@ class RampConfig(BaseModel):
         Pupil grid size.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # NaN and infinity are never a focus: refused here rather than met in the maths
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     name: str = Field(min_length=1)
     camera: CameraConfig
@@ -83,6 +89,7 @@ class RampConfig(BaseModel):
     def _check(self) -> RampConfig:
         if self.stop_nm < self.start_nm:
             raise ValueError(f"stop_nm ({self.stop_nm}) must be >= start_nm ({self.start_nm})")
+        check_ramp_size(self.start_nm, self.stop_nm, self.step_nm)
         if any(j < 5 for j, _ in self.ncpa_nm):
             raise ValueError("ncpa_nm modes must be Noll j >= 5 (focus and below are set apart)")
         return self
@@ -93,9 +100,29 @@ class RampConfig(BaseModel):
         return len(ramp_focus_values_nm(self))
 
 
+def ramp_step_count(start_nm: float, stop_nm: float, step_nm: float) -> float:
+    """Number of focus steps of ``start_nm..stop_nm`` by ``step_nm``, computed without allocating.
+
+    A float, so that an absurd request (a huge count, inf for a zero step)
+    can be refused before anything is built; both ends are included.
+    """
+    return float(np.floor((stop_nm - start_nm) / step_nm + 1e-9)) + 1.0
+
+
+def check_ramp_size(start_nm: float, stop_nm: float, step_nm: float) -> None:
+    """Refuse a ramp of more than :data:`MAX_RAMP_STEPS` steps (ValueError, one line)."""
+    n = ramp_step_count(start_nm, stop_nm, step_nm)
+    if n > MAX_RAMP_STEPS:
+        count = f"{n:.0f}" if n < 1e12 else f"{n:.3g}"  # exact while it is readable
+        raise ValueError(
+            f"the {start_nm:g}..{stop_nm:g} nm ramp in {step_nm:g} nm steps would have "
+            f"{count} steps (at most {MAX_RAMP_STEPS})"
+        )
+
+
 def ramp_focus_values_nm(config: RampConfig) -> npt.NDArray[np.float64]:
     """Commanded focus of each step, nm RMS: start, start + step, ... <= stop."""
-    n = int(np.floor((config.stop_nm - config.start_nm) / config.step_nm + 1e-9)) + 1
+    n = int(ramp_step_count(config.start_nm, config.stop_nm, config.step_nm))
     return config.start_nm + config.step_nm * np.arange(n, dtype=np.float64)
 
 

@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import RAMP_MANIFEST, FileHeader, write_frame_file
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.outdir import (
     MANIFEST_FORMAT,
@@ -35,7 +35,6 @@ from sim_bench.planning import DatasetError, derive_seed
 if TYPE_CHECKING:
     from sim_bench.ramp import RampConfig
 
-RAMP_MANIFEST: Final = "ramp.json"
 RAMP_BACKGROUND: Final = "00_background.fits"
 
 

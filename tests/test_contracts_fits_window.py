@@ -99,6 +99,20 @@ def test_other_dtypes_are_widened_never_wrapped(
     np.testing.assert_array_equal(got.ravel(), data.astype(np.float64).ravel())
 
 
+def test_a_truncated_file_is_one_error_and_no_warning(tmp_path: Path) -> None:
+    import warnings
+
+    cube = np.arange(4 * 40 * 40, dtype=np.float32).reshape(4, 40, 40)
+    whole = F.write_frame_file(tmp_path / "whole.fits", cube, _hdr())
+    cut = tmp_path / "cut.fits"
+    cut.write_bytes(whole.read_bytes()[:20_000])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # astropy's own warning would fail here
+        with pytest.raises(F.FitsLayoutError, match=r"cut\.fits: truncated"):
+            F.read_frame_file(cut)
+        assert F.read_frame_file(whole).data.shape == (4, 40, 40)
+
+
 def test_window_is_centred_on_the_star_and_background_removed() -> None:
     rng = np.random.default_rng(1)
     img = 1000.0 + rng.normal(0, 1, (40, 50))

@@ -1,13 +1,26 @@
-"""The background state writer: newest state wins, flush, errors reported, close."""
+"""The background state writer: newest state wins, flush, errors reported, close.
+
+And the state file at start: an unusable one is set aside (never overwritten),
+a location the daemon could never write is refused.
+"""
 
 from __future__ import annotations
 
+import io
+import json
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
+from conftest import TinyModel
+from test_daemon_support import Endpoints, write_config
 
+from service.config import load_config
+from service.daemon import DaemonStartError, check_state_path, restore_state, start
+from service.loopback import free_endpoint, free_port
 from service.persist import StateWriter
 from service.protocol import LoopState
 from service.state import PersistedState, load_state, save_state
@@ -123,3 +136,90 @@ def test_a_negative_interval_is_refused(tmp_path: Path) -> None:
         assert "min_interval_s" in str(exc)
     else:
         raise AssertionError("a negative interval must be refused")
+
+
+# ------------------------------------------------------------------ the state file at start
+
+WALL = 1_800_000_000.0  # 2027-01-15T08:00:00Z
+ASIDE = "state.json.bad-20270115T080000Z"
+
+
+class Events:
+    """A logger double that keeps the events."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple[str, dict[str, Any]]] = []
+
+    def _log(self, event: str, **kw: Any) -> None:
+        self.events.append((event, kw))
+
+    info = warning = error = _log
+
+
+@pytest.mark.parametrize("content", [b"hello", b'{"offset_nm": 12.5, "state": "clo'])
+def test_an_unusable_state_file_is_set_aside_not_overwritten(
+    tmp_path: Path, content: bytes
+) -> None:
+    path = tmp_path / "state.json"
+    path.write_bytes(content)
+    log = Events()
+    assert restore_state(path, log, wall=lambda: WALL) is None
+    assert not path.exists()
+    assert (tmp_path / ASIDE).read_bytes() == content
+    ((event, kw),) = log.events
+    assert event == "state_file_ignored"
+    assert kw["moved_to"] == str(tmp_path / ASIDE) and "invalid state" in kw["error"]
+    # a second bad file in the same second does not replace the first one set aside
+    path.write_bytes(b"again")
+    assert restore_state(path, log, wall=lambda: WALL) is None
+    assert (tmp_path / ASIDE).read_bytes() == content
+    assert (tmp_path / f"{ASIDE}-1").read_bytes() == b"again"
+
+
+def test_a_valid_state_file_stays_in_place(tmp_path: Path) -> None:
+    path = tmp_path / "state.json"
+    save_state(path, _st(3.0, 2))
+    st = restore_state(path, Events(), wall=lambda: WALL)
+    assert st is not None and st.offset_nm == 3.0
+    assert [p.name for p in tmp_path.iterdir()] == ["state.json"]
+
+
+def test_state_locations_the_daemon_could_never_write(tmp_path: Path) -> None:
+    check_state_path(None)
+    check_state_path(tmp_path / "new" / "dir" / "state.json")  # save_state creates them
+    with pytest.raises(DaemonStartError, match=r"^state\.path: .* is a directory$"):
+        check_state_path(tmp_path)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DaemonStartError, match=r"^state\.path: .*file is not a directory$"):
+        check_state_path(tmp_path / "file" / "state.json")
+    if Path("/proc/self").exists():
+        with pytest.raises(DaemonStartError, match=r"^state\.path: cannot create files in /proc"):
+            check_state_path(Path("/proc/focusloop-test/state.json"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # no probe left
+
+
+def test_serve_keeps_the_original_of_a_bad_state_file(
+    tmp_path: Path, tiny_model: TinyModel
+) -> None:
+    """Start, stop (which saves), and the operator's file is still there under its new name."""
+    path = tmp_path / "state.json"
+    path.write_text("hello")
+    ep = Endpoints(free_endpoint(), free_endpoint(), free_endpoint(), free_port())
+    sections = ep.sections()
+    sections["metrics"]["enabled"] = False
+    sections["model"] = {"path": str(tiny_model.path), "warmup_runs": 1}
+    sections["state"] = {"path": str(path)}
+    cfg = load_config(write_config(tmp_path / "c.toml", sections))
+    out = io.StringIO()
+    daemon, cleanup = start(cfg, environ={}, stdout=out)
+    try:
+        assert daemon.shutdown() == 0
+    finally:
+        cleanup()
+    (aside,) = tmp_path.glob("state.json.bad-*")
+    assert aside.read_text() == "hello"
+    st = load_state(path)
+    assert st is not None and st.offset_nm == 0.0  # the final save went to a new file
+    events = [json.loads(line) for line in out.getvalue().splitlines()]
+    ignored = [e for e in events if e["event"] == "state_file_ignored"]
+    assert len(ignored) == 1 and ignored[0]["moved_to"] == str(aside)

@@ -77,6 +77,20 @@ def test_cli_per_frame_and_range_clip(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "R^2" in printed and "raw estimate" in printed and "oracle-test" in printed
 
 
+def test_cli_warns_about_an_interrupted_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "ramp"
+    data.mkdir()
+    _ramp(data, [-200.0, 200.0], shots=2)
+    (data / "ramp.json").write_text('{"complete": false}')
+    model = write_oracle_model(tmp_path / "oracle.onnx", valid_range_nm=(-500.0, 500.0))
+    assert _cli(str(data), "--model", str(model), "--out", str(tmp_path / "e.csv")) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and "ramp.json" in err[0] and "interrupted" in err[0]
+    assert len(_read(tmp_path / "e.csv")) == 4  # the files present are estimated
+
+
 def test_cli_average_cubes_beats_single_frames(tmp_path: Path) -> None:
     data = tmp_path / "ramp"
     data.mkdir()

@@ -58,6 +58,21 @@ def test_average_cubes_gives_one_window_per_file(tiny_dir: Path) -> None:
     assert ds.windows.shape == (5, 1, 32, 32)
 
 
+@pytest.mark.parametrize("manifest", ["dataset.json", "ramp.json"])
+def test_an_interrupted_run_is_not_scored(tiny_dir: Path, tmp_path: Path, manifest: str) -> None:
+    # every file of an interrupted run is whole, so only the manifest can tell
+    import json
+    import shutil
+
+    d = tmp_path / "partial"
+    shutil.copytree(tiny_dir, d)
+    (d / manifest).write_text(json.dumps({"seed": 3, "complete": False}))
+    with pytest.raises(DataError, match=f"{manifest} says the run .* was interrupted"):
+        load_dataset(d, window_px=32)
+    (d / manifest).write_text(json.dumps({"seed": 3, "complete": True}))
+    assert len(load_dataset(d, window_px=32)) == 20
+
+
 def test_missing_directory(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="does not exist"):
         load_dataset(tmp_path / "nope")

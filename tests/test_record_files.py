@@ -91,7 +91,8 @@ def test_max_frames(tmp_path: Path) -> None:
 
 
 def test_bad_config(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match="not a directory"):
-        Recorder(RecordConfig(out_dir=tmp_path / "missing"))
+        Recorder(RecordConfig(out_dir=tmp_path / "file"))
     with pytest.raises(ValueError, match="frames_per_file"):
         RecordConfig(out_dir=tmp_path, frames_per_file=0)

@@ -124,3 +124,20 @@ def test_replay_without_loop_stops_after_the_directory(tmp_path: Path) -> None:
     cfg = ReplayConfig(rate_hz=1000.0, startup_delay_s=0.0)
     n = replay(frames, config=cfg, send=sent.append, stop=threading.Event())
     assert n == len(sent) == 10
+
+
+def test_cli_names_the_rate_flag_and_warns_about_an_interrupted_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sim_bench.cli import main
+
+    _write_set(tmp_path)
+    assert main(["replay", str(tmp_path), "--rate", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sim-bench: error: --rate:")
+    (tmp_path / "dataset.json").write_text('{"complete": false}')
+    endpoint = f"ipc://{tmp_path}/replay.sock"
+    argv = ["replay", str(tmp_path), "--rate", "1000", "--endpoint", endpoint]
+    assert main([*argv, "--startup-delay-s", "0"]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1 and "dataset.json" in warnings[0] and "interrupted" in warnings[0]

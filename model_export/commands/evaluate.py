@@ -38,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print the scores."""
+    from model_export.commands.checks import check_file_name, check_out_dir
     from model_export.data import DataError
     from model_export.evaluate import evaluate, write_report
     from service.clitools import UserError
@@ -48,6 +49,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--model: {args.model} is not a file")
     if not args.data.is_dir():
         raise UserError(f"--data: {args.data} is not a directory")
+    # the plots' names hold the label: a path in it would write elsewhere
+    if args.label is not None:
+        check_file_name("--label", args.label)
+    check_out_dir(args.out)
     average = bool(args.ramp or args.average_cubes)
     try:
         ev, meta, ds = evaluate(

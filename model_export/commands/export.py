@@ -4,6 +4,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
+
+    from model_export.resnet import FocusResNet
+    from service.model_meta import ModelMetadata
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,40 +49,62 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Export; the output file appears only once the check has passed."""
-    import os
-    import tempfile
+# ModelMetadata field -> the flag of --untrained that sets it.
+UNTRAINED_FLAGS: dict[str, str] = {
+    "band": "--band",
+    "pixscale_arcsec": "--pixscale",
+    "input_shape": "--window",
+    "scenario": "--scenario",
+    "valid_range_nm": "--valid-range",
+}
 
-    import numpy as np
 
-    from model_export.data import DataError
-    from model_export.export import ExportCheckError, check_export, export_onnx, git_revision
-    from model_export.metadata import metadata_from_checkpoint
-    from model_export.resnet import ResNetConfig, resnet18_focus
-    from model_export.synthetic import psf
-    from model_export.train import load_checkpoint, model_from_checkpoint
-    from model_export.valid_range import ramp_valid_range, test_split
+def _check_args(args: argparse.Namespace) -> None:
+    """Everything about the flags that can be checked before loading anything."""
+    from model_export.commands.checks import (
+        check_finite,
+        check_out_file,
+        check_seed,
+        check_valid_range,
+        check_window,
+    )
     from service.clitools import UserError
-    from service.fitsfiles import FitsLayoutError
-    from service.model_meta import ModelMetadata
 
-    if not args.out.parent.is_dir():
-        raise UserError(f"--out: directory {args.out.parent} does not exist")
     if args.out.suffix != ".onnx":
-        raise UserError(f"--out: {args.out} must end in .onnx")
-    rev = git_revision()
+        raise UserError(f"--out {args.out} must end in .onnx")
+    check_out_file(args.out)
+    check_valid_range("--valid-range", args.valid_range)
     if args.untrained:
-        import torch
-
         if args.valid_range is None:
             raise UserError("--untrained needs --valid-range LO HI")
-        lo, hi = args.valid_range
-        if not lo < hi:
-            raise UserError(f"--valid-range: LO {lo} must be < HI {hi}")
-        torch.manual_seed(args.seed)
+        check_finite("--pixscale", args.pixscale)
+        check_window("--window", args.window)
+        check_seed("--seed", args.seed)
+        return
+    if args.checkpoint is None:
+        raise UserError("--checkpoint is required (or --untrained)")
+    for flag, d in (("--data", args.data), ("--ramp", args.ramp)):
+        if d is not None and not d.is_dir():
+            raise UserError(f"{flag} {d} is not a directory")
+    if args.ramp is None and args.valid_range is None:
+        raise UserError("give --ramp DIR (preferred) or --valid-range LO HI")
+
+
+def _untrained(args: argparse.Namespace, rev: str) -> tuple[FocusResNet, ModelMetadata]:
+    """A freshly initialised network and its placeholder metadata."""
+    import torch
+    from pydantic import ValidationError
+
+    from model_export.commands.checks import validation_message
+    from model_export.resnet import ResNetConfig, resnet18_focus
+    from service.clitools import UserError
+    from service.model_meta import ModelMetadata
+
+    try:
         cfg = ResNetConfig(width=args.width)
-        model = resnet18_focus(cfg).eval()
+    except ValidationError as exc:
+        raise UserError(validation_message(exc, {"width": "--width"}, "--width")) from None
+    try:
         meta = ModelMetadata(
             name=f"focus-{args.scenario}-untrained-placeholder",
             band=args.band,
@@ -83,46 +113,56 @@ def run(args: argparse.Namespace) -> int:
             scenario=args.scenario,
             recipe={"untrained": True, "resnet": cfg.model_dump(mode="json"), "seed": args.seed},
             git_revision=rev,
-            valid_range_nm=(lo, hi),
+            valid_range_nm=tuple(args.valid_range),
         )
-        window_px = args.window
-        check_windows = None
-    else:
-        if args.checkpoint is None or not args.checkpoint.is_file():
-            raise UserError(f"--checkpoint: {args.checkpoint} is not a file")
-        ckpt = load_checkpoint(args.checkpoint)
-        model = model_from_checkpoint(ckpt)
-        window_px = int(ckpt["info"]["window_px"])
-        metrics: dict[str, float] = {}
-        check_windows = None
-        valid: tuple[float, float] | None = None
-        source = "given"
-        try:
-            if args.data is not None:
-                test = test_split(ckpt, args.data)
-                check_windows = test.windows[:512]
-                from model_export.metrics import score
-                from model_export.train import predict
+    except ValidationError as exc:
+        raise UserError(validation_message(exc, UNTRAINED_FLAGS, "--untrained")) from None
+    torch.manual_seed(args.seed)
+    return resnet18_focus(cfg).eval(), meta
 
-                s = score(test.focus_nm, predict(model, test.windows)[:, 0])
-                metrics = {f"test_{k}": v for k, v in s.as_dict().items()}
-                print(
-                    f"test split ({s.n} exposures): R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  "
-                    f"bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}"
-                )
-            if args.ramp is not None:
-                valid = ramp_valid_range(model, args.ramp, window_px=window_px)
-                source = f"ramp {args.ramp}"
+
+def _trained(
+    args: argparse.Namespace, rev: str
+) -> tuple[FocusResNet, ModelMetadata, npt.NDArray[np.float32] | None]:
+    """The checkpoint's network, its metadata and (with ``--data``) real check windows."""
+    from pydantic import ValidationError
+
+    from model_export.commands.checks import read_checkpoint, validation_message
+    from model_export.data import DataError
+    from model_export.metadata import metadata_from_checkpoint
+    from model_export.metrics import score
+    from model_export.train import predict
+    from model_export.valid_range import ramp_valid_range, test_split
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+
+    ckpt, model = read_checkpoint(args.checkpoint, "--checkpoint")
+    window_px = int(ckpt["info"]["window_px"])
+    metrics: dict[str, float] = {}
+    check_windows = None
+    if args.data is not None:
+        try:
+            test = test_split(ckpt, args.data)
         except (DataError, FitsLayoutError, ValueError) as exc:
-            raise UserError(str(exc)) from None
-        if valid is None:
-            if args.valid_range is None:
-                raise UserError("give --ramp DIR (preferred) or --valid-range LO HI")
-            valid = (float(args.valid_range[0]), float(args.valid_range[1]))
-            if not valid[0] < valid[1]:
-                raise UserError(f"--valid-range: LO {valid[0]} must be < HI {valid[1]}")
-        print(f"valid (monotonic) range: {valid[0]:.0f} .. {valid[1]:.0f} nm ({source})")
-        name = args.name or f"focus-{'>'.join(ckpt['info']['curriculum'])}-resnet18"
+            raise UserError(f"--data: {exc}") from None
+        check_windows = test.windows[:512]
+        s = score(test.focus_nm, predict(model, test.windows)[:, 0])
+        metrics = {f"test_{k}": v for k, v in s.as_dict().items()}
+        print(
+            f"test split ({s.n} exposures): R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  "
+            f"bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}"
+        )
+    if args.ramp is not None:
+        try:
+            valid = ramp_valid_range(model, args.ramp, window_px=window_px)
+        except (DataError, FitsLayoutError, ValueError) as exc:
+            raise UserError(f"--ramp: {exc}") from None
+        source = f"ramp {args.ramp}"
+    else:
+        valid, source = (float(args.valid_range[0]), float(args.valid_range[1])), "given"
+    print(f"valid (monotonic) range: {valid[0]:.0f} .. {valid[1]:.0f} nm ({source})")
+    name = args.name or f"focus-{'>'.join(ckpt['info']['curriculum'])}-resnet18"
+    try:
         meta = metadata_from_checkpoint(
             ckpt,
             name=name,
@@ -131,27 +171,61 @@ def run(args: argparse.Namespace) -> int:
             git_revision=rev,
             extra_recipe={"valid_range_source": source},
         )
-    if check_windows is None:
-        # No data: check on synthetic PSFs at several focus values, with noise.
-        rng = np.random.default_rng(0)
-        pad = max((window_px - 32) // 2, 0)
-        imgs = [np.pad(psf(f, frame_px=min(window_px, 32)), pad) for f in (-900, -300, 0, 400)]
-        stack = np.stack([5e3 * im + rng.normal(0, 2, im.shape) for im in imgs])
-        check_windows = stack[:, None, :window_px, :window_px].astype(np.float32)
-    fd, tmp_name = tempfile.mkstemp(
-        prefix=f".{args.out.name}.", suffix=".onnx", dir=args.out.parent
-    )
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+    except ValidationError as exc:
+        flags = {"name": "--name", "valid_range_nm": "--ramp" if args.ramp else "--valid-range"}
+        raise UserError(validation_message(exc, flags, f"--checkpoint {args.checkpoint}")) from None
+    return model, meta, check_windows
+
+
+def _synthetic_windows(window_px: int) -> npt.NDArray[np.float32]:
+    """Synthetic PSFs at several focus values, with noise: the check without data."""
+    import numpy as np
+
+    from model_export.synthetic import psf
+
+    rng = np.random.default_rng(0)
+    pad = max((window_px - 32) // 2, 0)
+    imgs = [np.pad(psf(f, frame_px=min(window_px, 32)), pad) for f in (-900, -300, 0, 400)]
+    stack = np.stack([5e3 * im + rng.normal(0, 2, im.shape) for im in imgs])
+    return stack[:, None, :window_px, :window_px].astype(np.float32)
+
+
+def _write_checked(
+    model: FocusResNet, meta: ModelMetadata, out: Path, windows: npt.NDArray[np.float32]
+) -> float:
+    """Export to a temporary file, check it, then rename it to ``out``; returns the difference."""
+    from model_export.export import ExportCheckError, check_export, export_onnx
+    from service.atomic import write_atomic
+    from service.clitools import UserError
+
+    rel: list[float] = []
+
+    def write(tmp: Path) -> None:
         export_onnx(model, tmp, meta)
-        rel = check_export(model, tmp, check_windows)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; the model is shared
-        os.replace(tmp, args.out)
+        rel.append(check_export(model, tmp, windows))
+
+    try:
+        write_atomic(out, write)
     except ExportCheckError as exc:
         raise UserError(str(exc)) from None
-    finally:
-        tmp.unlink(missing_ok=True)
+    return rel[0]
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export; the output file appears only once the check has passed."""
+    from model_export.export import git_revision
+
+    _check_args(args)
+    rev = git_revision()
+    if args.untrained:
+        model, meta = _untrained(args, rev)
+        check_windows = None
+    else:
+        model, meta, check_windows = _trained(args, rev)
+    window_px = meta.window_px
+    if check_windows is None:
+        check_windows = _synthetic_windows(window_px)
+    rel = _write_checked(model, meta, args.out, check_windows)
     size_mb = args.out.stat().st_size / 1e6
     print(
         f"wrote {args.out} ({size_mb:.2f} MB): {meta.name}, input (batch, 1, {window_px}, "

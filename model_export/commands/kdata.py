@@ -26,8 +26,10 @@ def run(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
+    from model_export.commands.checks import validation_message
     from model_export.simdata import k_band_scenario
     from service.clitools import UserError
+    from sim_bench.arguments import resolve_camera
     from sim_bench.dataset import DatasetPlan, generate_dataset
     from sim_bench.execution import execution_config
     from sim_bench.planning import DatasetError
@@ -37,9 +39,14 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     try:
+        # sim-bench generate's rule for --magnitude (finite, >= 0, the camera's range)
+        resolve_camera(k_band_scenario().camera, magnitude=args.magnitude, sampling=None)
         config = k_band_scenario(magnitude=args.magnitude, n_exposures=args.exposures)
+    except DatasetError as exc:
+        raise UserError(str(exc)) from None
     except ValidationError as exc:
-        raise UserError(f"--magnitude: {exc.errors()[0]['msg']}") from None
+        flags = {"n_exposures": "--exposures", "camera": "--magnitude"}
+        raise UserError(validation_message(exc, flags, "--exposures")) from None
     plan = DatasetPlan(
         scenario=config,
         seed=args.seed,

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -61,70 +65,178 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the training; one-line errors for bad input."""
-    from pydantic import ValidationError
+# Configuration field -> the flag that sets it, for pydantic's messages.
+TRAIN_FLAGS: dict[str, str] = {
+    "epochs": "--epochs",
+    "batch_size": "--batch-size",
+    "lr": "--lr",
+    "loss": "--loss",
+    "patience": "--patience",
+    "seed": "--seed",
+    "threads": "--threads",
+}
+RESNET_FLAGS: dict[str, str] = {
+    "width": "--width",
+    "dropout": "--dropout",
+    "n_outputs": "--outputs",
+}
+SPLIT_FLAGS: dict[str, str] = {"seed": "--split-seed"}
+AUGMENT_FLAGS: dict[str, str] = {
+    "flips": "--no-flips",
+    "shift_px": "--shift-px",
+    "int_shift_px": "--int-shift-px",
+    "faint_probability": "--faint",
+    "faint_max_mag": "--faint-mag",
+}
+FLOAT_FLAGS: tuple[str, ...] = ("lr", "dropout", "shift_px", "extra_noise", "faint", "faint_mag")
 
-    from model_export.augment import AugmentConfig
-    from model_export.data import DataError, SplitConfig
-    from model_export.resnet import ResNetConfig
-    from model_export.stage import run_curriculum
-    from model_export.train import TrainConfig
+
+def _stages(args: argparse.Namespace) -> list[tuple[str, Path]]:
+    """(scenario, data directory) of each stage; every directory must exist."""
     from service.clitools import UserError
-    from service.fitsfiles import FitsLayoutError
 
     if args.curriculum:
         if args.data_root is None:
             raise UserError("--curriculum needs --data-root")
         names = [s.strip() for s in args.curriculum.split(",") if s.strip()]
+        if not names:
+            raise UserError(f"--curriculum {args.curriculum!r} names no scenario")
         stages = [(name, args.data_root / name) for name in names]
+        flag = "--data-root"
     else:
         if args.data is None:
             raise UserError("--data is required (or --curriculum with --data-root)")
         stages = [(args.scenario, args.data)]
+        flag = "--data"
     for name, d in stages:
         if not d.is_dir():
-            raise UserError(f"--data: {d} ({name}) is not a directory")
-    if args.init is not None and not args.init.is_file():
-        raise UserError(f"--init: {args.init} does not exist")
-    try:
-        train_config = TrainConfig(
-            epochs=args.epochs,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            loss=args.loss,
-            patience=args.patience,
-            seed=args.seed,
-            threads=args.threads,
-        )
-        resnet_config = ResNetConfig(width=args.width, dropout=args.dropout, n_outputs=args.outputs)
-        split_config = SplitConfig(seed=args.split_seed)
-        augment_config = AugmentConfig(
-            flips=not args.no_flips,
-            shift_px=args.shift_px,
-            int_shift_px=args.int_shift_px,
-            faint_probability=args.faint,
-            faint_max_mag=args.faint_mag,
-        )
-        if args.extra_noise < 0:
-            raise UserError(f"--extra-noise must be >= 0, got {args.extra_noise}")
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        raise UserError(f"--{first['loc'][0]}: {first['msg']}") from None
+            raise UserError(f"{flag}: {d} ({name}) is not a directory")
+    return stages
+
+
+def _check_numbers(args: argparse.Namespace) -> None:
+    """The flags that no configuration model checks (or checks too leniently)."""
+    from model_export.commands.checks import check_finite, check_seed, check_window
+    from service.clitools import UserError
+
+    for name in FLOAT_FLAGS:
+        check_finite(f"--{name.replace('_', '-')}", getattr(args, name))
+    if args.extra_noise < 0:
+        raise UserError(f"--extra-noise must be >= 0, got {args.extra_noise}")
+    check_seed("--seed", args.seed)
+    check_seed("--split-seed", args.split_seed)
+    if args.window is not None:
+        check_window("--window", args.window)
+
+
+def _configs(args: argparse.Namespace) -> dict[str, Any]:
+    """The training, network, split and augmentation configurations; flags named in errors."""
+    from pydantic import ValidationError
+
+    from model_export.augment import AugmentConfig
+    from model_export.commands.checks import validation_message
+    from model_export.data import SplitConfig
+    from model_export.resnet import ResNetConfig
+    from model_export.train import TrainConfig
+    from service.clitools import UserError
+
+    wanted: dict[str, tuple[type[BaseModel], dict[str, Any], dict[str, str]]] = {
+        "train_config": (
+            TrainConfig,
+            {k: getattr(args, k) for k in TRAIN_FLAGS},
+            TRAIN_FLAGS,
+        ),
+        "resnet_config": (
+            ResNetConfig,
+            {"width": args.width, "dropout": args.dropout, "n_outputs": args.outputs},
+            RESNET_FLAGS,
+        ),
+        "split_config": (SplitConfig, {"seed": args.split_seed}, SPLIT_FLAGS),
+        "augment_config": (
+            AugmentConfig,
+            {
+                "flips": not args.no_flips,
+                "shift_px": args.shift_px,
+                "int_shift_px": args.int_shift_px,
+                "faint_probability": args.faint,
+                "faint_max_mag": args.faint_mag,
+            },
+            AUGMENT_FLAGS,
+        ),
+    }
+    out: dict[str, Any] = {}
+    for key, (cls, values, flags) in wanted.items():
+        try:
+            out[key] = cls(**values)
+        except ValidationError as exc:
+            raise UserError(validation_message(exc, flags, default="--" + key)) from None
+    return out
+
+
+def _check_run_dirs(
+    args: argparse.Namespace, stages: list[tuple[str, Path]], resnet: BaseModel
+) -> None:
+    """``--out`` is usable, and each stage's checkpoints are absent (or resumable).
+
+    A resumed stage must continue the network its ``last.pt`` holds: the
+    first stage's comes from the flags (unless ``--init``), later ones from
+    the previous stage.
+    """
+    from model_export.commands.checks import check_out_dir, read_checkpoint
+    from model_export.train import LAST
+    from service.clitools import UserError
+
+    check_out_dir(args.out)
+    for k, (name, _) in enumerate(stages):
+        last = (args.out if len(stages) == 1 else args.out / name) / LAST
+        if not last.exists():
+            continue
+        if not args.resume:
+            raise UserError(f"--out: {last} exists: pass --resume or choose another --out")
+        ckpt, _ = read_checkpoint(last, "--resume")
+        if k == 0 and args.init is None:
+            _check_same_network(last, ckpt["resnet_config"], resnet.model_dump(mode="json"))
+
+
+def _check_same_network(last: Path, had: dict[str, Any], want: dict[str, Any]) -> None:
+    """Refuse ``--resume`` with network flags other than the run's."""
+    from service.clitools import UserError
+
+    for field, flag in RESNET_FLAGS.items():
+        if had.get(field) != want[field]:
+            raise UserError(
+                f"--resume: {last} was made with {flag} {had.get(field)}, not {want[field]}"
+            )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the training; one-line errors for bad input, all found before the data load."""
+    from model_export.commands.checks import read_checkpoint
+    from model_export.data import DataError
+    from model_export.stage import run_curriculum
+    from model_export.train import CheckpointError
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+
+    stages = _stages(args)
+    _check_numbers(args)
+    configs = _configs(args)
+    _check_run_dirs(args, stages, configs["resnet_config"])
+    if args.init is not None:
+        read_checkpoint(args.init, "--init")
     try:
         best = run_curriculum(
             stages,
             run_dir=args.out,
             init=args.init,
-            train_config=train_config,
-            split_config=split_config,
-            resnet_config=resnet_config,
-            augment_config=augment_config,
             extra_noise_fraction=args.extra_noise,
             window_px=args.window,
             resume=args.resume,
+            **configs,
         )
-    except (DataError, FitsLayoutError, FileExistsError) as exc:
+    except (DataError, FitsLayoutError) as exc:
+        raise UserError(f"{'--data-root' if args.curriculum else '--data'}: {exc}") from None
+    except (CheckpointError, FileExistsError) as exc:
         raise UserError(str(exc)) from None
     print(f"best checkpoint: {best}")
     return 0

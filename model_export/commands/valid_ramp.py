@@ -3,6 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import math
+from typing import Final
+
+# A ramp of more steps is a typing error (say --step-nm 1e-9, which would
+# allocate terabytes): the default ramp has 61 steps, a fine 1 nm one 3,001.
+MAX_STEPS: Final = 10_000
+# RampConfig field -> flag, for pydantic's messages.
+RAMP_FLAGS: Final = {
+    "start_nm": "--start-nm",
+    "stop_nm": "--stop-nm",
+    "step_nm": "--step-nm",
+    "shots_per_step": "--shots",
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -14,13 +27,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--scenario", default="S4", help="camera of this scenario: S1..S8 or K4")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--start-nm", type=float, default=-1500.0)
-    p.add_argument("--stop-nm", type=float, default=1500.0)
-    p.add_argument("--step-nm", type=float, default=50.0)
+    p.add_argument("--start-nm", type=float, default=-1500.0, help="first focus, nm (<= 0)")
+    p.add_argument("--stop-nm", type=float, default=1500.0, help="last focus, nm (>= 0)")
+    p.add_argument(
+        "--step-nm", type=float, default=50.0,
+        help=f"focus step, nm (> 0; at most {MAX_STEPS:,} steps from start to stop)",
+    )  # fmt: skip
     p.add_argument("--shots", type=int, default=10, help="exposures per step")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.set_defaults(func=run)
+
+
+def _check_ramp(start_nm: float, stop_nm: float, step_nm: float) -> None:
+    """Finite bounds around 0 and a positive step giving at most :data:`MAX_STEPS` steps."""
+    from service.clitools import UserError
+
+    for flag, value in (("--start-nm", start_nm), ("--stop-nm", stop_nm), ("--step-nm", step_nm)):
+        if not math.isfinite(value):
+            raise UserError(f"{flag} must be a finite number, got {value}")
+    if not start_nm <= 0.0 <= stop_nm:
+        raise UserError(f"--start-nm {start_nm} .. --stop-nm {stop_nm} must contain 0")
+    if not step_nm > 0:
+        raise UserError(f"--step-nm must be > 0, got {step_nm}")
+    # the count of sim_bench.ramp.ramp_focus_values_nm, in floats: a tiny step
+    # makes the quotient inf, which floor() cannot turn into an int
+    n_steps = (stop_nm - start_nm) / step_nm + 1e-9 + 1
+    if not n_steps < MAX_STEPS + 1:
+        raise UserError(
+            f"--step-nm {step_nm}: {start_nm} .. {stop_nm} nm would be {n_steps:.4g} steps "
+            f"(at most {MAX_STEPS:,})"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -29,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
+    from model_export.commands.checks import validation_message
     from model_export.simdata import validity_ramp_config
     from service.clitools import UserError
     from sim_bench.execution import execution_config
@@ -37,8 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.shots < 1:
         raise UserError(f"--shots must be >= 1, got {args.shots}")
-    if not args.start_nm <= 0.0 <= args.stop_nm:
-        raise UserError("--start-nm .. --stop-nm must contain 0")
+    _check_ramp(args.start_nm, args.stop_nm, args.step_nm)
     try:
         config = validity_ramp_config(
             args.scenario,
@@ -47,15 +84,17 @@ def run(args: argparse.Namespace) -> int:
             step_nm=args.step_nm,
             shots=args.shots,
         )
+    except ValidationError as exc:
+        raise UserError(validation_message(exc, RAMP_FLAGS, "--scenario")) from None
+    except ValueError as exc:  # unknown scenario
+        raise UserError(f"--scenario: {exc}") from None
+    try:
         plan = ramp_plan(config, seed=args.seed)
         manifest = generate_ramp(
             plan,
             Path(args.out),
             execution=execution_config(workers=args.workers, scheduler=None),
         )
-    except ValueError as exc:  # unknown scenario, bad step
-        msg = exc.errors()[0]["msg"] if isinstance(exc, ValidationError) else str(exc)
-        raise UserError(msg) from None
     except DatasetError as exc:
         raise UserError(str(exc)) from None
     print(manifest)

@@ -60,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="onnxruntime intra-op threads (match the daemon's model.intra_op_threads)",
     )
     p.add_argument("--ort-time-s", type=float, default=2.0, help="seconds per raw timing")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic frames")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic frames (>= 0)")
     p.add_argument(
         "--nice",
         type=int,
@@ -102,6 +102,8 @@ def _run(args: argparse.Namespace) -> int:
     )
     from service.window import preprocess_batch
 
+    if args.seed < 0:  # numpy's generators take only non-negative seeds
+        raise UserError(f"--seed: must be >= 0, got {args.seed}")
     model_path: Path = args.model if args.model is not None else default_model_path()
     if not model_path.is_file():
         raise UserError(f"--model {model_path}: no such file")

@@ -1,9 +1,11 @@
 """``focusloop check-config FILE``: validate a configuration without serving.
 
-Checks the file and the environment overrides, that the model loads, runs,
-has valid metadata and matches its sha256 pin, and that the background and
-mask files (if any) are usable; prints a summary. Exit 0 if all is well,
-2 with one line on stderr otherwise.
+Checks the file and the environment overrides, that the state file's location
+can be written, that the model loads, runs, has valid metadata and matches its
+sha256 pin, and that the background and mask files (if any) are usable;
+prints a summary. Exit 0 if all is well, 2 with one line on stderr otherwise.
+A state file that exists but cannot be restored is a warning on stderr (exit
+0): ``serve`` sets it aside and starts from offset 0.
 """
 
 from __future__ import annotations
@@ -30,14 +32,21 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError
     from service.config import ConfigError, load_config
-    from service.daemon import DaemonStartError, load_background, load_checked_model
+    from service.daemon import (
+        DaemonStartError,
+        check_state_path,
+        load_background,
+        load_checked_model,
+    )
 
     try:
         cfg = load_config(args.config)
+        check_state_path(cfg.state.path)
         model, _ = load_checked_model(cfg)
         bg = load_background(cfg)
     except (ConfigError, DaemonStartError) as exc:
         raise UserError(str(exc)) from None
+    state_note = _state_file_warning(cfg.state.path)
     if args.json:
         out = cfg.model_dump(mode="json")
         out["model"]["id"] = model.id
@@ -81,7 +90,28 @@ def _run(args: argparse.Namespace) -> int:
             else "none at start (subtract the border median until 'background')"
         )
         + (f", mask {cfg.background.bad_pixel_mask}" if bg.mask is not None else ""),
-        f"state       {cfg.state.path or 'not persisted'}",
+        f"state       {cfg.state.path or 'not persisted'}"
+        + (" (unusable: set aside at start)" if state_note is not None else ""),
     ]
     print("\n".join(lines))
     return 0
+
+
+def _state_file_warning(path: Path | None) -> str | None:
+    """Warn (stderr, one line) about a state file ``serve`` would set aside; its text or None."""
+    import sys
+
+    from service.state import StateFileError, load_state
+
+    if path is None:
+        return None
+    try:
+        load_state(path)
+    except StateFileError as exc:
+        note = (
+            f"state.path: {exc}; serve will set it aside as {path.name}.bad-<UTC time> "
+            "and start at offset 0"
+        )
+        print(f"focusloop: warning: {note}", file=sys.stderr)
+        return note
+    return None

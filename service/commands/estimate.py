@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from service.estimator import LoadedModel
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,37 +42,39 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     import sys
-    from pathlib import Path
 
-    import onnxruntime as ort
     from tqdm import tqdm
 
     from service.clitools import UserError
-    from service.fitsfiles import FitsLayoutError
-    from service.model_meta import ModelMetadataError, default_model_path, read_metadata
+    from service.fitsfiles import FitsLayoutError, unfinished_manifest
+    from service.model_meta import default_model_path
     from service.offline import OnnxEstimator, estimate_files, expand_paths, score_rows, write_csv
+    from service.paths import output_file_problem
     from service.sampling import SamplingError
 
     out = Path(args.out)
-    if not out.parent.is_dir():
-        raise UserError(f"--out: directory {out.parent} does not exist")
-    model_path = Path(args.model) if args.model else default_model_path()
-    if not model_path.is_file():
-        raise UserError(f"--model: {model_path} does not exist")
-    try:
-        session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
-        meta = read_metadata(session, model_path.name)
-    except ModelMetadataError as exc:
-        raise UserError(f"--model: {exc}") from None
-    except Exception as exc:  # onnxruntime raises its own exception types
-        raise UserError(f"--model: cannot load {model_path} ({type(exc).__name__})") from None
+    # before the estimates, which can take minutes: a bad --out must not cost them
+    problem = output_file_problem(out)
+    if problem is not None:
+        raise UserError(f"--out: {problem}")
+    model = _load_model(Path(args.model) if args.model else default_model_path())
+    meta = model.meta
     try:
         files = expand_paths(Path(p) for p in args.paths)
     except (FileNotFoundError, FitsLayoutError) as exc:
         raise UserError(f"PATH: {exc}") from None
     if not files:
         raise UserError("PATH: no FITS files found")
-    estimator = OnnxEstimator(session, meta)
+    for path in args.paths:
+        unfinished = unfinished_manifest(path) if Path(path).is_dir() else None
+        if unfinished is not None:
+            # every file present is whole, so estimating them is fine; scores are partial
+            print(
+                f"focusloop: warning: {path}: {unfinished.name} says the run that wrote it "
+                "was interrupted (complete: false); estimating the files present",
+                file=sys.stderr,
+            )
+    estimator = OnnxEstimator(model.session, meta)
     with tqdm(total=len(files), unit="file", desc="estimate", file=sys.stderr) as bar:
         try:
             rows = estimate_files(
@@ -81,7 +88,10 @@ def _run(args: argparse.Namespace) -> int:
             raise UserError(f"PATH: {exc}") from None
     if not rows:
         raise UserError("PATH: no object frames found")
-    write_csv(rows, out)
+    try:
+        write_csv(rows, out)
+    except OSError as exc:  # e.g. the disk filled up or the directory went away meanwhile
+        raise UserError(f"--out: cannot write {out} ({exc.strerror or exc})") from None
     print(
         f"model {meta.name} ({meta.band}, {meta.pixscale_arcsec} arcsec/px, "
         f"valid {meta.valid_range_nm[0]:.0f}..{meta.valid_range_nm[1]:.0f} nm)"
@@ -97,3 +107,19 @@ def _run(args: argparse.Namespace) -> int:
             )
         print(f"({scores[0].n} estimates with known focus)")
     return 0
+
+
+def _load_model(path: Path) -> LoadedModel:
+    """Load ``--model`` with the daemon's checks (metadata, input and output names, a test run)."""
+    from service.clitools import UserError
+    from service.estimator import Estimator, ModelLoadError, load_model
+
+    try:
+        # 0 threads: onnxruntime's default pools, all cores for a batch job
+        model = load_model(
+            path, sha256_pin=None, intra_op_threads=0, inter_op_threads=0, key="--model"
+        )
+        Estimator(model.session, model.meta).warm_up(1, 1, key="--model")
+    except ModelLoadError as exc:
+        raise UserError(str(exc)) from None
+    return model

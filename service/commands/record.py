@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service.protocol import DEFAULT_FRAME_ENDPOINT
+
+if TYPE_CHECKING:
+    from service.record import Recorder
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -17,7 +22,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "FOCUSNM where known). Ctrl-C writes the partial files and stops."
         ),
     )
-    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument(
+        "--out", required=True, help="output directory (created with the first file if missing)"
+    )
     p.add_argument(
         "--endpoint", default=DEFAULT_FRAME_ENDPOINT, help="frames PUB to connect to (%(default)s)"
     )
@@ -30,21 +37,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     import sys
     import time
-    from pathlib import Path
 
     import zmq
     from pydantic import ValidationError
 
     from service.clitools import UserError, stop_on_signals
+    from service.config import check_endpoint
     from service.fitsfiles import FitsLayoutError
+    from service.paths import output_dir_problem
     from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame
     from service.record import RecordConfig, Recorder
 
     if args.duration_s is not None and not args.duration_s > 0:
         raise UserError(f"--duration-s: must be > 0, got {args.duration_s}")
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out: {out} exists and is not a directory")
+    problem = output_dir_problem(out)
+    if problem is not None:
+        raise UserError(f"--out: {problem}")
+    try:
+        check_endpoint(args.endpoint)
+    except ValueError as exc:
+        raise UserError(f"--endpoint: {exc}") from None
     prefix = "rec" + time.strftime("%Y%m%dT%H%M%S", time.gmtime())
     try:
         config = RecordConfig(
@@ -56,7 +69,7 @@ def _run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         err = exc.errors()[0]
         raise UserError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
-    out.mkdir(parents=True, exist_ok=True)
+    # the Recorder creates the directory with its first file: a failed start leaves nothing
     recorder = Recorder(config)
 
     ctx = zmq.Context()
@@ -98,9 +111,11 @@ def _run(args: argparse.Namespace) -> int:
                 recorder.add(header, pixels)
             except FitsLayoutError as exc:
                 raise UserError(f"--out: {exc}") from None
+            except OSError as exc:  # e.g. the disk filled up: keep the files written so far
+                raise UserError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
     finally:
         try:
-            recorder.flush()
+            _flush(recorder, out)
         finally:
             sock.close(0)
             ctx.term()
@@ -111,3 +126,16 @@ def _run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _flush(recorder: Recorder, out: Path) -> None:
+    """Write the partial cubes; a failure is one line (the files already written stay)."""
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+
+    try:
+        recorder.flush()
+    except FitsLayoutError as exc:
+        raise UserError(f"--out: {exc}") from None
+    except OSError as exc:
+        raise UserError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None

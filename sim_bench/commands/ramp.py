@@ -20,7 +20,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="seed of the ramp (default 0)")
     p.add_argument(
-        "--step-nm", type=float, default=None, help="focus step, nm RMS (default: the preset's)"
+        "--step-nm",
+        type=float,
+        default=None,
+        # the cap is sim_bench.ramp.MAX_RAMP_STEPS (not imported: --help stays instant)
+        help="focus step, nm RMS (default: the preset's); the ramp may have at most 10000 steps",
     )
     p.add_argument(
         "--magnitude", type=float, default=None, help="override the star's magnitude (K band)"

@@ -42,7 +42,7 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from service.clitools import UserError, stop_on_signals
-    from service.fitsfiles import FitsLayoutError
+    from service.fitsfiles import FitsLayoutError, unfinished_manifest
     from sim_bench.replay import ReplayConfig, directory_frames, replay
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -55,7 +55,9 @@ def _run(args: argparse.Namespace) -> int:
         )
     except ValidationError as exc:
         err = exc.errors()[0]
-        raise UserError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+        field = str(err["loc"][0])
+        flag = {"rate_hz": "--rate"}.get(field, "--" + field.replace("_", "-"))
+        raise UserError(f"{flag}: {err['msg']}") from None
     directory = Path(args.directory)
     if not directory.is_dir():
         raise UserError(f"DIR: {directory} is not a directory")
@@ -65,6 +67,14 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     if not frames:
         raise UserError(f"DIR: {directory} holds no FITS frames")
+    unfinished = unfinished_manifest(directory)
+    if unfinished is not None:
+        # every file present is whole: replaying them is fine, but say it is a part
+        print(
+            f"sim-bench: warning: {directory}: {unfinished.name} says the run that wrote it "
+            "was interrupted (complete: false); replaying the files present",
+            file=sys.stderr,
+        )
 
     ctx = zmq.Context()
     sock = ctx.socket(zmq.PUB)

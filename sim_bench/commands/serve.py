@@ -3,10 +3,21 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from typing import IO, TYPE_CHECKING
 
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT
 
+if TYPE_CHECKING:
+    from sim_bench.drift import DriftConfig
+    from sim_bench.live import LiveConfig, TruthLog
+
 DEFAULT_CONTROL = "tcp://127.0.0.1:5558"
+ENDPOINT_FLAGS = {
+    "frames_endpoint": "--frames-endpoint",
+    "offsets_endpoint": "--offsets-endpoint",
+    "control_endpoint": "--control-endpoint",
+}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -67,8 +78,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="publish a burst of background frames this often, s (default: only on request)",
     )
     p.add_argument("--background-frames", type=int, default=20, help="frames per background burst")
-    p.add_argument("--truth-log", default=None, help="CSV of the true residual focus")
-    p.add_argument("--seed", type=int, default=None, help="random seed (default: fresh)")
+    p.add_argument(
+        "--truth-log",
+        default=None,
+        help="CSV of the true residual focus (replaced only once the sockets are bound)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="random seed >= 0 (default: fresh)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many s")
     p.add_argument(
         "--startup-delay-s",
@@ -83,19 +98,48 @@ def _none(endpoint: str) -> str | None:
     return None if endpoint.lower() == "none" else endpoint
 
 
-def _run(args: argparse.Namespace) -> int:
-    import logging
-    from pathlib import Path
+def _check_truth_log(text: str) -> Path:
+    """The ``--truth-log`` path, checked to be writable without touching an existing file.
 
-    import numpy as np
-    import zmq
+    Raises ``UserError`` naming the flag. The file itself is opened (and an
+    old one truncated) only once the bench's sockets are bound, so that a
+    start that fails leaves an old log as it was.
+    """
+    import os
+
+    from service.clitools import UserError
+    from service.paths import output_file_problem
+
+    path = Path(text)
+    problem = output_file_problem(path)
+    if problem is not None:
+        raise UserError(f"--truth-log {path}: {problem}")
+    if path.exists():
+        try:
+            # the log is opened in place ("w"), not renamed: the file itself must take
+            # writes; opened without O_TRUNC, this proves it and changes nothing
+            os.close(os.open(path, os.O_WRONLY))
+        except OSError as exc:
+            raise UserError(f"--truth-log {path}: cannot write ({exc.strerror})") from None
+    return path
+
+
+def _check_seed(seed: int | None) -> None:
+    from service.clitools import UserError
+
+    # numpy's SeedSequence takes only non-negative entropy
+    if seed is not None and seed < 0:
+        raise UserError(f"--seed: must be >= 0, got {seed}")
+
+
+def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
+    """The bench's and the drift's configurations; ``UserError`` naming the flag."""
     from pydantic import ValidationError
 
-    from service.clitools import UserError, stop_on_signals
-    from sim_bench.drift import DriftConfig, make_drift
-    from sim_bench.live import LiveBench, LiveConfig, TruthLog, open_sockets
+    from service.clitools import UserError
+    from sim_bench.drift import DriftConfig
+    from sim_bench.live import LiveConfig
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     flags = {
         "rate_hz": "--rate",
         "time_compression": "--time-compression",
@@ -108,6 +152,7 @@ def _run(args: argparse.Namespace) -> int:
         "sigma_km_per_sqrt_hour": "--drift-sigma-km-per-sqrt-hour",
         "restore_hours": "--drift-restore-hours",
         "profile": "--profile",
+        **ENDPOINT_FLAGS,
     }
     try:
         config = LiveConfig(
@@ -133,6 +178,37 @@ def _run(args: argparse.Namespace) -> int:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err["loc"] else "--drift"
         raise UserError(f"{flags.get(name, '--drift')}: {err['msg']}") from None
+    return config, drift_config
+
+
+def _open_truth_log(path: Path) -> tuple[IO[str], TruthLog]:
+    """Open (truncate) the truth log and write its header; ``UserError`` if it cannot."""
+    from service.clitools import UserError
+    from sim_bench.live import TruthLog
+
+    f = None
+    try:
+        f = path.open("w", newline="")
+        return f, TruthLog(f)
+    except OSError as exc:
+        if f is not None:
+            f.close()
+        raise UserError(f"--truth-log {path}: cannot write ({exc.strerror})") from None
+
+
+def _run(args: argparse.Namespace) -> int:
+    import logging
+
+    import numpy as np
+    import zmq
+
+    from service.clitools import UserError, stop_on_signals
+    from sim_bench.drift import make_drift
+    from sim_bench.live import EndpointError, LiveBench, open_sockets
+
+    config, drift_config = _configs(args)
+    _check_seed(args.seed)
+    truth_path = None if args.truth_log is None else _check_truth_log(args.truth_log)
 
     seeds = np.random.SeedSequence(args.seed)
     drift_seed, stream_seed = seeds.spawn(2)
@@ -150,32 +226,22 @@ def _run(args: argparse.Namespace) -> int:
         raise UserError(f"--scenario: {exc}") from None
     stream = ExposureStream(config=scen, rng=np.random.default_rng(stream_seed))
 
-    truth_file = None
-    if args.truth_log is not None:
-        truth_path = Path(args.truth_log)
-        if not truth_path.parent.is_dir():
-            raise UserError(f"--truth-log: directory {truth_path.parent} does not exist")
-        truth_file = truth_path.open("w", newline="")
-
     ctx = zmq.Context()
     try:
         sockets = open_sockets(ctx, config)
-    except zmq.ZMQError as exc:
+    except EndpointError as exc:
         ctx.term()
-        if truth_file is not None:
-            truth_file.close()
-        raise UserError(f"endpoint: cannot bind or connect ({exc})") from None
+        raise UserError(f"{ENDPOINT_FLAGS[exc.field]} {exc}") from None
 
-    stop = stop_on_signals()
+    # Only now, with every socket bound, may an old truth log be replaced.
+    truth_file, truth = None, None
     try:
-        bench = LiveBench(
-            config=config,
-            stream=stream,
-            drift=drift,
-            sockets=sockets,
-            truth=None if truth_file is None else TruthLog(truth_file),
-        )
-        bench.run(stop)
+        if truth_path is not None:
+            truth_file, truth = _open_truth_log(truth_path)
+        # after the checks above, so that bad input gets its one line and nothing else
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        bench = LiveBench(config=config, stream=stream, drift=drift, sockets=sockets, truth=truth)
+        bench.run(stop_on_signals())
     finally:
         sockets.close()
         ctx.term()
