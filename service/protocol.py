@@ -91,7 +91,10 @@ def _unpack_map(raw: bytes, what: str) -> dict[str, Any]:
     try:
         obj = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
-        raise ProtocolError("header", f"{what} is not MessagePack ({type(exc).__name__})") from exc
+        detail = str(exc).splitlines()[0][:120] if str(exc) else ""
+        # e.g. "int is not allowed for map key": valid MessagePack, but not the protocol's
+        why = f"{type(exc).__name__}: {detail}" if detail else type(exc).__name__
+        raise ProtocolError("header", f"{what} is not valid protocol MessagePack ({why})") from exc
     if not isinstance(obj, dict):
         raise ProtocolError("header", f"{what} is a MessagePack {type(obj).__name__}, not a map")
     return obj

@@ -35,6 +35,13 @@ from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M, sodium_altitude_m, sodium
 _S_PER_HOUR = 3600.0
 _M_PER_KM = 1e3
 
+# Where any drift keeps the layer, m: the 80-100 km that --drift-start-km
+# allows. The random walk reflects at these limits and a ramp holds at them;
+# a profile value outside them is a typing error (a profile in m, not km), and
+# near 0 km the focus becomes infinite.
+LAYER_MIN_M = 80.0 * _M_PER_KM
+LAYER_MAX_M = 100.0 * _M_PER_KM
+
 
 class DriftKind(StrEnum):
     """The drift models."""
@@ -93,13 +100,18 @@ class ConstantDrift:
 
 @dataclass(frozen=True)
 class RampDrift:
-    """The altitude changes linearly with time."""
+    """The altitude changes linearly with time, and holds at the layer's limits.
+
+    Without the hold a long run at a high time compression would walk the
+    layer out of the sky (and through 0 km, to an infinite focus).
+    """
 
     start_m: float
     rate_m_per_s: float
 
     def focus_nm(self, t_s: float) -> float:
-        return float(sodium_focus_nm(self.start_m + self.rate_m_per_s * t_s))
+        h = min(max(self.start_m + self.rate_m_per_s * t_s, LAYER_MIN_M), LAYER_MAX_M)
+        return float(sodium_focus_nm(h))
 
 
 class RandomWalkDrift:
@@ -128,7 +140,7 @@ class RandomWalkDrift:
         self._alt_m: list[float] = [start_m]
 
     def _extend(self, n: int) -> None:
-        lo_m, hi_m = 80.0 * _M_PER_KM, 100.0 * _M_PER_KM
+        lo_m, hi_m = LAYER_MIN_M, LAYER_MAX_M
         while len(self._alt_m) <= n:
             h = self._alt_m[-1]
             h += -self._restore * (h - self._start_m) + self._sigma_step_m * self._rng.normal()
@@ -147,13 +159,6 @@ class RandomWalkDrift:
 
     def focus_nm(self, t_s: float) -> float:
         return float(sodium_focus_nm(self.altitude_m(t_s)))
-
-
-# The altitudes a profile may hold, m: the 80-100 km that --drift-start-km
-# allows and the random walk is confined to. Outside it a value is a typing
-# error (a profile in m, not km), and near 0 km the focus becomes infinite.
-PROFILE_MIN_M = 80.0 * _M_PER_KM
-PROFILE_MAX_M = 100.0 * _M_PER_KM
 
 
 @dataclass(frozen=True)
@@ -180,7 +185,7 @@ class ProfileDrift:
 
 def _focus_limits_nm() -> tuple[float, float]:
     """Focus of the highest and of the lowest allowed profile altitude, nm RMS."""
-    return float(sodium_focus_nm(PROFILE_MAX_M)), float(sodium_focus_nm(PROFILE_MIN_M))
+    return float(sodium_focus_nm(LAYER_MAX_M)), float(sodium_focus_nm(LAYER_MIN_M))
 
 
 def _cell(row: dict[str, str | None], column: str, where: str) -> float:
@@ -216,7 +221,7 @@ def _profile_row(
             )
         return t, focus
     alt_km = _cell(row, "altitude_km", where)
-    if not PROFILE_MIN_M <= alt_km * _M_PER_KM <= PROFILE_MAX_M:  # km -> m at the file boundary
+    if not LAYER_MIN_M <= alt_km * _M_PER_KM <= LAYER_MAX_M:  # km -> m at the file boundary
         raise ValueError(f"{where}: altitude_km {alt_km:g} is outside 80..100 km")
     return t, float(sodium_focus_nm(alt_km * _M_PER_KM))
 

@@ -30,6 +30,14 @@ def test_ramp_moves_the_altitude_at_the_configured_rate() -> None:
     assert d.focus_nm(3600.0) == pytest.approx(float(sodium_focus_nm(89_000.0)), rel=1e-9)
     assert 500.0 < d.focus_nm(3600.0) < 560.0
     assert d.focus_nm(1800.0) == pytest.approx(float(sodium_focus_nm(89_500.0)), rel=1e-9)
+    # after 10 hours it would be at 80 km; from there on it holds at the layer's bottom
+    bottom = float(sodium_focus_nm(80_000.0))
+    assert d.focus_nm(10 * 3600.0) == pytest.approx(bottom, rel=1e-9)
+    assert d.focus_nm(1000 * 3600.0) == pytest.approx(bottom, rel=1e-9)
+    up = make_drift(
+        DriftConfig(kind=DriftKind.RAMP, start_km=99.0, rate_km_per_hour=20.0), rng=_rng()
+    )
+    assert up.focus_nm(1e6) == pytest.approx(float(sodium_focus_nm(100_000.0)), rel=1e-9)
 
 
 def test_random_walk_is_reproducible_and_diffuses_like_sqrt_time() -> None:
