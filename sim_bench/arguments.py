@@ -87,6 +87,7 @@ def resolve_scenario(
     magnitude: float | None = None,
     sampling: float | None = None,
     sodium_range_km: tuple[float, float] | None = None,
+    diversity_range_nm: tuple[float, float] | None = None,
 ) -> ScenarioConfig:
     """The scenario ``name`` with the command line's overrides (DatasetError names the flag)."""
     from sim_bench.scenarios import SCENARIOS, scenario
@@ -104,12 +105,19 @@ def resolve_scenario(
                 f"--sodium-range-km must be LO HI with 70 <= LO < HI <= 110, got {lo_km} {hi_km}"
             )
         update["sodium_range_m"] = (lo_km * 1e3, hi_km * 1e3)  # km -> m at the boundary
+    if diversity_range_nm is not None:
+        lo_nm, hi_nm = diversity_range_nm
+        # beyond 1000 nm RMS the diversity would swamp the focus it is there to sign
+        if not (np.isfinite([lo_nm, hi_nm]).all() and 0.0 < lo_nm < hi_nm <= 1000.0):
+            raise DatasetError(
+                f"--diversity-range-nm must be LO HI with 0 < LO < HI <= 1000, got {lo_nm} {hi_nm}"
+            )
+        update["diversity_range_nm"] = (float(lo_nm), float(hi_nm))
+    flags = {"sodium_range_m": "--sodium-range-km", "diversity_range_nm": "--diversity-range-nm"}
     try:
         return type(config).model_validate({**config.model_dump(), **update})
     except ValidationError as exc:
-        raise DatasetError(
-            _validation_message(exc, {"sodium_range_m": "--sodium-range-km"})
-        ) from None
+        raise DatasetError(_validation_message(exc, flags)) from None
 
 
 def resolve_ramp(

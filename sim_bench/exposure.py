@@ -257,6 +257,12 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
         raise ValueError(f"batch_index and seed must be >= 0, got {batch_index}, {seed}")
     cam = config.camera
     ss_loop, ss_sodium, ss_obj, ss_bg = np.random.SeedSequence([seed, batch_index]).spawn(4)
+    if config.diversity_range_nm is not None:
+        # a stream of its own, so that the other draws stay those of a fixed diversity
+        ss_div = np.random.SeedSequence([seed, batch_index, 1])
+        lo_nm, hi_nm = config.diversity_range_nm
+        drawn_nm = float(np.random.default_rng(ss_div).uniform(lo_nm, hi_nm))
+        cam = cam.model_copy(update={"diversity_nm": drawn_nm})
     pupil = shared_pupil(config.pupil_px)
     renderer = ExposureRenderer(camera=cam, pupil=pupil)
     source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
@@ -285,6 +291,8 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
         "STEP": step.astype(np.int64),
         "TIME": step * config.loop_dt_s,
     }
+    if config.diversity_range_nm is not None:
+        table["DIVERSNM"] = np.full(n_exp, cam.diversity_nm)  # this batch's draw, nm RMS
     header = object_header(cam, SCENARIO=config.name)
     return BatchResult(frames=frames, backgrounds=backgrounds, table=table, header=header)
 

@@ -190,6 +190,11 @@ class ScenarioConfig(BaseModel):
         Sodium altitudes drawn per exposure, m: conventions.md's 88-92 km.
         A wider range gives training labels beyond the sodium range
         (87.28-92.90 km is -1500..+1500 nm).
+    diversity_range_nm
+        None: every batch has the camera's ``diversity_nm``. (lo, hi): each
+        batch draws its diversity uniformly from it, nm RMS, so that a model
+        learns to read frames whose diversity, in its own waves, differs
+        (another band's camera: 200 nm in K is 152 nm in H waves).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -205,6 +210,7 @@ class ScenarioConfig(BaseModel):
     ao: AOLoopConfig = Field(default_factory=AOLoopConfig)
     residual: Literal["aoloop", "none"] = "aoloop"
     sodium_range_m: tuple[float, float] = (SODIUM_MIN_M, SODIUM_MAX_M)
+    diversity_range_nm: tuple[float, float] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> ScenarioConfig:
@@ -213,6 +219,12 @@ class ScenarioConfig(BaseModel):
             raise ValueError(
                 f"sodium_range_m must be (lo, hi) with 0 < lo < hi, got {lo_m}, {hi_m}"
             )
+        if self.diversity_range_nm is not None:
+            lo_nm, hi_nm = self.diversity_range_nm
+            if not (math.isfinite(lo_nm) and math.isfinite(hi_nm) and 0.0 < lo_nm < hi_nm):
+                raise ValueError(
+                    f"diversity_range_nm must be (lo, hi) with 0 < lo < hi, got {lo_nm}, {hi_nm}"
+                )
         kept = self.steps_per_batch - self.discard_steps
         if kept < self.camera.steps_per_exposure:
             raise ValueError(

@@ -36,6 +36,10 @@ BAD_GENERATE = [
     (["--scenario", "S4", "--sodium-range-km", "92", "88"], "--sodium-range-km"),
     (["--scenario", "S4", "--sodium-range-km", "10", "92"], "--sodium-range-km"),
     (["--scenario", "S4", "--sodium-range-km", "nan", "92"], "--sodium-range-km"),
+    (["--scenario", "S4", "--diversity-range-nm", "230", "130"], "--diversity-range-nm"),
+    (["--scenario", "S4", "--diversity-range-nm", "0", "130"], "--diversity-range-nm"),
+    (["--scenario", "S4", "--diversity-range-nm", "nan", "130"], "--diversity-range-nm"),
+    (["--scenario", "S4", "--diversity-range-nm", "100", "5000"], "--diversity-range-nm"),
 ]
 BAD_RAMP = [
     (["--preset", "T9"], "--preset"),

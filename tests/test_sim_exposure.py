@@ -109,6 +109,28 @@ def test_astig_label_is_the_diversity_plus_the_residuals_own() -> None:
     assert astig.std() > 1.0 and abs(astig.mean() - 200.0) < 30.0
 
 
+def test_diversity_range_draws_one_diversity_per_batch() -> None:
+    fixed = _perfect("S4")
+    cfg = fixed.model_copy(update={"diversity_range_nm": (130.0, 230.0)})
+    a = simulate_batch(cfg, batch_index=3, seed=11)
+    b = simulate_batch(cfg, batch_index=4, seed=11)
+    d_a = a.table["DIVERSNM"]
+    assert np.all(d_a == d_a[0]) and 130.0 <= d_a[0] <= 230.0
+    assert b.table["DIVERSNM"][0] != d_a[0]
+    # a perfect loop has no Z6 of its own: the label is the batch's diversity
+    np.testing.assert_allclose(a.table["ASTIGNM"], d_a, atol=1e-6)
+    # the other draws are those of the fixed-diversity batch; only the optics differ
+    ref = simulate_batch(fixed, batch_index=3, seed=11)
+    assert "DIVERSNM" not in ref.table
+    np.testing.assert_array_equal(a.table["FOCUSNM"], ref.table["FOCUSNM"])
+    assert not np.array_equal(a.frames, ref.frames)
+    # and the same diversity as a fixed camera gives the same frames
+    same = fixed.model_copy(
+        update={"camera": fixed.camera.model_copy(update={"diversity_nm": float(d_a[0])})}
+    )
+    np.testing.assert_array_equal(simulate_batch(same, batch_index=3, seed=11).frames, a.frames)
+
+
 def test_frames_hold_the_photometric_flux() -> None:
     # Noiseless: frame - bias, in e-, sums to photons * window fraction.
     cfg = _perfect("S3")

@@ -55,6 +55,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "focus labels over -1500..+1500 nm, beyond the sodium range"
         ),
     )
+    p.add_argument(
+        "--diversity-range-nm",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=None,
+        help=(
+            "draw each batch's diversity uniformly from LO..HI nm RMS instead of the "
+            "camera's 200 nm (the batch's value is in the DIVERSNM column)"
+        ),
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a different data set")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -75,6 +86,9 @@ def _run(args: argparse.Namespace) -> int:
             magnitude=args.magnitude,
             sampling=None if args.sampling is None else sampling_factor(args.sampling),
             sodium_range_km=tuple(args.sodium_range_km) if args.sodium_range_km else None,
+            diversity_range_nm=(
+                tuple(args.diversity_range_nm) if args.diversity_range_nm else None
+            ),
         )
         plan = dataset_plan(config, n_exposures=args.exposures, seed=args.seed)
         execution = execution_config(workers=args.workers, scheduler=args.scheduler)
