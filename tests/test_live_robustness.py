@@ -24,6 +24,7 @@ import pytest
 import zmq
 from pydantic import ValidationError
 from test_e2e_support import OracleStream, loopback
+from test_live_bench import _offset
 
 import sim_bench.live as live
 from service.protocol import (
@@ -32,11 +33,9 @@ from service.protocol import (
     ControlRequest,
     FrameHeader,
     FrameKind,
-    LoopState,
     OffsetMsg,
     decode_frame,
     decode_reply,
-    encode_offset,
     encode_request,
 )
 from service.sodium import sodium_focus_nm
@@ -58,27 +57,6 @@ REPO = Path(__file__).resolve().parents[1]
 ALTITUDE_M = 89_500.0
 SODIUM_NM = float(sodium_focus_nm(ALTITUDE_M))  # about 267 nm, constant
 GOOD_NM = 250.0
-
-
-def _offset(offset_nm: float, seq: int = 0) -> list[bytes]:
-    return encode_offset(
-        OffsetMsg(
-            seq=seq,
-            t=time.time(),
-            state=LoopState.CLOSED,
-            estimate_nm=0.0,
-            estimate_err_nm=1.0,
-            frames_used=10,
-            frames_rejected=0,
-            first_frame_seq=0,
-            last_frame_seq=9,
-            delta_nm=0.0,
-            offset_nm=offset_nm,
-            sodium_km=0.0,
-            guards=(),
-            model="abc",
-        )
-    )
 
 
 # ------------------------------------------------------------------- in-memory fakes
