@@ -44,10 +44,10 @@ bench: $(STAMP)
 DATA ?= data/model
 RUNS ?= runs
 model: $(STAMP)
-	$(VENV)/bin/sim-bench generate --scenario S4 --seed 1 --out $(DATA)/S4 --workers 2
+	$(VENV)/bin/sim-bench generate --scenario S4 --seed 52 --exposures 27000 --diversity-range-nm 130 230 --out $(DATA)/S4div --workers 2
 	$(VENV)/bin/model-export valid-ramp --scenario S4 --seed 7 --out $(DATA)/S4-validity
-	$(VENV)/bin/model-export train --scenario S4 --data $(DATA)/S4 --epochs 60 --seed 0 --out $(RUNS)/default-S4 --resume
-	$(VENV)/bin/model-export export --checkpoint $(RUNS)/default-S4/best.pt --data $(DATA)/S4 --ramp $(DATA)/S4-validity --out service/models/focus_default.onnx --time
+	$(VENV)/bin/model-export train --scenario S4 --data $(DATA)/S4div --epochs 40 --seed 0 --out $(RUNS)/default-S4div --resume
+	$(VENV)/bin/model-export export --checkpoint $(RUNS)/default-S4div/best.pt --data $(DATA)/S4div --ramp $(DATA)/S4-validity --out service/models/focus_default.onnx --time
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
