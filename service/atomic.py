@@ -13,7 +13,7 @@ them.
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Final
@@ -21,10 +21,22 @@ from typing import Final
 TMP_SUFFIX: Final = ".tmp"
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _create_temp(path: Path) -> Path:
+    """A new, empty, uniquely named temporary file beside ``path``.
+
+    Created with mode 0666, so the process's umask gives it the permissions of
+    a plain ``open()`` (mkstemp's 0600 would make every result private).
+    Reading the umask instead would mean setting it, which is process-wide and
+    races with the threads that write files (the daemon's state writer).
+    """
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}{TMP_SUFFIX}")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"no free temporary name beside {path}")
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -54,12 +66,8 @@ def write_atomic(path: Path, write: Callable[[Path], object], *, durable: bool =
     Path
         ``path``.
     """
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
-    tmp = Path(name)
+    tmp = _create_temp(path)
     try:
-        # mkstemp makes the file 0600; the result should be as readable as a plain open()'s
-        os.fchmod(fd, 0o666 & ~_umask())
-        os.close(fd)
         write(tmp)
         if durable:
             with tmp.open("rb") as f:

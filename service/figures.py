@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
+
+from service.atomic import write_atomic
 
 
 def save_figure_atomic(fig: Any, path: Path, *, dpi: int = 120) -> Path:
@@ -15,11 +16,10 @@ def save_figure_atomic(fig: Any, path: Path, *, dpi: int = 120) -> Path:
     """
     import matplotlib.pyplot as plt
 
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    # the temporary name ends in .tmp: the image format comes from the destination's
+    fmt = path.suffix.lstrip(".") or None
     try:
-        fig.savefig(tmp, dpi=dpi)
-        os.replace(tmp, path)
+        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
     return path

@@ -6,9 +6,6 @@ import argparse
 import math
 from typing import Final
 
-# A ramp of more steps is a typing error (say --step-nm 1e-9, which would
-# allocate terabytes): the default ramp has 61 steps, a fine 1 nm one 3,001.
-MAX_STEPS: Final = 10_000
 # RampConfig field -> flag, for pydantic's messages.
 RAMP_FLAGS: Final = {
     "start_nm": "--start-nm",
@@ -31,7 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stop-nm", type=float, default=1500.0, help="last focus, nm (>= 0)")
     p.add_argument(
         "--step-nm", type=float, default=50.0,
-        help=f"focus step, nm (> 0; at most {MAX_STEPS:,} steps from start to stop)",
+        # the cap is sim_bench.ramp.MAX_RAMP_STEPS (not imported: --help stays instant)
+        help="focus step, nm (> 0; at most 10,000 steps from start to stop)",
     )  # fmt: skip
     p.add_argument("--shots", type=int, default=10, help="exposures per step")
     p.add_argument("--seed", type=int, default=0)
@@ -40,8 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _check_ramp(start_nm: float, stop_nm: float, step_nm: float) -> None:
-    """Finite bounds around 0 and a positive step giving at most :data:`MAX_STEPS` steps."""
+    """Finite bounds around 0 and a positive step giving at most ``MAX_RAMP_STEPS`` steps."""
     from service.clitools import UserError
+    from sim_bench.ramp import MAX_RAMP_STEPS, ramp_step_count
 
     for flag, value in (("--start-nm", start_nm), ("--stop-nm", stop_nm), ("--step-nm", step_nm)):
         if not math.isfinite(value):
@@ -50,13 +49,12 @@ def _check_ramp(start_nm: float, stop_nm: float, step_nm: float) -> None:
         raise UserError(f"--start-nm {start_nm} .. --stop-nm {stop_nm} must contain 0")
     if not step_nm > 0:
         raise UserError(f"--step-nm must be > 0, got {step_nm}")
-    # the count of sim_bench.ramp.ramp_focus_values_nm, in floats: a tiny step
-    # makes the quotient inf, which floor() cannot turn into an int
-    n_steps = (stop_nm - start_nm) / step_nm + 1e-9 + 1
-    if not n_steps < MAX_STEPS + 1:
+    # counted as the ramp will be, before anything is built (a tiny step gives inf)
+    n_steps = ramp_step_count(start_nm, stop_nm, step_nm)
+    if n_steps > MAX_RAMP_STEPS:
         raise UserError(
             f"--step-nm {step_nm}: {start_nm} .. {stop_nm} nm would be {n_steps:.4g} steps "
-            f"(at most {MAX_STEPS:,})"
+            f"(at most {MAX_RAMP_STEPS:,})"
         )
 
 

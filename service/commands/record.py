@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from service.protocol import DEFAULT_FRAME_ENDPOINT
-
-if TYPE_CHECKING:
-    from service.record import Recorder
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,7 +41,6 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError, stop_on_signals
     from service.config import check_endpoint
-    from service.fitsfiles import FitsLayoutError
     from service.paths import output_dir_problem
     from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame
     from service.record import RecordConfig, Recorder
@@ -107,15 +104,12 @@ def _run(args: argparse.Namespace) -> int:
             except ProtocolError as exc:
                 invalid[exc.reason] = invalid.get(exc.reason, 0) + 1
                 continue
-            try:
+            with _write_errors(out):
                 recorder.add(header, pixels)
-            except FitsLayoutError as exc:
-                raise UserError(f"--out: {exc}") from None
-            except OSError as exc:  # e.g. the disk filled up: keep the files written so far
-                raise UserError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
     finally:
         try:
-            _flush(recorder, out)
+            with _write_errors(out):
+                recorder.flush()  # the partial cubes
         finally:
             sock.close(0)
             ctx.term()
@@ -128,14 +122,15 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _flush(recorder: Recorder, out: Path) -> None:
-    """Write the partial cubes; a failure is one line (the files already written stay)."""
+@contextlib.contextmanager
+def _write_errors(out: Path) -> Iterator[None]:
+    """Writing a cube fails in one line naming ``--out``; the files already written stay."""
     from service.clitools import UserError
     from service.fitsfiles import FitsLayoutError
 
     try:
-        recorder.flush()
+        yield
     except FitsLayoutError as exc:
         raise UserError(f"--out: {exc}") from None
-    except OSError as exc:
+    except OSError as exc:  # e.g. the disk filled up
         raise UserError(f"--out: cannot write in {out} ({exc.strerror or exc})") from None
