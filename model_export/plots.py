@@ -1,6 +1,7 @@
 """Figures as in the paper: predicted against true focus, and residuals.
 
-matplotlib with the Agg backend (no display); one PNG per figure.
+matplotlib with the Agg backend (no display); one PNG per figure, written
+atomically so an interrupted evaluation never leaves a truncated image.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+
+from service.figures import save_figure_atomic
 
 
 def _pyplot():  # type: ignore[no-untyped-def]
@@ -47,10 +50,7 @@ def plot_prediction(
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure_atomic(fig, Path(path), dpi=110)
 
 
 def plot_residuals(
@@ -67,7 +67,4 @@ def plot_residuals(
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure_atomic(fig, Path(path), dpi=110)
