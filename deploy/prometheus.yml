@@ -1,17 +1,20 @@
 # Prometheus scrape configuration for the focusloop daemon.
-# Merge into /etc/prometheus/prometheus.yml (or use as is for a local
-# Prometheus on the bench host). The daemon serves /metrics on
-# 127.0.0.1:9108 ([metrics] host/port in /etc/focusloop/focusloop.toml);
+# Merge the focusloop job into /etc/prometheus/prometheus.yml (or use the file
+# as is for a local Prometheus on the bench host). The daemon serves /metrics
+# on 127.0.0.1:9108 ([metrics] host/port in /etc/focusloop/focusloop.toml);
 # the systemd unit only allows loopback (IPAddressAllow=localhost), so
 # Prometheus runs on the bench host or scrapes through a local agent.
+# Check with: promtool check config prometheus.yml
 global:
-  scrape_interval: 5s      # the loop updates every few seconds; 5 s resolves them
   evaluation_interval: 15s
 
 scrape_configs:
   - job_name: focusloop
-    metrics_path: /metrics
+    # set on the job, not in global:, so that it holds when only the job is
+    # merged: the loop updates every few seconds and 5 s resolves them
+    scrape_interval: 5s
     scrape_timeout: 4s
+    metrics_path: /metrics
     static_configs:
       - targets: ["127.0.0.1:9108"]
         labels:

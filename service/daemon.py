@@ -36,6 +36,8 @@ from service.control import CommandRefusedError, ControlServer
 from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
 from service.frames import (
     BACKGROUND,
+    INFERENCE,
+    INTERNAL,
     SATURATED,
     FrameCriteria,
     check_header,
@@ -93,9 +95,6 @@ class _Item:
     reason: str | None
     index: int  # row in the batch's window stack, -1 if rejected
     resampling: Resampling | None = None  # model.resample: the frame camera's
-
-
-INTERNAL = "internal"  # rejection reason of a frame that tripped an unforeseen error
 
 
 @dataclass
@@ -354,8 +353,8 @@ class Daemon:
             self.log.error("inference_failed", error=first)
             for it in items:
                 if it.reason is None:
-                    it.reason = "inference"
-                    self._reject("inference")
+                    it.reason = INFERENCE
+                    self._reject(INFERENCE)
         elif result is not None:
             raw = result.raw_nm
             m.inference_latency.observe(result.duration_s)
@@ -818,8 +817,8 @@ def start(
 
     def cleanup() -> None:
         # The metrics server runs in a daemon thread and dies with the process;
-        # server.shutdown() would wait up to its 0.5 s poll interval, a quarter of
-        # the 2 s the stop may take.
+        # server.shutdown() would wait up to its 0.5 s poll interval, for nothing:
+        # the stop should be quick (the unit's TimeoutStopSec is 5 s).
         notifier.close()
         context.term()
 

@@ -4,16 +4,27 @@ The per-frame hot path only increments counters. The end-to-end latency of
 a micro-batch's frames goes into :class:`~service.histogram.BatchHistogram`
 in one array operation; the inference latency and the batch size are
 observed once per session call.
+
+Names follow the Prometheus conventions: counters end in ``_total`` (as
+written here and as exposed), durations are in seconds (``_seconds``), and
+focus values in nm RMS of optical path difference, Noll Z4 (``_nm``, the
+project's unit at every boundary; docs/operations.md says so next to the
+list of metrics).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, Final
 
 from prometheus_client import CollectorRegistry, Counter, Enum, Gauge, Histogram, Info
 
+from service.frames import CHECK_REASONS, DAEMON_REASONS
 from service.histogram import BatchHistogram
-from service.protocol import GUARDS, LoopState
+from service.protocol import DECODE_REASONS, GUARDS, LoopState
+
+# every label focusloop_frames_rejected_total can take (decode, checks, daemon)
+REJECT_REASONS: Final = tuple(dict.fromkeys((*DECODE_REASONS, *CHECK_REASONS, *DAEMON_REASONS)))
 
 # millisecond-scale buckets: a batch of 32 windows runs in a few ms on 2 cores
 _LATENCY_BUCKETS_S: Final = (
@@ -41,19 +52,19 @@ class Metrics:
     def __init__(self, registry: CollectorRegistry) -> None:
         self.registry = registry
         self.frames_received = Counter(
-            "focusloop_frames_received", "Frame messages received", registry=registry
+            "focusloop_frames_received_total", "Frame messages received", registry=registry
         )
         self.frames_rejected = Counter(
-            "focusloop_frames_rejected",
+            "focusloop_frames_rejected_total",
             "Frames rejected, by reason",
             ["reason"],
             registry=registry,
         )
         self.frames_lost = Counter(
-            "focusloop_frames_lost", "Frames lost (sequence gaps)", registry=registry
+            "focusloop_frames_lost_total", "Frames lost (sequence gaps)", registry=registry
         )
         self.source_resets = Counter(
-            "focusloop_source_resets", "Frame sequence went backwards", registry=registry
+            "focusloop_source_resets_total", "Frame sequence went backwards", registry=registry
         )
         self.inference_latency = Histogram(
             "focusloop_inference_latency_seconds",
@@ -74,8 +85,12 @@ class Metrics:
             registry=registry,
         )
         self.estimate_nm = Gauge(
-            "focusloop_estimate_nm", "Last guarded focus estimate, nm RMS", registry=registry
+            "focusloop_estimate_nm",
+            "Last guarded focus estimate, nm RMS (NaN before the first)",
+            registry=registry,
         )
+        # 0 nm would read as a frame in perfect focus: no estimate yet is NaN
+        self.estimate_nm.set(math.nan)
         self.offset_nm = Gauge(
             "focusloop_offset_nm", "Accumulated focus offset, nm RMS", registry=registry
         )
@@ -86,13 +101,18 @@ class Metrics:
             registry=registry,
         )
         self.guard_actions = Counter(
-            "focusloop_guard_actions", "Guard actions, by guard", ["guard"], registry=registry
+            "focusloop_guard_actions_total", "Guard actions, by guard", ["guard"], registry=registry
         )
         self.model_info = Info("focusloop_model", "The loaded model", registry=registry)
-        self.updates = Counter("focusloop_updates", "Loop updates published", registry=registry)
-        # pre-create labelled series so dashboards see zeros instead of gaps
+        self.updates = Counter(
+            "focusloop_updates_total", "Loop updates published", registry=registry
+        )
+        # pre-create labelled series so dashboards see zeros instead of gaps,
+        # and increase() counts a reason's first rejection
         for g in GUARDS:
             self.guard_actions.labels(guard=g)
+        for r in REJECT_REASONS:
+            self.frames_rejected.labels(reason=r)
 
     def set_model(self, **labels: Any) -> None:
         """Publish the model's identity as ``focusloop_model_info{...} 1``."""

@@ -46,6 +46,24 @@ GUARDS: Final[tuple[str, ...]] = (
     "stale",
 )
 
+# The reasons decode_frame gives a bad frame (ProtocolError.reason): with the
+# checks' (service.frames) the labels of focusloop_frames_rejected_total.
+DECODE_REASONS: Final[tuple[str, ...]] = (
+    "parts",
+    "topic",
+    "header",
+    "missing",
+    "type",
+    "version",
+    "value",
+    "shape",
+    "dtype",
+    "kind",
+    "band",
+    "size",
+    "nonfinite",
+)
+
 
 class FrameKind(StrEnum):
     """What a frame shows: the star, or a background (dark/sky) without it."""

@@ -1,4 +1,9 @@
-"""The deployment files: systemd unit, example config, Prometheus and Grafana."""
+"""The deployment files: systemd unit, example config, Prometheus and Grafana.
+
+The dashboard's queries and the alerts of docs/operations.md are checked
+against the ``/metrics`` of a daemon started from ``deploy/focusloop.toml``
+(fixture ``shipped_run``), not against the source.
+"""
 
 from __future__ import annotations
 
@@ -7,20 +12,28 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
+import urllib.request
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
-from prometheus_client import CollectorRegistry
+from prometheus_client.parser import text_string_to_metric_families
+from test_daemon_support import Bench, DaemonProcess, Endpoints, star_frame
 
 from service.config import DaemonConfig, load_config
-from service.metrics import Metrics
+from service.loopback import free_endpoint, free_port
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 UNIT = DEPLOY / "focusloop.service"
+DOCS = DEPLOY.parent / "docs"
 INSTALLED_CLI = "/opt/focusloop/.venv/bin/focusloop"
+INSTALLED_CONFIG = "/etc/focusloop/focusloop.toml"
+JOB = "focusloop"  # the scrape job of deploy/prometheus.yml
+SCRAPE_TIMES = ("scrape_interval", "scrape_timeout")
 
 
 def unit_directives() -> dict[str, list[str]]:
@@ -75,8 +88,17 @@ def test_unit_is_a_hardened_notify_service() -> None:
     }
     for key, value in expected.items():
         assert d.get(key) == [value], key
-    assert d["ExecStart"] == [f"{INSTALLED_CLI} serve --config /etc/focusloop/focusloop.toml"]
+    assert d["ExecStart"] == [f"{INSTALLED_CLI} serve --config {INSTALLED_CONFIG}"]
+    # the pre-start check reads the same file the daemon will
+    assert d["ExecStartPre"] == [f"{INSTALLED_CLI} check-config {INSTALLED_CONFIG}"]
+    assert d["KillSignal"] == ["SIGTERM"]  # what serve handles (service/commands/serve.py)
     assert "WatchdogSec" in d and "RestartSec" in d
+
+
+def unit_seconds(key: str) -> float:
+    """A ``...Sec=`` value of the unit in seconds (the forms the unit uses: ``5s``, ``5``)."""
+    (value,) = unit_directives()[key]
+    return float(value.removesuffix("s"))
 
 
 def _fields(model: Any, prefix: str = "") -> Iterator[str]:
@@ -91,8 +113,14 @@ def _fields(model: Any, prefix: str = "") -> Iterator[str]:
 def test_example_config_is_valid_and_complete() -> None:
     path = DEPLOY / "focusloop.toml"
     cfg = load_config(path)
-    # the state file lives in the unit's StateDirectory
-    assert cfg.state.path == Path("/var/lib/focusloop/state.json")
+    # the state file lives in the unit's StateDirectory, the only place it may write
+    (state_dir,) = unit_directives()["StateDirectory"]
+    assert cfg.state.path == Path("/var/lib") / state_dir / "state.json"
+    # every socket is on loopback as shipped
+    ep = cfg.endpoints
+    for endpoint in (ep.frames, ep.publish, ep.control):
+        assert endpoint.startswith("tcp://127.0.0.1:"), endpoint
+    assert cfg.metrics.host == "127.0.0.1"
     text = path.read_text()
     present = set()
     for section, body in tomllib.loads(text).items():
@@ -113,49 +141,211 @@ def test_example_config_is_valid_and_complete() -> None:
                 assert example[section][key] == value, f"{section}.{key}"
 
 
-def test_prometheus_scrapes_the_metrics_port() -> None:
+def prometheus_job() -> dict[str, Any]:
+    """The ``focusloop`` scrape job of ``deploy/prometheus.yml``."""
     yaml = pytest.importorskip("yaml")
     conf = yaml.safe_load((DEPLOY / "prometheus.yml").read_text())
     jobs = {j["job_name"]: j for j in conf["scrape_configs"]}
-    targets = [t for sc in jobs["focusloop"]["static_configs"] for t in sc["targets"]]
+    job: dict[str, Any] = jobs[JOB]
+    return job
+
+
+def test_prometheus_scrapes_the_metrics_port() -> None:
+    job = prometheus_job()
+    targets = [t for sc in job["static_configs"] for t in sc["targets"]]
     m = DaemonConfig().metrics
     assert targets == [f"{m.host}:{m.port}"]
+    # on the job itself, so that merging only the job into a site's file keeps it
+    interval, timeout = (float(job[k].removesuffix("s")) for k in SCRAPE_TIMES)
+    assert timeout < interval
 
 
-def registered_names() -> set[str]:
-    """Every sample name the daemon's metrics can expose."""
-    suffixes = {
-        "counter": ("_total", "_created"),
-        "histogram": ("_bucket", "_count", "_sum", "_created"),
-        "gauge": ("",),
-        "info": ("_info",),
-        "stateset": ("",),
+# ------------------------------------------------------------ the running daemon
+
+
+@dataclass(frozen=True)
+class Scrape:
+    """What a daemon's ``/metrics`` exported."""
+
+    #: sample name -> (its family's type, every label name seen on it)
+    samples: dict[str, tuple[str, frozenset[str]]]
+    #: exposition names (counters with ``_total``), ``_created`` series left out
+    families: frozenset[str]
+
+    @classmethod
+    def parse(cls, text: str) -> Scrape:
+        samples: dict[str, tuple[str, set[str]]] = {}
+        families: set[str] = set()
+        for fam in text_string_to_metric_families(text):
+            if fam.name.endswith("_created"):
+                continue
+            families.add(fam.name + ("_total" if fam.type == "counter" else ""))
+            for smp in fam.samples:
+                samples.setdefault(smp.name, (fam.type, set()))[1].update(smp.labels)
+        return cls({k: (t, frozenset(v)) for k, (t, v) in samples.items()}, frozenset(families))
+
+
+@dataclass(frozen=True)
+class ShippedRun:
+    """The daemon started from ``deploy/focusloop.toml`` as the unit starts it."""
+
+    scrape: Scrape
+    stop_rc: int
+    stop_s: float
+    state_file: Path
+    log: str
+
+
+_OBSERVED = (
+    "focusloop_updates_total",
+    'focusloop_frames_rejected_total{reason="band"}',
+    "focusloop_inference_latency_seconds_count",
+    "focusloop_end_to_end_latency_seconds_count",
+)
+
+
+def _metric_text(port: int) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=3) as r:
+        text: str = r.read().decode()
+    return text
+
+
+@pytest.fixture(scope="module")
+def shipped_run(tiny_model: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ShippedRun]:
+    """``focusloop serve --config deploy/focusloop.toml``: frames in, a scrape, SIGTERM.
+
+    Only what a drop-in would change on a host without the bench-host layout
+    comes from the environment: the model, the state file and free ports.
+    """
+    tmp = tmp_path_factory.mktemp("shipped")
+    ep = Endpoints(free_endpoint(), free_endpoint(), free_endpoint(), free_port())
+    state_file = tmp / "state.json"
+    env = {
+        "FOCUSLOOP_MODEL__PATH": str(tiny_model.path),
+        "FOCUSLOOP_STATE__PATH": str(state_file),
+        "FOCUSLOOP_ENDPOINTS__FRAMES": ep.frames,
+        "FOCUSLOOP_ENDPOINTS__PUBLISH": ep.publish,
+        "FOCUSLOOP_ENDPOINTS__CONTROL": ep.control,
+        "FOCUSLOOP_METRICS__PORT": str(ep.metrics_port),
     }
-    names: set[str] = set()
-    for family in Metrics(CollectorRegistry()).registry.collect():
-        names |= {family.name + s for s in suffixes.get(family.type, ("",))}
-        names |= {s.name for s in family.samples}
-    return names
+    proc = DaemonProcess(DEPLOY / "focusloop.toml", tmp / "daemon.log", env=env).start()
+    bench = Bench(ep)
+    try:
+        bench.wait_ready(proc)  # wrong-band frames until one estimate: rejections
+        # one window of the shipped frames_per_update, and a few more
+        for _ in range(DaemonConfig().loop.frames_per_update + 5):
+            bench.send(star_frame(5000.0))
+        # until the window's update and the histograms are in (the names are there before)
+        deadline = time.monotonic() + 20
+        text = _metric_text(ep.metrics_port)
+        while not all(re.search(rf"^{re.escape(s)} [1-9]", text, re.M) for s in _OBSERVED):
+            assert time.monotonic() < deadline, text[-3000:]
+            time.sleep(0.05)
+            text = _metric_text(ep.metrics_port)
+        rc, stop_s = proc.terminate(timeout=unit_seconds("TimeoutStopSec") + 5)
+        yield ShippedRun(Scrape.parse(text), rc, stop_s, state_file, proc.log_text())
+    finally:
+        bench.close()
+        proc.kill()
 
 
-def dashboard_queries(dash: dict[str, Any]) -> list[str]:
-    exprs = [t["expr"] for p in dash["panels"] for t in p.get("targets", [])]
+def dashboard() -> dict[str, Any]:
+    dash: dict[str, Any] = json.loads((DEPLOY / "grafana-dashboard.json").read_text())
+    return dash
+
+
+def dashboard_queries(dash: dict[str, Any]) -> list[tuple[str, str]]:
+    """``(expr, legendFormat)`` of every panel target and query variable."""
+    out = [
+        (t["expr"], t.get("legendFormat", "")) for p in dash["panels"] for t in p.get("targets", [])
+    ]
     for var in dash["templating"]["list"]:
         query = var.get("query")
         if isinstance(query, dict):
-            exprs.append(query["query"])
+            out.append((query["query"], ""))
         elif var["type"] == "query":
-            exprs.append(str(query))
-    return exprs
+            out.append((str(query), ""))
+    return out
 
 
-def test_dashboard_uses_only_registered_metrics() -> None:
-    dash = json.loads((DEPLOY / "grafana-dashboard.json").read_text())
-    names = registered_names()
-    used = {n for e in dashboard_queries(dash) for n in re.findall(r"\bfocusloop_\w+", e)}
-    assert used, "the dashboard queries no focusloop metric"
-    assert used <= names, f"not registered by service.metrics: {sorted(used - names)}"
-    # the brief's panels are all there
+def documented_alerts() -> list[str]:
+    """The expressions of the ```promql block in docs/operations.md (one a line)."""
+    text = (DOCS / "operations.md").read_text()
+    blocks = re.findall(r"^```promql\n(.*?)^```", text, re.M | re.S)
+    assert blocks, "docs/operations.md has no promql block of alerts"
+    lines = [ln.strip() for b in blocks for ln in b.splitlines()]
+    return [ln for ln in lines if ln and not ln.startswith("#")]
+
+
+def target_labels() -> set[str]:
+    """Labels Prometheus adds to every series of the job: instance, job, static labels."""
+    job = prometheus_job()
+    return {"instance", "job"} | {k for sc in job["static_configs"] for k in sc.get("labels", {})}
+
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_SELECTOR = re.compile(r"\b(focusloop_\w+)\s*(\{[^}]*\})?")
+_HIST_QUANTILE = re.compile(
+    r"histogram_quantile\(\s*[0-9.]+\s*,\s*sum\s+by\s*\(([^)]*)\)\s*\(\s*rate\(\s*(\w+)"
+)
+
+
+def promql_problems(expr: str, legend: str, scrape: Scrape, extra: set[str]) -> list[str]:
+    """What is wrong with one dashboard or alert query against a real scrape.
+
+    Metrics must be exported; label matchers, ``by (...)`` and legend labels
+    must exist on them (or be added by Prometheus, ``extra``); ``rate``/
+    ``increase`` only over counters and histogram series; ``histogram_quantile``
+    only over a histogram's ``_bucket`` rate summed ``by (le)``.
+    """
+    bare = _STRING.sub('""', expr)
+    problems: list[str] = []
+    labels: set[str] = set(extra)
+    for name, matchers in _SELECTOR.findall(bare):
+        if name not in scrape.samples:
+            problems.append(f"{name} is not exported")
+            continue
+        kind, have = scrape.samples[name]
+        labels |= have
+        for label in re.findall(r"(\w+)\s*(?:=~|!~|!=|=)", matchers):
+            if label not in have | extra:
+                problems.append(f"{name} has no label {label}")
+    for fn, name in re.findall(r"\b(rate|irate|increase)\(\s*(\w+)", bare):
+        kind, _ = scrape.samples.get(name, ("?", frozenset()))
+        counter = kind == "counter" and name.endswith("_total")
+        hist = kind == "histogram" and name.endswith(("_bucket", "_sum", "_count"))
+        if not (counter or hist):
+            problems.append(f"{fn}() over {name}, a {kind}")
+    quantiles = _HIST_QUANTILE.findall(bare)
+    if bare.count("histogram_quantile") != len(quantiles):
+        problems.append("histogram_quantile not over sum by (...) (rate(...))")
+    for by, name in quantiles:
+        kind, _ = scrape.samples.get(name, ("?", frozenset()))
+        if not (name.endswith("_bucket") and kind == "histogram"):
+            problems.append(f"histogram_quantile over {name}, not a histogram's _bucket")
+        if "le" not in {x.strip() for x in by.split(",")}:
+            problems.append(f"histogram_quantile of {name} not summed by le")
+    if bare.count("_bucket") != len(quantiles):
+        problems.append("a _bucket series outside histogram_quantile")
+    groups = [
+        x.strip() for g in re.findall(r"\b(?:by|without)\s*\(([^)]*)\)", bare) for x in g.split(",")
+    ]
+    for label in groups:
+        if label and label not in labels:
+            problems.append(f"grouping by {label}, which no series of the query has")
+    for label in re.findall(r"\{\{\s*(\w+)\s*\}\}", legend):
+        if label not in (set(groups) | extra if groups else labels):
+            problems.append(f"legend label {label} is not on the result")
+    return [f"{expr}: {p}" for p in problems]
+
+
+def test_dashboard_queries_match_the_daemons_metrics(shipped_run: ShippedRun) -> None:
+    scrape, extra = shipped_run.scrape, target_labels()
+    queries = dashboard_queries(dashboard())
+    problems = [p for e, legend in queries for p in promql_problems(e, legend, scrape, extra)]
+    assert not problems, "\n".join(problems)
+    used = {n for e, _ in queries for n in re.findall(r"\bfocusloop_\w+", e)}
+    # every panel the operators rely on is there
     for needed in (
         "focusloop_estimate_nm",
         "focusloop_offset_nm",
@@ -171,8 +361,66 @@ def test_dashboard_uses_only_registered_metrics() -> None:
         assert needed in used, needed
 
 
+def test_documented_alerts_match_the_daemons_metrics(shipped_run: ShippedRun) -> None:
+    scrape, extra = shipped_run.scrape, target_labels()
+    alerts = documented_alerts()
+    problems = [p for e in alerts for p in promql_problems(e, "", scrape, extra)]
+    assert not problems, "\n".join(problems)
+    # a job matcher names the job of deploy/prometheus.yml
+    for expr in alerts:
+        for job in re.findall(r'\bjob\s*=\s*"([^"]*)"', expr):
+            assert job == JOB, expr
+
+
+def test_documented_metrics_are_the_exported_ones(shipped_run: ShippedRun) -> None:
+    exported = shipped_run.scrape.families
+    assert {"focusloop_frames_rejected_total", "focusloop_model_info"} <= exported
+    for doc in ("operations.md", "daemon.md"):
+        text = (DOCS / doc).read_text()
+        start, end = ("## Metrics", "\n## ") if doc == "daemon.md" else ("Metrics (`", "\n\n")
+        assert start in text, f"docs/{doc} has no {start!r}"
+        para = text[text.index(start) :]
+        para = para[: para.find(end)]
+        listed = set(re.findall(r"`(focusloop_\w+)", para))
+        assert listed == exported, (doc, sorted(listed ^ exported))
+
+
+def test_shipped_daemon_stops_cleanly_on_sigterm(shipped_run: ShippedRun) -> None:
+    """What the unit expects: exit 0 (no restart) within TimeoutStopSec, state saved."""
+    assert shipped_run.stop_rc == 0, shipped_run.log[-2000:]
+    assert shipped_run.stop_s < unit_seconds("TimeoutStopSec")
+    state = json.loads(shipped_run.state_file.read_text())
+    assert {"offset_nm", "state", "update_seq"} <= state.keys()
+    assert '"event": "stopped"' in shipped_run.log
+
+
+def test_queries_and_config_pass_promtool(tmp_path: Path) -> None:
+    promtool = shutil.which("promtool")
+    if promtool is None:
+        pytest.skip("promtool (Prometheus) is not installed")
+    check = [promtool, "check", "config", str(DEPLOY / "prometheus.yml")]
+    proc = subprocess.run(check, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # Grafana's variables as Grafana would fill them in; label_values() is Grafana's own
+    grafana = {"$instance": ".*", "$__rate_interval": "1m", "$__range": "1h"}
+    exprs = []
+    for e, _ in dashboard_queries(dashboard()):
+        if not e.startswith("label_values("):
+            for var, value in grafana.items():
+                e = e.replace(var, value)
+            exprs.append(e)
+    rules = [{"record": f"focusloop_check_{i}", "expr": e} for i, e in enumerate(exprs)]
+    rules += [{"alert": f"FocusloopCheck{i}", "expr": e} for i, e in enumerate(documented_alerts())]
+    # JSON is YAML: no YAML writer needed
+    path = tmp_path / "rules.yml"
+    path.write_text(json.dumps({"groups": [{"name": "focusloop_checks", "rules": rules}]}))
+    check = [promtool, "check", "rules", str(path)]
+    proc = subprocess.run(check, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
 def test_dashboard_is_a_grafana_dashboard() -> None:
-    dash = json.loads((DEPLOY / "grafana-dashboard.json").read_text())
+    dash = dashboard()
     assert dash["schemaVersion"] >= 36
     variables = {v["name"]: v for v in dash["templating"]["list"]}
     assert variables["datasource"]["type"] == "datasource"
@@ -183,9 +431,6 @@ def test_dashboard_is_a_grafana_dashboard() -> None:
         assert p["datasource"]["uid"] == "${datasource}", p["title"]
         g = p["gridPos"]
         assert g["x"] >= 0 and g["x"] + g["w"] <= 24
-    for e in dashboard_queries(dash):
-        if "histogram_quantile" in e:
-            assert re.search(r"rate\(focusloop_\w+_bucket", e), e
 
 
 def test_onnxruntime_maps_no_writable_executable_memory(tmp_path: Path, tiny_model: Any) -> None:
