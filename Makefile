@@ -38,8 +38,9 @@ bench: $(STAMP)
 	$(VENV)/bin/sim-bench bench
 	$(VENV)/bin/focusloop bench --start-daemon
 
-# The shipped default model from scratch (docs/model-card.md): S4 data set,
-# validity ramp, 60 epochs on the CPU, export with the measured valid range.
+# The shipped default model from scratch (docs/model-card.md): an S4 data set
+# whose diversity is drawn per batch from 130-230 nm, the validity ramp, 40
+# epochs on the CPU, export with the measured valid range.
 # About 12 minutes on a 2-core machine; every step resumes if interrupted.
 DATA ?= data/model
 RUNS ?= runs

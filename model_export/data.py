@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -31,18 +32,44 @@ WINDOW_NYQUIST_PX = 48
 NYQUIST_LIMIT_ARCSEC = 0.03
 
 
-def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
-    """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
+def _manifest(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The parsed ``dataset.json`` or ``ramp.json`` of a directory (None: none, or unreadable)."""
     import json
 
     for name in MANIFEST_NAMES:
         path = Path(directory) / name
         if path.is_file():
             try:
-                seed = json.loads(path.read_text()).get("seed")
+                manifest = json.loads(path.read_text())
             except (OSError, ValueError):
                 return None
-            return int(seed) if isinstance(seed, int) else None
+            return manifest if isinstance(manifest, dict) else None
+    return None
+
+
+def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
+    """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
+    seed = (_manifest(directory) or {}).get("seed")
+    return int(seed) if isinstance(seed, int) else None
+
+
+# Noll index of the diversity the flip augmentation is valid for (Z6, cos 2 theta).
+FLIP_DIVERSITY_MODE = 6
+
+
+def manifest_diversity_mode(directory: str | os.PathLike[str]) -> int | None:
+    """Noll index of the phase-diversity mode of a ``sim-bench`` directory (None: not recorded).
+
+    Read from the camera of the manifest's scenario (``dataset.json``) or ramp
+    (``ramp.json``).
+    """
+    manifest = _manifest(directory) or {}
+    for key in ("scenario", "ramp"):
+        section = manifest.get(key)
+        camera = section.get("camera") if isinstance(section, dict) else None
+        mode = camera.get("diversity_mode") if isinstance(camera, dict) else None
+        if isinstance(mode, int):
+            return mode
     return None
 
 

@@ -10,6 +10,7 @@ training scenario's directory scores its test split only.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -174,8 +175,24 @@ def write_report(
     path = out / "report.json"
     write_atomic(out / "predictions.npz", lambda tmp: _savez(tmp, ev))
     # last and atomic: a report.json means the whole report is there
-    write_text_atomic(path, json.dumps(report, indent=2))
+    write_text_atomic(path, json.dumps(_finite_or_null(report), indent=2, allow_nan=False))
     return path
+
+
+def _finite_or_null(value: Any) -> Any:
+    """``value`` with every NaN or infinite float replaced by None.
+
+    R^2 and the slope are undefined when the truth does not vary (a one-step
+    ramp); standard JSON has no NaN, so the report says null there and stays
+    readable by every JSON parser.
+    """
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
 
 
 def _savez(path: Path, ev: Evaluation) -> None:

@@ -31,15 +31,27 @@ class ExportCheckError(RuntimeError):
 
 
 def git_revision(directory: str | os.PathLike[str] | None = None) -> str:
-    """``git rev-parse HEAD`` of ``directory`` (default: this package), 'unknown' if none."""
+    """``git rev-parse HEAD`` of ``directory`` (default: this package), 'unknown' if none.
+
+    ``-dirty`` is appended when tracked files differ from that commit, so a
+    model exported from uncommitted code does not claim a clean revision.
+    """
     where = Path(directory) if directory else Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
+    head = _git(where, "rev-parse", "HEAD")
+    if not head:
         return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+    changes = _git(where, "status", "--porcelain", "--untracked-files=no")
+    return f"{head}-dirty" if changes else head
+
+
+def _git(where: Path, *args: str) -> str | None:
+    """Stripped stdout of ``git args`` in ``where``; None if git fails or says nothing."""
+    try:
+        out = subprocess.run(["git", *args], cwd=where, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    text = out.stdout.strip()
+    return text if out.returncode == 0 and text else None
 
 
 def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: ModelMetadata) -> Path:
@@ -107,6 +119,7 @@ def check_export(
     windows: npt.NDArray[np.float32],
     *,
     rtol: float = 1e-4,
+    batch: int = 512,
 ) -> float:
     """Max relative difference between onnxruntime and torch on ``windows``.
 
@@ -115,9 +128,12 @@ def check_export(
     :class:`ExportCheckError` above ``rtol``.
     """
     model = model.eval()
-    with torch.no_grad():
-        ref = model(torch.from_numpy(np.ascontiguousarray(windows))).numpy().astype(np.float64)
-    got = predict_onnx(onnx_session(path), windows)
+    x = np.ascontiguousarray(windows, dtype=np.float32)
+    with torch.no_grad():  # in batches, as predict_onnx: a whole test split is thousands
+        ref = np.concatenate(
+            [model(torch.from_numpy(x[i : i + batch])).numpy() for i in range(0, len(x), batch)]
+        ).astype(np.float64)
+    got = predict_onnx(onnx_session(path), x)
     scale = max(float(np.max(np.abs(ref))), 1e-12)
     rel = float(np.max(np.abs(got - ref)) / scale)
     if not rel <= rtol:

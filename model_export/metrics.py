@@ -142,6 +142,9 @@ def monotonic_range(steps_nm: Array, mean_pred_nm: Array) -> tuple[float, float]
     # Start from the segment that contains 0 (the step at or just below 0).
     i0 = int(np.searchsorted(s, 0.0, side="right")) - 1
     i0 = min(max(i0, 0), s.size - 2)
+    if s[i0] == 0.0 and i0 > 0 and not m[i0 + 1] > m[i0] and m[i0] > m[i0 - 1]:
+        # 0 is a step: the segment that ends there contains 0 as well
+        i0 -= 1
     if not m[i0 + 1] > m[i0]:
         raise ValueError(
             f"the mean response does not increase between {s[i0]:.0f} and {s[i0 + 1]:.0f} nm"

@@ -20,10 +20,13 @@ import torch
 
 from model_export.augment import AugmentConfig
 from model_export.data import (
+    FLIP_DIVERSITY_MODE,
+    DataError,
     Dataset,
     SplitConfig,
     in_batches,
     load_dataset,
+    manifest_diversity_mode,
     manifest_seed,
     split_batches,
 )
@@ -64,6 +67,15 @@ def run_stage(
 ) -> Path:
     """Train one scenario; returns the path of the stage's ``best.pt``."""
     t0 = time.perf_counter()
+    augment_config = augment_config or AugmentConfig()
+    mode = manifest_diversity_mode(data_dir)
+    if augment_config.flips and mode is not None and mode != FLIP_DIVERSITY_MODE:
+        # x/y flips keep cos 2 theta but negate sin 2 theta (Z5) and most other
+        # astigmatism orientations: the flipped window would look like the opposite focus
+        raise DataError(
+            f"{data_dir}: its phase diversity is Z{mode}; the x/y flips keep the focus sign "
+            f"of a Z{FLIP_DIVERSITY_MODE} diversity only (train with --no-flips)"
+        )
     log(f"[{scenario}] loading {data_dir}")
     ds = load_dataset(data_dir, window_px=window_px)
     split = split_batches(ds.batch, split_config)
@@ -87,7 +99,7 @@ def run_stage(
     else:
         model = resnet18_focus(resnet_config)
     # The added noise follows each stage's data (0 for noiseless scenarios).
-    augment_config = (augment_config or AugmentConfig()).model_copy(
+    augment_config = augment_config.model_copy(
         update={
             "extra_read_noise_adu": extra_noise_fraction * ds.read_noise_adu,
             "read_noise_adu": ds.read_noise_adu,

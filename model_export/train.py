@@ -72,8 +72,22 @@ DATA_ENTRY_KEYS: tuple[str, ...] = (
 )
 
 
+# TrainConfig fields that ``--resume`` may change: how long the run goes on
+# and on how many threads; any other change would make the checkpoint's
+# recipe wrong for the epochs already run.
+RESUME_MAY_CHANGE: frozenset[str] = frozenset({"epochs", "patience", "threads"})
+# Keys of the last ``info["data"]`` entry that a resumed run must share: the
+# (seed, batch) keys of each split. Another split would move batches already
+# trained on, or used for model selection, into the test split.
+RESUME_SAME_DATA: tuple[str, ...] = ("train_keys", "val_keys", "test_keys")
+
+
 class CheckpointError(ValueError):
     """A file that is not a usable checkpoint of :func:`train` (one line, naming the file)."""
+
+
+class ResumeError(CheckpointError):
+    """A ``last.pt`` that the run asked to resume it did not make (:func:`resume_conflict`)."""
 
 
 class TrainConfig(BaseModel):
@@ -256,6 +270,68 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     return dict(ckpt)
 
 
+def _first_difference(had: Any, want: dict[str, Any], fields: list[str]) -> str | None:
+    """``"field had, not want"`` for the first of ``fields`` that differs, else None."""
+    had = had if isinstance(had, dict) else {}
+    for field in fields:
+        if had.get(field) != want.get(field):
+            return f"{field} {had.get(field)!r}, not {want.get(field)!r}"
+    return None
+
+
+def resume_conflict(
+    last: dict[str, Any],
+    *,
+    config: TrainConfig,
+    augment_config: AugmentConfig | None = None,
+    info: dict[str, Any] | None = None,
+) -> str | None:
+    """Why the checkpoint ``last`` cannot be resumed with these settings (None: it can).
+
+    Parameters
+    ----------
+    last
+        A checkpoint of :func:`train` (``last.pt``).
+    config
+        The resuming run's training configuration; only the fields in
+        :data:`RESUME_MAY_CHANGE` may differ.
+    augment_config
+        Its augmentation (must be the same), if known.
+    info
+        Its provenance (:func:`train`'s ``info``): the window, the split
+        configuration and every split's (seed, batch) keys must be the same,
+        if known.
+
+    Returns
+    -------
+    ``"<what> <had>, not <wanted>"`` naming the first difference, or None.
+    """
+    want = config.model_dump(mode="json")
+    fields = [f for f in want if f not in RESUME_MAY_CHANGE]
+    diff = _first_difference(last.get("train_config"), want, fields)
+    if diff is not None:
+        return f"train_config.{diff}"
+    if augment_config is not None:
+        want = augment_config.model_dump(mode="json")
+        diff = _first_difference(last.get("augment_config"), want, list(want))
+        if diff is not None:
+            return f"augment_config.{diff}"
+    if info is not None:
+        had_info = last.get("info", {})
+        diff = _first_difference(had_info, info, ["window_px"])
+        if diff is not None:
+            return f"info.{diff}"
+        want = info["split_config"]
+        diff = _first_difference(had_info.get("split_config"), want, list(want))
+        if diff is not None:
+            return f"info.split_config.{diff}"
+        had_data, want_data = had_info.get("data") or [{}], info["data"]
+        for key in RESUME_SAME_DATA:
+            if had_data[-1].get(key) != want_data[-1].get(key):
+                return f"another data set or batch split (info.data.{key} differs)"
+    return None
+
+
 def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") -> FocusResNet:
     """The network of a checkpoint, in eval mode.
 
@@ -324,6 +400,9 @@ def train(
             raise CheckpointError(
                 f"{run_dir / LAST}: made by a run with another network ({type(exc).__name__})"
             ) from None
+        conflict = resume_conflict(last, config=config, augment_config=augment_config, info=info)
+        if conflict is not None:
+            raise ResumeError(f"{run_dir / LAST}: cannot resume, it was made with {conflict}")
         start_epoch, history = int(last["epoch"]), list(last["history"])
         best_rmse, best_epoch = float(last["best_val_rmse_nm"]), int(last["best_epoch"])
         log(f"resuming {run_dir} after epoch {start_epoch}")
@@ -342,7 +421,12 @@ def train(
             "info": info,
         }
 
-    patience_left = config.patience
+    # Epochs without improvement so far count against the patience, as they
+    # would have in an uninterrupted run; a run that stopped early stays stopped.
+    patience_left = config.patience - (start_epoch - max(best_epoch, 0))
+    if config.patience and start_epoch > 0 and patience_left <= 0:
+        log(f"early stop: no better validation RMSE for {config.patience} epochs (before resuming)")
+        return load_checkpoint(run_dir / BEST)
     for epoch in range(start_epoch, config.epochs):
         t0 = time.perf_counter()
         # Per-epoch seeds: a resumed run draws the same shuffles and noise.

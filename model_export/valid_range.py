@@ -21,10 +21,36 @@ from model_export.train import predict
 
 
 def ramp_valid_range(
-    model: FocusResNet, ramp_dir: str | os.PathLike[str], *, window_px: int
+    model: FocusResNet,
+    ramp_dir: str | os.PathLike[str],
+    *,
+    window_px: int,
+    band: str,
+    pixscale_arcsec: float,
 ) -> tuple[float, float]:
-    """Monotonic interval (nm) of ``model``'s mean response over a ramp directory."""
+    """Monotonic interval (nm) of ``model``'s mean response over a ramp directory.
+
+    Parameters
+    ----------
+    model
+        The trained network.
+    ramp_dir
+        A ramp of the model's own camera (``model-export valid-ramp``).
+    window_px, band, pixscale_arcsec
+        The model's window and camera (its checkpoint's ``info``).
+
+    Raises
+    ------
+    DataError
+        The ramp was taken with another band or pixel scale: the model's
+        response to it says nothing about its valid range.
+    """
     ramp = load_dataset(ramp_dir, window_px=window_px)
+    if ramp.band != band or not np.isclose(ramp.pixscale_arcsec, pixscale_arcsec, rtol=1e-3):
+        raise DataError(
+            f"{ramp_dir}: a ramp in {ramp.band} at {ramp.pixscale_arcsec:.4f} arcsec/px, but the "
+            f"model is for {band} at {pixscale_arcsec:.4f} arcsec/px (use a ramp of its camera)"
+        )
     steps, means = step_means(np.round(ramp.focus_nm, 3), predict(model, ramp.windows)[:, 0])
     return monotonic_range(steps, means)
 

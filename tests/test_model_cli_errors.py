@@ -300,6 +300,42 @@ def test_train_resume_refuses_another_network(
     assert "--width 4" in line
 
 
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--split-seed", "3"], "--split-seed 0"),
+        (["--seed", "4"], "--seed 0"),
+        (["--lr", "0.01"], "--lr 0.003"),
+        (["--batch-size", "8"], "--batch-size 4"),
+        (["--loss", "mse"], "--loss huber"),
+        (["--no-flips"], "--no-flips False"),
+        (["--faint", "0.2"], "--faint 0.5"),
+    ],
+)
+def test_train_resume_refuses_another_split_or_recipe(
+    flags: list[str],
+    named: str,
+    run_dir: Path,
+    data: Path,
+    no_long_work: None,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # another --split-seed would move batches trained or selected on into the test split
+    argv = ["train", "--data", str(data), "--out", str(run_dir), "--resume", "--width", "4"]
+    argv += ["--batch-size", "4", *flags]
+    line = refused(argv, "--resume", run_dir, capsys)
+    assert named in line
+
+
+@pytest.mark.parametrize(("flags", "named"), [(["--window", "24"], "window_px 32, not 24")])
+def test_train_resume_refuses_another_window_once_the_data_are_read(
+    flags: list[str], named: str, run_dir: Path, data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["train", "--data", str(data), "--out", str(run_dir), "--resume", "--width", "4"]
+    line = refused([*argv, "--batch-size", "4", *flags], "--resume", run_dir, capsys)
+    assert named in line
+
+
 # ------------------------------------------------------------------- evaluate
 
 

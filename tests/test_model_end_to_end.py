@@ -109,6 +109,23 @@ def test_evaluate_ramp_one_estimate_per_step(run: dict[str, Path]) -> None:
     assert again["focus_scale"] == 1.0 and again["scores"] == report["scores"]
 
 
+def test_report_is_strict_json_where_a_score_is_undefined(run: dict[str, Path]) -> None:
+    # one ramp step: the truth does not vary, so R^2 and the slope are undefined
+    cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0)
+    ramp = write_ramp(run["root"] / "one_step", cfg, steps_nm=[150], shots=3, seed=4)
+    out = run["root"] / "one_step_report"
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(ramp), "--ramp"]
+    assert main([*args, "--out", str(out)]) == 0
+
+    def refuse(token: str) -> None:
+        raise AssertionError(f"report.json holds {token}, which is not JSON")
+
+    report = json.loads((out / "report.json").read_text(), parse_constant=refuse)
+    assert report["scores"]["n"] == 1
+    assert report["scores"]["r2"] is None and report["scores"]["slope"] is None
+    assert isinstance(report["scores"]["rmse_nm"], float)
+
+
 def test_bad_input_is_one_line_exit_2(
     run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -171,3 +188,80 @@ def test_astigmatism_output_end_to_end(tmp_path: Path) -> None:
     astig = report["astig_scores"]
     assert astig is not None and astig["n"] == report["scores"]["n"]
     assert np.isfinite(astig["rmse_nm"]) and astig["rmse_nm"] > 0
+
+
+def test_export_checks_onnxruntime_on_the_whole_test_split(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import model_export.export as export_module
+
+    # 3 batches of 520: the test split is one batch, more than a 512-window sample
+    cfg = SyntheticConfig(frame_px=34, photons=3e4, read_noise_e=5.0, static_rms_nm=0.0)
+    data = write_dataset(tmp_path / "data", cfg, n_batches=3, per_batch=520, seed=3)
+    rundir = tmp_path / "run"
+    args = ["train", "--data", str(data), "--out", str(rundir), "--epochs", "1"]
+    assert main([*args, "--width", "4", "--threads", "1", "--batch-size", "260"]) == 0
+    seen: list[int] = []
+    real = export_module.check_export
+
+    def spy(model: object, path: Path, windows: np.ndarray, **kw: object) -> float:
+        seen.append(len(windows))
+        return real(model, path, windows, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(export_module, "check_export", spy)
+    out = tmp_path / "m.onnx"
+    args = ["export", "--checkpoint", str(rundir / "best.pt"), "--data", str(data)]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(out)]) == 0
+    assert "test split (520 exposures)" in capsys.readouterr().out
+    assert seen == [520]
+
+
+def test_valid_range_is_measured_on_a_ramp_of_the_model_camera(
+    run: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import model_export.valid_range as vr
+    from model_export.data import DataError
+
+    ckpt = load_checkpoint(run["run"] / "best.pt")
+    info = ckpt["info"]
+    ramp = load_dataset(run["ramp"], window_px=32)
+    # a response that folds back above +200 nm (steps -400 .. 400 by 200)
+    response = np.where(ramp.focus_nm <= 200.0, ramp.focus_nm, 400.0 - ramp.focus_nm)
+    monkeypatch.setattr(vr, "predict", lambda _model, _windows: response[:, None])
+    model = model_from_checkpoint(ckpt)
+    camera = {"band": info["band"], "pixscale_arcsec": info["pixscale_arcsec"]}
+    assert vr.ramp_valid_range(model, run["ramp"], window_px=32, **camera) == (-400.0, 200.0)
+    with pytest.raises(DataError, match="arcsec/px"):
+        vr.ramp_valid_range(model, run["ramp"], window_px=32, band="K", pixscale_arcsec=0.05)
+
+
+def test_export_refuses_a_ramp_of_another_camera(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a Nyquist (15.6 mas) ramp for a model of 1/3-Nyquist (46.8 mas) pixels
+    cfg = SyntheticConfig(frame_px=36, bin_factor=1, photons=3e4, read_noise_e=5.0)
+    ramp = write_ramp(tmp_path / "ramp", cfg, steps_nm=[-400, 0, 400], shots=2, seed=2)
+    out = tmp_path / "m.onnx"
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--ramp", str(ramp)]
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("model-export: error: --ramp") and "arcsec/px" in err
+    assert len(err.splitlines()) == 1
+    assert not out.exists() and list(tmp_path.iterdir()) == [ramp]
+
+
+def test_export_of_a_constant_focus_test_split_is_readable(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # every label 300 nm: R^2 and slope of the test split are undefined (NaN)
+    cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0, focus_range_nm=(300, 300))
+    data = write_dataset(tmp_path / "data", cfg, n_batches=3, per_batch=4, seed=4)
+    rundir = tmp_path / "run"
+    args = ["train", "--data", str(data), "--out", str(rundir), "--epochs", "1"]
+    assert main([*args, "--width", "4", "--threads", "1", "--batch-size", "4"]) == 0
+    out = tmp_path / "m.onnx"
+    args = ["export", "--checkpoint", str(rundir / "best.pt"), "--data", str(data)]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(out)]) == 0
+    meta = read_metadata(ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]))
+    assert "test_r2" not in meta.metrics and "test_slope" not in meta.metrics
+    assert np.isfinite(meta.metrics["test_rmse_nm"])

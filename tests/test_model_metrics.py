@@ -80,3 +80,47 @@ def test_robust_scores_see_through_a_few_gross_errors() -> None:
     assert s.gross_error_fraction == pytest.approx(0.03)
     assert s.median_abs_error_nm == pytest.approx(5.0)
     assert s.rmse_nm > 100.0
+
+
+def test_monotonic_range_of_a_response_monotonic_everywhere_is_the_whole_ramp() -> None:
+    s = np.arange(-1500.0, 1501.0, 50.0)
+    assert monotonic_range(s, 0.5 * s + 3.0) == (-1500.0, 1500.0)
+
+
+def test_monotonic_range_of_a_flat_response_raises() -> None:
+    s = np.arange(-500.0, 501.0, 100.0)
+    with pytest.raises(ValueError, match="does not increase"):
+        monotonic_range(s, np.full(s.shape, 7.0))
+
+
+def test_monotonic_range_non_monotonic_at_one_end() -> None:
+    s = np.arange(-1000.0, 1001.0, 100.0)
+    m = s.copy()
+    m[:3] = [-500.0, -700.0, -800.0]  # folds back below -800 nm only
+    assert monotonic_range(s, m) == (-800.0, 1000.0)
+    m = s.copy()
+    m[-2:] = [800.0, 700.0]  # and at the top end only
+    assert monotonic_range(s, m) == (-1000.0, 800.0)
+
+
+def test_monotonic_range_ending_at_a_zero_step_contains_zero() -> None:
+    # 0 is a step; the response increases up to it and is flat just above: the
+    # interval -300 .. 0 nm contains 0 and is strictly increasing
+    s = np.arange(-300.0, 301.0, 100.0)
+    m = np.array([-300.0, -200.0, -100.0, 0.0, 0.0, 100.0, 200.0])
+    assert monotonic_range(s, m) == (-300.0, 0.0)
+    # and the symmetric case, a response that only starts increasing at 0
+    m = np.array([0.0, 0.0, 0.0, 0.0, 100.0, 200.0, 300.0])
+    assert monotonic_range(s, m) == (0.0, 300.0)
+
+
+def test_slope_ignores_an_offset_and_mean_removal_keeps_it() -> None:
+    t = np.linspace(-500.0, 500.0, 21)
+    p = 0.8 * t + 40.0
+    s = score(t, p)
+    assert s.slope == pytest.approx(0.8)
+    assert s.bias_nm == pytest.approx(40.0)
+    # mean removed: residual 0.2 t only -> SS_res / SS_tot = 0.04
+    assert s.r2_mean_removed == pytest.approx(1.0 - 0.04)
+    assert s.rmse_mean_removed_nm == pytest.approx(0.2 * np.sqrt(np.mean(t**2)))
+    assert s.r2 == pytest.approx(1.0 - np.sum((p - t) ** 2) / np.sum(t**2))

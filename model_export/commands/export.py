@@ -125,6 +125,8 @@ def _trained(
     args: argparse.Namespace, rev: str
 ) -> tuple[FocusResNet, ModelMetadata, npt.NDArray[np.float32] | None]:
     """The checkpoint's network, its metadata and (with ``--data``) real check windows."""
+    import math
+
     from pydantic import ValidationError
 
     from model_export.commands.checks import read_checkpoint, validation_message
@@ -145,16 +147,24 @@ def _trained(
             test = test_split(ckpt, args.data)
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--data: {exc}") from None
-        check_windows = test.windows[:512]
+        check_windows = test.windows  # the export check runs on the whole test split
         s = score(test.focus_nm, predict(model, test.windows)[:, 0])
-        metrics = {f"test_{k}": v for k, v in s.as_dict().items()}
+        # R^2 and slope are NaN for a constant truth: JSON metadata cannot hold
+        # NaN (it would be read back as null, and the daemon refuse the model)
+        metrics = {f"test_{k}": v for k, v in s.as_dict().items() if math.isfinite(v)}
         print(
             f"test split ({s.n} exposures): R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  "
             f"bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}"
         )
     if args.ramp is not None:
         try:
-            valid = ramp_valid_range(model, args.ramp, window_px=window_px)
+            valid = ramp_valid_range(
+                model,
+                args.ramp,
+                window_px=window_px,
+                band=str(ckpt["info"]["band"]),
+                pixscale_arcsec=float(ckpt["info"]["pixscale_arcsec"]),
+            )
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--ramp: {exc}") from None
         source = f"ramp {args.ramp}"

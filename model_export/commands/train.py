@@ -174,19 +174,26 @@ def _configs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _check_run_dirs(
-    args: argparse.Namespace, stages: list[tuple[str, Path]], resnet: BaseModel
+    args: argparse.Namespace, stages: list[tuple[str, Path]], configs: dict[str, BaseModel]
 ) -> None:
     """``--out`` is usable, and each stage's checkpoints are absent (or resumable).
 
     A resumed stage must continue the network its ``last.pt`` holds: the
     first stage's comes from the flags (unless ``--init``), later ones from
-    the previous stage.
+    the previous stage. Every resumed stage must also keep the run's
+    training, split and augmentation flags (all but ``--epochs``,
+    ``--patience`` and ``--threads``): another ``--split-seed`` would put
+    batches already trained on or selected on into the test split.
     """
     from model_export.commands.checks import check_out_dir, read_checkpoint
-    from model_export.train import LAST
+    from model_export.train import LAST, RESUME_MAY_CHANGE
     from service.clitools import UserError
 
     check_out_dir(args.out)
+    resumable = {
+        "train_config": {k: v for k, v in TRAIN_FLAGS.items() if k not in RESUME_MAY_CHANGE},
+        "augment_config": AUGMENT_FLAGS,
+    }
     for k, (name, _) in enumerate(stages):
         last = (args.out if len(stages) == 1 else args.out / name) / LAST
         if not last.exists():
@@ -195,18 +202,27 @@ def _check_run_dirs(
             raise UserError(f"--out: {last} exists: pass --resume or choose another --out")
         ckpt, _ = read_checkpoint(last, "--resume")
         if k == 0 and args.init is None:
-            _check_same_network(last, ckpt["resnet_config"], resnet.model_dump(mode="json"))
+            want = configs["resnet_config"].model_dump(mode="json")
+            _check_same_flags(last, ckpt["resnet_config"], want, RESNET_FLAGS)
+        for key, flags in resumable.items():
+            _check_same_flags(last, ckpt[key], configs[key].model_dump(mode="json"), flags)
+        want = configs["split_config"].model_dump(mode="json")
+        _check_same_flags(last, ckpt["info"]["split_config"], want, SPLIT_FLAGS)
 
 
-def _check_same_network(last: Path, had: dict[str, Any], want: dict[str, Any]) -> None:
-    """Refuse ``--resume`` with network flags other than the run's."""
+def _check_same_flags(
+    last: Path, had: dict[str, Any], want: dict[str, Any], flags: dict[str, str]
+) -> None:
+    """Refuse ``--resume`` with flags (``field -> flag``) other than the run's."""
     from service.clitools import UserError
 
-    for field, flag in RESNET_FLAGS.items():
-        if had.get(field) != want[field]:
-            raise UserError(
-                f"--resume: {last} was made with {flag} {had.get(field)}, not {want[field]}"
-            )
+    had = had if isinstance(had, dict) else {}
+    for field, flag in flags.items():
+        old, new = had.get(field), want[field]
+        if old != new:
+            if field == "flips":  # the flag says the opposite of the field
+                old, new = not old, not new
+            raise UserError(f"--resume: {last} was made with {flag} {old}, not {new}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -214,14 +230,14 @@ def run(args: argparse.Namespace) -> int:
     from model_export.commands.checks import read_checkpoint
     from model_export.data import DataError
     from model_export.stage import run_curriculum
-    from model_export.train import CheckpointError
+    from model_export.train import CheckpointError, ResumeError
     from service.clitools import UserError
     from service.fitsfiles import FitsLayoutError
 
     stages = _stages(args)
     _check_numbers(args)
     configs = _configs(args)
-    _check_run_dirs(args, stages, configs["resnet_config"])
+    _check_run_dirs(args, stages, configs)
     if args.init is not None:
         read_checkpoint(args.init, "--init")
     try:
@@ -236,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except (DataError, FitsLayoutError) as exc:
         raise UserError(f"{'--data-root' if args.curriculum else '--data'}: {exc}") from None
+    except ResumeError as exc:
+        raise UserError(f"--resume: {exc}") from None
     except (CheckpointError, FileExistsError) as exc:
         raise UserError(str(exc)) from None
     print(f"best checkpoint: {best}")
