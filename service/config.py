@@ -169,7 +169,8 @@ class BackgroundConfig(BaseModel):
     model_config = _SECTION
 
     file: Path | None = Field(
-        default=None, description="FITS file of background frames (fits-frames.md); unset: none"
+        default=None,
+        description="FITS file of background frames (docs/fits-layout.md); unset: none",
     )
     bad_pixel_mask: Path | None = Field(
         default=None, description="FITS image, nonzero = bad pixel; unset: no mask"

@@ -15,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "record",
         help="record frames from the wire into FITS files (replay with sim-bench replay)",
         description=(
-            "Subscribe to trick.frame and write the frames as FITS cubes (fits-frames.md), "
+            "Subscribe to trick.frame and write the frames as FITS cubes (docs/fits-layout.md), "
             "objects and backgrounds in separate files, each with a FRAMES table (SEQ, TIME, "
             "FOCUSNM where known). Ctrl-C writes the partial files and stops."
         ),

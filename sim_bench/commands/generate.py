@@ -11,7 +11,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="simulate a scenario (S1-S8) into a FITS data set",
         description=(
             "Simulate the exposures of a scenario (conventions.md, S1-S8) and write them in "
-            "the layout of fits-frames.md: one OBJECT cube per batch with its per-frame truth "
+            "the layout of docs/fits-layout.md: one OBJECT cube per batch with its per-frame truth "
             "in the FRAMES table, background.fits and a dataset.json manifest. A killed run "
             "restarted with the same arguments resumes; different arguments are refused "
             "unless --overwrite. The same --seed gives bit-identical files whatever --workers."

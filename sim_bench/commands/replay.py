@@ -12,7 +12,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "replay",
         help="publish a FITS directory (ramp, recording, data set) as frames",
         description=(
-            "Publish the frames of a FITS directory (fits-frames.md) on a ZeroMQ PUB socket: "
+            "Publish the frames of a FITS directory (docs/fits-layout.md) on a ZeroMQ PUB socket: "
             "background files first, then object files in sorted name order. Waits "
             "--startup-delay-s after binding so that subscribers can connect (slow joiner)."
         ),
