@@ -67,13 +67,31 @@ def test_bad_files_give_one_line_errors(tmp_path: Path) -> None:
         _hdr(band="V")
 
 
-def test_write_is_atomic_and_refuses_overwrite(tmp_path: Path) -> None:
+def test_write_is_atomic_and_refuses_overwrite(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     p = F.write_frame_file(tmp_path / "a.fits", np.zeros((2, 2), np.int32), _hdr())
     with pytest.raises(F.FitsLayoutError, match="exists"):
         F.write_frame_file(p, np.zeros((2, 2), np.int32), _hdr())
     with pytest.raises(F.FitsLayoutError):
         F.write_frame_file(tmp_path / "x.fits", np.zeros((2, 2)), _hdr(), {"FOCUSNM": [1, 2]})
     assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]  # no temporaries left
+    # a write interrupted halfway: no file under the new name, the replaced one unchanged
+    before = p.read_bytes()
+
+    def half_then_interrupt(self: fits.HDUList, name: object, **kw: object) -> None:
+        Path(str(name)).write_bytes(before[:1000])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fits.HDUList, "writeto", half_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        F.write_frame_file(tmp_path / "new.fits", np.ones((2, 2), np.int32), _hdr())
+    with pytest.raises(KeyboardInterrupt):
+        F.write_frame_file(p, np.ones((2, 2), np.int32), _hdr(), overwrite=True)
+    monkeypatch.undo()
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]
+    assert p.read_bytes() == before
+    np.testing.assert_array_equal(F.read_frame_file(p).data, np.zeros((1, 2, 2)))
 
 
 @pytest.mark.parametrize(
@@ -141,17 +159,34 @@ def test_master_background_median_rejects_outliers() -> None:
     np.testing.assert_allclose(W.master_background(frames), 10.0)
 
 
-def test_batch_shape_for_the_model() -> None:
-    out = W.preprocess_batch(np.ones((3, 20, 20)), window_px=8)
-    assert out.shape == (3, 1, 8, 8)
-
-
 def test_sodium_focus_matches_conventions() -> None:
     a = S.sodium_focus_nm(np.array([88e3, 90e3, 92e3]))
     # conventions.md: 88-92 km gives about +1092 to -1045 nm RMS
     np.testing.assert_allclose(a, [1092.4, 0.0, -1044.9], atol=0.5)
     np.testing.assert_allclose(S.sodium_altitude_m(a), [88e3, 90e3, 92e3])
     assert S.sodium_change_km(float(a[0])) == pytest.approx(-2.0)
+
+
+def test_sodium_focus_is_the_z4_part_of_the_layer_distance_change() -> None:
+    """Physics: a source at distance h instead of h0 curves the wavefront by r^2/2 (1/h - 1/h0).
+
+    Its Noll Z4 coefficient over the unobstructed pupil (projected numerically,
+    piston beside it; r^2 is exactly piston + Z4, so on any grid) is the focus; a
+    lower layer curves it more: positive focus.
+    """
+    from sim_bench.zernike import ModeProjector, polar_grid, zernike_basis
+
+    n = 128
+    rho, _ = polar_grid(n_px=n, diameter_m=S.KECK_DIAMETER_M)
+    disk = (rho <= 1.0).astype(np.float64)
+    proj = ModeProjector(
+        basis=zernike_basis([1, 4], n_px=n, diameter_m=S.KECK_DIAMETER_M), weights=disk
+    )
+    r_m = rho * S.KECK_DIAMETER_M / 2
+    for h_m in (88e3, 89.3e3, 91e3, 92e3):
+        sag_nm = 1e9 * r_m**2 / 2 * (1 / h_m - 1 / S.SODIUM_REFERENCE_M)
+        a4_nm = float(proj.coefficients(sag_nm * disk)[1])
+        assert a4_nm == pytest.approx(float(S.sodium_focus_nm(h_m)), rel=1e-9)
 
 
 def _meta(**kw: object) -> M.ModelMetadata:

@@ -216,7 +216,6 @@ def test_reply_has_error_only_when_not_ok() -> None:
     assert P.decode_reply(P.encode_reply(True, state="open")) == {"ok": True, "state": "open"}
     err = P.decode_reply(P.encode_reply(False, "gain out of range"))
     assert err == {"ok": False, "error": "gain out of range"}
-    assert math.isfinite(1.0)
 
 
 def _header_variants() -> list[dict[str, object]]:

@@ -34,9 +34,8 @@ def test_batches_give_what_per_value_observation_gives() -> None:
     assert a.keys() == b.keys()
     for k in a:
         assert a[k] == pytest.approx(b[k], rel=1e-12), k
-    # a value on a bound counts in that bucket (le is inclusive)
     cum, _ = new.snapshot()
-    assert cum[-1] == len(values)
+    assert cum[-1] == len(values)  # +Inf holds every value
 
 
 def test_nan_and_empty_batches_change_nothing_and_bad_buckets_are_refused() -> None:
@@ -46,6 +45,8 @@ def test_nan_and_empty_batches_change_nothing_and_bad_buckets_are_refused() -> N
     h.observe_many([float("nan")])
     h.observe_many([1.5])
     assert h.snapshot() == ([0, 1, 1], 1.5)
+    h.observe_many([1.0, 2.0])  # a value on a bound counts in that bucket (le is inclusive)
+    assert h.snapshot() == ([1, 3, 3], 4.5)
     with pytest.raises(ValueError, match="increase"):
         BatchHistogram("y", "d", buckets=(2.0, 1.0), registry=CollectorRegistry())
     with pytest.raises(ValueError, match="finite"):

@@ -105,9 +105,7 @@ def test_close_writes_what_is_pending_and_stops(tmp_path: Path) -> None:
         raise AssertionError("submit after close must fail")
 
 
-def test_writes_are_spaced_by_the_minimum_interval_and_close_does_not_wait(
-    tmp_path: Path,
-) -> None:
+def test_writes_are_spaced_by_the_minimum_interval(tmp_path: Path) -> None:
     starts: list[float] = []
 
     def record(path: Path, st: PersistedState) -> None:
@@ -122,11 +120,26 @@ def test_writes_are_spaced_by_the_minimum_interval_and_close_does_not_wait(
     gaps = np.diff(starts)
     assert len(starts) <= 1 + (time.monotonic() - t0) / 0.05 + 1
     assert (gaps >= 0.05 - 1e-3).all()
-    w.submit(_st(99.0))
-    t1 = time.monotonic()
-    assert w.close(timeout_s=5.0)
-    assert time.monotonic() - t1 < 0.04  # the pending state is written without the wait
     assert len(starts) >= 3
+    assert w.close(timeout_s=5.0)
+
+
+def test_close_writes_the_pending_state_without_waiting_for_the_interval(
+    tmp_path: Path,
+) -> None:
+    written: list[float] = []
+
+    def record(path: Path, st: PersistedState) -> None:
+        written.append(st.offset_nm)
+
+    # an interval far longer than close's timeout: a close that waited for it fails
+    w = StateWriter(tmp_path / "s.json", lambda p, e: None, min_interval_s=600.0, save=record)
+    w.submit(_st(1.0))
+    assert w.flush(timeout_s=5.0)  # the first write does not wait
+    w.submit(_st(99.0))  # due only in 10 minutes
+    assert not w.flush(timeout_s=0.05)
+    assert w.close(timeout_s=5.0)
+    assert written == [1.0, 99.0]
 
 
 def test_a_negative_interval_is_refused(tmp_path: Path) -> None:

@@ -110,7 +110,7 @@ def test_sequence_tracker() -> None:
 # ------------------------------------------------------------------ state
 
 
-def test_state_roundtrip_atomic(tmp_path: Path) -> None:
+def test_state_roundtrip_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     p = tmp_path / "sub" / "state.json"
     assert load_state(p) is None
     save_state(p, PersistedState(offset_nm=-12.5, state=LoopState.CLOSED, update_seq=7))
@@ -118,6 +118,19 @@ def test_state_roundtrip_atomic(tmp_path: Path) -> None:
     st = load_state(p)
     assert st is not None and (st.offset_nm, st.state, st.update_seq) == (33.0, "hold", 8)
     assert sorted(x.name for x in p.parent.iterdir()) == ["state.json"]  # no temporaries
+    # a save interrupted after its content is written (at the fsync before the rename)
+    # leaves the previous state whole, and no temporary
+    before = p.read_bytes()
+
+    def interrupted(fd: int) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "fsync", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        save_state(p, PersistedState(offset_nm=99.0, state=LoopState.OPEN, update_seq=9))
+    monkeypatch.undo()
+    assert p.read_bytes() == before
+    assert sorted(x.name for x in p.parent.iterdir()) == ["state.json"]
 
 
 @pytest.mark.parametrize(

@@ -121,7 +121,7 @@ def test_demo_cli_rejects_bad_values(capsys: pytest.CaptureFixture[str], tmp_pat
     assert "--duration-s" in capsys.readouterr().err
     assert main(["--model", str(tmp_path / "none.onnx"), "--out", str(tmp_path)]) == 2
     assert "--model" in capsys.readouterr().err
-    assert sys.executable  # the children run with this interpreter
+    assert list(tmp_path.iterdir()) == []  # refused before any child or file
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import TinyModel
 from test_daemon_support import star_frame
-from test_e2e_support import BAND, PIXSCALE_ARCSEC, OracleStream, write_oracle_model
+from test_e2e_support import BAND, CODE_DX, PIXSCALE_ARCSEC, OracleStream, write_oracle_model
 
 from service.clitools import run_cli
 from service.fitsfiles import FileHeader, write_frame_file
@@ -111,7 +111,24 @@ def test_cli_average_cubes_beats_single_frames(tmp_path: Path) -> None:
 
 
 def test_cli_single_file_uses_its_directory_background(tmp_path: Path) -> None:
-    _ramp(tmp_path, [250.0], shots=3, noise_adu=0.0)
+    # A fixed-pattern +300 ADU on the coding pixel, in the background and the object
+    # frames alike: only the master background removes it (the border median of the
+    # no-background fallback leaves it, and reads 150 nm too much).
+    stream = OracleStream(np.random.default_rng(5), noise_adu=0.0)
+    pattern = np.zeros(stream.frame_shape, np.uint16)
+    c = stream.frame_shape[0] // 2
+    pattern[c, c + CODE_DX] = 300
+    hdr = dict(exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC)
+    write_frame_file(
+        tmp_path / "bg.fits",
+        np.stack([stream.background() + pattern for _ in range(5)]),
+        FileHeader(imagetyp="BACKGROUND", **hdr),  # type: ignore[arg-type]
+    )
+    write_frame_file(
+        tmp_path / "step_000.fits",
+        np.stack([stream.next_exposure(250.0)[0] + pattern for _ in range(3)]),
+        FileHeader(imagetyp="OBJECT", focus_nm=250.0, **hdr),  # type: ignore[arg-type]
+    )
     model = write_oracle_model(tmp_path / "oracle.onnx")
     out = tmp_path / "one.csv"
     argv = [str(tmp_path / "step_000.fits"), "--model", str(model), "--out", str(out)]

@@ -128,8 +128,9 @@ def test_frames_are_paced_and_carry_the_true_focus(rig: _Rig) -> None:
     frames = rig.recv(50)
     elapsed = time.monotonic() - t0
     assert len(frames) == 50
-    # 50 frames at 50 Hz: about one second (the first may have been in flight)
-    assert 0.7 < elapsed < 3.0  # not faster than the rate; slack for a loaded machine
+    # 50 frames at 50 Hz: about one second (the first may have been in flight); paced,
+    # so never faster than the rate (a slower machine may take longer: not asserted)
+    assert elapsed > 0.7
     seqs = [h.seq for h, _ in frames]
     assert seqs == list(range(seqs[0], seqs[0] + 50))
     h, pix = frames[-1]

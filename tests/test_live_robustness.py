@@ -414,14 +414,22 @@ def test_serve_refuses_a_profile_with_a_nan_altitude_before_starting(
     ],
 )
 def test_serve_refuses_a_bad_seed_or_truth_log_at_once(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], flag: str
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    args: list[str],
+    flag: str,
 ) -> None:
     argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
-    t0 = time.monotonic()
+    # refused before the simulator is built: building it fails the test
+    monkeypatch.setattr("sim_bench.stream.ExposureStream", _long_work)
     assert sim_bench_main(["serve", "--frames-endpoint", loopback(), *argv]) == 2
-    assert time.monotonic() - t0 < 5.0  # refused before the simulator is built
     assert flag.replace("{tmp}", str(tmp_path)) in _one_line_error(capsys)
     assert list(tmp_path.iterdir()) == []
+
+
+def _long_work(*_args: Any, **_kwargs: Any) -> None:
+    raise AssertionError("long work started before the bad input was refused")
 
 
 def test_serve_refuses_a_truth_log_it_cannot_write(
@@ -506,12 +514,14 @@ def test_focusloop_bench_refuses_a_negative_seed(capsys: pytest.CaptureFixture[s
 
 
 def test_a_tiny_ramp_step_is_refused_at_once(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out = tmp_path / "ra"
-    t0 = time.monotonic()
+    # refused from the step count alone: planning or writing the ramp fails the test
+    monkeypatch.setattr("sim_bench.ramp_writer.ramp_plan", _long_work)
+    monkeypatch.setattr("sim_bench.ramp_writer.generate_ramp", _long_work)
+    monkeypatch.setattr("sim_bench.ramp.ramp_focus_values_nm", _long_work)
     assert sim_bench_main(["ramp", "--preset", "T1", "--step-nm", "1e-9", "--out", str(out)]) == 2
-    assert time.monotonic() - t0 < 5.0
     line = _one_line_error(capsys)
     assert "--step-nm 1e-09" in line and f"at most {MAX_RAMP_STEPS}" in line
     assert "600000000001 steps" in line

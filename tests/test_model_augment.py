@@ -60,6 +60,9 @@ def test_random_augmentation_keeps_elongation_and_is_seeded() -> None:
     b = augment(plus, cfg, torch.Generator().manual_seed(1))
     assert torch.equal(a, b)
     assert a.shape == plus.shape
+    # the generator drives it: another seed, another augmentation; each window its own
+    assert not torch.equal(a, augment(plus, cfg, torch.Generator().manual_seed(2)))
+    assert all(not torch.equal(a[0], a[i]) for i in range(1, len(a)))
     for img in a[:, 0].numpy().astype(np.float64):
         assert elongation(img) > 0.1
 
@@ -101,6 +104,10 @@ def test_fainter_augmentation_only_for_noisy_data() -> None:
     cfg = AugmentConfig(flips=False, int_shift_px=0, flux_scale=(1.0, 1.0), faint_probability=1.0)
     out = augment(x, cfg, torch.Generator().manual_seed(0))
     assert torch.equal(out, x)  # read_noise_adu = 0: noiseless data stay noiseless
+    # with the data's read noise known, every window is made fainter
+    noisy = cfg.model_copy(update={"read_noise_adu": 2.5, "gain_e_per_adu": 2.0})
+    faint = augment(x, noisy, torch.Generator().manual_seed(0))
+    assert torch.all(faint.sum(dim=(1, 2, 3)) < x.sum(dim=(1, 2, 3)))
 
 
 def test_integer_shift_moves_by_whole_pixels_with_zero_fill() -> None:

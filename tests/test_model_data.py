@@ -54,8 +54,20 @@ def test_load_dataset_windows_and_truth(tiny_dir: Path) -> None:
 
 
 def test_average_cubes_gives_one_window_per_file(tiny_dir: Path) -> None:
+    from service.fitsfiles import split_directory
+    from service.window import master_background, preprocess
+
     ds = load_dataset(tiny_dir, window_px=32, average_cubes=True)
     assert ds.windows.shape == (5, 1, 32, 32)
+    # each file's window is the background-removed mean of its frames, its label the
+    # mean of theirs (the paper's on-bench ramp scoring)
+    bgs, objs = split_directory(tiny_dir)
+    bg = master_background(np.concatenate([b.data for b in bgs]))
+    for k, f in enumerate(objs):
+        mean = f.data.astype(np.float32).mean(axis=0)
+        np.testing.assert_allclose(ds.windows[k, 0], preprocess(mean, window_px=32, background=bg))
+        assert ds.focus_nm[k] == pytest.approx(float(np.mean(f.table["FOCUSNM"])))
+        assert ds.batch[k] == int(f.table["BATCH"][0])
 
 
 @pytest.mark.parametrize("manifest", ["dataset.json", "ramp.json"])

@@ -36,6 +36,7 @@ def test_r2_slope_rmse_known_values() -> None:
     # SS_res = 2, SS_tot = 2 -> R^2 = 0
     assert r2(t, p) == pytest.approx(0.0)
     # predicting the mean gives R^2 = 0 too; the opposite sign gives -3
+    assert r2(t, np.full(3, t.mean())) == pytest.approx(0.0)
     assert r2(t, -t) == pytest.approx(-3.0)
 
 

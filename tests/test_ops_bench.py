@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import threading
 import time
@@ -344,10 +343,6 @@ def test_bench_cli_bad_input(
     assert len(err) == 1 and needle in err[0]
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("service.commands.serve") is None,
-    reason="the daemon's serve command is not there yet",
-)
 def test_bench_against_a_started_daemon(
     model_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import threading
@@ -145,10 +144,10 @@ def test_client_recovers_after_timeout() -> None:
     srv = FakeRep(first_silent, delay_s=0.5)
     try:
         with client_for(srv.endpoint, timeout_s=0.2) as c:
-            t0 = time.monotonic()
+            # the late reply comes after 0.5 s: a client that waited for it would
+            # return it instead of raising
             with pytest.raises(ControlTimeoutError, match=srv.endpoint):
                 c.status()
-            assert time.monotonic() - t0 < 0.45
             # a REQ socket would now be stuck (EFSM); the client made a new one
             time.sleep(0.5)
             assert c.status()["state"] == "closed"
@@ -206,10 +205,6 @@ def test_cli_no_daemon_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) ->
     assert "no reply" in err and "\n" not in err
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("service.commands.serve") is None,
-    reason="the daemon's serve command is not there yet",
-)
 def test_cli_against_a_real_daemon(tiny_model: Any, capsys: pytest.CaptureFixture[str]) -> None:
     from service.benchmark import started_daemon
     from service.model_meta import model_id, sha256_file

@@ -250,8 +250,18 @@ def test_long_exposure_strehl_matches_marechal(run: ClosedLoopRun) -> None:
     assert strehl == pytest.approx(marechal, rel=0.04)
 
 
-def test_time_loop_measures_a_positive_time_per_step() -> None:
-    seconds = time_loop(80, 5)
-    assert 0 < seconds < 1.0
+def test_time_loop_times_exactly_the_requested_steps(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a clock that reads the number of loop steps taken: one "second" per step, so
+    # the result is 1 exactly when the 20 warm-up steps stay outside the timed part
+    steps = {"n": 0}
+    real = AOLoop._advance
+
+    def counted(self: AOLoop, out: npt.NDArray[np.float32]) -> None:
+        steps["n"] += 1
+        real(self, out)
+
+    monkeypatch.setattr(AOLoop, "_advance", counted)
+    assert time_loop(80, 5, clock=lambda: float(steps["n"])) == 1.0
+    assert steps["n"] == 20 + 5
     with pytest.raises(ValueError, match="n_steps"):
         time_loop(80, 0)

@@ -200,8 +200,12 @@ def test_benchmark_result_keys() -> None:
         assert key in result
     assert result["exposures_per_s_all_cores"] > 0 and result["batch_exposures"] == 2
     assert [r["n_px"] for r in result["pupil_scaling"]] == [16, 32]
+    # each row times its own sampling: the fake timer charges 1 ms per frame pixel,
+    # and the fake scenario's frame is pupil_px / 8 across (2 and 4 px)
+    assert [r["step_s"] for r in result["pupil_scaling"]] == pytest.approx([2e-3, 4e-3])
     # Relative to the 160 px default when present, else absent: here no 160 px row.
     assert result["closed_loop_steps_per_s_one_core"] is None
+    assert all(r["relative_cost"] is None for r in result["pupil_scaling"])
 
 
 @pytest.mark.slow

@@ -92,7 +92,11 @@ def contents(directory: Path) -> dict[str, tuple[bytes, dict[str, bytes]]]:
 
 
 def test_seeds_depend_only_on_seed_and_index() -> None:
-    assert derive_seed(7, 3) == derive_seed(7, 3)
+    # Pinned values (derive_seed as of the first data sets; NumPy keeps SeedSequence
+    # stable): every batch's pixels follow from them, so a change here would silently
+    # change what the same --seed generates, on any machine or worker count.
+    assert derive_seed(7, 3) == 3842200183
+    assert derive_seed(0, 0) == 3757552657
     seeds = {derive_seed(7, i) for i in range(100)} | {derive_seed(8, i) for i in range(100)}
     assert len(seeds) == 200
     with pytest.raises(DatasetError):

@@ -16,6 +16,17 @@ def test_36_segments_in_three_rings() -> None:
     assert c.shape == (36, 2)
     r = np.hypot(c[:, 0], c[:, 1])
     assert r.min() > 1.5  # the centre position is empty
+    # A hexagonal lattice of pitch p (flat-to-flat + gap): ring 1 holds 6 centres at p,
+    # ring 2 6 at sqrt(3) p and 6 at 2 p, ring 3 12 at sqrt(7) p and 6 at 3 p.
+    pitch = KECK_SEGMENT_FLAT_M + 0.003
+    radii, counts = np.unique(np.round(r / pitch, 9), return_counts=True)
+    np.testing.assert_allclose(radii, [1.0, math.sqrt(3), 2.0, math.sqrt(7), 3.0], rtol=1e-9)
+    assert counts.tolist() == [6, 6, 6, 12, 6]
+    # Six-fold symmetry: a 60 degree rotation maps the centres onto themselves.
+    cos, sin = math.cos(math.pi / 3), math.sin(math.pi / 3)
+    rotated = c @ np.array([[cos, sin], [-sin, cos]])
+    dist = np.hypot(*(rotated[:, None, :] - c[None, :, :]).transpose(2, 0, 1))
+    assert np.all(dist.min(axis=1) < 1e-9)
 
 
 def test_grid_convention() -> None:
