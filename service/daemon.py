@@ -10,30 +10,29 @@ batch) -> :func:`~service.guard.range_guard` -> :class:`~service.loop.FocusLoop`
 poller with the SUB socket, so one thread does everything and a control
 request is answered between two batches.
 
-:func:`start` builds a daemon from a configuration (every failure there is a
-:class:`DaemonStartError` with one line); :meth:`Daemon.run` serves until
-asked to stop, then publishes a final ``focus.offset``, persists the state
-and returns.
+:func:`service.startup.start` builds a daemon from a configuration (every
+failure there is a :class:`DaemonStartError` with one line); :meth:`Daemon.run`
+serves until asked to stop, then publishes a final ``focus.offset``, persists
+the state and returns.
 """
 
 from __future__ import annotations
 
-import datetime as dt
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 import zmq
 
-from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
+from service.background import BackgroundStore
 from service.config import DaemonConfig
 from service.control import CommandRefusedError, ControlServer
-from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
+from service.estimator import Estimator, LoadedModel
 from service.frames import (
     BACKGROUND,
     INFERENCE,
@@ -47,7 +46,7 @@ from service.frames import (
 )
 from service.guard import range_guard
 from service.inference import Inference, InferenceWorker, run_timed
-from service.logs import RejectionSummary, make_logger
+from service.logs import RejectionSummary
 from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
@@ -67,10 +66,6 @@ from service.sodium import sodium_change_km
 from service.source import FrameSource, Received, SequenceTracker
 from service.state import (
     PersistedState,
-    StateFileError,
-    load_state,
-    set_aside,
-    state_path_problem,
 )
 
 
@@ -706,148 +701,3 @@ def _bind(make: Callable[[], Any], key: str, endpoint: str) -> Any:
         return make()
     except zmq.ZMQError as exc:
         raise DaemonStartError(f"endpoints.{key}: cannot bind {endpoint} ({exc})") from None
-
-
-def load_checked_model(cfg: DaemonConfig) -> tuple[LoadedModel, Estimator]:
-    """Load, verify and warm up the configured model; raises :class:`DaemonStartError`."""
-    mc = cfg.model
-    try:
-        model = load_model(
-            mc.path,
-            sha256_pin=mc.sha256,
-            intra_op_threads=mc.intra_op_threads,
-            inter_op_threads=mc.inter_op_threads,
-        )
-        est = Estimator(model.session, model.meta)
-        est.warm_up(max(1, mc.warmup_runs), mc.max_batch)
-    except ModelLoadError as exc:
-        raise DaemonStartError(str(exc)) from None
-    return model, est
-
-
-def load_background(cfg: DaemonConfig) -> BackgroundStore:
-    """The background store from the configured files; raises :class:`DaemonStartError`."""
-    bc = cfg.background
-    try:
-        mask = load_mask(bc.bad_pixel_mask) if bc.bad_pixel_mask is not None else None
-        bg = load_background_file(bc.file, mask) if bc.file is not None else None
-    except BackgroundError as exc:
-        raise DaemonStartError(str(exc)) from None
-    return BackgroundStore(bg, mask)
-
-
-def check_state_path(path: Path | None) -> None:
-    """Refuse a ``state.path`` the daemon could never write; raises :class:`DaemonStartError`.
-
-    Without this check the daemon would serve and log ``state_save_failed`` at
-    every update, and a restart would lose the offset.
-    """
-    if path is None:
-        return
-    problem = state_path_problem(path)
-    if problem is not None:
-        raise DaemonStartError(f"state.path: {problem}")
-
-
-def restore_state(
-    path: Path | None, log: Any, *, wall: Callable[[], float] = time.time
-) -> PersistedState | None:
-    """The persisted state, or None (no file, or an unusable one: set aside and logged).
-
-    An unusable file is renamed (:func:`service.state.set_aside`, stamped with
-    ``wall``) before the first save could replace it, and ``state_file_ignored``
-    names the new path. If even the rename fails the daemon refuses to start
-    rather than destroy the file.
-    """
-    if path is None:
-        return None
-    try:
-        st = load_state(path)
-    except StateFileError as exc:
-        try:
-            aside = set_aside(path, dt.datetime.fromtimestamp(wall(), tz=dt.UTC))
-        except OSError as err:
-            raise DaemonStartError(
-                f"state.path: {exc}; cannot set it aside ({err.strerror or err})"
-            ) from None
-        log.error("state_file_ignored", path=str(path), error=str(exc), moved_to=str(aside))
-        return None
-    if st is not None:
-        log.info("state_restored", offset_nm=st.offset_nm, state=str(st.state))
-    return st
-
-
-def start(
-    cfg: DaemonConfig,
-    *,
-    environ: Mapping[str, str],
-    stdout: TextIO,
-    clocks: Clocks | None = None,
-) -> tuple[Daemon, Callable[[], None]]:
-    """Build a ready-to-run daemon; returns it and a cleanup callable.
-
-    Raises
-    ------
-    DaemonStartError
-        A state path, model, background, endpoint or metrics problem (one line).
-    """
-    from prometheus_client import CollectorRegistry, start_http_server
-
-    clocks = clocks or Clocks()
-    log = make_logger(str(cfg.logging.level), stdout)
-    check_state_path(cfg.state.path)  # before the model's load and warm-up, the slow part
-    model, _ = load_checked_model(cfg)
-    background = load_background(cfg)
-    restored = restore_state(cfg.state.path, log, wall=clocks.wall)
-    registry = CollectorRegistry()
-    metrics = Metrics(registry)
-    server: Any = None
-    if cfg.metrics.enabled:
-        try:
-            server, _thread = start_http_server(
-                cfg.metrics.port, addr=cfg.metrics.host, registry=registry
-            )
-        except OSError as exc:
-            raise DaemonStartError(
-                f"metrics.port: cannot serve on {cfg.metrics.host}:{cfg.metrics.port} "
-                f"({exc.strerror})"
-            ) from None
-    context = zmq.Context()
-    notifier = SystemdNotifier(environ, clocks.mono)
-
-    def cleanup() -> None:
-        # The metrics server runs in a daemon thread and dies with the process;
-        # server.shutdown() would wait up to its 0.5 s poll interval, for nothing:
-        # the stop should be quick (the unit's TimeoutStopSec is 5 s).
-        notifier.close()
-        context.term()
-
-    try:
-        daemon = Daemon(
-            cfg,
-            model,
-            context=context,
-            metrics=metrics,
-            log=log,
-            notifier=notifier,
-            background=background,
-            restored=restored,
-            clocks=clocks,
-        )
-    except BaseException:
-        context.destroy(linger=0)
-        if server is not None:
-            server.shutdown()
-            server.server_close()
-        raise
-    log.info(
-        "started",
-        model=model.id,
-        model_path=str(model.path),
-        band=model.meta.band,
-        frames=cfg.endpoints.frames,
-        publish=cfg.endpoints.publish,
-        control=cfg.endpoints.control,
-        metrics=(f"{cfg.metrics.host}:{server.server_port}" if server is not None else "disabled"),
-    )
-    return daemon, cleanup

@@ -19,10 +19,11 @@ from conftest import TinyModel
 from test_daemon_support import Endpoints, write_config
 
 from service.config import load_config
-from service.daemon import DaemonStartError, check_state_path, restore_state, start
+from service.daemon import DaemonStartError
 from service.loopback import free_endpoint, free_port
 from service.persist import StateWriter
 from service.protocol import LoopState
+from service.startup import check_state_path, restore_state, start
 from service.state import PersistedState, load_state, save_state
 
 

@@ -32,12 +32,8 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError
     from service.config import ConfigError, load_config
-    from service.daemon import (
-        DaemonStartError,
-        check_state_path,
-        load_background,
-        load_checked_model,
-    )
+    from service.daemon import DaemonStartError
+    from service.startup import check_state_path, load_background, load_checked_model
 
     try:
         cfg = load_config(args.config)

@@ -30,7 +30,8 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError
     from service.config import ConfigError, load_config
-    from service.daemon import DaemonStartError, start
+    from service.daemon import DaemonStartError
+    from service.startup import start
 
     try:
         cfg = load_config(args.config)
