@@ -524,6 +524,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--gain", type=float, default=0.5, help="integrator gain (default 0.5)")
     p.add_argument("--drift", choices=("constant", "ramp", "random-walk"), default="ramp")
     p.add_argument("--time-compression", type=float, default=60.0, help="drift speed-up")
+    p.add_argument(
+        "--drift-start-km", type=float, default=89.4, help="sodium altitude at start, km"
+    )
     p.add_argument("--seed", type=int, default=1, help="bench seed")
     view = p.add_mutually_exclusive_group()
     view.add_argument("--watch", dest="watch", action="store_true", default=None)
@@ -531,7 +534,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     flags = {"duration_s": "--duration-s", "open_s": "--open-s", "rate_hz": "--rate",
              "frames_per_update": "--frames-per-update", "gain": "--gain",
-             "time_compression": "--time-compression", "seed": "--seed"}  # fmt: skip
+             "time_compression": "--time-compression", "seed": "--seed",
+             "drift_start_km": "--drift-start-km"}  # fmt: skip
     try:
         cfg = DemoConfig(
             duration_s=args.duration_s,
@@ -545,6 +549,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             gain=args.gain,
             drift=args.drift,
             time_compression=args.time_compression,
+            drift_start_km=args.drift_start_km,
             seed=args.seed,
             watch=args.watch,
         )

@@ -62,6 +62,8 @@ def test_bench_argv_parses_with_the_serve_command(tmp_path: Path) -> None:
     argv = bench_argv(DemoConfig(), Endpoints.free(), tmp_path / "t.csv")
     args = parser.parse_args(argv[3:])
     assert args.time_compression == 60.0 and args.drift == "ramp" and args.rate == 5.0
+    argv = bench_argv(DemoConfig(drift_start_km=88.2), Endpoints.free(), tmp_path / "t.csv")
+    assert parser.parse_args(argv[3:]).drift_start_km == 88.2
 
 
 def test_children_stop_kills_the_whole_process_group(tmp_path: Path) -> None:
@@ -121,6 +123,8 @@ def test_demo_cli_rejects_bad_values(capsys: pytest.CaptureFixture[str], tmp_pat
     assert "--duration-s" in capsys.readouterr().err
     assert main(["--model", str(tmp_path / "none.onnx"), "--out", str(tmp_path)]) == 2
     assert "--model" in capsys.readouterr().err
+    assert main(["--drift-start-km", "70", "--out", str(tmp_path)]) == 2
+    assert "--drift-start-km" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # refused before any child or file
 
 
