@@ -14,6 +14,7 @@ import os
 import subprocess
 import warnings
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -30,28 +31,35 @@ class ExportCheckError(RuntimeError):
     """onnxruntime and torch disagree beyond the tolerance."""
 
 
+# What a rebuild needs from the tree: the code and its dependencies. Models,
+# docs and data are left out, so exporting over the tracked default model or
+# editing a page does not mark the next export dirty.
+_CODE_PATHSPEC: Final = ("*.py", "pyproject.toml")
+
+
 def git_revision(directory: str | os.PathLike[str] | None = None) -> str:
     """``git rev-parse HEAD`` of ``directory`` (default: this package), 'unknown' if none.
 
-    ``-dirty`` is appended when tracked files differ from that commit, so a
-    model exported from uncommitted code does not claim a clean revision.
+    ``-dirty`` is appended when the code (``*.py``, ``pyproject.toml``)
+    differs from that commit, untracked modules included, or when git cannot
+    tell: a model exported from uncommitted code must not claim a clean
+    revision.
     """
     where = Path(directory) if directory else Path(__file__).resolve().parent
     head = _git(where, "rev-parse", "HEAD")
     if not head:
         return "unknown"
-    changes = _git(where, "status", "--porcelain", "--untracked-files=no")
-    return f"{head}-dirty" if changes else head
+    changes = _git(where, "status", "--porcelain", "--untracked-files=all", "--", *_CODE_PATHSPEC)
+    return head if changes == "" else f"{head}-dirty"
 
 
 def _git(where: Path, *args: str) -> str | None:
-    """Stripped stdout of ``git args`` in ``where``; None if git fails or says nothing."""
+    """Stripped stdout of ``git args`` in ``where``; None if git fails or times out."""
     try:
         out = subprocess.run(["git", *args], cwd=where, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
-    text = out.stdout.strip()
-    return text if out.returncode == 0 and text else None
+    return out.stdout.strip() if out.returncode == 0 else None
 
 
 def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: ModelMetadata) -> Path:

@@ -68,14 +68,7 @@ def run_stage(
     """Train one scenario; returns the path of the stage's ``best.pt``."""
     t0 = time.perf_counter()
     augment_config = augment_config or AugmentConfig()
-    mode = manifest_diversity_mode(data_dir)
-    if augment_config.flips and mode is not None and mode != FLIP_DIVERSITY_MODE:
-        # x/y flips keep cos 2 theta but negate sin 2 theta (Z5) and most other
-        # astigmatism orientations: the flipped window would look like the opposite focus
-        raise DataError(
-            f"{data_dir}: its phase diversity is Z{mode}; the x/y flips keep the focus sign "
-            f"of a Z{FLIP_DIVERSITY_MODE} diversity only (train with --no-flips)"
-        )
+    check_flips_allowed(data_dir, augment_config)
     log(f"[{scenario}] loading {data_dir}")
     ds = load_dataset(data_dir, window_px=window_px)
     split = split_batches(ds.batch, split_config)
@@ -145,6 +138,24 @@ def run_stage(
     return run_dir / BEST
 
 
+def check_flips_allowed(data_dir: str | os.PathLike[str], augment_config: AugmentConfig) -> None:
+    """Refuse x/y flips for a data set whose manifest names a diversity other than Z6.
+
+    Raises
+    ------
+    DataError
+        The flips would teach the wrong focus sign (one line, naming the data set).
+    """
+    mode = manifest_diversity_mode(data_dir)
+    if augment_config.flips and mode is not None and mode != FLIP_DIVERSITY_MODE:
+        # x/y flips keep cos 2 theta but negate sin 2 theta (Z5) and most other
+        # astigmatism orientations: the flipped window would look like the opposite focus
+        raise DataError(
+            f"{data_dir}: its phase diversity is Z{mode}; the x/y flips keep the focus sign "
+            f"of a Z{FLIP_DIVERSITY_MODE} diversity only (train with --no-flips)"
+        )
+
+
 def run_curriculum(
     stages: Sequence[tuple[str, Path]],
     *,
@@ -157,6 +168,10 @@ def run_curriculum(
     With one stage the checkpoints go straight into ``run_dir``; with several,
     into ``run_dir/<scenario>/``.
     """
+    augment_config = kwargs.get("augment_config") or AugmentConfig()
+    # every stage's manifest before the first stage trains (a manifest read, no data load)
+    for _, data_dir in stages:
+        check_flips_allowed(data_dir, augment_config)
     best: str | os.PathLike[str] | None = init
     for scenario, data_dir in stages:
         sub = run_dir if len(stages) == 1 else run_dir / scenario

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -72,14 +72,24 @@ DATA_ENTRY_KEYS: tuple[str, ...] = (
 )
 
 
-# TrainConfig fields that ``--resume`` may change: how long the run goes on
-# and on how many threads; any other change would make the checkpoint's
-# recipe wrong for the epochs already run.
+# TrainConfig fields that ``--resume`` may change; any other change would make
+# the checkpoint's recipe wrong for the epochs already run. ``epochs`` sets the
+# length of the cosine schedule, so a resume with another count follows the
+# new schedule from its epoch on (the recipe records the final count), which
+# is not the uninterrupted run of either length; ``patience`` and ``threads``
+# change nothing already run.
 RESUME_MAY_CHANGE: frozenset[str] = frozenset({"epochs", "patience", "threads"})
-# Keys of the last ``info["data"]`` entry that a resumed run must share: the
-# (seed, batch) keys of each split. Another split would move batches already
-# trained on, or used for model selection, into the test split.
-RESUME_SAME_DATA: tuple[str, ...] = ("train_keys", "val_keys", "test_keys")
+# Keys of the last ``info["data"]`` entry that a resumed run must share: its
+# scenario and data-set seeds, and the (seed, batch) keys of each split.
+# Another split would move batches already trained on, or used for model
+# selection, into the test split.
+RESUME_SAME_DATA: tuple[str, ...] = ("scenario", "seeds", "train_keys", "val_keys", "test_keys")
+# The train flag behind a setting that is only known once the data are loaded,
+# so that the refusal names what to change.
+_RESUME_FLAGS: Final = {
+    "info.window_px": "--window",
+    "augment_config.extra_read_noise_adu": "--extra-noise (as read noise, ADU)",
+}
 
 
 class CheckpointError(ValueError):
@@ -315,12 +325,12 @@ def resume_conflict(
         want = augment_config.model_dump(mode="json")
         diff = _first_difference(last.get("augment_config"), want, list(want))
         if diff is not None:
-            return f"augment_config.{diff}"
+            return _with_flag(f"augment_config.{diff}")
     if info is not None:
         had_info = last.get("info", {})
         diff = _first_difference(had_info, info, ["window_px"])
         if diff is not None:
-            return f"info.{diff}"
+            return _with_flag(f"info.{diff}")
         want = info["split_config"]
         diff = _first_difference(had_info.get("split_config"), want, list(want))
         if diff is not None:
@@ -328,8 +338,16 @@ def resume_conflict(
         had_data, want_data = had_info.get("data") or [{}], info["data"]
         for key in RESUME_SAME_DATA:
             if had_data[-1].get(key) != want_data[-1].get(key):
-                return f"another data set or batch split (info.data.{key} differs)"
+                hint = " (--scenario)" if key == "scenario" else ""
+                return f"another data set or batch split (info.data.{key} differs){hint}"
     return None
+
+
+def _with_flag(difference: str) -> str:
+    """``difference`` with the train flag that sets it, where one does."""
+    field = difference.split(" ", 1)[0]
+    flag = _RESUME_FLAGS.get(field)
+    return f"{difference} ({flag})" if flag else difference
 
 
 def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") -> FocusResNet:

@@ -525,7 +525,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--drift", choices=("constant", "ramp", "random-walk"), default="ramp")
     p.add_argument("--time-compression", type=float, default=60.0, help="drift speed-up")
     p.add_argument(
-        "--drift-start-km", type=float, default=89.4, help="sodium altitude at start, km"
+        "--drift-start-km",
+        type=float,
+        default=89.4,
+        help="sodium altitude at start, km (85-95, default 89.4)",
     )
     p.add_argument("--seed", type=int, default=1, help="bench seed")
     view = p.add_mutually_exclusive_group()

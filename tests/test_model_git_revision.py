@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -34,14 +35,42 @@ def test_clean_tree_gives_the_commit(repo: Path) -> None:
     assert git_revision(repo) == _git(repo, "rev-parse", "HEAD")
 
 
-def test_untracked_files_leave_it_clean(repo: Path) -> None:
+def test_files_that_are_not_code_leave_it_clean(repo: Path) -> None:
     (repo / "scratch.txt").write_text("notes\n")
+    # a tracked model or page changed by the export itself or by an edit
+    (repo / "model.onnx").write_bytes(b"old")
+    _git(repo, "add", "model.onnx")
+    _git(repo, "commit", "-q", "-m", "model")
+    (repo / "model.onnx").write_bytes(b"new")
     assert git_revision(repo) == _git(repo, "rev-parse", "HEAD")
 
 
-def test_changed_tracked_file_is_marked_dirty(repo: Path) -> None:
+def test_changed_tracked_module_is_marked_dirty(repo: Path) -> None:
     (repo / "code.py").write_text("x = 2\n")
     assert git_revision(repo) == _git(repo, "rev-parse", "HEAD") + "-dirty"
+
+
+def test_untracked_module_is_marked_dirty(repo: Path) -> None:
+    # the exported code may import a module that was never added
+    (repo / "pkg").mkdir()
+    (repo / "pkg" / "new.py").write_text("y = 1\n")
+    assert git_revision(repo) == _git(repo, "rev-parse", "HEAD") + "-dirty"
+
+
+def test_a_status_git_cannot_give_is_not_called_clean(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    head = _git(repo, "rev-parse", "HEAD")
+    real = shutil.which("git")
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    # a git whose "status" fails (a locked or corrupt index) and which passes all else on
+    (fake / "git").write_text(
+        f'#!/bin/sh\nif [ "$1" = status ]; then exit 128; fi\nexec {real} "$@"\n'
+    )
+    (fake / "git").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake}:{os.environ['PATH']}")
+    assert git_revision(repo) == head + "-dirty"
 
 
 def test_outside_a_repository_is_unknown(tmp_path: Path) -> None:

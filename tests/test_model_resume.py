@@ -13,7 +13,7 @@ import torch
 from model_export.augment import AugmentConfig
 from model_export.data import DataError, SplitConfig
 from model_export.resnet import ResNetConfig
-from model_export.stage import run_stage
+from model_export.stage import run_curriculum, run_stage
 from model_export.synthetic import SyntheticConfig, write_dataset
 from model_export.train import CheckpointError, TrainConfig, load_checkpoint
 
@@ -121,8 +121,10 @@ def _untimed(history: list[dict[str, float]]) -> list[dict[str, float]]:
         ({"config": CONFIG.model_copy(update={"seed": 4})}, "train_config.seed"),
         ({"config": CONFIG.model_copy(update={"lr": 0.01})}, "train_config.lr"),
         ({"augment_config": AugmentConfig(flips=False)}, "augment_config.flips"),
-        ({"extra_noise_fraction": 0.9}, "augment_config.extra_read_noise_adu"),
-        ({"window_px": 24}, "window_px"),
+        # known only after the data load: the refusal also names the flag
+        ({"extra_noise_fraction": 0.9}, "augment_config.extra_read_noise_adu 2.5, not 4.5"),
+        ({"extra_noise_fraction": 0.9}, "(--extra-noise"),
+        ({"window_px": 24}, "window_px 32, not 24 (--window)"),
     ],
 )
 def test_resume_refuses_another_split_recipe_or_data(
@@ -133,8 +135,9 @@ def test_resume_refuses_another_split_recipe_or_data(
     before = (tmp_path / "run" / "last.pt").read_bytes()
     kw = dict(change)
     config = kw.pop("config", CONFIG)
-    with pytest.raises(CheckpointError, match=what.replace(".", r"\.")):
+    with pytest.raises(CheckpointError) as refused:
         _stage(data, tmp_path / "run", config, log=_quiet, resume=True, **kw)
+    assert what in str(refused.value)
     assert (tmp_path / "run" / "last.pt").read_bytes() == before
 
 
@@ -145,6 +148,25 @@ def test_resume_refuses_another_data_set(data: Path, tmp_path: Path) -> None:
         _stage(data, tmp_path / "run", CONFIG, log=_interrupt_after(2, 4))
     with pytest.raises(CheckpointError, match="another data set or batch split"):
         _stage(other, tmp_path / "run", CONFIG, log=_quiet, resume=True)
+
+
+def test_resume_refuses_another_scenario_with_the_same_batch_keys(
+    data: Path, tmp_path: Path
+) -> None:
+    with pytest.raises(InterruptedRunError):
+        _stage(data, tmp_path / "run", CONFIG, log=_interrupt_after(2, 4))
+    # the same data set and split keys, trained as another scenario
+    with pytest.raises(CheckpointError, match=r"info\.data\.scenario differs"):
+        run_stage(
+            scenario="S8",
+            data_dir=data,
+            run_dir=tmp_path / "run",
+            train_config=CONFIG,
+            split_config=SplitConfig(),
+            resnet_config=ResNetConfig(width=4),
+            log=_quiet,
+            resume=True,
+        )
 
 
 def test_resume_may_run_longer(data: Path, tmp_path: Path) -> None:
@@ -177,3 +199,23 @@ def test_flips_are_refused_for_a_diversity_they_would_invert(tmp_path: Path) -> 
         write_dataset(tmp_path / "z6", cfg, n_batches=3, per_batch=4, seed=5), 6
     )
     _stage(z6, tmp_path / "run6", one, log=_quiet)
+
+
+def test_a_curriculum_checks_every_stage_before_the_first_trains(tmp_path: Path) -> None:
+    cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0)
+    z6 = _with_diversity_mode(
+        write_dataset(tmp_path / "s1", cfg, n_batches=3, per_batch=4, seed=1), 6
+    )
+    z5 = _with_diversity_mode(
+        write_dataset(tmp_path / "s2", cfg, n_batches=3, per_batch=4, seed=2), 5
+    )
+    with pytest.raises(DataError, match="Z5"):
+        run_curriculum(
+            [("S1", z6), ("S2", z5)],
+            run_dir=tmp_path / "run",
+            train_config=CONFIG.model_copy(update={"epochs": 1}),
+            split_config=SplitConfig(),
+            resnet_config=ResNetConfig(width=4),
+            log=_quiet,
+        )
+    assert not (tmp_path / "run").exists()  # stage S1 never started

@@ -104,3 +104,21 @@ def test_daemon_docs_list_the_decode_reasons() -> None:
     listed = re.search(r"reason \(([^)]*)\)", row)
     assert listed is not None
     assert set(re.findall(r"`([a-z_]+)`", listed.group(1))) == set(DECODE_REASONS)
+
+
+def test_no_reason_in_the_protocol_module_is_left_off_the_list() -> None:
+    # a new ProtocolError reason on the frame path must join DECODE_REASONS, or
+    # its series is not pre-created; "cmd" is the control socket's alone
+    source = (Path(__file__).resolve().parent.parent / "service" / "protocol.py").read_text()
+    raised = set(re.findall(r'ProtocolError\(\s*"([a-z_]+)"', source))
+    assert "nonfinite" in raised and "size" in raised  # the scan sees the raises
+    assert raised - {"cmd"} <= set(DECODE_REASONS)
+
+
+def test_the_estimate_gauge_is_nan_before_the_first_estimate() -> None:
+    registry = CollectorRegistry()
+    metrics = Metrics(registry)
+    value = registry.get_sample_value("focusloop_estimate_nm")
+    assert value is not None and np.isnan(value)
+    metrics.estimate_nm.set(-12.5)
+    assert registry.get_sample_value("focusloop_estimate_nm") == -12.5
