@@ -121,7 +121,7 @@ def evaluate(
     pred = out[:, 0]
     steps, means = step_means(ds.focus_nm, pred)
     mono: tuple[float, float] | None = None
-    is_ramp = average_cubes or steps.size < len(ds)  # repeated focus steps
+    is_ramp = average_cubes or repeats_labels(ds.focus_nm)
     if is_ramp and steps.size >= 2 and steps[0] <= 0.0 <= steps[-1]:
         try:
             mono = monotonic_range(steps, means)
@@ -132,6 +132,17 @@ def evaluate(
         astig = score(ds.astig_nm, out[:, 1])
     ev = Evaluation(ds.focus_nm, pred, score(ds.focus_nm, pred), n_excluded, mono, astig)
     return ev, meta, ds
+
+
+def repeats_labels(true_nm: npt.ArrayLike) -> bool:
+    """Whether some true focus values repeat exactly: the shots of a ramp's steps.
+
+    The continuous labels of a data set never repeat exactly, though two of
+    thousands may fall within :func:`~model_export.metrics.step_means`'
+    rounding, so the test is on the exact values.
+    """
+    t = np.asarray(true_nm, dtype=np.float64)
+    return bool(np.unique(t).size < t.size)
 
 
 def write_report(

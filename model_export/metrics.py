@@ -9,6 +9,7 @@ bench's own wavefront sensor).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -106,12 +107,21 @@ def score(true_nm: Array, pred_nm: Array) -> Scores:
     )
 
 
+# ramp steps are told apart to 1e-3 nm RMS (far below any step a bench takes)
+STEP_DECIMALS: Final = 3
+
+
 def step_means(
     true_nm: Array, pred_nm: Array
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Distinct true focus steps (sorted) and the mean prediction at each."""
+    """Distinct true focus steps (sorted) and the mean prediction at each.
+
+    The steps are the true focus rounded to 1e-3 nm, so that labels a float
+    rounding apart (a ramp's shots, averaged cubes) count as one step; export's
+    valid range and evaluate's monotonic range group them the same way.
+    """
     t, p = _pair(true_nm, pred_nm)
-    steps, inverse = np.unique(t, return_inverse=True)
+    steps, inverse = np.unique(np.round(t, STEP_DECIMALS), return_inverse=True)
     sums = np.bincount(inverse, weights=p)
     counts = np.bincount(inverse)
     return steps, sums / counts

@@ -51,7 +51,7 @@ def ramp_valid_range(
             f"{ramp_dir}: a ramp in {ramp.band} at {ramp.pixscale_arcsec:.4f} arcsec/px, but the "
             f"model is for {band} at {pixscale_arcsec:.4f} arcsec/px (use a ramp of its camera)"
         )
-    steps, means = step_means(np.round(ramp.focus_nm, 3), predict(model, ramp.windows)[:, 0])
+    steps, means = step_means(ramp.focus_nm, predict(model, ramp.windows)[:, 0])
     return monotonic_range(steps, means)
 
 

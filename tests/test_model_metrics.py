@@ -51,6 +51,14 @@ def test_step_means_average_repeats() -> None:
     np.testing.assert_allclose(means, [2, 10])
 
 
+def test_step_means_takes_labels_a_rounding_apart_as_one_step() -> None:
+    # a ramp's 0 step written as 1e-9 by one file and -1e-9 by another
+    steps, means = step_means([-100.0, -1e-9, 1e-9, 100.0], [-90.0, 1.0, 3.0, 95.0])
+    np.testing.assert_allclose(steps, [-100.0, 0.0, 100.0])
+    np.testing.assert_allclose(means, [-90.0, 2.0, 95.0])
+    assert monotonic_range(steps, means) == (-100.0, 100.0)
+
+
 def test_monotonic_range_stops_where_the_response_turns() -> None:
     s = np.arange(-1500.0, 1501.0, 50.0)
     # increasing up to +-1200 nm, then folding back (a saturating estimator)
@@ -125,3 +133,12 @@ def test_slope_ignores_an_offset_and_mean_removal_keeps_it() -> None:
     assert s.r2_mean_removed == pytest.approx(1.0 - 0.04)
     assert s.rmse_mean_removed_nm == pytest.approx(0.2 * np.sqrt(np.mean(t**2)))
     assert s.r2 == pytest.approx(1.0 - np.sum((p - t) ** 2) / np.sum(t**2))
+
+
+def test_a_data_set_with_labels_within_the_step_rounding_is_not_a_ramp() -> None:
+    from model_export.evaluate import repeats_labels
+
+    labels = np.array([-812.3, 101.0, 101.0004, 640.9])  # two within 1e-3 nm
+    assert step_means(labels, labels)[0].size == 3  # one "step" for the close pair
+    assert not repeats_labels(labels)
+    assert repeats_labels(np.repeat([-300.0, 0.0, 300.0], 30))
