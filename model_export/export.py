@@ -21,6 +21,7 @@ import numpy.typing as npt
 import torch
 
 from model_export.resnet import FocusResNet
+from model_export.train import predict
 from service.atomic import write_atomic
 from service.model_meta import ModelMetadata, read_metadata
 
@@ -126,21 +127,19 @@ def check_export(
     path: str | os.PathLike[str],
     windows: npt.NDArray[np.float32],
     *,
+    reference: npt.NDArray[np.float64] | None = None,
     rtol: float = 1e-4,
-    batch: int = 512,
 ) -> float:
     """Max relative difference between onnxruntime and torch on ``windows``.
 
-    The difference is relative to the largest torch output (so that
-    near-zero focus values do not blow it up). Raises
+    ``reference`` is torch's output on ``windows`` when the caller already has
+    it (:func:`model_export.train.predict`, e.g. from scoring the test split);
+    otherwise it is computed here. The difference is relative to the largest
+    torch output (so that near-zero focus values do not blow it up). Raises
     :class:`ExportCheckError` above ``rtol``.
     """
-    model = model.eval()
     x = np.ascontiguousarray(windows, dtype=np.float32)
-    with torch.no_grad():  # in batches, as predict_onnx: a whole test split is thousands
-        ref = np.concatenate(
-            [model(torch.from_numpy(x[i : i + batch])).numpy() for i in range(0, len(x), batch)]
-        ).astype(np.float64)
+    ref = predict(model, x) if reference is None else np.asarray(reference, dtype=np.float64)
     got = predict_onnx(onnx_session(path), x)
     scale = max(float(np.max(np.abs(ref))), 1e-12)
     rel = float(np.max(np.abs(got - ref)) / scale)

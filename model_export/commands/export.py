@@ -59,6 +59,10 @@ UNTRAINED_FLAGS: dict[str, str] = {
 }
 
 
+# windows for the export check, and torch's output on them
+_Check = tuple["npt.NDArray[np.float32]", "npt.NDArray[np.float64]"]
+
+
 def _check_args(args: argparse.Namespace) -> None:
     """Everything about the flags that can be checked before loading anything."""
     from model_export.commands.checks import (
@@ -95,9 +99,8 @@ def _untrained(args: argparse.Namespace, rev: str) -> tuple[FocusResNet, ModelMe
     import torch
     from pydantic import ValidationError
 
-    from model_export.commands.checks import validation_message
     from model_export.resnet import ResNetConfig, resnet18_focus
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
     from service.model_meta import ModelMetadata
 
     try:
@@ -123,32 +126,37 @@ def _untrained(args: argparse.Namespace, rev: str) -> tuple[FocusResNet, ModelMe
 
 def _trained(
     args: argparse.Namespace, rev: str
-) -> tuple[FocusResNet, ModelMetadata, npt.NDArray[np.float32] | None]:
-    """The checkpoint's network, its metadata and (with ``--data``) real check windows."""
+) -> tuple[FocusResNet, ModelMetadata, _Check | None]:
+    """The checkpoint's network, its metadata and (with ``--data``) the test split's check.
+
+    The check is the test windows with torch's output on them, which scoring
+    the split has computed already.
+    """
     import math
 
     from pydantic import ValidationError
 
-    from model_export.commands.checks import read_checkpoint, validation_message
+    from model_export.commands.checks import read_checkpoint
     from model_export.data import DataError
     from model_export.metadata import metadata_from_checkpoint
     from model_export.metrics import score
     from model_export.train import predict
     from model_export.valid_range import ramp_valid_range, test_split
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
     from service.fitsfiles import FitsLayoutError
 
     ckpt, model = read_checkpoint(args.checkpoint, "--checkpoint")
     window_px = int(ckpt["info"]["window_px"])
     metrics: dict[str, float] = {}
-    check_windows = None
+    check: _Check | None = None
     if args.data is not None:
         try:
             test = test_split(ckpt, args.data)
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--data: {exc}") from None
-        check_windows = test.windows  # the export check runs on the whole test split
-        s = score(test.focus_nm, predict(model, test.windows)[:, 0])
+        # the export check runs on the whole test split
+        check = (test.windows, predict(model, test.windows))
+        s = score(test.focus_nm, check[1][:, 0])
         # R^2 and slope are NaN for a constant truth: JSON metadata cannot hold
         # NaN (it would be read back as null, and the daemon refuse the model)
         metrics = {f"test_{k}": v for k, v in s.as_dict().items() if math.isfinite(v)}
@@ -184,7 +192,7 @@ def _trained(
     except ValidationError as exc:
         flags = {"name": "--name", "valid_range_nm": "--ramp" if args.ramp else "--valid-range"}
         raise UserError(validation_message(exc, flags, f"--checkpoint {args.checkpoint}")) from None
-    return model, meta, check_windows
+    return model, meta, check
 
 
 def _synthetic_windows(window_px: int) -> npt.NDArray[np.float32]:
@@ -201,9 +209,16 @@ def _synthetic_windows(window_px: int) -> npt.NDArray[np.float32]:
 
 
 def _write_checked(
-    model: FocusResNet, meta: ModelMetadata, out: Path, windows: npt.NDArray[np.float32]
+    model: FocusResNet,
+    meta: ModelMetadata,
+    out: Path,
+    windows: npt.NDArray[np.float32],
+    reference: npt.NDArray[np.float64] | None,
 ) -> float:
-    """Export to a temporary file, check it, then rename it to ``out``; returns the difference."""
+    """Export to a temporary file, check it, then rename it to ``out``; returns the difference.
+
+    ``reference``: torch's output on ``windows`` if already known (else computed).
+    """
     from model_export.export import ExportCheckError, check_export, export_onnx
     from service.atomic import write_atomic
     from service.clitools import UserError
@@ -212,7 +227,7 @@ def _write_checked(
 
     def write(tmp: Path) -> None:
         export_onnx(model, tmp, meta)
-        rel.append(check_export(model, tmp, windows))
+        rel.append(check_export(model, tmp, windows, reference=reference))
 
     try:
         write_atomic(out, write)
@@ -227,15 +242,14 @@ def run(args: argparse.Namespace) -> int:
 
     _check_args(args)
     rev = git_revision()
+    check: _Check | None = None
     if args.untrained:
         model, meta = _untrained(args, rev)
-        check_windows = None
     else:
-        model, meta, check_windows = _trained(args, rev)
+        model, meta, check = _trained(args, rev)
     window_px = meta.window_px
-    if check_windows is None:
-        check_windows = _synthetic_windows(window_px)
-    rel = _write_checked(model, meta, args.out, check_windows)
+    check_windows, reference = check or (_synthetic_windows(window_px), None)
+    rel = _write_checked(model, meta, args.out, check_windows, reference)
     size_mb = args.out.stat().st_size / 1e6
     print(
         f"wrote {args.out} ({size_mb:.2f} MB): {meta.name}, input (batch, 1, {window_px}, "
