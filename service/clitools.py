@@ -16,14 +16,41 @@ import importlib
 import signal
 import sys
 import threading
-from collections.abc import Sequence
-from typing import Final
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Final
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
 
 EXIT_USAGE: Final = 2
 
 
 class UserError(Exception):
     """Bad input from the user: reported as one line, exit code 2."""
+
+
+def validation_message(
+    exc: ValidationError, flags: Mapping[str, str], default: str | None = None
+) -> str:
+    """``FLAG: message`` of a pydantic error's first item, its field named by its flag.
+
+    Parameters
+    ----------
+    exc
+        The error of validating a configuration built from flags.
+    flags
+        Field name -> flag (``"batch_size"`` -> ``"--batch-size"``).
+    default
+        What to name when the field is not in ``flags`` or the error is the
+        model's own check, which has no field. None: the field spelt as a flag
+        (``frames_per_file`` -> ``--frames-per-file``).
+    """
+    err = exc.errors()[0]
+    field = str(err["loc"][0]) if err["loc"] else ""
+    if default is None:
+        default = "--" + field.replace("_", "-") if field else "configuration"
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    return f"{flags.get(field, default)}: {msg}"
 
 
 def build_parser(prog: str, description: str, modules: Sequence[str]) -> argparse.ArgumentParser:

@@ -9,15 +9,12 @@ nothing: a refused run leaves no file or directory behind.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 from service.clitools import UserError
 
 if TYPE_CHECKING:
-    from pydantic import ValidationError
-
     from model_export.resnet import FocusResNet
 
 # Model windows, px. The network reduces a window 16-fold (stride-2 stem and
@@ -90,25 +87,6 @@ def check_file_name(flag: str, value: str) -> None:
         raise UserError(f"{flag} {value!r} must be a plain name (no '/', not '.' or '..')")
     if len(value.encode()) > 200:  # file names hold 255 bytes, with prefix and suffix
         raise UserError(f"{flag} must be at most 200 bytes long, got {len(value.encode())}")
-
-
-def validation_message(exc: ValidationError, flags: Mapping[str, str], default: str) -> str:
-    """``FLAG: message`` of a pydantic error's first item, its field mapped to the flag.
-
-    Parameters
-    ----------
-    exc
-        The error of validating a configuration built from flags.
-    flags
-        Field name -> flag (``"batch_size"`` -> ``"--batch-size"``).
-    default
-        What to name when the field is not in ``flags`` (or the error is the
-        model's own check, which has no field).
-    """
-    err = exc.errors()[0]
-    field = str(err["loc"][0]) if err["loc"] else ""
-    msg = str(err["msg"]).removeprefix("Value error, ")
-    return f"{flags.get(field, default)}: {msg}"
 
 
 def read_checkpoint(path: Path, flag: str) -> tuple[dict[str, Any], FocusResNet]:

@@ -26,9 +26,8 @@ def run(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
-    from model_export.commands.checks import validation_message
     from model_export.simdata import k_band_scenario
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
     from sim_bench.arguments import resolve_camera
     from sim_bench.dataset import DatasetPlan, generate_dataset
     from sim_bench.execution import execution_config

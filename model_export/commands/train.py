@@ -134,11 +134,10 @@ def _configs(args: argparse.Namespace) -> dict[str, Any]:
     from pydantic import ValidationError
 
     from model_export.augment import AugmentConfig
-    from model_export.commands.checks import validation_message
     from model_export.data import SplitConfig
     from model_export.resnet import ResNetConfig
     from model_export.train import TrainConfig
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
 
     wanted: dict[str, tuple[type[BaseModel], dict[str, Any], dict[str, str]]] = {
         "train_config": (

@@ -64,9 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
-    from model_export.commands.checks import validation_message
     from model_export.simdata import validity_ramp_config
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
     from sim_bench.execution import execution_config
     from sim_bench.planning import DatasetError
     from sim_bench.ramp_writer import generate_ramp, ramp_plan

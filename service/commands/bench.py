@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from service.clitools import UserError
+from service.clitools import UserError, validation_message
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT
 
 
@@ -122,9 +122,7 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed,
         )
     except ValidationError as exc:
-        first = exc.errors()[0]
-        field = {"rate_hz": "rate"}.get(str(first["loc"][0]), str(first["loc"][0]))
-        raise UserError(f"--{field.replace('_', '-')}: {first['msg']}") from None
+        raise UserError(validation_message(exc, {"rate_hz": "--rate"})) from None
     try:
         sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
         meta = read_metadata(sess, str(model_path))

@@ -13,7 +13,7 @@ import json
 import sys
 from typing import Any, Final
 
-from service.clitools import UserError
+from service.clitools import UserError, validation_message
 from service.protocol import DEFAULT_CONTROL_ENDPOINT
 
 EXIT_REFUSED: Final = 1
@@ -95,8 +95,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         cfg = ControlClientConfig(endpoint=args.endpoint, timeout_s=args.timeout_s)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        raise UserError(f"--{str(first['loc'][0]).replace('_', '-')}: {first['msg']}") from None
+        raise UserError(validation_message(exc, {})) from None
     try:
         with ControlClient(cfg) as client:
             reply = client.request(req, check=False)

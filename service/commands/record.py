@@ -39,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
     import zmq
     from pydantic import ValidationError
 
-    from service.clitools import UserError, stop_on_signals
+    from service.clitools import UserError, stop_on_signals, validation_message
     from service.config import check_endpoint
     from service.paths import output_dir_problem
     from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame
@@ -64,8 +64,7 @@ def _run(args: argparse.Namespace) -> int:
             prefix=prefix,
         )
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise UserError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+        raise UserError(validation_message(exc, {})) from None
     # the Recorder creates the directory with its first file: a failed start leaves nothing
     recorder = Recorder(config)
 

@@ -41,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
     from tqdm import tqdm
 
-    from service.clitools import UserError, stop_on_signals
+    from service.clitools import UserError, stop_on_signals, validation_message
     from service.fitsfiles import FitsLayoutError, unfinished_manifest
     from sim_bench.replay import ReplayConfig, directory_frames, replay
 
@@ -54,10 +54,7 @@ def _run(args: argparse.Namespace) -> int:
             startup_delay_s=args.startup_delay_s,
         )
     except ValidationError as exc:
-        err = exc.errors()[0]
-        field = str(err["loc"][0])
-        flag = {"rate_hz": "--rate"}.get(field, "--" + field.replace("_", "-"))
-        raise UserError(f"{flag}: {err['msg']}") from None
+        raise UserError(validation_message(exc, {"rate_hz": "--rate"})) from None
     directory = Path(args.directory)
     if not directory.is_dir():
         raise UserError(f"DIR: {directory} is not a directory")
