@@ -129,8 +129,8 @@ def test_nonfinite_pixels_are_rejected(bad: float) -> None:
     assert exc.value.reason == "nonfinite"
 
 
-def test_published_messages_round_trip() -> None:
-    est = P.EstimateMsg(
+def _rejected_estimate() -> P.EstimateMsg:
+    return P.EstimateMsg(
         frame_seq=3,
         t=10.0,
         accepted=False,
@@ -139,6 +139,10 @@ def test_published_messages_round_trip() -> None:
         raw_estimate_nm=None,
         latency_s=0.001,
     )
+
+
+def test_published_messages_round_trip() -> None:
+    est = _rejected_estimate()
     assert P.decode_published(P.encode_estimate(est)) == est
     off = P.OffsetMsg(
         seq=1,
@@ -172,15 +176,7 @@ def test_published_messages_round_trip() -> None:
     ],
 )
 def test_published_estimate_rejections(change: dict[str, object], reason: str) -> None:
-    m = P.EstimateMsg(
-        frame_seq=3,
-        t=10.0,
-        accepted=False,
-        reason="low_flux",
-        estimate_nm=None,
-        raw_estimate_nm=None,
-        latency_s=0.001,
-    ).to_wire()
+    m = _rejected_estimate().to_wire()
     for key, value in change.items():
         if value is _DROP:
             del m[key]
