@@ -6,12 +6,12 @@ message names the command-line flag, not the pydantic field.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 from pydantic import ValidationError
 
+from service.clitools import validation_message
 from sim_bench.planning import DatasetError
 
 if TYPE_CHECKING:
@@ -40,13 +40,6 @@ def sampling_factor(text: str) -> float:
         raise DatasetError(f"--sampling {text!r} is not a number or a fraction like 1/3") from None
 
 
-def _validation_message(exc: ValidationError, flags: Mapping[str, str]) -> str:
-    err = exc.errors()[0]
-    field = str(err["loc"][0]) if err["loc"] else ""
-    flag = flags.get(field, field or "configuration")
-    return f"{flag}: {err['msg']}"
-
-
 def resolve_camera(
     camera: CameraConfig, *, magnitude: float | None, sampling: float | None
 ) -> CameraConfig:
@@ -62,11 +55,16 @@ def resolve_camera(
         if not (np.isfinite(sampling) and sampling > 0):
             raise DatasetError(f"--sampling must be > 0, got {sampling}")
         update.update(sampling_nyquist=sampling, pixscale_arcsec=None)
-    flags = {"magnitude": "--magnitude", "sampling_nyquist": "--sampling"}
+    # the pixel scale follows from --sampling, so its errors are that flag's
+    flags = {
+        "magnitude": "--magnitude",
+        "sampling_nyquist": "--sampling",
+        "pixscale_arcsec": "--sampling",
+    }
     try:
         out = type(camera).model_validate({**camera.model_dump(), **update})
     except ValidationError as exc:
-        raise DatasetError(_validation_message(exc, flags)) from None
+        raise DatasetError(validation_message(exc, flags)) from None
     ny, nx = out.frame_shape
     if max(ny, nx) > MAX_FRAME_PX:
         raise DatasetError(
@@ -117,7 +115,7 @@ def resolve_scenario(
     try:
         return type(config).model_validate({**config.model_dump(), **update})
     except ValidationError as exc:
-        raise DatasetError(_validation_message(exc, flags)) from None
+        raise DatasetError(validation_message(exc, flags)) from None
 
 
 def resolve_ramp(
@@ -144,4 +142,4 @@ def resolve_ramp(
     try:
         return type(config).model_validate({**config.model_dump(), **update})
     except ValidationError as exc:
-        raise DatasetError(_validation_message(exc, {"step_nm": "--step-nm"})) from None
+        raise DatasetError(validation_message(exc, {"step_nm": "--step-nm"})) from None

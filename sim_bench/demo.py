@@ -39,6 +39,7 @@ from typing import IO, Any, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.clitools import validation_message
 from service.config import render_toml
 from service.figures import save_figure_atomic
 from service.loopback import free_endpoint
@@ -557,9 +558,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             watch=args.watch,
         )
     except ValidationError as exc:
-        err = exc.errors()[0]
-        name = str(err["loc"][0]) if err["loc"] else "config"
-        print(f"demo: error: {flags.get(name, name)}: {err['msg']}", file=sys.stderr)
+        print(f"demo: error: {validation_message(exc, flags)}", file=sys.stderr)
         return 2
     if cfg.model is not None and not cfg.model.is_file():
         print(f"demo: error: --model: {cfg.model} does not exist", file=sys.stderr)

@@ -38,7 +38,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from pydantic import ValidationError
 
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
     from sim_bench.benchmark import QUICK, BenchConfig, TimeLoop, run_benchmark
     from sim_bench.exposure import simulate_batch
     from sim_bench.scenarios import scenario
@@ -51,8 +51,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         bench = BenchConfig(**fields)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise UserError(f"--{err['loc'][0]}: {err['msg']}") from None
+        raise UserError(validation_message(exc, {})) from None
     time_loop: TimeLoop | None
     try:
         time_loop = importlib.import_module("sim_bench.aoloop").time_loop

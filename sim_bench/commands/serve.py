@@ -136,7 +136,7 @@ def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
     """The bench's and the drift's configurations; ``UserError`` naming the flag."""
     from pydantic import ValidationError
 
-    from service.clitools import UserError
+    from service.clitools import UserError, validation_message
     from sim_bench.drift import DriftConfig
     from sim_bench.live import LiveConfig
 
@@ -175,9 +175,7 @@ def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
             profile=None if args.profile is None else Path(args.profile),
         )
     except ValidationError as exc:
-        err = exc.errors()[0]
-        name = str(err["loc"][0]) if err["loc"] else "--drift"
-        raise UserError(f"{flags.get(name, '--drift')}: {err['msg']}") from None
+        raise UserError(validation_message(exc, flags, default="--drift")) from None
     return config, drift_config
 
 
