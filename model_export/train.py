@@ -399,7 +399,7 @@ def train(
     """
     torch.set_num_threads(config.threads)
     run_dir.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(run_dir, (LAST, BEST, HISTORY))
+    remove_stale_temps(run_dir, {LAST, BEST, HISTORY}.__contains__)
     mcfg = model.config
     x_train = torch.from_numpy(train_ds.windows)
     y_train = torch.from_numpy(targets(train_ds, mcfg))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import secrets
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Final
 
@@ -86,8 +86,21 @@ def write_text_atomic(path: Path, text: str, *, durable: bool = False) -> Path:
     return write_atomic(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), durable=durable)
 
 
-def remove_stale_temps(directory: Path, names: Iterable[str]) -> None:
-    """Delete the temporary files of ``names`` in ``directory`` that a killed run left."""
-    for name in names:
-        for tmp in directory.glob(f".{name}.*{TMP_SUFFIX}"):
+def temp_target(name: str) -> str | None:
+    """The target file name of a temporary file ``.NAME.TOKEN.tmp``, or None if it is not one."""
+    if not (name.startswith(".") and name.endswith(TMP_SUFFIX)):
+        return None
+    target, dot, _token = name[1 : -len(TMP_SUFFIX)].rpartition(".")
+    return target if dot and target else None
+
+
+def remove_stale_temps(directory: Path, owned: Callable[[str], bool]) -> None:
+    """Delete the temporary files a killed run left in ``directory`` for the names it ``owned``.
+
+    Temporary files of other targets are left alone: they may belong to
+    another writer, or to files the run must not touch.
+    """
+    for tmp in directory.glob(f".*{TMP_SUFFIX}"):
+        target = temp_target(tmp.name)
+        if target is not None and owned(target):
             tmp.unlink(missing_ok=True)

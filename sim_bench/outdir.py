@@ -23,7 +23,7 @@ from typing import Any, Final
 import numpy.typing as npt
 from astropy.io import fits
 
-from service.atomic import write_text_atomic
+from service.atomic import remove_stale_temps, write_text_atomic
 from service.fitsfiles import FileHeader, is_fits_name
 from sim_bench.planning import DatasetError
 
@@ -113,8 +113,7 @@ def prepare_output_dir(
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(f"--out {out_dir}: cannot create ({exc.strerror})") from None
-    for p in out_dir.glob(".*.tmp"):
-        p.unlink(missing_ok=True)
+    remove_stale_temps(out_dir, lambda name: owned(name) or name == manifest_name)
     path = out_dir / manifest_name
     if path.exists() and not overwrite:
         try:
