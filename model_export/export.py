@@ -63,41 +63,46 @@ def _git(where: Path, *args: str) -> str | None:
     return out.stdout.strip() if out.returncode == 0 else None
 
 
-def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: ModelMetadata) -> Path:
-    """Write ``model`` as ONNX with ``meta`` embedded; atomic (temp file then rename)."""
+def write_onnx(model: FocusResNet, path: Path, meta: ModelMetadata) -> None:
+    """Write ``model`` as ONNX with ``meta`` embedded to ``path`` itself (not atomic).
+
+    The core of :func:`export_onnx`, for callers that already write to a
+    temporary file of their own (the export command checks it before the rename).
+    """
     import onnx
 
+    model = model.eval()
+    ny, nx = meta.input_shape
+    with warnings.catch_warnings():
+        # The TorchScript exporter is deprecated in favour of dynamo, which
+        # needs onnxscript (not installed); it is still the supported path here.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model,
+            (torch.zeros(1, 1, ny, nx),),
+            str(path),
+            input_names=[meta.input_name],
+            output_names=[meta.output_name],
+            dynamic_axes={meta.input_name: {0: "batch"}, meta.output_name: {0: "batch"}},
+            opset_version=OPSET,
+            dynamo=False,
+            do_constant_folding=True,
+        )
+    proto = onnx.load(str(path))
+    for key, value in meta.to_props().items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    proto.producer_name = "focusloop model-export"
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+
+
+def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: ModelMetadata) -> Path:
+    """Write ``model`` as ONNX with ``meta`` embedded; atomic (temp file then rename)."""
     dest = Path(out_path)
     if not dest.parent.is_dir():
         raise FileNotFoundError(f"output directory {dest.parent} does not exist")
-    model = model.eval()
-    ny, nx = meta.input_shape
-
-    def write(tmp: Path) -> None:
-        with warnings.catch_warnings():
-            # The TorchScript exporter is deprecated in favour of dynamo, which
-            # needs onnxscript (not installed); it is still the supported path here.
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                model,
-                (torch.zeros(1, 1, ny, nx),),
-                str(tmp),
-                input_names=[meta.input_name],
-                output_names=[meta.output_name],
-                dynamic_axes={meta.input_name: {0: "batch"}, meta.output_name: {0: "batch"}},
-                opset_version=OPSET,
-                dynamo=False,
-                do_constant_folding=True,
-            )
-        proto = onnx.load(str(tmp))
-        for key, value in meta.to_props().items():
-            entry = proto.metadata_props.add()
-            entry.key, entry.value = key, value
-        proto.producer_name = "focusloop model-export"
-        onnx.checker.check_model(proto)
-        onnx.save(proto, str(tmp))
-
-    return write_atomic(dest, write)
+    return write_atomic(dest, lambda tmp: write_onnx(model, tmp, meta))
 
 
 def onnx_session(path: str | os.PathLike[str], threads: int = 1) -> object:

@@ -55,6 +55,7 @@ def no_long_work(monkeypatch: pytest.MonkeyPatch) -> None:
         "model_export.evaluate.load_dataset",
         "model_export.valid_range.load_dataset",
         "model_export.export.export_onnx",
+        "model_export.export.write_onnx",
         "sim_bench.ramp_writer.ramp_plan",
         "sim_bench.ramp_writer.generate_ramp",
         "sim_bench.dataset.generate_dataset",

@@ -219,14 +219,14 @@ def _write_checked(
 
     ``reference``: torch's output on ``windows`` if already known (else computed).
     """
-    from model_export.export import ExportCheckError, check_export, export_onnx
+    from model_export.export import ExportCheckError, check_export, write_onnx
     from service.atomic import write_atomic
     from service.clitools import UserError
 
     rel: list[float] = []
 
     def write(tmp: Path) -> None:
-        export_onnx(model, tmp, meta)
+        write_onnx(model, tmp, meta)
         rel.append(check_export(model, tmp, windows, reference=reference))
 
     try:
