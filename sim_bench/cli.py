@@ -12,6 +12,7 @@ COMMANDS = (
     "sim_bench.commands.bench",
     "sim_bench.commands.serve",
     "sim_bench.commands.replay",
+    "sim_bench.commands.bound",
 )
 
 

@@ -236,6 +236,70 @@ class BatchResult:
     header: FileHeader
 
 
+@dataclass(frozen=True)
+class BatchStart:
+    """A batch's random draws and machinery, before its first exposure.
+
+    Attributes
+    ----------
+    camera
+        The camera, with the batch's diversity when the scenario draws it.
+    renderer
+        Renders the expected electrons of an exposure.
+    source
+        The closed-loop residual, its discarded start already run.
+    altitude_m
+        Sodium altitude of each exposure, m.
+    focus_nm
+        The labels: sodium focus of each exposure, nm RMS Z4.
+    detector_seed, background_seed
+        The streams of the object frames' and the background frames' noise.
+    """
+
+    camera: CameraConfig
+    renderer: ExposureRenderer
+    source: ResidualSource
+    altitude_m: npt.NDArray[np.float64]
+    focus_nm: npt.NDArray[np.float64]
+    detector_seed: np.random.SeedSequence
+    background_seed: np.random.SeedSequence
+
+
+def start_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> BatchStart:
+    """Draw batch ``batch_index`` of run ``seed`` up to its first exposure.
+
+    Shared by :func:`simulate_batch` and the ideal observer
+    (:mod:`sim_bench.observer`), so that both see the same exposures.
+    """
+    if batch_index < 0 or seed < 0:
+        raise ValueError(f"batch_index and seed must be >= 0, got {batch_index}, {seed}")
+    cam = config.camera
+    ss_loop, ss_sodium, ss_obj, ss_bg = np.random.SeedSequence([seed, batch_index]).spawn(4)
+    if config.diversity_range_nm is not None:
+        # a stream of its own, so that the other draws stay those of a fixed diversity
+        ss_div = np.random.SeedSequence([seed, batch_index, 1])
+        lo_nm, hi_nm = config.diversity_range_nm
+        drawn_nm = float(np.random.default_rng(ss_div).uniform(lo_nm, hi_nm))
+        cam = cam.model_copy(update={"diversity_nm": drawn_nm})
+    pupil = shared_pupil(config.pupil_px)
+    renderer = ExposureRenderer(camera=cam, pupil=pupil)
+    source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
+    # uniform in altitude, as conventions.md draws it (so the focus labels are not quite flat)
+    lo_m, hi_m = config.sodium_range_m
+    n_exp = config.exposures_per_batch
+    altitude_m = np.random.default_rng(ss_sodium).uniform(lo_m, hi_m, size=n_exp)
+    source.next_steps(config.discard_steps)
+    return BatchStart(
+        camera=cam,
+        renderer=renderer,
+        source=source,
+        altitude_m=altitude_m,
+        focus_nm=sodium_focus_nm(altitude_m),
+        detector_seed=ss_obj,
+        background_seed=ss_bg,
+    )
+
+
 def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> BatchResult:
     """Simulate one batch of ``config.exposures_per_batch`` exposures.
 
@@ -253,34 +317,19 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     BatchResult
         Frames, backgrounds, per-exposure truth and header.
     """
-    if batch_index < 0 or seed < 0:
-        raise ValueError(f"batch_index and seed must be >= 0, got {batch_index}, {seed}")
-    cam = config.camera
-    ss_loop, ss_sodium, ss_obj, ss_bg = np.random.SeedSequence([seed, batch_index]).spawn(4)
-    if config.diversity_range_nm is not None:
-        # a stream of its own, so that the other draws stay those of a fixed diversity
-        ss_div = np.random.SeedSequence([seed, batch_index, 1])
-        lo_nm, hi_nm = config.diversity_range_nm
-        drawn_nm = float(np.random.default_rng(ss_div).uniform(lo_nm, hi_nm))
-        cam = cam.model_copy(update={"diversity_nm": drawn_nm})
-    pupil = shared_pupil(config.pupil_px)
-    renderer = ExposureRenderer(camera=cam, pupil=pupil)
-    source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
+    start = start_batch(config, batch_index=batch_index, seed=seed)
+    cam, renderer, focus_nm = start.camera, start.renderer, start.focus_nm
     n_exp, k = config.exposures_per_batch, cam.steps_per_exposure
-    # uniform in altitude, as conventions.md draws it (so the focus labels are not quite flat)
-    lo_m, hi_m = config.sodium_range_m
-    altitude_m = np.random.default_rng(ss_sodium).uniform(lo_m, hi_m, size=n_exp)
-    focus_nm = sodium_focus_nm(altitude_m)
-    source.next_steps(config.discard_steps)
     electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)
     astig_nm = np.empty(n_exp, dtype=np.float64)
     for i in range(n_exp):
-        steps = source.next_steps(k)
+        steps = start.source.next_steps(k)
         electrons[i] = renderer.electrons(steps, float(focus_nm[i]))
         astig_nm[i] = renderer.diversity_mode_nm(steps)
-    frames = detector_frames(cam, electrons, np.random.default_rng(ss_obj))
+    frames = detector_frames(cam, electrons, np.random.default_rng(start.detector_seed))
     bg_e = np.zeros((config.backgrounds_per_batch, *cam.frame_shape), dtype=np.float32)
-    backgrounds = detector_frames(cam, bg_e, np.random.default_rng(ss_bg))
+    backgrounds = detector_frames(cam, bg_e, np.random.default_rng(start.background_seed))
+    altitude_m = start.altitude_m
     step = config.discard_steps + k * np.arange(n_exp)
     table = {
         "FOCUSNM": focus_nm.astype(np.float64),

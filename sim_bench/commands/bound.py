@@ -1,0 +1,91 @@
+"""``sim-bench bound``: the ideal observer's per-frame focus RMSE on a scenario."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "bound",
+        help="lower bound on any per-frame estimator's focus RMSE (the ideal observer)",
+        description=(
+            "Simulate a scenario's exposures, exactly those `generate` writes for the same "
+            "--scenario, --exposures and --seed, and estimate each one's focus with an "
+            "observer told everything else the simulator drew (loop residual, star, "
+            "diversity, detector). Its posterior-mean RMSE bounds from below what any "
+            "estimator of the focus from those frames can reach. Prints a JSON summary "
+            "(nm RMS); --out also keeps every exposure's posterior. About 0.8 s per "
+            "exposure and core at H = 15."
+        ),
+    )
+    p.add_argument("--scenario", required=True, help="scenario id, S1 to S8")
+    p.add_argument(
+        "--exposures", type=int, default=1000, help="exposures to observe (default 1000)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the data set (default 0)")
+    p.add_argument("--magnitude", type=float, default=None, help="override the star's magnitude")
+    p.add_argument(
+        "--coarse-step-nm", type=float, default=20.0, help="coarse focus grid, nm (default 20)"
+    )
+    p.add_argument(
+        "--fine-step-nm", type=float, default=4.0, help="refined focus grid, nm (default 4)"
+    )
+    p.add_argument(
+        "--residual-unknown",
+        action="store_true",
+        help=(
+            "tell the observer nothing of the loop residual (a perfect loop's PSF at the "
+            "known star position): an estimator to compare with, no longer a bound"
+        ),
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: all cores)"
+    )
+    p.add_argument("--out", default=None, help="JSON report with every exposure (optional)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from pydantic import ValidationError
+
+    from service.atomic import write_text_atomic
+    from service.clitools import UserError, validation_message
+    from sim_bench.arguments import resolve_scenario
+    from sim_bench.bound import observe_plan
+    from sim_bench.dataset import dataset_plan
+    from sim_bench.execution import execution_config
+    from sim_bench.observer import ObserverGrid
+    from sim_bench.planning import DatasetError
+
+    out = None if args.out is None else Path(args.out)
+    if out is not None and not out.parent.is_dir():
+        raise UserError(f"--out: directory {out.parent} does not exist")
+    try:
+        grid = ObserverGrid(coarse_step_nm=args.coarse_step_nm, fine_step_nm=args.fine_step_nm)
+    except ValidationError as exc:
+        flags = {"coarse_step_nm": "--coarse-step-nm", "fine_step_nm": "--fine-step-nm"}
+        # the model's own check compares the two steps: name the finer one
+        raise UserError(validation_message(exc, flags, default="--fine-step-nm")) from None
+    try:
+        config = resolve_scenario(args.scenario, magnitude=args.magnitude)
+        plan = dataset_plan(config, n_exposures=args.exposures, seed=args.seed)
+        execution = execution_config(workers=args.workers, scheduler=None)
+    except DatasetError as exc:
+        raise UserError(str(exc)) from None
+    report = observe_plan(
+        plan,
+        grid=grid,
+        execution=execution,
+        residual_known=not args.residual_unknown,
+        progress=not args.quiet,
+    )
+    if out is not None:
+        write_text_atomic(out, json.dumps(report, indent=1) + "\n")
+    brief = {k: v for k, v in report.items() if k != "exposures"}
+    print(json.dumps(brief, indent=2))
+    return 0

@@ -1,0 +1,290 @@
+"""The ideal observer: a lower bound on any per-frame focus estimator's error.
+
+An observer that is told everything the simulator drew for an exposure but
+its focus (the loop residual of all its steps, the star's position and flux,
+the diversity, the detector) and that computes the exact posterior of the
+focus under the labels' prior. Its posterior-mean error is the smallest
+mean squared error any estimator can reach that sees the same frame and
+knows less: conditioning on more information cannot raise the Bayes risk.
+So ``sqrt(mean((posterior mean - truth)^2))`` over a scenario's exposures
+is a lower bound on the per-frame RMSE of the network (or of anything else)
+on that scenario, and what is left between the two is what not knowing the
+residual, the centring and the flux costs.
+
+The likelihood is the Gaussian approximation of Poisson plus read noise
+(variance = expected electrons + background + read noise^2 + gain^2/12,
+the quantisation), over the whole frame. The posterior is evaluated on a
+coarse focus grid over the prior's support and refined where it is not
+negligible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from service.sodium import sodium_altitude_m, sodium_focus_nm
+from sim_bench.exposure import ExposureRenderer, detector_frames, start_batch
+from sim_bench.scenarios import CameraConfig, ScenarioConfig
+
+# Coarse grid points whose log posterior is this far below the best are not
+# refined: exp(-30) of the peak's mass is beyond any RMSE's last digit.
+REFINE_BELOW_PEAK: Final = 30.0
+# The thresholds of docs/results.md: errors beyond 250 nm are gross, and the
+# sign is scored where the focus exceeds 700 nm (the diversity's reach).
+GROSS_ERROR_NM: Final = 250.0
+SIGN_TEST_ABOVE_NM: Final = 700.0
+
+
+class ObserverGrid(BaseModel):
+    """The focus grids of the posterior.
+
+    Attributes
+    ----------
+    coarse_step_nm
+        Spacing of the grid over the whole prior support, nm RMS.
+    fine_step_nm
+        Spacing of the refined grid around each non-negligible coarse point,
+        nm RMS; it must resolve the posterior's width (about 15 nm at H = 15).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    coarse_step_nm: float = Field(default=20.0, gt=0, le=200)
+    fine_step_nm: float = Field(default=4.0, gt=0)
+
+    @model_validator(mode="after")
+    def _fine_within_coarse(self) -> ObserverGrid:
+        if self.fine_step_nm > self.coarse_step_nm:
+            raise ValueError(
+                f"fine_step_nm ({self.fine_step_nm}) must not exceed "
+                f"coarse_step_nm ({self.coarse_step_nm})"
+            )
+        return self
+
+
+def focus_log_prior(
+    focus_nm: npt.NDArray[np.float64], sodium_range_m: tuple[float, float]
+) -> npt.NDArray[np.float64]:
+    """Log density (per nm) of the focus labels; -inf outside the sodium range.
+
+    The altitude h is uniform in ``sodium_range_m`` (m) and the focus is
+    linear in 1/h, so the density of the focus is ``h(f)^2 / (c (h_hi - h_lo))``
+    with ``c = df / d(1/h)`` (nm m): (92/88)^2, about 9 %, higher at
+    -1045 nm (92 km) than at +1092 nm (88 km) for the default range.
+    """
+    lo_m, hi_m = sodium_range_m
+    f = np.asarray(focus_nm, dtype=np.float64)
+    f_lo, f_hi = float(sodium_focus_nm(hi_m)), float(sodium_focus_nm(lo_m))
+    c_nm_m = (f_hi - f_lo) / (1.0 / lo_m - 1.0 / hi_m)
+    inside = (f >= f_lo) & (f <= f_hi)
+    h = sodium_altitude_m(np.where(inside, f, 0.0))
+    with np.errstate(divide="ignore"):
+        return np.where(inside, np.log(h**2 / (c_nm_m * (hi_m - lo_m))), -np.inf)
+
+
+def gaussian_log_likelihood(
+    frame_e: npt.NDArray[Any], expected_e: npt.NDArray[Any], floor_var_e2: float
+) -> npt.NDArray[np.float64]:
+    """Log likelihood of ``frame_e`` under each of ``expected_e`` (..., ny, nx), e-.
+
+    Gaussian with per-pixel variance ``expected + floor_var_e2`` (e-^2):
+    Poisson's variance plus the noise that does not depend on the star.
+    The constant ``-n/2 log(2 pi)`` is dropped.
+    """
+    if not floor_var_e2 > 0:
+        raise ValueError(f"floor_var_e2 must be > 0, got {floor_var_e2}")
+    mean = np.asarray(expected_e, dtype=np.float64)
+    var = np.clip(mean, 0.0, None) + floor_var_e2
+    resid2 = (np.asarray(frame_e, dtype=np.float64) - mean) ** 2
+    return -0.5 * np.sum(resid2 / var + np.log(var), axis=(-2, -1))
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """What the observer reports for one exposure (nm RMS of focus)."""
+
+    mean_nm: float
+    map_nm: float
+    p_negative: float
+
+
+def summarise_posterior(
+    grid_nm: npt.NDArray[np.float64], log_post: npt.NDArray[np.float64]
+) -> Posterior:
+    """Mean, maximum and P(focus < 0) of a posterior sampled on a uniform grid."""
+    finite = np.isfinite(log_post)
+    if not finite.any():
+        raise ValueError("the posterior is zero everywhere on the grid")
+    w = np.exp(log_post - log_post[finite].max(), where=finite, out=np.zeros_like(log_post))
+    w /= w.sum()
+    return Posterior(
+        mean_nm=float(np.dot(w, grid_nm)),
+        map_nm=float(grid_nm[int(np.argmax(np.where(finite, log_post, -np.inf)))]),
+        p_negative=float(w[grid_nm < 0].sum()),
+    )
+
+
+def noise_floor_e2(camera: CameraConfig) -> float:
+    """Per-pixel variance that does not depend on the star, e-^2.
+
+    Background electrons (Poisson), read noise, and the quantisation of
+    one ADU (uniform: gain^2/12). Noiseless frames are not quantised; there
+    the gain^2/12 is only a floor that keeps the likelihood finite.
+    """
+    var = camera.read_noise_e**2 + camera.gain_e_per_adu**2 / 12.0
+    if camera.photon_noise:
+        var += camera.background_e_per_px
+    return var
+
+
+def frames_to_electrons(camera: CameraConfig, frames_adu: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """Detector frames (ADU) back to star electrons: bias and background removed."""
+    adu = np.asarray(frames_adu, dtype=np.float64)
+    return (adu - camera.bias_adu) * camera.gain_e_per_adu - camera.background_e_per_px
+
+
+def observe(
+    renderer: ExposureRenderer,
+    residual_m: npt.NDArray[Any],
+    frame_e: npt.NDArray[Any],
+    *,
+    sodium_range_m: tuple[float, float],
+    grid: ObserverGrid,
+    floor_var_e2: float,
+) -> Posterior:
+    """The posterior of one exposure's focus, the residual ``(k, n, n)`` (m) known.
+
+    The coarse grid spans the prior's support; every coarse point within
+    :data:`REFINE_BELOW_PEAK` of the best is refined to ``fine_step_nm``
+    over +-one coarse step, and the posterior is summarised on the union of
+    the refined grids (uniform spacing, so no quadrature weights).
+    """
+    lo_m, hi_m = sodium_range_m
+    f_lo, f_hi = float(sodium_focus_nm(hi_m)), float(sodium_focus_nm(lo_m))
+
+    def log_post(focus_nm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        expected = np.stack([renderer.electrons(residual_m, float(f)) for f in focus_nm])
+        ll = gaussian_log_likelihood(frame_e, expected, floor_var_e2)
+        return ll + focus_log_prior(focus_nm, sodium_range_m)
+
+    step, fine_step = grid.coarse_step_nm, grid.fine_step_nm
+    coarse = np.arange(np.floor(f_lo / step) * step, f_hi + step, step)
+    coarse = coarse[(coarse >= f_lo) & (coarse <= f_hi)]
+    lp = log_post(coarse)
+    kept = coarse[lp > lp.max() - REFINE_BELOW_PEAK]
+    # one lattice of fine_step_nm, so that the union is uniformly spaced
+    idx = np.unique(
+        np.concatenate(
+            [np.arange(np.ceil((c - step) / fine_step), (c + step) / fine_step + 1) for c in kept]
+        )
+    )
+    fine = idx * fine_step
+    fine = fine[(fine >= f_lo) & (fine <= f_hi)]
+    return summarise_posterior(fine, log_post(fine))
+
+
+@dataclass(frozen=True)
+class ObservedBatch:
+    """The observer's results for one batch: truth and posterior per exposure (nm)."""
+
+    truth_nm: npt.NDArray[np.float64]
+    mean_nm: npt.NDArray[np.float64]
+    map_nm: npt.NDArray[np.float64]
+    p_negative: npt.NDArray[np.float64]
+
+
+def observe_batch(
+    config: ScenarioConfig,
+    *,
+    batch_index: int,
+    seed: int,
+    n_keep: int,
+    grid: ObserverGrid,
+    residual_known: bool = True,
+) -> ObservedBatch:
+    """The observer on the first ``n_keep`` exposures of a batch.
+
+    The exposures, frames included, are those :func:`sim_bench.exposure.simulate_batch`
+    makes for the same ``(config, batch_index, seed)``: the whole batch's
+    noise is drawn as there, and the frames are cut afterwards.
+
+    ``residual_known=False`` tells the observer nothing of the loop residual:
+    its likelihood uses the PSF of a perfect loop (still at the known star
+    position and flux). That observer is an estimator, not a bound: it shows
+    what a model-based estimator reaches that ignores the atmosphere.
+    """
+    start = start_batch(config, batch_index=batch_index, seed=seed)
+    cam, k = start.camera, start.camera.steps_per_exposure
+    n_exp = config.exposures_per_batch
+    if not 1 <= n_keep <= n_exp:
+        raise ValueError(f"n_keep must be in 1..{n_exp}, got {n_keep}")
+    residuals = []
+    electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)
+    for i in range(n_exp):
+        steps = start.source.next_steps(k)
+        electrons[i] = start.renderer.electrons(steps, float(start.focus_nm[i]))
+        if i < n_keep:
+            residuals.append(steps)
+    frames = detector_frames(cam, electrons, np.random.default_rng(start.detector_seed))
+    frame_e = frames_to_electrons(cam, frames)
+    floor = noise_floor_e2(cam)
+    if not residual_known:
+        # one step of zero residual renders the perfect loop's exposure (10x cheaper)
+        n_px = start.renderer.pupil.n_px
+        residuals = [np.zeros((1, n_px, n_px), dtype=np.float32)] * n_keep
+    posts = [
+        observe(
+            start.renderer,
+            residuals[i],
+            frame_e[i],
+            sodium_range_m=config.sodium_range_m,
+            grid=grid,
+            floor_var_e2=floor,
+        )
+        for i in range(n_keep)
+    ]
+    return ObservedBatch(
+        truth_nm=np.asarray(start.focus_nm[:n_keep], dtype=np.float64),
+        mean_nm=np.array([p.mean_nm for p in posts]),
+        map_nm=np.array([p.map_nm for p in posts]),
+        p_negative=np.array([p.p_negative for p in posts]),
+    )
+
+
+def summarise(
+    truth_nm: npt.NDArray[np.float64],
+    mean_nm: npt.NDArray[np.float64],
+    map_nm: npt.NDArray[np.float64],
+    *,
+    rng: np.random.Generator,
+    n_boot: int = 2000,
+) -> dict[str, float | int | list[float] | None]:
+    """The bound's figures (nm RMS), with a bootstrap 95 % interval of the RMSE.
+
+    The RMSE rests on a few sign confusions, so its interval is wide unless
+    thousands of exposures are observed; it is resampled by exposure.
+    """
+    t, m = np.asarray(truth_nm, dtype=np.float64), np.asarray(mean_nm, dtype=np.float64)
+    if t.shape != m.shape or t.ndim != 1 or t.size == 0:
+        raise ValueError(
+            f"truth and mean must be equal, non-empty 1-D arrays: {t.shape}, {m.shape}"
+        )
+    err2 = (m - t) ** 2
+    boot = np.array([np.sqrt(err2[rng.integers(0, t.size, t.size)].mean()) for _ in range(n_boot)])
+    big = np.abs(t) > SIGN_TEST_ABOVE_NM
+    wrong = np.sign(np.asarray(map_nm)) != np.sign(t)
+    return {
+        "n_exposures": int(t.size),
+        "rmse_nm": float(np.sqrt(err2.mean())),
+        "rmse_ci95_nm": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+        "map_rmse_nm": float(np.sqrt(np.mean((np.asarray(map_nm) - t) ** 2))),
+        "median_abs_error_nm": float(np.median(np.sqrt(err2))),
+        "gross_fraction": float(np.mean(err2 > GROSS_ERROR_NM**2)),
+        # None (JSON null) when no exposure is that far out of focus
+        "sign_error_fraction_beyond_700_nm": float(wrong[big].mean()) if big.any() else None,
+    }
