@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 from collections.abc import Callable, Mapping
 from importlib import metadata
@@ -25,6 +24,7 @@ from astropy.io import fits
 
 from service.atomic import remove_stale_temps, write_text_atomic
 from service.fitsfiles import FileHeader, is_fits_name
+from service.paths import output_dir_problem
 from sim_bench.planning import DatasetError
 
 MANIFEST_FORMAT: Final = 1
@@ -73,16 +73,14 @@ def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
 
 
 def check_output_dir(out_dir: Path) -> None:
-    """Refuse an output path that is not a directory or cannot be written to."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise DatasetError(f"--out {out_dir} is not a directory")
-    probe = out_dir
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise DatasetError(f"--out {out_dir}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise DatasetError(f"--out {out_dir} is not writable")
+    """Refuse an output path that is not a directory or cannot be written to.
+
+    Probed by creating a file (:func:`service.paths.output_dir_problem`):
+    permission bits alone do not tell, as root or on a read-only mount.
+    """
+    problem = output_dir_problem(out_dir)
+    if problem is not None:
+        raise DatasetError(f"--out: {problem}")
 
 
 def _first_difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> str:
