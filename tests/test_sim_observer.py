@@ -142,6 +142,8 @@ def test_more_photons_give_a_smaller_error() -> None:
         (["--scenario", "S8", "--coarse-step-nm", "0"], "--coarse-step-nm"),
         (["--scenario", "S8", "--fine-step-nm", "50"], "--fine-step-nm"),
         (["--scenario", "S8", "--out", "/nonexistent/dir/b.json"], "--out"),
+        (["--scenario", "S8", "--plot", "/nonexistent/dir/b.png"], "--plot"),
+        (["--scenario", "S8", "--plot", "/"], "--plot"),
     ],
 )
 def test_bound_bad_input(capsys: pytest.CaptureFixture[str], argv: list[str], flag: str) -> None:
@@ -156,7 +158,9 @@ def test_bound_cli_observes_the_exposures_generate_writes(
     common = ["--scenario", "S8", "--exposures", "3", "--seed", "5", "--workers", "1"]
     report_path = tmp_path / "bound.json"
     argv = ["bound", *common, "--coarse-step-nm", "50", "--fine-step-nm", "10"]
-    assert main([*argv, "--quiet", "--out", str(report_path)]) == 0
+    plot = tmp_path / "bound.png"
+    assert main([*argv, "--quiet", "--out", str(report_path), "--plot", str(plot)]) == 0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     brief = json.loads(capsys.readouterr().out)
     assert brief["summary"]["n_exposures"] == 3 and brief["scenario"] == "S8"
     report = json.loads(report_path.read_text())

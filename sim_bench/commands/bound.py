@@ -43,6 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--workers", type=int, default=None, help="worker processes (default: all cores)"
     )
     p.add_argument("--out", default=None, help="JSON report with every exposure (optional)")
+    p.add_argument(
+        "--plot", default=None, help="PNG of the estimates and errors against the truth (optional)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -55,6 +58,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.atomic import write_text_atomic
     from service.clitools import UserError, validation_message
+    from service.paths import output_file_problem
     from sim_bench.arguments import resolve_scenario
     from sim_bench.bound import observe_plan
     from sim_bench.dataset import dataset_plan
@@ -63,8 +67,12 @@ def _run(args: argparse.Namespace) -> int:
     from sim_bench.planning import DatasetError
 
     out = None if args.out is None else Path(args.out)
-    if out is not None and not out.parent.is_dir():
-        raise UserError(f"--out: directory {out.parent} does not exist")
+    plot = None if args.plot is None else Path(args.plot)
+    # checked before minutes of simulation, not after
+    for flag, path in (("--out", out), ("--plot", plot)):
+        problem = None if path is None else output_file_problem(path)
+        if problem is not None:
+            raise UserError(f"{flag}: {problem}")
     try:
         grid = ObserverGrid(coarse_step_nm=args.coarse_step_nm, fine_step_nm=args.fine_step_nm)
     except ValidationError as exc:
@@ -86,6 +94,10 @@ def _run(args: argparse.Namespace) -> int:
     )
     if out is not None:
         write_text_atomic(out, json.dumps(report, indent=1) + "\n")
+    if plot is not None:
+        from sim_bench.bound_figure import plot_bound
+
+        plot_bound(report, plot)
     brief = {k: v for k, v in report.items() if k != "exposures"}
     print(json.dumps(brief, indent=2))
     return 0
