@@ -88,18 +88,24 @@ def focus_log_prior(
 
 
 def gaussian_log_likelihood(
-    frame_e: npt.NDArray[Any], expected_e: npt.NDArray[Any], floor_var_e2: float
+    frame_e: npt.NDArray[Any],
+    expected_e: npt.NDArray[Any],
+    floor_var_e2: float,
+    *,
+    photon_noise: bool = True,
 ) -> npt.NDArray[np.float64]:
     """Log likelihood of ``frame_e`` under each of ``expected_e`` (..., ny, nx), e-.
 
     Gaussian with per-pixel variance ``expected + floor_var_e2`` (e-^2):
-    Poisson's variance plus the noise that does not depend on the star.
-    The constant ``-n/2 log(2 pi)`` is dropped.
+    Poisson's variance plus the noise that does not depend on the star;
+    without ``photon_noise``, ``floor_var_e2`` alone (a variance that grew
+    with the model's own flux would then favour dimmer models). The
+    constant ``-n/2 log(2 pi)`` is dropped.
     """
     if not floor_var_e2 > 0:
         raise ValueError(f"floor_var_e2 must be > 0, got {floor_var_e2}")
     mean = np.asarray(expected_e, dtype=np.float64)
-    var = np.clip(mean, 0.0, None) + floor_var_e2
+    var = floor_var_e2 + (np.clip(mean, 0.0, None) if photon_noise else np.zeros_like(mean))
     resid2 = (np.asarray(frame_e, dtype=np.float64) - mean) ** 2
     return -0.5 * np.sum(resid2 / var + np.log(var), axis=(-2, -1))
 
@@ -169,7 +175,9 @@ def observe(
 
     def log_post(focus_nm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         expected = np.stack([renderer.electrons(residual_m, float(f)) for f in focus_nm])
-        ll = gaussian_log_likelihood(frame_e, expected, floor_var_e2)
+        ll = gaussian_log_likelihood(
+            frame_e, expected, floor_var_e2, photon_noise=renderer.camera.photon_noise
+        )
         return ll + focus_log_prior(focus_nm, sodium_range_m)
 
     step, fine_step = grid.coarse_step_nm, grid.fine_step_nm

@@ -62,6 +62,10 @@ def test_log_likelihood_is_the_normal_density_of_poisson_plus_floor() -> None:
     sd = np.sqrt(mean + floor)
     exact = norm.logpdf(frame, mean, sd).sum(axis=(-2, -1)) + 0.5 * frame.size * np.log(2 * np.pi)
     np.testing.assert_allclose(got, exact, rtol=1e-12)
+    # without photon noise the variance is the floor alone, whatever the model's flux
+    flat = gaussian_log_likelihood(frame, mean, floor, photon_noise=False)
+    exact_flat = norm.logpdf(frame, mean, np.sqrt(floor)).sum(axis=(-2, -1))
+    np.testing.assert_allclose(flat, exact_flat + 0.5 * frame.size * np.log(2 * np.pi), rtol=1e-12)
     with pytest.raises(ValueError, match="floor_var_e2"):
         gaussian_log_likelihood(frame, mean, 0.0)
 
@@ -129,6 +133,14 @@ def test_more_photons_give_a_smaller_error() -> None:
         errors[mag] = float(np.sqrt(np.mean((got.mean_nm - got.truth_nm) ** 2)))
     assert errors[9.0] < 5.0
     assert errors[9.0] < errors[15.0] / 3
+
+
+def test_noiseless_frames_fix_the_focus_to_the_grid() -> None:
+    """Without noise the frame determines the focus: the error is the fine grid's."""
+    cfg = _short("S7", exposures=2, residual="none", pupil_px=80)
+    grid = ObserverGrid(coarse_step_nm=20.0, fine_step_nm=1.0)
+    got = observe_batch(cfg, batch_index=0, seed=2, n_keep=2, grid=grid)
+    assert np.all(np.abs(got.mean_nm - got.truth_nm) <= 0.5 + 1e-6)
 
 
 @pytest.mark.parametrize(
