@@ -80,5 +80,6 @@ def observe_plan(
         "grid": grid.model_dump(),
         "summary": summary,
         "wall_s": round(time.monotonic() - start, 1),
-        "exposures": {key: [round(float(v), 3) for v in col] for key, col in columns.items()},
+        # 1e-6: small wrong-sign probabilities are what a reader looks for
+        "exposures": {key: [round(float(v), 6) for v in col] for key, col in columns.items()},
     }

@@ -11,6 +11,17 @@ import numpy as np
 from service.figures import save_figure_atomic
 
 
+def plot_format_problem(path: Path) -> str | None:
+    """Why matplotlib cannot write ``path`` in the format its suffix names (None: it can)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    formats = FigureCanvasAgg.get_supported_filetypes()
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix not in formats:
+        return f"{path} needs one of the suffixes {', '.join('.' + f for f in sorted(formats))}"
+    return None
+
+
 def plot_bound(report: Mapping[str, Any], path: Path) -> Path:
     """Posterior mean against true focus (nm RMS), and the error, for a ``bound`` report.
 

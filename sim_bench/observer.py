@@ -1,34 +1,38 @@
-"""The ideal observer: a lower bound on any per-frame focus estimator's error.
+"""The ideal observer: (approximately) the lowest per-frame focus error any estimator can reach.
 
 An observer that is told everything the simulator drew for an exposure but
 its focus (the loop residual of all its steps, the star's position and flux,
-the diversity, the detector) and that computes the exact posterior of the
-focus under the labels' prior. Its posterior-mean error is the smallest
-mean squared error any estimator can reach that sees the same frame and
-knows less: conditioning on more information cannot raise the Bayes risk.
-So ``sqrt(mean((posterior mean - truth)^2))`` over a scenario's exposures
-is a lower bound on the per-frame RMSE of the network (or of anything else)
+the diversity, the detector) and that computes the posterior of the focus
+under the labels' prior. With the exact likelihood, its posterior mean
+would be the minimum-mean-square-error estimate, and conditioning on more
+information cannot raise the Bayes risk: so, in expectation,
+``sqrt(mean((posterior mean - truth)^2))`` over a scenario's exposures
+bounds from below the per-frame RMSE of the network (or of anything else)
 on that scenario, and what is left between the two is what not knowing the
-residual, the centring and the flux costs.
+residual, the centring and the flux costs. Two approximations make it a
+close estimate of that bound rather than a strict one: the Gaussian
+likelihood and the focus grid; and a finite sample of exposures only
+estimates the expectation (hence the bootstrap interval).
 
 The likelihood is the Gaussian approximation of Poisson plus read noise
 (variance = expected electrons + background + read noise^2 + gain^2/12,
-the quantisation), over the whole frame. The posterior is evaluated on a
-coarse focus grid over the prior's support and refined where it is not
-negligible.
+the quantisation), over the whole frame; saturated frames are refused. The
+posterior is evaluated on a coarse focus grid over the prior's support and
+refined where it is not negligible.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from service.sodium import sodium_altitude_m, sodium_focus_nm
-from sim_bench.exposure import ExposureRenderer, detector_frames, start_batch
+from sim_bench.detector import ADU_MAX
+from sim_bench.exposure import detector_frames, start_batch
 from sim_bench.scenarios import CameraConfig, ScenarioConfig
 
 # Coarse grid points whose log posterior is this far below the best are not
@@ -46,25 +50,43 @@ class ObserverGrid(BaseModel):
     Attributes
     ----------
     coarse_step_nm
-        Spacing of the grid over the whole prior support, nm RMS.
+        Spacing of the grid over the whole prior support, nm RMS. It picks
+        the regions to refine, so it must not be much coarser than the
+        posterior's width (about 15 nm at H = 15; noiseless frames are
+        sharper, but there the best coarse point is next to the truth).
     fine_step_nm
-        Spacing of the refined grid around each non-negligible coarse point,
-        nm RMS; it must resolve the posterior's width (about 15 nm at H = 15).
+        Spacing of the refined grid, nm RMS; it must resolve the
+        posterior's width. At least 0.1 nm, which keeps the grid to some
+        tens of thousands of points.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    coarse_step_nm: float = Field(default=20.0, gt=0, le=200)
-    fine_step_nm: float = Field(default=4.0, gt=0)
+    coarse_step_nm: float = Field(default=20.0, ge=1.0, le=200)
+    fine_step_nm: float = Field(default=4.0, ge=0.1)
 
     @model_validator(mode="after")
     def _fine_within_coarse(self) -> ObserverGrid:
         if self.fine_step_nm > self.coarse_step_nm:
+            # worded for either flag: the user may have set only one of them
             raise ValueError(
-                f"fine_step_nm ({self.fine_step_nm}) must not exceed "
-                f"coarse_step_nm ({self.coarse_step_nm})"
+                f"the fine step ({self.fine_step_nm:g} nm) must not exceed "
+                f"the coarse step ({self.coarse_step_nm:g} nm)"
             )
         return self
+
+
+class FrameModel(Protocol):
+    """What the observer needs of a renderer (:class:`~sim_bench.exposure.ExposureRenderer`)."""
+
+    @property
+    def camera(self) -> CameraConfig: ...
+
+    def electrons(self, residual_m: npt.NDArray[Any], focus_nm: float) -> npt.NDArray[Any]: ...
+
+
+class SaturatedFrameError(ValueError):
+    """A frame reached the detector's full scale: its likelihood would be wrong."""
 
 
 def focus_log_prior(
@@ -155,7 +177,7 @@ def frames_to_electrons(camera: CameraConfig, frames_adu: npt.NDArray[Any]) -> n
 
 
 def observe(
-    renderer: ExposureRenderer,
+    renderer: FrameModel,
     residual_m: npt.NDArray[Any],
     frame_e: npt.NDArray[Any],
     *,
@@ -163,12 +185,34 @@ def observe(
     grid: ObserverGrid,
     floor_var_e2: float,
 ) -> Posterior:
-    """The posterior of one exposure's focus, the residual ``(k, n, n)`` (m) known.
+    """The posterior of one exposure's focus, its residual known.
 
-    The coarse grid spans the prior's support; every coarse point within
-    :data:`REFINE_BELOW_PEAK` of the best is refined to ``fine_step_nm``
-    over +-one coarse step, and the posterior is summarised on the union of
-    the refined grids (uniform spacing, so no quadrature weights).
+    Parameters
+    ----------
+    renderer
+        Renders the expected star electrons of the exposure at a focus.
+    residual_m
+        The exposure's loop residual, ``(k, n, n)`` OPD maps, m.
+    frame_e
+        The frame, star electrons per pixel (:func:`frames_to_electrons`).
+    sodium_range_m
+        The labels' sodium altitudes, m: the prior's support.
+    grid
+        The coarse and fine focus grids.
+    floor_var_e2
+        The star-independent pixel variance, e-^2 (:func:`noise_floor_e2`).
+
+    Returns
+    -------
+    Posterior
+        Posterior mean, maximum (nm RMS) and probability of a negative focus.
+
+    Notes
+    -----
+    The coarse grid spans the prior's support; each coarse point within
+    :data:`REFINE_BELOW_PEAK` of the best, and the best of each sign, is
+    refined to ``fine_step_nm`` over +-one coarse step; the posterior is
+    summarised on the union (one lattice, so no quadrature weights).
     """
     lo_m, hi_m = sodium_range_m
     f_lo, f_hi = float(sodium_focus_nm(hi_m)), float(sodium_focus_nm(lo_m))
@@ -183,17 +227,49 @@ def observe(
     step, fine_step = grid.coarse_step_nm, grid.fine_step_nm
     coarse = np.arange(np.floor(f_lo / step) * step, f_hi + step, step)
     coarse = coarse[(coarse >= f_lo) & (coarse <= f_hi)]
+    if coarse.size == 0:  # a sodium range narrower than the coarse step
+        coarse = np.array([f_lo, f_hi])
     lp = log_post(coarse)
-    kept = coarse[lp > lp.max() - REFINE_BELOW_PEAK]
-    # one lattice of fine_step_nm, so that the union is uniformly spaced
-    idx = np.unique(
-        np.concatenate(
-            [np.arange(np.ceil((c - step) / fine_step), (c + step) / fine_step + 1) for c in kept]
-        )
-    )
-    fine = idx * fine_step
+    keep = lp > lp.max() - REFINE_BELOW_PEAK
+    # the other sign's best too: its mode may fall between coarse points
+    for side in (coarse < 0, coarse >= 0):
+        if side.any():
+            keep[np.flatnonzero(side)[np.argmax(lp[side])]] = True
+    spans = [
+        np.arange(np.ceil((c - step) / fine_step), np.floor((c + step) / fine_step) + 1)
+        for c in coarse[keep]
+    ]
+    fine = np.unique(np.concatenate(spans)) * fine_step
     fine = fine[(fine >= f_lo) & (fine <= f_hi)]
+    if fine.size == 0:
+        raise ValueError(f"no {fine_step:g} nm grid point lies in the focus range {f_lo}..{f_hi}")
     return summarise_posterior(fine, log_post(fine))
+
+
+def saturation_problem(config: ScenarioConfig) -> str | None:
+    """Why ``config``'s frames would saturate (None: they should not), checked before a run.
+
+    The brightest frame is a perfect loop's at zero focus; its peak pixel,
+    plus five standard deviations of its noise, must stay below the
+    detector's full scale. The check in :func:`observe_batch` still catches
+    the rare frame that reaches it anyway.
+    """
+    from sim_bench.exposure import ExposureRenderer, shared_pupil
+
+    cam = config.camera
+    renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(config.pupil_px))
+    n_px = config.pupil_px
+    peak_e = float(renderer.electrons(np.zeros((1, n_px, n_px), np.float32), 0.0).max())
+    peak_e += cam.background_e_per_px
+    sigma_e = np.sqrt(peak_e * cam.photon_noise + cam.read_noise_e**2)
+    full_e = (ADU_MAX - cam.bias_adu) * cam.gain_e_per_adu
+    if peak_e + 5 * sigma_e >= full_e:
+        return (
+            f"a {cam.band} = {cam.magnitude:g} star peaks at {peak_e:.0f} e- per pixel, "
+            f"within 5 sigma of the detector's full scale ({full_e:.0f} e-) or beyond; "
+            "the observer needs unsaturated frames (a fainter star)"
+        )
+    return None
 
 
 @dataclass(frozen=True)
@@ -217,14 +293,33 @@ def observe_batch(
 ) -> ObservedBatch:
     """The observer on the first ``n_keep`` exposures of a batch.
 
-    The exposures, frames included, are those :func:`sim_bench.exposure.simulate_batch`
-    makes for the same ``(config, batch_index, seed)``: the whole batch's
-    noise is drawn as there, and the frames are cut afterwards.
+    Parameters
+    ----------
+    config
+        The scenario (as :func:`sim_bench.exposure.simulate_batch` takes it).
+    batch_index, seed
+        The batch and its seed: the same pair gives the same exposures as
+        ``simulate_batch``, frames included (the whole batch's noise is
+        drawn as there, and the frames are cut afterwards).
+    n_keep
+        Exposures to observe, from the batch's first.
+    grid
+        The focus grids of the posterior.
+    residual_known
+        False tells the observer nothing of the loop residual: its
+        likelihood uses the PSF of a perfect loop (still at the known star
+        position and flux). That observer is an estimator, not a bound: it
+        shows what a model-based estimator that ignores the atmosphere reaches.
 
-    ``residual_known=False`` tells the observer nothing of the loop residual:
-    its likelihood uses the PSF of a perfect loop (still at the known star
-    position and flux). That observer is an estimator, not a bound: it shows
-    what a model-based estimator reaches that ignores the atmosphere.
+    Returns
+    -------
+    ObservedBatch
+        Truth and posterior summaries, nm RMS, per observed exposure.
+
+    Raises
+    ------
+    SaturatedFrameError
+        A kept frame reaches the detector's full scale.
     """
     start = start_batch(config, batch_index=batch_index, seed=seed)
     cam, k = start.camera, start.camera.steps_per_exposure
@@ -239,6 +334,13 @@ def observe_batch(
         if i < n_keep:
             residuals.append(steps)
     frames = detector_frames(cam, electrons, np.random.default_rng(start.detector_seed))
+    saturated = np.flatnonzero((frames[:n_keep] >= ADU_MAX).any(axis=(1, 2)))
+    if saturated.size:
+        # a clipped pixel is not a Gaussian draw: the posterior, and the bound, would be wrong
+        raise SaturatedFrameError(
+            f"{saturated.size} of {n_keep} frames of batch {batch_index} reach the detector's "
+            f"{ADU_MAX} ADU full scale; the observer assumes unsaturated frames (a fainter star)"
+        )
     frame_e = frames_to_electrons(cam, frames)
     floor = noise_floor_e2(cam)
     if not residual_known:
@@ -274,8 +376,27 @@ def summarise(
 ) -> dict[str, float | int | list[float] | None]:
     """The bound's figures (nm RMS), with a bootstrap 95 % interval of the RMSE.
 
+    Parameters
+    ----------
+    truth_nm, mean_nm, map_nm
+        True focus, posterior mean and posterior maximum per exposure, nm RMS.
+    rng
+        Draws the bootstrap resamples (by exposure).
+    n_boot
+        Number of bootstrap resamples.
+
+    Returns
+    -------
+    dict
+        ``rmse_nm``, ``rmse_ci95_nm``, ``map_rmse_nm``, ``median_abs_error_nm``
+        and ``gross_fraction`` (error beyond 250 nm) of the posterior mean;
+        ``sign_error_fraction_beyond_700_nm`` of the posterior maximum (the
+        observer's decision), None when no exposure is beyond 700 nm.
+
+    Notes
+    -----
     The RMSE rests on a few sign confusions, so its interval is wide unless
-    thousands of exposures are observed; it is resampled by exposure.
+    thousands of exposures are observed.
     """
     t, m = np.asarray(truth_nm, dtype=np.float64), np.asarray(mean_nm, dtype=np.float64)
     if t.shape != m.shape or t.ndim != 1 or t.size == 0:

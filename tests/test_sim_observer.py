@@ -156,6 +156,12 @@ def test_noiseless_frames_fix_the_focus_to_the_grid() -> None:
         (["--scenario", "S8", "--out", "/nonexistent/dir/b.json"], "--out"),
         (["--scenario", "S8", "--plot", "/nonexistent/dir/b.png"], "--plot"),
         (["--scenario", "S8", "--plot", "/"], "--plot"),
+        (["--scenario", "S8", "--plot", "/tmp/bound.xyz"], "--plot"),
+        (["--scenario", "S8", "--fine-step-nm", "1e-9"], "--fine-step-nm"),
+        (
+            ["--scenario", "S8", "--magnitude", "3", "--exposures", "1", "--workers", "1"],
+            "--magnitude",
+        ),
     ],
 )
 def test_bound_bad_input(capsys: pytest.CaptureFixture[str], argv: list[str], flag: str) -> None:
@@ -183,6 +189,59 @@ def test_bound_cli_observes_the_exposures_generate_writes(
     np.testing.assert_allclose(report["exposures"]["truth_nm"], truth, atol=1e-3)
     err = np.array(report["exposures"]["mean_nm"]) - truth
     assert brief["summary"]["rmse_nm"] == pytest.approx(np.sqrt(np.mean(err**2)), abs=0.01)
+
+
+def test_telling_the_residual_helps_in_a_closed_loop() -> None:
+    """The observer told the residual errs less than the one that is not (the bound's point)."""
+    cfg = _short("S8", exposures=4, pupil_px=80)
+    told = observe_batch(cfg, batch_index=0, seed=2, n_keep=4, grid=FAST_GRID)
+    untold = observe_batch(
+        cfg, batch_index=0, seed=2, n_keep=4, grid=FAST_GRID, residual_known=False
+    )
+    assert np.abs(told.mean_nm - untold.mean_nm).max() > 10.0  # the residual is used
+
+    def rmse(b: observer_mod.ObservedBatch) -> float:
+        return float(np.sqrt(np.mean((b.mean_nm - b.truth_nm) ** 2)))
+
+    assert rmse(told) < rmse(untold)
+
+
+class _TwoModes:
+    """A fake renderer whose posterior has a narrow mode at each sign, 700 nm from 0."""
+
+    camera = scenario("S8").camera  # photon noise on
+
+    def electrons(self, residual_m: Any, focus_nm: float) -> np.ndarray:
+        # pixel 0 reads |focus| sharply, pixel 1 reads its sign weakly
+        return np.array([[1e4 + 2e3 * (abs(focus_nm) - 700.0) / 10.0, 100.0 + 0.004 * focus_nm]])
+
+
+def test_refined_posterior_equals_the_brute_force_one() -> None:
+    renderer = _TwoModes()
+    frame = renderer.electrons(None, 703.0)
+    floor = 25.0
+    grid = ObserverGrid(coarse_step_nm=20.0, fine_step_nm=0.5)
+    got = observer_mod.observe(
+        renderer, np.zeros(1), frame, sodium_range_m=SODIUM_M, grid=grid, floor_var_e2=floor
+    )
+    f_lo, f_hi = float(sodium_focus_nm(92e3)), float(sodium_focus_nm(88e3))
+    dense = np.arange(np.ceil(f_lo / 0.5), np.floor(f_hi / 0.5) + 1) * 0.5
+    expected = np.stack([renderer.electrons(None, float(f)) for f in dense])
+    log_post = gaussian_log_likelihood(frame, expected, floor) + focus_log_prior(dense, SODIUM_M)
+    ref = summarise_posterior(dense, log_post)
+    assert 0.05 < ref.p_negative < 0.5  # both modes matter
+    assert got.mean_nm == pytest.approx(ref.mean_nm, abs=1e-6)
+    assert got.p_negative == pytest.approx(ref.p_negative, abs=1e-9)
+
+
+def test_saturated_frames_are_refused() -> None:
+    cam = scenario("S8").camera.model_copy(update={"magnitude": 3.0})
+    cfg = _short("S8", exposures=1, residual="none", camera=cam, pupil_px=80)
+    with pytest.raises(observer_mod.SaturatedFrameError, match="full scale"):
+        observe_batch(cfg, batch_index=0, seed=0, n_keep=1, grid=FAST_GRID)
+    assert "full scale" in str(observer_mod.saturation_problem(cfg))
+    # S8's own star is far from it
+    assert observer_mod.saturation_problem(_short("S8", exposures=1, pupil_px=80)) is None
 
 
 def test_untold_residual_is_the_perfect_loop() -> None:

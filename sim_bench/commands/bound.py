@@ -11,12 +11,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="lower bound on any per-frame estimator's focus RMSE (the ideal observer)",
         description=(
             "Simulate a scenario's exposures, exactly those `generate` writes for the same "
-            "--scenario, --exposures and --seed, and estimate each one's focus with an "
-            "observer told everything else the simulator drew (loop residual, star, "
-            "diversity, detector). Its posterior-mean RMSE bounds from below what any "
-            "estimator of the focus from those frames can reach. Prints a JSON summary "
-            "(nm RMS); --out also keeps every exposure's posterior. About 0.8 s per "
-            "exposure and core at H = 15."
+            "--scenario, --magnitude, --exposures and --seed (its other overrides are not "
+            "offered here), and estimate each one's focus with an observer told everything "
+            "else the simulator drew (loop residual, star, diversity, detector). Its "
+            "posterior-mean RMSE approximates, in expectation, the lowest any estimator of "
+            "the focus from those frames can reach. Prints a JSON summary (nm RMS); --out "
+            "also keeps every exposure's posterior. About 0.8 s per exposure and core at "
+            "H = 15. Saturated frames are refused (the likelihood assumes none)."
         ),
     )
     p.add_argument("--scenario", required=True, help="scenario id, S1 to S8")
@@ -63,7 +64,7 @@ def _run(args: argparse.Namespace) -> int:
     from sim_bench.bound import observe_plan
     from sim_bench.dataset import dataset_plan
     from sim_bench.execution import execution_config
-    from sim_bench.observer import ObserverGrid
+    from sim_bench.observer import ObserverGrid, SaturatedFrameError, saturation_problem
     from sim_bench.planning import DatasetError
 
     out = None if args.out is None else Path(args.out)
@@ -73,6 +74,12 @@ def _run(args: argparse.Namespace) -> int:
         problem = None if path is None else output_file_problem(path)
         if problem is not None:
             raise UserError(f"{flag}: {problem}")
+    if plot is not None:
+        from sim_bench.bound_figure import plot_format_problem
+
+        problem = plot_format_problem(plot)
+        if problem is not None:
+            raise UserError(f"--plot: {problem}")
     try:
         grid = ObserverGrid(coarse_step_nm=args.coarse_step_nm, fine_step_nm=args.fine_step_nm)
     except ValidationError as exc:
@@ -85,19 +92,25 @@ def _run(args: argparse.Namespace) -> int:
         execution = execution_config(workers=args.workers, scheduler=None)
     except DatasetError as exc:
         raise UserError(str(exc)) from None
-    report = observe_plan(
-        plan,
-        grid=grid,
-        execution=execution,
-        residual_known=not args.residual_unknown,
-        progress=not args.quiet,
-    )
+    problem = saturation_problem(config)
+    if problem is not None:
+        raise UserError(f"--magnitude: {problem}")
+    try:
+        report = observe_plan(
+            plan,
+            grid=grid,
+            execution=execution,
+            residual_known=not args.residual_unknown,
+            progress=not args.quiet,
+        )
+    except SaturatedFrameError as exc:
+        raise UserError(f"--magnitude: {exc}") from None
     if out is not None:
-        write_text_atomic(out, json.dumps(report, indent=1) + "\n")
+        write_text_atomic(out, json.dumps(report, indent=1, allow_nan=False) + "\n")
     if plot is not None:
         from sim_bench.bound_figure import plot_bound
 
         plot_bound(report, plot)
     brief = {k: v for k, v in report.items() if k != "exposures"}
-    print(json.dumps(brief, indent=2))
+    print(json.dumps(brief, indent=2, allow_nan=False))
     return 0
