@@ -8,7 +8,7 @@ import argparse
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "bound",
-        help="lower bound on any per-frame estimator's focus RMSE (the ideal observer)",
+        help="the lowest per-frame focus RMSE any estimator can reach, estimated (ideal observer)",
         description=(
             "Simulate a scenario's exposures, exactly those `generate` writes for the same "
             "--scenario, --magnitude, --exposures and --seed (its other overrides are not "
@@ -45,7 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default=None, help="JSON report with every exposure (optional)")
     p.add_argument(
-        "--plot", default=None, help="PNG of the estimates and errors against the truth (optional)"
+        "--plot",
+        default=None,
+        help="figure of the estimates and errors against the truth, .png/.pdf/.svg (optional)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
