@@ -45,6 +45,20 @@ def sodium_altitude_m(
     return 1.0 / (a / _coefficient_nm_m(diameter_m) + 1.0 / reference_m)
 
 
+def focus_range_nm(
+    altitude_range_m: tuple[float, float], *, reference_m: float = SODIUM_REFERENCE_M
+) -> tuple[float, float]:
+    """The focus interval (nm RMS, low to high) of a layer between two altitudes (m).
+
+    The higher altitude gives the lower focus: 88-92 km is about -1045..+1092 nm.
+    """
+    lo_m, hi_m = sorted(altitude_range_m)
+    return (
+        float(sodium_focus_nm(hi_m, reference_m=reference_m)),
+        float(sodium_focus_nm(lo_m, reference_m=reference_m)),
+    )
+
+
 def sodium_change_km(focus_nm: float, *, reference_m: float = SODIUM_REFERENCE_M) -> float:
     """Sodium-altitude change (km, relative to the reference) equivalent to ``focus_nm``."""
     # metres -> km at the message boundary

@@ -30,7 +30,13 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M, sodium_altitude_m, sodium_focus_nm
+from service.sodium import (
+    SODIUM_MAX_M,
+    SODIUM_MIN_M,
+    focus_range_nm,
+    sodium_altitude_m,
+    sodium_focus_nm,
+)
 
 _S_PER_HOUR = 3600.0
 _M_PER_KM = 1e3
@@ -183,11 +189,6 @@ class ProfileDrift:
         return float(np.interp(t_s, self.time_s, self.focus_values_nm))
 
 
-def _focus_limits_nm() -> tuple[float, float]:
-    """Focus of the highest and of the lowest allowed profile altitude, nm RMS."""
-    return float(sodium_focus_nm(LAYER_MAX_M)), float(sodium_focus_nm(LAYER_MIN_M))
-
-
 def _cell(row: dict[str, str | None], column: str, where: str) -> float:
     """The finite number in ``column`` of ``row``; ValueError naming ``where`` otherwise."""
     text = row.get(column)
@@ -213,7 +214,7 @@ def _profile_row(
         )
     if in_focus:
         focus = _cell(row, "focus_nm", where)
-        lo_nm, hi_nm = _focus_limits_nm()
+        lo_nm, hi_nm = focus_range_nm((LAYER_MIN_M, LAYER_MAX_M))
         if not lo_nm <= focus <= hi_nm:
             raise ValueError(
                 f"{where}: focus_nm {focus:g} is outside {lo_nm:.0f}..{hi_nm:.0f} nm "

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Final, Protocol
 
@@ -264,6 +264,24 @@ class BatchStart:
     detector_seed: np.random.SeedSequence
     background_seed: np.random.SeedSequence
 
+    def exposures(self) -> Iterator[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]]:
+        """Each exposure's loop-step residuals ``(k, n, n)`` (m) and expected star electrons.
+
+        Advances :attr:`source`: iterate once, in order, for the batch's exposures.
+        """
+        k = self.camera.steps_per_exposure
+        for focus_nm in self.focus_nm:
+            steps = self.source.next_steps(k)
+            yield steps, self.renderer.electrons(steps, float(focus_nm))
+
+    def object_frames(self, electrons: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        """The batch's object frames (ADU) from all its expected electrons ``(n_exp, ny, nx)``.
+
+        The noise of the whole batch is one draw from :attr:`detector_seed`, so
+        the frames depend on every exposure being read out together.
+        """
+        return detector_frames(self.camera, electrons, np.random.default_rng(self.detector_seed))
+
 
 def start_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> BatchStart:
     """Draw batch ``batch_index`` of run ``seed`` up to its first exposure.
@@ -322,11 +340,10 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     n_exp, k = config.exposures_per_batch, cam.steps_per_exposure
     electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)
     astig_nm = np.empty(n_exp, dtype=np.float64)
-    for i in range(n_exp):
-        steps = start.source.next_steps(k)
-        electrons[i] = renderer.electrons(steps, float(focus_nm[i]))
+    for i, (steps, expected_e) in enumerate(start.exposures()):
+        electrons[i] = expected_e
         astig_nm[i] = renderer.diversity_mode_nm(steps)
-    frames = detector_frames(cam, electrons, np.random.default_rng(start.detector_seed))
+    frames = start.object_frames(electrons)
     bg_e = np.zeros((config.backgrounds_per_batch, *cam.frame_shape), dtype=np.float32)
     backgrounds = detector_frames(cam, bg_e, np.random.default_rng(start.background_seed))
     altitude_m = start.altitude_m

@@ -30,9 +30,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.sodium import sodium_altitude_m, sodium_focus_nm
+from service.sodium import focus_range_nm, sodium_altitude_m
 from sim_bench.detector import ADU_MAX
-from sim_bench.exposure import detector_frames, start_batch
+from sim_bench.exposure import ExposureRenderer, shared_pupil, start_batch
 from sim_bench.scenarios import CameraConfig, ScenarioConfig
 
 # Coarse grid points whose log posterior is this far below the best are not
@@ -101,7 +101,7 @@ def focus_log_prior(
     """
     lo_m, hi_m = sodium_range_m
     f = np.asarray(focus_nm, dtype=np.float64)
-    f_lo, f_hi = float(sodium_focus_nm(hi_m)), float(sodium_focus_nm(lo_m))
+    f_lo, f_hi = focus_range_nm(sodium_range_m)
     c_nm_m = (f_hi - f_lo) / (1.0 / lo_m - 1.0 / hi_m)
     inside = (f >= f_lo) & (f <= f_hi)
     h = sodium_altitude_m(np.where(inside, f, 0.0))
@@ -214,8 +214,7 @@ def observe(
     refined to ``fine_step_nm`` over +-one coarse step; the posterior is
     summarised on the union (one lattice, so no quadrature weights).
     """
-    lo_m, hi_m = sodium_range_m
-    f_lo, f_hi = float(sodium_focus_nm(hi_m)), float(sodium_focus_nm(lo_m))
+    f_lo, f_hi = focus_range_nm(sodium_range_m)
 
     def log_post(focus_nm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         expected = np.stack([renderer.electrons(residual_m, float(f)) for f in focus_nm])
@@ -254,8 +253,6 @@ def saturation_problem(config: ScenarioConfig) -> str | None:
     detector's full scale. The check in :func:`observe_batch` still catches
     the rare frame that reaches it anyway.
     """
-    from sim_bench.exposure import ExposureRenderer, shared_pupil
-
     cam = config.camera
     renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(config.pupil_px))
     n_px = config.pupil_px
@@ -322,18 +319,16 @@ def observe_batch(
         A kept frame reaches the detector's full scale.
     """
     start = start_batch(config, batch_index=batch_index, seed=seed)
-    cam, k = start.camera, start.camera.steps_per_exposure
-    n_exp = config.exposures_per_batch
+    cam, n_exp = start.camera, config.exposures_per_batch
     if not 1 <= n_keep <= n_exp:
         raise ValueError(f"n_keep must be in 1..{n_exp}, got {n_keep}")
     residuals = []
     electrons = np.empty((n_exp, *cam.frame_shape), dtype=np.float32)
-    for i in range(n_exp):
-        steps = start.source.next_steps(k)
-        electrons[i] = start.renderer.electrons(steps, float(start.focus_nm[i]))
+    for i, (steps, expected_e) in enumerate(start.exposures()):
+        electrons[i] = expected_e
         if i < n_keep:
             residuals.append(steps)
-    frames = detector_frames(cam, electrons, np.random.default_rng(start.detector_seed))
+    frames = start.object_frames(electrons)
     saturated = np.flatnonzero((frames[:n_keep] >= ADU_MAX).any(axis=(1, 2)))
     if saturated.size:
         # a clipped pixel is not a Gaussian draw: the posterior, and the bound, would be wrong
@@ -344,7 +339,7 @@ def observe_batch(
     frame_e = frames_to_electrons(cam, frames)
     floor = noise_floor_e2(cam)
     if not residual_known:
-        # one step of zero residual renders the perfect loop's exposure (10x cheaper)
+        # one step of zero residual renders the perfect loop's exposure (1 PSF, not 10)
         n_px = start.renderer.pupil.n_px
         residuals = [np.zeros((1, n_px, n_px), dtype=np.float32)] * n_keep
     posts = [

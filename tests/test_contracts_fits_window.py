@@ -165,6 +165,9 @@ def test_sodium_focus_matches_conventions() -> None:
     np.testing.assert_allclose(a, [1092.4, 0.0, -1044.9], atol=0.5)
     np.testing.assert_allclose(S.sodium_altitude_m(a), [88e3, 90e3, 92e3])
     assert S.sodium_change_km(float(a[0])) == pytest.approx(-2.0)
+    # the focus interval of a layer, low to high, whichever way the altitudes come
+    assert S.focus_range_nm((88e3, 92e3)) == (float(a[2]), float(a[0]))
+    assert S.focus_range_nm((92e3, 88e3)) == (float(a[2]), float(a[0]))
 
 
 def test_sodium_focus_is_the_z4_part_of_the_layer_distance_change() -> None:
