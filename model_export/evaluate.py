@@ -21,8 +21,15 @@ import numpy.typing as npt
 
 from model_export.data import Dataset, load_dataset
 from model_export.export import predict_onnx
-from model_export.metrics import Scores, monotonic_range, score, step_means
-from model_export.plots import plot_prediction, plot_residuals
+from model_export.metrics import (
+    Scores,
+    SpreadCut,
+    monotonic_range,
+    score,
+    spread_cuts,
+    step_means,
+)
+from model_export.plots import plot_prediction, plot_residuals, plot_spread_cuts
 from service.atomic import write_atomic, write_text_atomic
 from service.model_meta import ModelMetadata, ModelMetadataError
 
@@ -37,6 +44,10 @@ class Evaluation:
     n_excluded: int
     monotonic_range_nm: tuple[float, float] | None
     astig_scores: Scores | None = None  # a model with an astigmatism output, on labelled data
+    # a model that reports its own uncertainty (bins head): it, nm RMS, and the
+    # scores of the frames kept below each limit
+    spread_nm: npt.NDArray[np.float64] | None = None
+    spread_cuts: tuple[SpreadCut, ...] = ()
 
 
 def training_keys(meta: ModelMetadata, ds: Dataset) -> npt.NDArray[np.int64]:
@@ -130,7 +141,20 @@ def evaluate(
     astig = None
     if meta.outputs[1:2] == ("astig_nm",) and np.isfinite(ds.astig_nm).all():
         astig = score(ds.astig_nm, out[:, 1])
-    ev = Evaluation(ds.focus_nm, pred, score(ds.focus_nm, pred), n_excluded, mono, astig)
+    spread = cuts = None
+    if "focus_sd_nm" in meta.outputs:
+        spread = out[:, meta.outputs.index("focus_sd_nm")] * ds.focus_scale
+        cuts = tuple(spread_cuts(ds.focus_nm, pred, spread))
+    ev = Evaluation(
+        ds.focus_nm,
+        pred,
+        score(ds.focus_nm, pred),
+        n_excluded,
+        mono,
+        astig,
+        spread,
+        cuts or (),
+    )
     return ev, meta, ds
 
 
@@ -167,6 +191,8 @@ def write_report(
         title=title, valid_range_nm=meta.valid_range_nm,
     )  # fmt: skip
     plot_residuals(ev.true_nm, ev.pred_nm, out / f"eval_{label}_residuals.png", title=title)
+    if ev.spread_cuts:
+        plot_spread_cuts(ev.spread_cuts, out / f"eval_{label}_spread.png", title=title)
     report = {
         "label": label,
         "model": meta.name,
@@ -179,6 +205,7 @@ def write_report(
         "n_excluded_training": ev.n_excluded,
         "scores": s.as_dict(),
         "astig_scores": ev.astig_scores.as_dict() if ev.astig_scores is not None else None,
+        "spread_cuts": [c.as_dict() for c in ev.spread_cuts] or None,
         "monotonic_range_nm": list(ev.monotonic_range_nm) if ev.monotonic_range_nm else None,
         "valid_range_nm": list(meta.valid_range_nm),
         **(extra or {}),
@@ -209,4 +236,7 @@ def _finite_or_null(value: Any) -> Any:
 def _savez(path: Path, ev: Evaluation) -> None:
     # through a file object: np.savez would append .npz to the temporary name
     with open(path, "wb") as f:
-        np.savez(f, true_nm=ev.true_nm, pred_nm=ev.pred_nm)
+        if ev.spread_nm is None:
+            np.savez(f, true_nm=ev.true_nm, pred_nm=ev.pred_nm)
+        else:
+            np.savez(f, true_nm=ev.true_nm, pred_nm=ev.pred_nm, spread_nm=ev.spread_nm)

@@ -33,12 +33,20 @@ def metadata_from_checkpoint(
     info = ckpt["info"]
     w = int(info["window_px"])
     # validated, not indexed: the field has a default a hand-made config may omit
-    n_out = ResNetConfig.model_validate(ckpt["resnet_config"]).n_outputs
-    outputs = ("focus_nm", "astig_nm")[:n_out]
+    resnet = ResNetConfig.model_validate(ckpt["resnet_config"])
+    n_out = resnet.n_outputs
+    head = (
+        f", {resnet.n_bins}-bin head (softmax expectation)"
+        if resnet.head == "bins"
+        else ", regression head"
+    )
+    outputs = (
+        ("focus_nm", "focus_sd_nm") if resnet.head == "bins" else ("focus_nm", "astig_nm")[:n_out]
+    )
     last = info["data"][-1]
     recipe = {
         "batch_seeds": sorted({int(s) for entry in info["data"] for s in entry["seeds"]}),
-        "architecture": "ResNet18 (BasicBlock [2,2,2,2]), 3x3 stem, flux-normalised input",
+        "architecture": "ResNet18 (BasicBlock [2,2,2,2]), 3x3 stem, flux-normalised input" + head,
         "resnet": ckpt["resnet_config"],
         "train": ckpt["train_config"],
         "augment": ckpt["augment_config"],

@@ -8,8 +8,9 @@ bench's own wavefront sensor).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -165,3 +166,48 @@ def monotonic_range(steps_nm: Array, mean_pred_nm: Array) -> tuple[float, float]
     while hi < s.size - 1 and m[hi + 1] > m[hi]:
         hi += 1
     return float(s[lo]), float(s[hi])
+
+
+# Limits on a bins-head model's own spread (``focus_sd_nm``) at which
+# ``evaluate`` scores the frames it would keep.
+SPREAD_LIMITS_NM: Final = (50.0, 100.0, 150.0, 200.0, 300.0, 400.0)
+
+
+@dataclass(frozen=True)
+class SpreadCut:
+    """The frames whose estimated spread is below a limit, and their scores.
+
+    ``kept_scores`` is None where no frame is kept.
+    """
+
+    max_spread_nm: float
+    kept_fraction: float
+    kept_scores: Scores | None
+
+    def as_dict(self) -> dict[str, Any]:
+        scores = self.kept_scores.as_dict() if self.kept_scores is not None else None
+        return {
+            "max_spread_nm": self.max_spread_nm,
+            "kept_fraction": self.kept_fraction,
+            "kept_scores": scores,
+        }
+
+
+def spread_cuts(
+    true_nm: Array, pred_nm: Array, spread_nm: Array, limits_nm: Sequence[float] = SPREAD_LIMITS_NM
+) -> list[SpreadCut]:
+    """Score the estimates whose own spread (nm RMS) is below each limit (nm RMS).
+
+    A model that reports its uncertainty lets a user drop the frames it
+    cannot read; this says what is kept, and how good that is.
+    """
+    t, p = _pair(true_nm, pred_nm)
+    sd = np.asarray(spread_nm, dtype=np.float64).ravel()
+    if sd.shape != t.shape:
+        raise ValueError(f"spread has {sd.size} values for {t.size} estimates")
+    cuts = []
+    for limit in limits_nm:
+        keep = sd < limit
+        kept = score(t[keep], p[keep]) if keep.any() else None
+        cuts.append(SpreadCut(float(limit), float(keep.mean()) if t.size else 0.0, kept))
+    return cuts

@@ -7,12 +7,17 @@ atomically so an interrupted evaluation never leaves a truncated image.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from service.figures import save_figure_atomic
+
+if TYPE_CHECKING:
+    from model_export.metrics import SpreadCut
 
 
 def _pyplot():  # type: ignore[no-untyped-def]
@@ -64,6 +69,27 @@ def plot_residuals(
     ax.axhline(0.0, color="k", lw=1)
     ax.set_xlabel("true focus [nm RMS]")
     ax.set_ylabel("estimate - truth [nm RMS]")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return save_figure_atomic(fig, Path(path), dpi=110)
+
+
+def plot_spread_cuts(
+    cuts: Sequence[SpreadCut], path: str | os.PathLike[str], *, title: str
+) -> Path:
+    """RMSE of the frames kept against the fraction kept, one point per spread limit."""
+    plt = _pyplot()
+    kept = [c for c in cuts if c.kept_scores is not None]
+    frac = [100 * c.kept_fraction for c in kept]
+    rmse = [c.kept_scores.rmse_nm for c in kept if c.kept_scores is not None]
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=110)
+    ax.plot(frac, rmse, "o-", color="C0")
+    for f, r, c in zip(frac, rmse, kept, strict=True):
+        ax.annotate(f"< {c.max_spread_nm:g} nm", (f, r), textcoords="offset points",
+                    xytext=(4, 4), fontsize=7)  # fmt: skip
+    ax.set_xlabel("frames kept [%] (the model's own spread below the limit)")
+    ax.set_ylabel("RMSE of the kept frames [nm RMS]")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -14,9 +14,13 @@ exported ONNX graph and the daemon feeds raw background-subtracted windows.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
+
+from model_export.binned import bin_centres, expectation, spread
 
 
 class ResNetConfig(BaseModel):
@@ -34,6 +38,17 @@ class ResNetConfig(BaseModel):
         Dropout probability before the head.
     n_outputs
         Output columns: 1 (focus) or 2 (focus, astigmatism).
+    head
+        ``regression``: a linear layer gives the output directly.
+        ``bins``: it gives logits over ``n_bins`` focus bins, trained by
+        cross-entropy (:mod:`model_export.binned`), and the graph outputs
+        their expectation (focus) and their standard deviation (the
+        estimate's own uncertainty, ``focus_sd_nm``).
+    n_bins
+        Bins of the ``bins`` head.
+    bins_range_nm
+        Centres of the first and last bin, nm RMS; the output cannot leave
+        this interval, so it must cover the labels.
     target_scale_nm
         The network is trained on ``label_nm / target_scale_nm``; the graph
         multiplies back so that it outputs nm RMS.
@@ -56,6 +71,19 @@ class ResNetConfig(BaseModel):
     target_scale_nm: float = Field(default=1000.0, gt=0)
     flux_floor: float = Field(default=50.0, gt=0)
     input_scale: float = Field(default=100.0, gt=0)
+    head: Literal["regression", "bins"] = "regression"
+    n_bins: int = Field(default=65, ge=2, le=4096)
+    bins_range_nm: tuple[float, float] = (-1600.0, 1600.0)
+
+    @model_validator(mode="after")
+    def _check_head(self) -> ResNetConfig:
+        if self.head == "bins":
+            if self.n_outputs != 1:
+                raise ValueError("the bins head outputs focus only (n_outputs 1)")
+            lo, hi = self.bins_range_nm
+            if not lo < hi:
+                raise ValueError(f"bins_range_nm must increase, got {lo} .. {hi}")
+        return self
 
 
 class FluxNorm(nn.Module):
@@ -110,10 +138,13 @@ class FocusResNet(nn.Module):
     """Fully convolutional ResNet with global pooling: any window size works.
 
     Input ``(batch, 1, w, w)`` float32 background-subtracted ADU; output
-    ``(batch, n_outputs)`` float32 nm RMS (column 0 focus, Noll Z4).
+    ``(batch, n_outputs)`` float32 nm RMS (column 0 focus, Noll Z4; column 1
+    astigmatism), or ``(batch, 2)`` for the bins head (focus, its posterior
+    standard deviation).
     """
 
     output_scale: Tensor
+    bin_centres: Tensor
 
     def __init__(self, config: ResNetConfig) -> None:
         super().__init__()
@@ -135,10 +166,15 @@ class FocusResNet(nn.Module):
         self.layer1, self.layer2, self.layer3, self.layer4 = stages
         self.avgpool = nn.AdaptiveAvgPool2d(1)
         self.dropout = nn.Dropout(config.dropout)
-        self.fc = nn.Linear(in_ch, config.n_outputs)
+        binned = config.head == "bins"
+        self.fc = nn.Linear(in_ch, config.n_bins if binned else config.n_outputs)
         self.register_buffer(
             "output_scale", torch.tensor(config.target_scale_nm, dtype=torch.float32)
         )
+        if binned:
+            # Centres in scaled units (nm / target_scale_nm), the labels' unit.
+            lo, hi = (v / config.target_scale_nm for v in config.bins_range_nm)
+            self.register_buffer("bin_centres", bin_centres(lo, hi, config.n_bins))
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -154,16 +190,28 @@ class FocusResNet(nn.Module):
             if isinstance(m, BasicBlock):
                 nn.init.zeros_(m.bn2.weight)
 
-    def forward_scaled(self, x: Tensor) -> Tensor:
-        """Output in units of ``target_scale_nm`` (what the loss sees)."""
+    def head_output(self, x: Tensor) -> Tensor:
+        """What the loss sees: the output in units of ``target_scale_nm``
+        (regression head), or the ``(batch, n_bins)`` logits (bins head)."""
         x = self.norm(x)
         x = self.relu(self.bn1(self.conv1(x)))
         x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
         x = torch.flatten(self.avgpool(x), 1)
         return self.fc(self.dropout(x))
 
+    def scaled(self, head_output: Tensor) -> Tensor:
+        """The output in units of ``target_scale_nm`` from :meth:`head_output`.
+
+        Regression head: the head output itself. Bins head: two columns, the
+        expectation and the standard deviation over the bins.
+        """
+        if self.config.head == "bins":
+            centres = self.bin_centres
+            return torch.cat([expectation(head_output, centres), spread(head_output, centres)], 1)
+        return head_output
+
     def forward(self, x: Tensor) -> Tensor:
-        return self.forward_scaled(x) * self.output_scale
+        return self.scaled(self.head_output(x)) * self.output_scale
 
 
 def resnet18_focus(config: ResNetConfig | None = None) -> FocusResNet:

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
 from model_export.augment import AugmentConfig, augment
+from model_export.binned import two_hot_cross_entropy
 from model_export.data import DataError, Dataset
 from model_export.resnet import FocusResNet, ResNetConfig, resnet18_focus
 from service.atomic import remove_stale_temps, write_atomic, write_text_atomic
@@ -116,7 +117,9 @@ class TrainConfig(BaseModel):
     warmup_epochs
         Linear warm-up, epochs (fractional allowed).
     loss
-        ``huber`` (robust to the rare badly-centred window) or ``mse``.
+        ``huber`` (robust to the rare badly-centred window) or ``mse``, for
+        the regression head; ``cross-entropy`` (against the two-hot labels)
+        for the bins head, and only for it.
     huber_delta
         Huber transition, in units of the scaled target (0.05 = 50 nm).
     patience
@@ -138,7 +141,7 @@ class TrainConfig(BaseModel):
     lr: float = Field(default=3e-3, gt=0)
     weight_decay: float = Field(default=1e-4, ge=0)
     warmup_epochs: float = Field(default=1.0, ge=0)
-    loss: Literal["huber", "mse"] = "huber"
+    loss: Literal["huber", "mse", "cross-entropy"] = "huber"
     huber_delta: float = Field(default=0.05, gt=0)
     patience: int = Field(default=0, ge=0)
     seed: int = 0
@@ -178,6 +181,17 @@ def targets(ds: Dataset, model_config: ResNetConfig) -> npt.NDArray[np.float32]:
     return (np.stack(cols, axis=1) / model_config.target_scale_nm).astype(np.float32)
 
 
+def _check_bins_cover(model_config: ResNetConfig, *datasets: Dataset) -> None:
+    """Refuse labels beyond the bins head's range: it would clip them, biased."""
+    lo, hi = model_config.bins_range_nm
+    focus = np.concatenate([ds.focus_nm for ds in datasets])
+    if focus.size and (focus.min() < lo or focus.max() > hi):
+        raise DataError(
+            f"focus labels span {focus.min():.0f} .. {focus.max():.0f} nm, beyond the bins "
+            f"head's {lo:g} .. {hi:g} nm (--bins-range-nm)"
+        )
+
+
 def predict(model: FocusResNet, windows: npt.NDArray[np.float32], batch: int = 512) -> npt.NDArray:
     """Model output in nm, ``(n, n_outputs)``, eval mode, no gradients."""
     model.eval()
@@ -188,10 +202,43 @@ def predict(model: FocusResNet, windows: npt.NDArray[np.float32], batch: int = 5
     return np.concatenate(out).astype(np.float64)
 
 
-def _loss(pred: torch.Tensor, y: torch.Tensor, config: TrainConfig) -> torch.Tensor:
+def loss_problem(model_config: ResNetConfig, config: TrainConfig) -> str | None:
+    """Why ``config.loss`` cannot train this head (None: it can)."""
+    if (model_config.head == "bins") != (config.loss == "cross-entropy"):
+        return (
+            f"the {model_config.head} head cannot be trained with the {config.loss} loss "
+            "(cross-entropy is for the bins head, and only for it)"
+        )
+    return None
+
+
+def _loss(
+    model: FocusResNet, head_output: torch.Tensor, y: torch.Tensor, config: TrainConfig
+) -> torch.Tensor:
+    """The training loss of :meth:`FocusResNet.head_output` against scaled labels."""
+    if config.loss == "cross-entropy":
+        return two_hot_cross_entropy(head_output, y[:, 0], model.bin_centres)
     if config.loss == "mse":
-        return F.mse_loss(pred, y)
-    return F.huber_loss(pred, y, delta=config.huber_delta)
+        return F.mse_loss(head_output, y)
+    return F.huber_loss(head_output, y, delta=config.huber_delta)
+
+
+def validation_loss(
+    model: FocusResNet,
+    windows: npt.NDArray[np.float32],
+    y: npt.NDArray[np.float32],
+    config: TrainConfig,
+    batch: int = 512,
+) -> float:
+    """:func:`_loss` over a whole split, eval mode, no gradients."""
+    model.eval()
+    total = 0.0
+    with torch.no_grad():
+        for i in range(0, windows.shape[0], batch):
+            out = model.head_output(torch.from_numpy(windows[i : i + batch]))
+            part = _loss(model, out, torch.from_numpy(y[i : i + batch]), config)
+            total += float(part) * out.shape[0]
+    return total / max(windows.shape[0], 1)
 
 
 def recompute_batchnorm(
@@ -220,7 +267,7 @@ def recompute_batchnorm(
     with torch.no_grad():
         for _ in range(n_batches):
             idx = torch.randint(0, x_train.shape[0], (batch_size,), generator=generator)
-            model.forward_scaled(augment(x_train[idx], augment_config, generator))
+            model.head_output(augment(x_train[idx], augment_config, generator))
     for m, mom in zip(bns, saved, strict=True):
         m.momentum = mom
     model.eval()
@@ -397,10 +444,15 @@ def train(
     -------
     The best checkpoint's dict.
     """
+    problem = loss_problem(model.config, config)
+    if problem is not None:
+        raise ValueError(problem)
     torch.set_num_threads(config.threads)
     run_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(run_dir, {LAST, BEST, HISTORY}.__contains__)
     mcfg = model.config
+    if mcfg.head == "bins":
+        _check_bins_cover(mcfg, train_ds, val_ds)
     x_train = torch.from_numpy(train_ds.windows)
     y_train = torch.from_numpy(targets(train_ds, mcfg))
     y_val = targets(val_ds, mcfg)
@@ -459,7 +511,7 @@ def train(
             for group in opt.param_groups:
                 group["lr"] = lr
             xb = augment(x_train[idx], augment_config, gen)
-            loss = _loss(model.forward_scaled(xb), y_train[idx], config)
+            loss = _loss(model, model.head_output(xb), y_train[idx], config)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -475,7 +527,7 @@ def train(
                 generator=gen,
             )
         pred_val = predict(model, val_ds.windows) / mcfg.target_scale_nm
-        val_loss = float(_loss(torch.from_numpy(pred_val), torch.from_numpy(y_val), config))
+        val_loss = validation_loss(model, val_ds.windows, y_val, config)
         val_rmse = float(np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2)))
         val_rmse *= mcfg.target_scale_nm
         entry = EpochLog(epoch + 1, total / count, val_loss, val_rmse, lr, time.perf_counter() - t0)

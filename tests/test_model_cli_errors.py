@@ -328,6 +328,31 @@ def test_train_resume_refuses_another_split_or_recipe(
     assert named in line
 
 
+def test_train_resume_refuses_another_head(
+    run_dir: Path, data: Path, no_long_work: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["train", "--data", str(data), "--out", str(run_dir), "--resume", "--width", "4"]
+    line = refused([*argv, "--batch-size", "4", "--head", "bins"], "--resume", run_dir, capsys)
+    assert "--head regression, not bins" in line
+
+
+def test_train_resumes_a_run_from_before_the_bins_head(
+    run_dir: Path, data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a last.pt whose network configuration predates the head fields
+    old = tmp_path / "old"
+    old.mkdir()
+    ckpt = torch.load(run_dir / "last.pt", weights_only=True)
+    for field in ("head", "n_bins", "bins_range_nm"):
+        del ckpt["resnet_config"][field]
+    torch.save(ckpt, old / "last.pt")
+    torch.save(ckpt, old / "best.pt")
+    argv = ["train", "--data", str(data), "--out", str(old), "--resume", "--width", "4"]
+    assert main([*argv, "--batch-size", "4", "--epochs", "2", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "resuming" in out and "epoch 2/2" in out
+
+
 @pytest.mark.parametrize(("flags", "named"), [(["--window", "24"], "window_px 32, not 24")])
 def test_train_resume_refuses_another_window_once_the_data_are_read(
     flags: list[str], named: str, run_dir: Path, data: Path, capsys: pytest.CaptureFixture[str]

@@ -41,7 +41,7 @@ def test_output_is_scaled_to_nm() -> None:
     model = resnet18_focus(cfg).eval()
     x = torch.rand(2, 1, 32, 32)
     with torch.no_grad():
-        torch.testing.assert_close(model(x), 1000.0 * model.forward_scaled(x))
+        torch.testing.assert_close(model(x), 1000.0 * model.head_output(x))
 
 
 def test_stride_two_stem_quarters_the_cost() -> None:

@@ -88,6 +88,14 @@ def run(args: argparse.Namespace) -> int:
             f"astigmatism output: R2 {a.r2:.4f}  RMSE {a.rmse_nm:.1f} nm  bias {a.bias_nm:.1f} nm  "
             f"slope {a.slope:.3f}"
         )
+    for cut in ev.spread_cuts:
+        k = cut.kept_scores
+        kept = (
+            "none"
+            if k is None
+            else f"RMSE {k.rmse_nm:.1f} nm, {100 * k.gross_error_fraction:.2f} % off by > 250 nm"
+        )
+        print(f"  spread < {cut.max_spread_nm:g} nm: {100 * cut.kept_fraction:.1f} % kept, {kept}")
     if ev.monotonic_range_nm is not None:
         lo, hi = ev.monotonic_range_nm
         print(f"monotonic over {lo:.0f} .. {hi:.0f} nm")

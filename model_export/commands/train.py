@@ -35,7 +35,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split-seed", type=int, default=0, help="seed of the batch split")
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=3e-3, help="peak AdamW learning rate")
-    p.add_argument("--loss", choices=("huber", "mse"), default="huber")
+    p.add_argument(
+        "--loss", choices=("huber", "mse", "cross-entropy"),
+        help="huber (the regression head's default) or mse; cross-entropy, the bins head's "
+        "only loss, is its default",
+    )  # fmt: skip
+    p.add_argument(
+        "--head", choices=("regression", "bins"), default="regression",
+        help="regression (default): one output; bins: logits over focus bins, trained by "
+        "cross-entropy, output their expectation (the posterior mean)",
+    )  # fmt: skip
+    p.add_argument("--bins", type=int, default=65, help="bins of the bins head (default 65)")
+    p.add_argument(
+        "--bins-range-nm", type=float, nargs=2, default=(-1600.0, 1600.0),
+        metavar=("LO", "HI"),
+        help="centres of the first and last bin, nm RMS (default -1600 1600)",
+    )  # fmt: skip
     p.add_argument("--patience", type=int, default=0, help="early-stopping patience (0: off)")
     p.add_argument("--width", type=int, default=16, help="channels of the first stage")
     p.add_argument("--dropout", type=float, default=0.05)
@@ -79,6 +94,9 @@ RESNET_FLAGS: dict[str, str] = {
     "width": "--width",
     "dropout": "--dropout",
     "n_outputs": "--outputs",
+    "head": "--head",
+    "n_bins": "--bins",
+    "bins_range_nm": "--bins-range-nm",
 }
 SPLIT_FLAGS: dict[str, str] = {"seed": "--split-seed"}
 AUGMENT_FLAGS: dict[str, str] = {
@@ -129,6 +147,33 @@ def _check_numbers(args: argparse.Namespace) -> None:
         check_window("--window", args.window)
 
 
+def _loss_of(args: argparse.Namespace) -> str:
+    """The loss: ``--loss``, or the head's default; refused where it cannot train the head.
+
+    Also refuses the other flags that the bins head cannot take, naming them
+    (the network's configuration would name no flag for these).
+    """
+    from model_export.commands.checks import check_finite
+    from service.clitools import UserError
+
+    bins = args.head == "bins"
+    if bins and args.outputs != 1:
+        raise UserError(f"--outputs {args.outputs}: --head bins outputs focus only")
+    lo, hi = args.bins_range_nm
+    check_finite("--bins-range-nm", lo)
+    check_finite("--bins-range-nm", hi)
+    if not lo < hi:
+        raise UserError(f"--bins-range-nm must increase, got {lo:g} {hi:g}")
+    if args.loss is None:
+        return "cross-entropy" if bins else "huber"
+    if bins != (args.loss == "cross-entropy"):
+        raise UserError(
+            f"--loss {args.loss} cannot train --head {args.head} "
+            "(cross-entropy is for the bins head, and only for it)"
+        )
+    return str(args.loss)
+
+
 def _configs(args: argparse.Namespace) -> dict[str, Any]:
     """The training, network, split and augmentation configurations; flags named in errors."""
     from pydantic import ValidationError
@@ -142,12 +187,19 @@ def _configs(args: argparse.Namespace) -> dict[str, Any]:
     wanted: dict[str, tuple[type[BaseModel], dict[str, Any], dict[str, str]]] = {
         "train_config": (
             TrainConfig,
-            {k: getattr(args, k) for k in TRAIN_FLAGS},
+            {k: getattr(args, k) for k in TRAIN_FLAGS} | {"loss": _loss_of(args)},
             TRAIN_FLAGS,
         ),
         "resnet_config": (
             ResNetConfig,
-            {"width": args.width, "dropout": args.dropout, "n_outputs": args.outputs},
+            {
+                "width": args.width,
+                "dropout": args.dropout,
+                "n_outputs": args.outputs,
+                "head": args.head,
+                "n_bins": args.bins,
+                "bins_range_nm": tuple(args.bins_range_nm),
+            },
             RESNET_FLAGS,
         ),
         "split_config": (SplitConfig, {"seed": args.split_seed}, SPLIT_FLAGS),
@@ -202,11 +254,25 @@ def _check_run_dirs(
         ckpt, _ = read_checkpoint(last, "--resume")
         if k == 0 and args.init is None:
             want = configs["resnet_config"].model_dump(mode="json")
-            _check_same_flags(last, ckpt["resnet_config"], want, RESNET_FLAGS)
+            _check_same_flags(last, _with_defaults(ckpt["resnet_config"]), want, RESNET_FLAGS)
         for key, flags in resumable.items():
             _check_same_flags(last, ckpt[key], configs[key].model_dump(mode="json"), flags)
         want = configs["split_config"].model_dump(mode="json")
         _check_same_flags(last, ckpt["info"]["split_config"], want, SPLIT_FLAGS)
+
+
+def _with_defaults(resnet_config: Any) -> Any:
+    """A checkpoint's network configuration with the fields it predates at their defaults.
+
+    A run from before the bins head has no ``head``: it is a regression head,
+    and resuming it with the default flags must not be refused for that.
+    """
+    from model_export.resnet import ResNetConfig
+
+    try:
+        return ResNetConfig.model_validate(resnet_config).model_dump(mode="json")
+    except ValueError:  # invalid: compared as stored, so the refusal names a flag
+        return resnet_config
 
 
 def _check_same_flags(
