@@ -60,10 +60,6 @@ class DemoConfig(BaseModel):
     figure: Path | None = Field(default=None, description="Figure path (default out_dir/...)")
     scenario: str = Field(default="S4", description="Bench scenario")
     model: Path | None = Field(default=None, description="ONNX model (default: the shipped one)")
-    max_spread_nm: float | None = Field(
-        default=None, gt=0.0, allow_inf_nan=False,
-        description="Daemon model.max_spread_nm (a model with a focus_sd_nm output), nm RMS",
-    )  # fmt: skip
     rate_hz: float = Field(default=5.0, gt=0.0, le=1000.0, description="Bench frame rate")
     frames_per_update: int = Field(default=10, ge=1, description="Daemon frames per update")
     gain: float = Field(default=0.5, gt=0.0, le=1.0, description="Integrator gain")
@@ -219,14 +215,11 @@ def daemon_toml(
     offset_limit_nm: float,
     accept_bands: Sequence[str],
     pixscale_rtol: float,
-    max_spread_nm: float | None = None,
 ) -> str:
     """The daemon's TOML configuration for a bench on loopback (keys of ``service.config``)."""
     model_sec: dict[str, Any] = {"accept_bands": list(accept_bands), "pixscale_rtol": pixscale_rtol}
     if model is not None:
         model_sec["path"] = model.resolve()
-    if max_spread_nm is not None:
-        model_sec["max_spread_nm"] = max_spread_nm
     sections: dict[str, dict[str, Any]] = {
         "endpoints": {
             "frames": endpoints.frames,
@@ -392,7 +385,6 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
             offset_limit_nm=cfg.offset_limit_nm,
             accept_bands=cfg.accept_bands,
             pixscale_rtol=cfg.pixscale_rtol,
-            max_spread_nm=cfg.max_spread_nm,
         )
     )
     (out / "daemon-state.json").unlink(missing_ok=True)  # start from a zero offset
@@ -527,11 +519,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="runs/demo", help="run directory (default runs/demo)")
     p.add_argument("--figure", default=None, help="figure path (default OUT/closed_loop.png)")
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped model)")
-    p.add_argument(
-        "--max-spread-nm", type=float, default=None,
-        help="reject frames whose estimate the model gives this spread or more, nm RMS "
-        "(daemon model.max_spread_nm; needs a --model with a focus_sd_nm output)",
-    )  # fmt: skip
     p.add_argument("--scenario", default="S4", help="bench scenario (default S4)")
     p.add_argument("--rate", type=float, default=5.0, help="bench frame rate, Hz (default 5)")
     p.add_argument("--frames-per-update", type=int, default=10, help="daemon frames per update")
@@ -552,7 +539,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     flags = {"duration_s": "--duration-s", "open_s": "--open-s", "rate_hz": "--rate",
              "frames_per_update": "--frames-per-update", "gain": "--gain",
              "time_compression": "--time-compression", "seed": "--seed",
-             "drift_start_km": "--drift-start-km", "max_spread_nm": "--max-spread-nm"}  # fmt: skip
+             "drift_start_km": "--drift-start-km"}  # fmt: skip
     try:
         cfg = DemoConfig(
             duration_s=args.duration_s,
@@ -560,7 +547,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             out_dir=Path(args.out),
             figure=None if args.figure is None else Path(args.figure),
             model=None if args.model is None else Path(args.model),
-            max_spread_nm=args.max_spread_nm,
             scenario=args.scenario,
             rate_hz=args.rate,
             frames_per_update=args.frames_per_update,

@@ -50,22 +50,6 @@ def test_daemon_toml_is_a_valid_daemon_config(tmp_path: Path) -> None:
     assert cfg.model.path == model.resolve() and cfg.model.accept_bands == ("H", "K")
     assert cfg.metrics.port == 0 and cfg.state.path == (tmp_path / "s.json").resolve()
     assert str(cfg.loop.initial_state) == "open"
-    assert cfg.model.max_spread_nm is None
-    path.write_text(
-        daemon_toml(
-            endpoints=ep,
-            state_path=tmp_path / "s.json",
-            model=model,
-            gain=0.4,
-            frames_per_update=7,
-            step_limit_nm=80.0,
-            offset_limit_nm=900.0,
-            accept_bands=("H",),
-            pixscale_rtol=0.12,
-            max_spread_nm=150.0,
-        )
-    )
-    assert load_config(path).model.max_spread_nm == 150.0
 
 
 def test_bench_argv_parses_with_the_serve_command(tmp_path: Path) -> None:
