@@ -136,15 +136,6 @@ class ModelConfig(BaseModel):
             "its focus to the frame's band (replaces pixscale_rtol; widen accept_bands too)"
         ),
     )
-    max_spread_nm: float | None = Field(
-        default=None,
-        gt=0,
-        description=(
-            "Reject a frame (reason 'uncertain') whose estimate the model itself gives a "
-            "spread at or above this, nm RMS (needs a model with a focus_sd_nm output, "
-            "model-export train --head bins); unset: keep every frame"
-        ),
-    )
     intra_op_threads: int = Field(default=1, ge=0, description="onnxruntime intra-op threads")
     inter_op_threads: int = Field(default=1, ge=0, description="onnxruntime inter-op threads")
     warmup_runs: int = Field(default=5, ge=0, description="Inference runs before READY")

@@ -38,7 +38,6 @@ from service.frames import (
     INFERENCE,
     INTERNAL,
     SATURATED,
-    UNCERTAIN,
     FrameCriteria,
     check_header,
     flux_reason,
@@ -222,11 +221,7 @@ class Daemon:
         """Serve until ``should_stop()``; then the final offset, state and exit code 0."""
         poll_ms = max(1, round(self.cfg.runtime.poll_interval_s * 1e3))  # s -> ms for zmq
         max_batch = self.cfg.model.max_batch
-        worker = (
-            InferenceWorker(self.estimator.estimate_with_spread)
-            if self.cfg.model.pipeline
-            else None
-        )
+        worker = InferenceWorker(self.estimator.estimate) if self.cfg.model.pipeline else None
         inflight: deque[_InFlight] = deque()
         self.notifier.ready()
         self.log.info("ready", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
@@ -319,7 +314,7 @@ class Daemon:
         if prep.stack is None:
             return None
         try:
-            return run_timed(self.estimator.estimate_with_spread, prep.stack)
+            return run_timed(self.estimator.estimate, prep.stack)
         except Exception as exc:  # a model failing at run time must not stop the daemon
             return exc
 
@@ -363,7 +358,6 @@ class Daemon:
             est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
             if self.criteria.resample:
                 raw, est = _to_frame_band(items, raw, est)
-            self._reject_uncertain(items, result.spread_nm)
             n_clip = int(clipped.sum())
             if n_clip:
                 m.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
@@ -371,9 +365,7 @@ class Daemon:
         for it in items:
             ok = it.reason is None and est is not None
             e = float(est[it.index]) if ok and est is not None else None
-            # an uncertain frame was estimated: its raw output is shown, not used
-            shown = ok or (it.reason == UNCERTAIN and raw is not None)
-            r = float(raw[it.index]) if shown and raw is not None else None
+            r = float(raw[it.index]) if ok and raw is not None else None
             c = bool(clipped[it.index]) if ok and clipped is not None else False
             now = self.clocks.wall()
             latency = max(0.0, now - it.t_recv)
@@ -395,21 +387,6 @@ class Daemon:
         m.end_to_end_latency.observe_many(latencies)
         if est is not None and len(est):
             m.estimate_nm.set(float(est[-1]))
-
-    def _reject_uncertain(self, items: list[_Item], spread_nm: np.ndarray[Any, Any] | None) -> None:
-        """``model.max_spread_nm``: reject the frames whose estimate the model doubts.
-
-        The limit is in the model's units (as the range guard), before any
-        ``model.resample`` scaling to the frame's band.
-        """
-        limit = self.cfg.model.max_spread_nm
-        if limit is None or spread_nm is None:
-            return
-        for it in items:
-            # >= limit, or NaN (not below it): a spread that cannot be read is no assurance
-            if it.reason is None and not spread_nm[it.index] < limit:
-                it.reason = UNCERTAIN
-                self._reject(UNCERTAIN)
 
     def _prepare(
         self, rec: Received, pending: list[tuple[_Item, np.ndarray[Any, Any]]]

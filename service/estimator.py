@@ -25,10 +25,6 @@ from service.model_meta import (
     sha256_file,
 )
 
-# The output column of a model that reports its own uncertainty (a bins head):
-# the standard deviation of its focus posterior, nm RMS.
-SPREAD_OUTPUT = "focus_sd_nm"
-
 
 class ModelLoadError(ValueError):
     """The model cannot be used (one line, naming the file or the config key)."""
@@ -132,9 +128,6 @@ def load_model(
 class Estimator:
     """Runs batches of windows through the session; column 0 is focus, nm RMS.
 
-    A model whose metadata names a ``focus_sd_nm`` column also gives each
-    estimate's spread (:meth:`estimate_with_spread`).
-
     Parameters
     ----------
     session
@@ -148,13 +141,6 @@ class Estimator:
         self._input = meta.input_name
         self._output = meta.output_name
         self.window_px = meta.window_px
-        outputs = meta.outputs
-        self._spread_col = outputs.index(SPREAD_OUTPUT) if SPREAD_OUTPUT in outputs else None
-
-    @property
-    def has_spread(self) -> bool:
-        """Whether the model reports each estimate's spread (a ``focus_sd_nm`` column)."""
-        return self._spread_col is not None
 
     def estimate(self, windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
         """Focus of each window, nm RMS.
@@ -164,34 +150,11 @@ class Estimator:
         windows
             ``(n, 1, w, w)`` float32 background-subtracted windows, ADU.
         """
-        return self.estimate_with_spread(windows)[0]
-
-    def estimate_with_spread(
-        self, windows: npt.NDArray[np.float32]
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64] | None]:
-        """Focus of each window and, if the model reports it, its spread (both nm RMS).
-
-        Parameters
-        ----------
-        windows
-            ``(n, 1, w, w)`` float32 background-subtracted windows, ADU.
-
-        Returns
-        -------
-        focus_nm, spread_nm
-            ``(n,)`` each; ``spread_nm`` is None for a model without a
-            ``focus_sd_nm`` column.
-        """
         (out,) = self._session.run([self._output], {self._input: windows})
         arr = np.asarray(out, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[0] != windows.shape[0]:
             raise ValueError(f"model output has shape {arr.shape}, want ({windows.shape[0]}, n)")
-        col = self._spread_col
-        if col is None:
-            return arr[:, 0], None
-        if arr.shape[1] <= col:
-            raise ValueError(f"model output has {arr.shape[1]} columns, no {SPREAD_OUTPUT}")
-        return arr[:, 0], arr[:, col]
+        return arr[:, 0]
 
     def warm_up(self, runs: int, max_batch: int, *, key: str = "model.path") -> None:
         """Run the model a few times so the first real frame does not pay for allocation.

@@ -26,12 +26,11 @@ ZERO_FLUX: Final = "zero_flux"
 BACKGROUND: Final = "background_shape"
 INFERENCE: Final = "inference"  # the session call for the frame's batch failed
 INTERNAL: Final = "internal"  # the frame tripped an unforeseen error in the daemon
-UNCERTAIN: Final = "uncertain"  # the model's own spread reached model.max_spread_nm
 
 # Every reason the checks and the daemon give; the protocol's decode reasons
 # are service.protocol.DECODE_REASONS.
 CHECK_REASONS: Final = (SHAPE, BAND, PIXSCALE, BACKGROUND, SATURATED, ZERO_FLUX, LOW_FLUX)
-DAEMON_REASONS: Final = (INFERENCE, INTERNAL, UNCERTAIN)
+DAEMON_REASONS: Final = (INFERENCE, INTERNAL)
 
 
 class FrameCriteria(BaseModel):

@@ -18,11 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-# windows -> (focus, spread or None), nm RMS (Estimator.estimate_with_spread)
-EstimateFn = Callable[
-    [npt.NDArray[np.float32]],
-    tuple[npt.NDArray[np.float64], npt.NDArray[np.float64] | None],
-]
+EstimateFn = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.float64]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,14 +31,10 @@ class Inference:
         Unguarded focus of each window, nm RMS.
     duration_s
         Time the session call took, s.
-    spread_nm
-        The model's own spread of each estimate, nm RMS (None: the model
-        does not report it).
     """
 
     raw_nm: npt.NDArray[np.float64]
     duration_s: float
-    spread_nm: npt.NDArray[np.float64] | None = None
 
 
 def run_timed(
@@ -52,8 +44,8 @@ def run_timed(
 ) -> Inference:
     """Run ``estimate`` on ``windows`` (``(n, 1, w, w)``) and time it."""
     t0 = clock()
-    raw, spread = estimate(windows)
-    return Inference(raw_nm=raw, duration_s=clock() - t0, spread_nm=spread)
+    raw = estimate(windows)
+    return Inference(raw_nm=raw, duration_s=clock() - t0)
 
 
 class InferenceWorker:
@@ -62,9 +54,8 @@ class InferenceWorker:
     Parameters
     ----------
     estimate
-        Windows ``(n, 1, w, w)`` float32 -> focus ``(n,)`` and spread
-        ``(n,)`` or None, nm RMS
-        (:meth:`service.estimator.Estimator.estimate_with_spread`).
+        Windows ``(n, 1, w, w)`` float32 -> focus ``(n,)`` nm RMS
+        (:meth:`service.estimator.Estimator.estimate`).
     """
 
     def __init__(self, estimate: EstimateFn) -> None:

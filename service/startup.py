@@ -21,13 +21,7 @@ import zmq
 from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
 from service.config import DaemonConfig
 from service.daemon import Clocks, Daemon, DaemonStartError
-from service.estimator import (
-    SPREAD_OUTPUT,
-    Estimator,
-    LoadedModel,
-    ModelLoadError,
-    load_model,
-)
+from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
 from service.logs import make_logger
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
@@ -48,11 +42,6 @@ def load_checked_model(cfg: DaemonConfig) -> tuple[LoadedModel, Estimator]:
         est.warm_up(max(1, mc.warmup_runs), mc.max_batch)
     except ModelLoadError as exc:
         raise DaemonStartError(str(exc)) from None
-    if mc.max_spread_nm is not None and not est.has_spread:
-        raise DaemonStartError(
-            f"model.max_spread_nm: {mc.path.name} reports no spread (no {SPREAD_OUTPUT} output; "
-            "a model trained with --head bins has one)"
-        )
     return model, est
 
 

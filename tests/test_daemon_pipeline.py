@@ -211,12 +211,12 @@ def test_a_model_failure_in_the_worker_rejects_that_batch_only(rigs: Any) -> Non
 def test_worker_runs_in_submission_order_and_propagates_errors() -> None:
     calls: list[int] = []
 
-    def estimate(x: np.ndarray[Any, Any]) -> tuple[np.ndarray[Any, Any], None]:
+    def estimate(x: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
         calls.append(int(x[0, 0, 0, 0]))
         if x[0, 0, 0, 0] == 2:
             raise ValueError("bad batch")
         time.sleep(0.001 * (5 - float(x[0, 0, 0, 0])))
-        return np.full(len(x), float(x[0, 0, 0, 0])), None
+        return np.full(len(x), float(x[0, 0, 0, 0]))
 
     w = InferenceWorker(estimate)
     futs = [w.submit(np.full((3, 1, 2, 2), i, np.float32)) for i in range(5)]
