@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +27,18 @@ def _pyplot():  # type: ignore[no-untyped-def]
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _finish(
+    fig: Any, ax: Any, path: str | os.PathLike[str], xlabel: str, ylabel: str, title: str
+) -> Path:
+    """Label, grid and write one figure (the same look for every evaluation plot)."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return save_figure_atomic(fig, Path(path), dpi=110)
 
 
 def plot_prediction(
@@ -49,13 +61,8 @@ def plot_prediction(
         for v in valid_range_nm:
             if t.min() <= v <= t.max():
                 ax.axvline(v, color="C3", lw=0.8, ls=":")
-    ax.set_xlabel("true focus [nm RMS]")
-    ax.set_ylabel("estimated focus [nm RMS]")
-    ax.set_title(title, fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return save_figure_atomic(fig, Path(path), dpi=110)
+    return _finish(fig, ax, path, "true focus [nm RMS]", "estimated focus [nm RMS]", title)
 
 
 def plot_residuals(
@@ -67,12 +74,7 @@ def plot_residuals(
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
     ax.scatter(t, p - t, s=4 if t.size > 200 else 14, alpha=0.5, color="C1")
     ax.axhline(0.0, color="k", lw=1)
-    ax.set_xlabel("true focus [nm RMS]")
-    ax.set_ylabel("estimate - truth [nm RMS]")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return save_figure_atomic(fig, Path(path), dpi=110)
+    return _finish(fig, ax, path, "true focus [nm RMS]", "estimate - truth [nm RMS]", title)
 
 
 def plot_spread_cuts(
@@ -88,9 +90,5 @@ def plot_spread_cuts(
     for f, r, c in zip(frac, rmse, kept, strict=True):
         ax.annotate(f"< {c.max_spread_nm:g} nm", (f, r), textcoords="offset points",
                     xytext=(4, 4), fontsize=7)  # fmt: skip
-    ax.set_xlabel("frames kept [%] (the model's own spread below the limit)")
-    ax.set_ylabel("RMSE of the kept frames [nm RMS]")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return save_figure_atomic(fig, Path(path), dpi=110)
+    xlabel = "frames kept [%] (the model's own spread below the limit)"
+    return _finish(fig, ax, path, xlabel, "RMSE of the kept frames [nm RMS]", title)
