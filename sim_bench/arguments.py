@@ -15,6 +15,8 @@ from service.clitools import validation_message
 from sim_bench.planning import DatasetError
 
 if TYPE_CHECKING:
+    import argparse
+
     from sim_bench.ramp import RampConfig
     from sim_bench.scenarios import CameraConfig, ScenarioConfig
 
@@ -143,3 +145,56 @@ def resolve_ramp(
         return type(config).model_validate({**config.model_dump(), **update})
     except ValidationError as exc:
         raise DatasetError(validation_message(exc, {"step_nm": "--step-nm"})) from None
+
+
+def add_scenario_overrides(p: argparse.ArgumentParser) -> None:
+    """The flags that change a scenario: ``generate`` and ``bound`` take the same ones.
+
+    So that ``bound`` can observe the very exposures of any data set
+    ``generate`` writes (:func:`scenario_from_args` reads them back).
+    """
+    p.add_argument(
+        "--magnitude", type=float, default=None, help="override the star's magnitude in its band"
+    )
+    p.add_argument(
+        "--sampling",
+        metavar="S",
+        default=None,
+        help=(
+            "override the sampling factor: 1 = pixel of lambda/(2D), 1/3 = 3 lambda/(2D) "
+            "(a fraction is exact; 0.333 is a slightly coarser camera)"
+        ),
+    )
+    p.add_argument(
+        "--sodium-range-km",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=None,
+        help=(
+            "sodium altitudes drawn per exposure, km (default 88 92); 87.28 92.90 gives "
+            "focus labels over -1500..+1500 nm, beyond the sodium range"
+        ),
+    )
+    p.add_argument(
+        "--diversity-range-nm",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        default=None,
+        help=(
+            "draw each batch's diversity uniformly from LO..HI nm RMS instead of the "
+            "camera's 200 nm (the batch's value is in the DIVERSNM column)"
+        ),
+    )
+
+
+def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
+    """``args.scenario`` with the flags of :func:`add_scenario_overrides` (DatasetError)."""
+    return resolve_scenario(
+        args.scenario,
+        magnitude=args.magnitude,
+        sampling=None if args.sampling is None else sampling_factor(args.sampling),
+        sodium_range_km=tuple(args.sodium_range_km) if args.sodium_range_km else None,
+        diversity_range_nm=tuple(args.diversity_range_nm) if args.diversity_range_nm else None,
+    )

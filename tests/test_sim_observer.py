@@ -151,6 +151,9 @@ def test_noiseless_frames_fix_the_focus_to_the_grid() -> None:
         (["--scenario", "S8", "--seed", "-1"], "--seed"),
         (["--scenario", "S8", "--workers", "0"], "--workers"),
         (["--scenario", "S8", "--magnitude", "-2"], "--magnitude"),
+        (["--scenario", "S8", "--diversity-range-nm", "250", "150"], "--diversity-range-nm"),
+        (["--scenario", "S8", "--sodium-range-km", "92", "88"], "--sodium-range-km"),
+        (["--scenario", "S8", "--sampling", "zero"], "--sampling"),
         (["--scenario", "S8", "--coarse-step-nm", "0"], "--coarse-step-nm"),
         (["--scenario", "S8", "--fine-step-nm", "50"], "--fine-step-nm"),
         (["--scenario", "S8", "--out", "/nonexistent/dir/b.json"], "--out"),
@@ -170,10 +173,15 @@ def test_bound_bad_input(capsys: pytest.CaptureFixture[str], argv: list[str], fl
     assert len(err) == 1 and flag in err[0], err
 
 
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["--magnitude", "14", "--diversity-range-nm", "150", "250"]],
+    ids=["scenario", "overridden"],
+)
 def test_bound_cli_observes_the_exposures_generate_writes(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], overrides: list[str]
 ) -> None:
-    common = ["--scenario", "S8", "--exposures", "3", "--seed", "5", "--workers", "1"]
+    common = ["--scenario", "S8", "--exposures", "3", "--seed", "5", "--workers", "1", *overrides]
     report_path = tmp_path / "bound.json"
     argv = ["bound", *common, "--coarse-step-nm", "50", "--fine-step-nm", "10"]
     plot = tmp_path / "bound.png"
@@ -181,6 +189,8 @@ def test_bound_cli_observes_the_exposures_generate_writes(
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     brief = json.loads(capsys.readouterr().out)
     assert brief["summary"]["n_exposures"] == 3 and brief["scenario"] == "S8"
+    assert brief["magnitude"] == (14.0 if overrides else 15.0)
+    assert brief["diversity_range_nm"] == ([150.0, 250.0] if overrides else None)
     report = json.loads(report_path.read_text())
     assert report["summary"] == brief["summary"]
     assert main(["generate", *common, "--quiet", "--out", str(tmp_path / "ds")]) == 0

@@ -6,14 +6,17 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sim_bench.arguments import add_scenario_overrides
+
     p = subparsers.add_parser(
         "bound",
         help="the lowest per-frame focus RMSE any estimator can reach, estimated (ideal observer)",
         description=(
             "Simulate a scenario's exposures, exactly those `generate` writes for the same "
-            "--scenario, --magnitude, --exposures and --seed (its other overrides are not "
-            "offered here), and estimate each one's focus with an observer told everything "
-            "else the simulator drew (loop residual, star, diversity, detector). Its "
+            "--scenario, --exposures, --seed and overrides (--magnitude, --sampling, "
+            "--sodium-range-km, --diversity-range-nm), and estimate each one's focus with an "
+            "observer told everything else the simulator drew (loop residual, star, "
+            "diversity, detector). Its "
             "posterior-mean RMSE approximates, in expectation, the lowest any estimator of "
             "the focus from those frames can reach. Prints a JSON summary (nm RMS); --out "
             "also keeps every exposure's posterior. About 0.8 s per exposure and core at "
@@ -25,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--exposures", type=int, default=1000, help="exposures to observe (default 1000)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the data set (default 0)")
-    p.add_argument("--magnitude", type=float, default=None, help="override the star's magnitude")
+    add_scenario_overrides(p)
     p.add_argument(
         "--coarse-step-nm", type=float, default=20.0, help="coarse focus grid, nm (default 20)"
     )
@@ -62,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     from service.atomic import write_text_atomic
     from service.clitools import UserError, validation_message
     from service.paths import output_file_problem
-    from sim_bench.arguments import resolve_scenario
+    from sim_bench.arguments import scenario_from_args
     from sim_bench.bound import observe_plan
     from sim_bench.dataset import dataset_plan
     from sim_bench.execution import execution_config
@@ -89,7 +92,7 @@ def _run(args: argparse.Namespace) -> int:
         # the model's own check compares the two steps: name the finer one
         raise UserError(validation_message(exc, flags, default="--fine-step-nm")) from None
     try:
-        config = resolve_scenario(args.scenario, magnitude=args.magnitude)
+        config = scenario_from_args(args)
         plan = dataset_plan(config, n_exposures=args.exposures, seed=args.seed)
         execution = execution_config(workers=args.workers, scheduler=None)
     except DatasetError as exc:

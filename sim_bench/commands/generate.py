@@ -6,6 +6,8 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sim_bench.arguments import add_scenario_overrides
+
     p = subparsers.add_parser(
         "generate",
         help="simulate a scenario (S1-S8) into a FITS data set",
@@ -32,40 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="ADDR",
         help="Dask scheduler, e.g. tcp://127.0.0.1:8786 (needs the 'cluster' extra)",
     )
-    p.add_argument(
-        "--magnitude", type=float, default=None, help="override the star's magnitude in its band"
-    )
-    p.add_argument(
-        "--sampling",
-        metavar="S",
-        default=None,
-        help=(
-            "override the sampling factor: 1 = pixel of lambda/(2D), 1/3 = 3 lambda/(2D) "
-            "(a fraction is exact; 0.333 is a slightly coarser camera)"
-        ),
-    )
-    p.add_argument(
-        "--sodium-range-km",
-        type=float,
-        nargs=2,
-        metavar=("LO", "HI"),
-        default=None,
-        help=(
-            "sodium altitudes drawn per exposure, km (default 88 92); 87.28 92.90 gives "
-            "focus labels over -1500..+1500 nm, beyond the sodium range"
-        ),
-    )
-    p.add_argument(
-        "--diversity-range-nm",
-        type=float,
-        nargs=2,
-        metavar=("LO", "HI"),
-        default=None,
-        help=(
-            "draw each batch's diversity uniformly from LO..HI nm RMS instead of the "
-            "camera's 200 nm (the batch's value is in the DIVERSNM column)"
-        ),
-    )
+    add_scenario_overrides(p)
     p.add_argument("--overwrite", action="store_true", help="replace a different data set")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -75,21 +44,13 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from service.clitools import UserError
-    from sim_bench.arguments import resolve_scenario, sampling_factor
+    from sim_bench.arguments import scenario_from_args
     from sim_bench.dataset import dataset_plan, generate_dataset
     from sim_bench.execution import execution_config
     from sim_bench.planning import DatasetError
 
     try:
-        config = resolve_scenario(
-            args.scenario,
-            magnitude=args.magnitude,
-            sampling=None if args.sampling is None else sampling_factor(args.sampling),
-            sodium_range_km=tuple(args.sodium_range_km) if args.sodium_range_km else None,
-            diversity_range_nm=(
-                tuple(args.diversity_range_nm) if args.diversity_range_nm else None
-            ),
-        )
+        config = scenario_from_args(args)
         plan = dataset_plan(config, n_exposures=args.exposures, seed=args.seed)
         execution = execution_config(workers=args.workers, scheduler=args.scheduler)
         manifest = generate_dataset(
