@@ -72,16 +72,17 @@ def observe_plan(
         columns["map_nm"],
         rng=np.random.default_rng(plan.seed),
     )
+    scenario = cast(ScenarioConfig, plan.scenario)
     return {
         # told the residual, the observer bounds every estimator; untold, it is one
         "kind": "ideal-observer bound" if residual_known else "model observer, residual unknown",
         "scenario": str(getattr(plan.scenario, "name", "")),
         "seed": plan.seed,
         # the overrides that make it another data set than the scenario's own
-        "magnitude": plan.scenario.camera.magnitude,
-        "sampling_nyquist": plan.scenario.camera.sampling_nyquist,
-        "sodium_range_km": [h_m / 1e3 for h_m in plan.scenario.sodium_range_m],  # m -> km
-        "diversity_range_nm": plan.scenario.diversity_range_nm,
+        "magnitude": scenario.camera.magnitude,
+        "sampling_nyquist": scenario.camera.sampling_nyquist,
+        "sodium_range_km": [h_m / 1e3 for h_m in scenario.sodium_range_m],  # m -> km
+        "diversity_range_nm": scenario.diversity_range_nm,
         "grid": grid.model_dump(),
         "summary": summary,
         "wall_s": round(time.monotonic() - start, 1),

@@ -216,3 +216,21 @@ def test_train_refuses_labels_beyond_the_bins(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--bins-range-nm" in err[0] and "labels span" in err[0], err
     assert not (out / "last.pt").exists()
+
+
+def test_init_keeps_the_checkpoint_head_and_its_loss(
+    bins_run: dict[str, Path], data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    init = bins_run["run"] / "best.pt"
+    base = ["train", "--data", str(data), "--init", str(init), "--width", "8", "--threads", "1"]
+    # without --head or --loss, a bins network goes on with cross-entropy
+    out = tmp_path / "fine-tune"
+    assert main([*base, "--out", str(out), "--epochs", "1", "--batch-size", "8"]) == 0
+    assert load_checkpoint(out / "best.pt")["train_config"]["loss"] == "cross-entropy"
+    capsys.readouterr()
+    for extra, flag in ((["--head", "regression"], "--head"), (["--loss", "huber"], "--loss")):
+        refused_out = tmp_path / f"refused{flag}"
+        assert main([*base, "--out", str(refused_out), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and flag in err[0], err
+        assert not refused_out.exists()

@@ -41,9 +41,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "only loss, is its default",
     )  # fmt: skip
     p.add_argument(
-        "--head", choices=("regression", "bins"), default="regression",
+        "--head", choices=("regression", "bins"), default=None,
         help="regression (default): one output; bins: logits over focus bins, trained by "
-        "cross-entropy, output their expectation (the posterior mean)",
+        "cross-entropy, output their expectation (the posterior mean) and spread; with "
+        "--init, the checkpoint's head",
     )  # fmt: skip
     p.add_argument("--bins", type=int, default=65, help="bins of the bins head (default 65)")
     p.add_argument(
@@ -147,7 +148,18 @@ def _check_numbers(args: argparse.Namespace) -> None:
         check_window("--window", args.window)
 
 
-def _loss_of(args: argparse.Namespace) -> str:
+def _head_of(args: argparse.Namespace, init_head: str | None) -> str:
+    """``--head``, or the ``--init`` checkpoint's head (a network keeps its head)."""
+    from service.clitools import UserError
+
+    if init_head is None:
+        return str(args.head or "regression")
+    if args.head is not None and args.head != init_head:
+        raise UserError(f"--head {args.head}: --init {args.init} has a {init_head} head")
+    return init_head
+
+
+def _loss_of(args: argparse.Namespace, head: str) -> str:
     """The loss: ``--loss``, or the head's default; refused where it cannot train the head.
 
     Also refuses the other flags that the bins head cannot take, naming them
@@ -156,7 +168,7 @@ def _loss_of(args: argparse.Namespace) -> str:
     from model_export.commands.checks import check_finite
     from service.clitools import UserError
 
-    bins = args.head == "bins"
+    bins = head == "bins"
     if bins and args.outputs != 1:
         raise UserError(f"--outputs {args.outputs}: --head bins outputs focus only")
     lo, hi = args.bins_range_nm
@@ -168,13 +180,13 @@ def _loss_of(args: argparse.Namespace) -> str:
         return "cross-entropy" if bins else "huber"
     if bins != (args.loss == "cross-entropy"):
         raise UserError(
-            f"--loss {args.loss} cannot train --head {args.head} "
+            f"--loss {args.loss} cannot train the {head} head "
             "(cross-entropy is for the bins head, and only for it)"
         )
     return str(args.loss)
 
 
-def _configs(args: argparse.Namespace) -> dict[str, Any]:
+def _configs(args: argparse.Namespace, head: str) -> dict[str, Any]:
     """The training, network, split and augmentation configurations; flags named in errors."""
     from pydantic import ValidationError
 
@@ -187,7 +199,7 @@ def _configs(args: argparse.Namespace) -> dict[str, Any]:
     wanted: dict[str, tuple[type[BaseModel], dict[str, Any], dict[str, str]]] = {
         "train_config": (
             TrainConfig,
-            {k: getattr(args, k) for k in TRAIN_FLAGS} | {"loss": _loss_of(args)},
+            {k: getattr(args, k) for k in TRAIN_FLAGS} | {"loss": _loss_of(args, head)},
             TRAIN_FLAGS,
         ),
         "resnet_config": (
@@ -196,7 +208,7 @@ def _configs(args: argparse.Namespace) -> dict[str, Any]:
                 "width": args.width,
                 "dropout": args.dropout,
                 "n_outputs": args.outputs,
-                "head": args.head,
+                "head": head,
                 "n_bins": args.bins,
                 "bins_range_nm": tuple(args.bins_range_nm),
             },
@@ -301,10 +313,11 @@ def run(args: argparse.Namespace) -> int:
 
     stages = _stages(args)
     _check_numbers(args)
-    configs = _configs(args)
-    _check_run_dirs(args, stages, configs)
+    init_head = None
     if args.init is not None:
-        read_checkpoint(args.init, "--init")
+        init_head = read_checkpoint(args.init, "--init")[1].config.head
+    configs = _configs(args, _head_of(args, init_head))
+    _check_run_dirs(args, stages, configs)
     try:
         best = run_curriculum(
             stages,
