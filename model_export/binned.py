@@ -40,7 +40,8 @@ def two_hot(values: Tensor, centres: Tensor) -> Tensor:
     """
     n_bins = centres.numel()
     step = centres[1] - centres[0]
-    pos = ((values.clamp(centres[0], centres[-1]) - centres[0]) / step).clamp(0, n_bins - 1)
+    # fractional bin index; clipping it clips the label to the centres' range
+    pos = ((values - centres[0]) / step).clamp(0, n_bins - 1)
     lower = pos.floor().clamp(max=n_bins - 2)
     upper_weight = pos - lower
     out = torch.zeros(values.shape[0], n_bins, dtype=centres.dtype, device=values.device)
@@ -51,21 +52,18 @@ def two_hot(values: Tensor, centres: Tensor) -> Tensor:
     return out
 
 
-def expectation(logits: Tensor, centres: Tensor) -> Tensor:
-    """``(n, 1)`` mean of the softmax of ``(n, n_bins)`` logits over ``centres``."""
-    return torch.softmax(logits, dim=1) @ centres.unsqueeze(1)
+def moments(logits: Tensor, centres: Tensor) -> Tensor:
+    """``(n, 2)`` mean and standard deviation of the softmax of ``(n, n_bins)`` logits.
 
-
-def spread(logits: Tensor, centres: Tensor) -> Tensor:
-    """``(n, 1)`` standard deviation of the softmax of ``(n, n_bins)`` logits over ``centres``.
-
-    The head's own uncertainty: wide where the frame leaves the focus (or its
-    sign) ambiguous, so that the daemon can drop such frames.
+    Column 0 is the estimate (the posterior mean), column 1 the head's own
+    uncertainty: wide where the frame leaves the focus, or its sign,
+    ambiguous. One softmax serves both, as the exported graph runs per frame.
     """
     probs = torch.softmax(logits, dim=1)
     mean = probs @ centres.unsqueeze(1)
     # centred, not E[c^2] - E[c]^2: no cancellation in float32 for a narrow posterior
-    return (probs * (centres.unsqueeze(0) - mean) ** 2).sum(dim=1, keepdim=True).sqrt()
+    sd = (probs * (centres.unsqueeze(0) - mean) ** 2).sum(dim=1, keepdim=True).sqrt()
+    return torch.cat([mean, sd], dim=1)
 
 
 def two_hot_cross_entropy(logits: Tensor, values: Tensor, centres: Tensor) -> Tensor:

@@ -17,10 +17,10 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import Tensor, nn
 
-from model_export.binned import bin_centres, expectation, spread
+from model_export.binned import bin_centres, moments
 
 
 class ResNetConfig(BaseModel):
@@ -75,14 +75,19 @@ class ResNetConfig(BaseModel):
     n_bins: int = Field(default=65, ge=2, le=4096)
     bins_range_nm: tuple[float, float] = (-1600.0, 1600.0)
 
+    @field_validator("bins_range_nm")
+    @classmethod
+    def _range_increases(cls, value: tuple[float, float]) -> tuple[float, float]:
+        # a field's own check: its error names the field (and so the flag)
+        lo, hi = value
+        if not lo < hi:
+            raise ValueError(f"the bin centres must increase, got {lo:g} .. {hi:g}")
+        return value
+
     @model_validator(mode="after")
     def _check_head(self) -> ResNetConfig:
-        if self.head == "bins":
-            if self.n_outputs != 1:
-                raise ValueError("the bins head outputs focus only (n_outputs 1)")
-            lo, hi = self.bins_range_nm
-            if not lo < hi:
-                raise ValueError(f"bins_range_nm must increase, got {lo} .. {hi}")
+        if self.head == "bins" and self.n_outputs != 1:
+            raise ValueError("the bins head outputs focus only (n_outputs 1)")
         return self
 
 
@@ -206,8 +211,7 @@ class FocusResNet(nn.Module):
         expectation and the standard deviation over the bins.
         """
         if self.config.head == "bins":
-            centres = self.bin_centres
-            return torch.cat([expectation(head_output, centres), spread(head_output, centres)], 1)
+            return moments(head_output, self.bin_centres)
         return head_output
 
     def forward(self, x: Tensor) -> Tensor:

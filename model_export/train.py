@@ -202,11 +202,15 @@ def predict(model: FocusResNet, windows: npt.NDArray[np.float32], batch: int = 5
     return np.concatenate(out).astype(np.float64)
 
 
-def loss_problem(model_config: ResNetConfig, config: TrainConfig) -> str | None:
-    """Why ``config.loss`` cannot train this head (None: it can)."""
-    if (model_config.head == "bins") != (config.loss == "cross-entropy"):
+# The losses that can train each head; the first is its default.
+HEAD_LOSSES: Final = {"regression": ("huber", "mse"), "bins": ("cross-entropy",)}
+
+
+def loss_problem(head: str, loss: str) -> str | None:
+    """Why ``loss`` cannot train a ``head`` head (None: it can)."""
+    if loss not in HEAD_LOSSES[head]:
         return (
-            f"the {model_config.head} head cannot be trained with the {config.loss} loss "
+            f"the {head} head cannot be trained with the {loss} loss "
             "(cross-entropy is for the bins head, and only for it)"
         )
     return None
@@ -223,22 +227,26 @@ def _loss(
     return F.huber_loss(head_output, y, delta=config.huber_delta)
 
 
-def validation_loss(
+def validation_pass(
     model: FocusResNet,
     windows: npt.NDArray[np.float32],
     y: npt.NDArray[np.float32],
     config: TrainConfig,
     batch: int = 512,
-) -> float:
-    """:func:`_loss` over a whole split, eval mode, no gradients."""
+) -> tuple[npt.NDArray[np.float64], float]:
+    """One pass over a split: the output in scaled units and :func:`_loss`, eval mode.
+
+    Both from the same head outputs, so the split runs through the network once.
+    """
     model.eval()
-    total = 0.0
+    total, scaled = 0.0, []
     with torch.no_grad():
         for i in range(0, windows.shape[0], batch):
             out = model.head_output(torch.from_numpy(windows[i : i + batch]))
             part = _loss(model, out, torch.from_numpy(y[i : i + batch]), config)
             total += float(part) * out.shape[0]
-    return total / max(windows.shape[0], 1)
+            scaled.append(model.scaled(out).numpy())
+    return np.concatenate(scaled).astype(np.float64), total / max(windows.shape[0], 1)
 
 
 def recompute_batchnorm(
@@ -444,7 +452,7 @@ def train(
     -------
     The best checkpoint's dict.
     """
-    problem = loss_problem(model.config, config)
+    problem = loss_problem(model.config.head, config.loss)
     if problem is not None:
         raise ValueError(problem)
     torch.set_num_threads(config.threads)
@@ -526,8 +534,7 @@ def train(
                 augment_config=augment_config,
                 generator=gen,
             )
-        pred_val = predict(model, val_ds.windows) / mcfg.target_scale_nm
-        val_loss = validation_loss(model, val_ds.windows, y_val, config)
+        pred_val, val_loss = validation_pass(model, val_ds.windows, y_val, config)
         val_rmse = float(np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2)))
         val_rmse *= mcfg.target_scale_nm
         entry = EpochLog(epoch + 1, total / count, val_loss, val_rmse, lr, time.perf_counter() - t0)

@@ -10,19 +10,13 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from model_export.binned import (
-    bin_centres,
-    expectation,
-    spread,
-    two_hot,
-    two_hot_cross_entropy,
-)
+from model_export.binned import bin_centres, moments, two_hot, two_hot_cross_entropy
 from model_export.cli import main
 from model_export.data import load_dataset
 from model_export.metrics import SPREAD_LIMITS_NM, spread_cuts
 from model_export.resnet import ResNetConfig, resnet18_focus
 from model_export.synthetic import SyntheticConfig, write_dataset
-from model_export.train import TrainConfig, load_checkpoint, loss_problem, model_from_checkpoint
+from model_export.train import load_checkpoint, loss_problem, model_from_checkpoint
 from service.model_meta import read_metadata
 
 CENTRES = bin_centres(-1.6, 1.6, 65)
@@ -49,7 +43,7 @@ def test_expectation_of_a_peaked_and_of_a_bimodal_softmax() -> None:
     logits = torch.full((2, 65), -50.0)
     logits[0, 40] = 50.0  # all the mass on one bin
     logits[1, 10] = logits[1, 54] = 50.0  # half on -f, half on +f: the posterior mean 0
-    mean = expectation(logits, CENTRES)
+    mean = moments(logits, CENTRES)[:, :1]
     assert mean.shape == (2, 1)
     torch.testing.assert_close(mean[:, 0], torch.tensor([float(CENTRES[40]), 0.0]))
 
@@ -61,7 +55,7 @@ def test_spread_is_the_standard_deviation_of_the_bins() -> None:
     logits[2] = 0.0  # uniform over 65 bins: sd = step * sqrt((65^2 - 1) / 12)
     step = float(CENTRES[1] - CENTRES[0])
     want = torch.tensor([0.0, 22 * step, step * np.sqrt((65**2 - 1) / 12)], dtype=torch.float32)
-    torch.testing.assert_close(spread(logits, CENTRES)[:, 0], want, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(moments(logits, CENTRES)[:, 1], want, atol=1e-4, rtol=1e-4)
 
 
 def test_cross_entropy_is_least_at_the_two_hot_target() -> None:
@@ -104,11 +98,10 @@ def test_bins_head_config_refuses_two_outputs_and_a_bad_range() -> None:
 
 
 def test_each_head_takes_only_its_losses() -> None:
-    bins, regression = ResNetConfig(head="bins"), ResNetConfig()
-    assert loss_problem(bins, TrainConfig(loss="cross-entropy")) is None
-    assert loss_problem(regression, TrainConfig(loss="huber")) is None
-    assert loss_problem(bins, TrainConfig(loss="mse")) is not None
-    assert loss_problem(regression, TrainConfig(loss="cross-entropy")) is not None
+    assert loss_problem("bins", "cross-entropy") is None
+    assert loss_problem("regression", "huber") is None
+    assert loss_problem("bins", "mse") is not None
+    assert loss_problem("regression", "cross-entropy") is not None
 
 
 @pytest.fixture(scope="module")

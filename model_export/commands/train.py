@@ -162,27 +162,19 @@ def _head_of(args: argparse.Namespace, init_head: str | None) -> str:
 def _loss_of(args: argparse.Namespace, head: str) -> str:
     """The loss: ``--loss``, or the head's default; refused where it cannot train the head.
 
-    Also refuses the other flags that the bins head cannot take, naming them
-    (the network's configuration would name no flag for these).
+    Also refuses ``--outputs 2`` with the bins head, naming the flag (the
+    network's configuration checks it too, but its message has no field).
     """
-    from model_export.commands.checks import check_finite
+    from model_export.train import HEAD_LOSSES, loss_problem
     from service.clitools import UserError
 
-    bins = head == "bins"
-    if bins and args.outputs != 1:
+    if head == "bins" and args.outputs != 1:
         raise UserError(f"--outputs {args.outputs}: --head bins outputs focus only")
-    lo, hi = args.bins_range_nm
-    check_finite("--bins-range-nm", lo)
-    check_finite("--bins-range-nm", hi)
-    if not lo < hi:
-        raise UserError(f"--bins-range-nm must increase, got {lo:g} {hi:g}")
     if args.loss is None:
-        return "cross-entropy" if bins else "huber"
-    if bins != (args.loss == "cross-entropy"):
-        raise UserError(
-            f"--loss {args.loss} cannot train the {head} head "
-            "(cross-entropy is for the bins head, and only for it)"
-        )
+        return HEAD_LOSSES[head][0]
+    problem = loss_problem(head, args.loss)
+    if problem is not None:
+        raise UserError(f"--loss {args.loss}: {problem}")
     return str(args.loss)
 
 
