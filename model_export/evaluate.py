@@ -141,20 +141,13 @@ def evaluate(
     astig = None
     if meta.outputs[1:2] == ("astig_nm",) and np.isfinite(ds.astig_nm).all():
         astig = score(ds.astig_nm, out[:, 1])
-    spread = cuts = None
+    spread: npt.NDArray[np.float64] | None = None
+    cuts: tuple[SpreadCut, ...] = ()
     if "focus_sd_nm" in meta.outputs:
         spread = out[:, meta.outputs.index("focus_sd_nm")] * ds.focus_scale
         cuts = tuple(spread_cuts(ds.focus_nm, pred, spread))
-    ev = Evaluation(
-        ds.focus_nm,
-        pred,
-        score(ds.focus_nm, pred),
-        n_excluded,
-        mono,
-        astig,
-        spread,
-        cuts or (),
-    )
+    scores = score(ds.focus_nm, pred)
+    ev = Evaluation(ds.focus_nm, pred, scores, n_excluded, mono, astig, spread, cuts)
     return ev, meta, ds
 
 
