@@ -9,6 +9,7 @@ from service.clitools import run_cli
 COMMANDS = (
     "model_export.commands.train",
     "model_export.commands.evaluate",
+    "model_export.commands.compare",
     "model_export.commands.export",
     "model_export.commands.valid_ramp",
     "model_export.commands.kdata",

@@ -9,8 +9,6 @@ training scenario's directory scores its test split only.
 
 from __future__ import annotations
 
-import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +28,8 @@ from model_export.metrics import (
     step_means,
 )
 from model_export.plots import plot_prediction, plot_residuals, plot_spread_cuts
-from service.atomic import write_atomic, write_text_atomic
+from model_export.report_json import write_json_report
+from service.atomic import write_atomic
 from service.model_meta import ModelMetadata, ModelMetadataError
 
 
@@ -204,32 +203,26 @@ def write_report(
         **(extra or {}),
     }
     path = out / "report.json"
-    write_atomic(out / "predictions.npz", lambda tmp: _savez(tmp, ev))
+    write_atomic(out / "predictions.npz", lambda tmp: _savez(tmp, ev, ds))
     # last and atomic: a report.json means the whole report is there
-    write_text_atomic(path, json.dumps(_finite_or_null(report), indent=2, allow_nan=False))
+    write_json_report(path, report)
     return path
 
 
-def _finite_or_null(value: Any) -> Any:
-    """``value`` with every NaN or infinite float replaced by None.
+def _savez(path: Path, ev: Evaluation, ds: Dataset) -> None:
+    """Per-exposure truth and estimates, with each exposure's seed and batch.
 
-    R^2 and the slope are undefined when the truth does not vary (a one-step
-    ramp); standard JSON has no NaN, so the report says null there and stays
-    readable by every JSON parser.
+    The seed and batch let ``model-export compare`` check that two reports
+    scored the same exposures.
     """
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_null(v) for v in value]
-    return value
-
-
-def _savez(path: Path, ev: Evaluation) -> None:
+    arrays: dict[str, Any] = {
+        "true_nm": ev.true_nm,
+        "pred_nm": ev.pred_nm,
+        "seed": ds.seed,
+        "batch": ds.batch,
+    }
+    if ev.spread_nm is not None:
+        arrays["spread_nm"] = ev.spread_nm
     # through a file object: np.savez would append .npz to the temporary name
     with open(path, "wb") as f:
-        if ev.spread_nm is None:
-            np.savez(f, true_nm=ev.true_nm, pred_nm=ev.pred_nm)
-        else:
-            np.savez(f, true_nm=ev.true_nm, pred_nm=ev.pred_nm, spread_nm=ev.spread_nm)
+        np.savez(f, **arrays)

@@ -73,6 +73,25 @@ def gross_error_fraction(true_nm: Array, pred_nm: Array, limit_nm: float = GROSS
     return float(np.mean(np.abs(p - t) > limit_nm))
 
 
+# Beyond this |true focus| (nm RMS) a faint star's PSF is strongly defocused,
+# and an estimate of the wrong sign is the typical gross error.
+SIGN_ERROR_BEYOND_NM: Final = 700.0
+
+
+def sign_error_fraction(
+    true_nm: Array, pred_nm: Array, beyond_nm: float = SIGN_ERROR_BEYOND_NM
+) -> float:
+    """Fraction of the estimates of ``|true focus| > beyond_nm`` whose sign is wrong.
+
+    NaN where no true focus lies beyond ``beyond_nm`` (nm RMS).
+    """
+    t, p = _pair(true_nm, pred_nm)
+    far = np.abs(t) > beyond_nm
+    if not far.any():
+        return float("nan")
+    return float(np.mean(np.sign(p[far]) != np.sign(t[far])))
+
+
 @dataclass(frozen=True)
 class Scores:
     """R^2, RMSE (nm), bias (nm) and slope, raw and mean-removed; robust extras."""

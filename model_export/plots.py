@@ -92,3 +92,23 @@ def plot_spread_cuts(
                     xytext=(4, 4), fontsize=7)  # fmt: skip
     xlabel = "frames kept [%] (the model's own spread below the limit)"
     return _finish(fig, ax, path, xlabel, "RMSE of the kept frames [nm RMS]", title)
+
+
+def plot_comparison(
+    edges_nm: npt.ArrayLike,
+    rmse_nm: Sequence[npt.ArrayLike],
+    labels: Sequence[str],
+    path: str | os.PathLike[str],
+    *,
+    title: str,
+) -> Path:
+    """RMSE in bins of true focus (nm RMS), one line per model, to show where two models differ."""
+    plt = _pyplot()
+    edges = np.asarray(edges_nm, float)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    fig, ax = plt.subplots(figsize=(6, 3.8), dpi=110)
+    for i, (r, label) in enumerate(zip(rmse_nm, labels, strict=True)):
+        ax.plot(centres, np.asarray(r, float), "o-", ms=3, color=f"C{i}", label=label)
+    ax.set_yscale("log")
+    ax.legend(loc="upper center", fontsize=8)
+    return _finish(fig, ax, path, "true focus [nm RMS]", "RMSE in the bin [nm RMS]", title)

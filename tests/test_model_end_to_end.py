@@ -109,6 +109,31 @@ def test_evaluate_ramp_one_estimate_per_step(run: dict[str, Path]) -> None:
     assert again["focus_scale"] == 1.0 and again["scores"] == report["scores"]
 
 
+def test_compare_pairs_evaluate_reports_of_the_same_exposures(
+    run: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    one, two = run["root"] / "cmp_one", run["root"] / "cmp_two"
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(run["data"])]
+    assert main([*args, "--out", str(one)]) == 0
+    assert main([*args, "--out", str(two)]) == 0
+    saved = np.load(one / "predictions.npz")
+    ckpt = load_checkpoint(run["run"] / "best.pt")
+    # the saved exposures are the test split's batches, named by seed and batch
+    assert set(saved["batch"].tolist()) == set(ckpt["info"]["data"][-1]["split"]["test"])
+    assert set(saved["seed"].tolist()) == {5}
+    out = run["root"] / "cmp"
+    assert main(["compare", str(one), str(two), "--resamples", "200", "--out", str(out)]) == 0
+    report = json.loads((out / "compare.json").read_text())
+    assert report["rmse_difference_nm"] == 0.0 and report["ci_nm"] == [0.0, 0.0]
+    capsys.readouterr()
+    # a ramp's report holds other exposures: refused, one line
+    ramp = run["root"] / "cmp_ramp"
+    assert main(["evaluate", "--model", str(run["model"]), "--data", str(run["ramp"]),
+                 "--ramp", "--out", str(ramp)]) == 0  # fmt: skip
+    assert main(["compare", str(one), str(ramp)]) == 2
+    assert "score both models on the same data set" in capsys.readouterr().err
+
+
 def test_report_is_strict_json_where_a_score_is_undefined(run: dict[str, Path]) -> None:
     # one ramp step: the truth does not vary, so R^2 and the slope are undefined
     cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0)
