@@ -109,6 +109,7 @@ def evaluate(
     *,
     average_cubes: bool = False,
     resample: bool = False,
+    first: int | None = None,
     threads: int = 2,
 ) -> tuple[Evaluation, ModelMetadata, Dataset]:
     """Estimate every exposure (or step average) of ``data_dir`` and score it.
@@ -116,6 +117,9 @@ def evaluate(
     With ``resample``, frames of another band or pixel scale are rebinned to
     the model's sampling and its focus converted to nm at the data's band
     (:mod:`service.sampling`), as the daemon does with ``model.resample``.
+    With ``first``, only the directory's first ``first`` exposures (in file
+    order, before the training batches are excluded) are scored: those
+    ``sim-bench bound --exposures`` observes for the same scenario and seed.
     """
     sess, meta = open_model(model_path, threads=threads)
     ds = load_dataset(
@@ -124,6 +128,10 @@ def evaluate(
         average_cubes=average_cubes,
         resample_to=meta if resample else None,
     )
+    if first is not None:
+        if first < 1:
+            raise ValueError(f"first must be at least 1, got {first}")
+        ds = ds.subset(np.arange(len(ds)) < first)
     ds, n_excluded = exclude_training(ds, meta)
     if len(ds) == 0:
         raise ValueError(f"{data_dir}: every exposure was used in training or validation")

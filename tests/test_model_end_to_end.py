@@ -109,6 +109,27 @@ def test_evaluate_ramp_one_estimate_per_step(run: dict[str, Path]) -> None:
     assert again["focus_scale"] == 1.0 and again["scores"] == report["scores"]
 
 
+def test_evaluate_first_exposures_only(
+    run: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = load_checkpoint(run["run"] / "best.pt")
+    first_test = min(ckpt["info"]["data"][-1]["split"]["test"])
+    n_first = 8 * (first_test + 1)  # 8 exposures a batch: up to the first test batch
+    out = run["root"] / "first"
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(run["data"])]
+    assert main([*args, "--exposures", str(n_first), "--out", str(out)]) == 0
+    saved = np.load(out / "predictions.npz")
+    # of the first n exposures, only the first test batch's are scored
+    assert set(saved["batch"].tolist()) == {first_test}
+    report = json.loads((out / "report.json").read_text())
+    assert report["scores"]["n"] == 8
+    assert report["n_excluded_training"] == n_first - 8
+    capsys.readouterr()
+    assert main([*args, "--exposures", "0", "--out", str(run["root"] / "first0")]) == 2
+    assert "--exposures must be at least 1" in capsys.readouterr().err
+    assert not (run["root"] / "first0").exists()
+
+
 def test_compare_pairs_evaluate_reports_of_the_same_exposures(
     run: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

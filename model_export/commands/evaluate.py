@@ -31,6 +31,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "pixel scale')"
         ),
     )  # fmt: skip
+    p.add_argument(
+        "--exposures", type=int, metavar="N",
+        help=(
+            "score only the directory's first N exposures (file order; those "
+            "'sim-bench bound --exposures N' observes)"
+        ),
+    )  # fmt: skip
     p.add_argument("--label", help="name used in the plots' file names (default: data dir name)")
     p.add_argument("--out", type=Path, required=True, help="report directory")
     p.set_defaults(func=run)
@@ -52,11 +59,17 @@ def run(args: argparse.Namespace) -> int:
     # the plots' names hold the label: a path in it would write elsewhere
     if args.label is not None:
         check_file_name("--label", args.label)
+    if args.exposures is not None and args.exposures < 1:
+        raise UserError(f"--exposures must be at least 1, got {args.exposures}")
     check_out_dir(args.out)
     average = bool(args.ramp or args.average_cubes)
     try:
         ev, meta, ds = evaluate(
-            args.model, args.data, average_cubes=average, resample=bool(args.resample)
+            args.model,
+            args.data,
+            average_cubes=average,
+            resample=bool(args.resample),
+            first=args.exposures,
         )
     except ModelMetadataError as exc:
         raise UserError(f"--model: {exc}") from None
