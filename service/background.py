@@ -9,13 +9,15 @@ training and evaluation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
 
+from service.frames import MAX_PIXEL_ADU
 from service.sampling import Resampling
 from service.window import master_background, preprocess, preprocess_batch
 
@@ -24,8 +26,39 @@ class BackgroundError(ValueError):
     """A background or mask file that cannot be used (one line)."""
 
 
-def load_background_file(path: Path, mask: npt.NDArray[np.bool_] | None) -> npt.NDArray[np.float32]:
-    """Master background from a FITS file of background frames (fits-frames.md)."""
+# Frames a collection holds in memory before the median, bytes.
+MAX_COLLECTION_BYTES: Final = 2 << 30
+
+
+def master_problem(master: npt.NDArray[Any], saturation_adu: float) -> str | None:
+    """Why a master background cannot be subtracted, or None if it can.
+
+    A NaN or infinite pixel would make every window non-finite; a median at
+    or beyond the saturation level (ADU) would leave every star frame
+    saturated or hugely negative; a pixel beyond 2^32 ADU
+    would overflow the model's float32 input (:data:`~service.frames.MAX_PIXEL_ADU`,
+    the limit the daemon holds object frames to). Hot pixels are fine: they do
+    not move the median.
+    """
+    if not np.isfinite(master).all():
+        return "it has NaN or infinite pixels"
+    level = float(np.median(master))
+    if abs(level) >= saturation_adu:
+        return f"its median {level:.6g} ADU is at or beyond saturation ({saturation_adu:g} ADU)"
+    peak = float(np.abs(master).max())
+    if peak > MAX_PIXEL_ADU:
+        return f"a pixel of {peak:.6g} ADU is beyond any detector's range"
+    return None
+
+
+def load_background_file(
+    path: Path, mask: npt.NDArray[np.bool_] | None, *, saturation_adu: float = math.inf
+) -> npt.NDArray[np.float32]:
+    """Master background from a FITS file of background frames (fits-frames.md).
+
+    Refused, one line, if :func:`master_problem` finds one (``saturation_adu``
+    is ``checks.saturation_adu``, ADU).
+    """
     # astropy is slow to import; only a configured background file needs it
     from service.fitsfiles import FitsLayoutError, read_frame_file
 
@@ -40,7 +73,11 @@ def load_background_file(path: Path, mask: npt.NDArray[np.bool_] | None) -> npt.
             f"background.bad_pixel_mask: shape {mask.shape} does not match the background "
             f"{ff.data.shape[1:]}"
         )
-    return master_background(ff.data, bad_pixel_mask=mask)
+    master = master_background(ff.data, bad_pixel_mask=mask)
+    problem = master_problem(master, saturation_adu)
+    if problem is not None:
+        raise BackgroundError(f"background.file: {path.name}: {problem}")
+    return master
 
 
 def load_mask(path: Path) -> npt.NDArray[np.bool_]:
@@ -73,15 +110,21 @@ class BackgroundStore:
         Master background at start (ADU) or None.
     mask
         Bad-pixel mask (True = bad) or None.
+    saturation_adu
+        The saturation level, ADU: a collected master whose median reaches
+        it is refused (:func:`master_problem`).
     """
 
     def __init__(
         self,
         background: npt.NDArray[np.float32] | None = None,
         mask: npt.NDArray[np.bool_] | None = None,
+        *,
+        saturation_adu: float = math.inf,
     ) -> None:
         self.background = background
         self.mask = mask
+        self.saturation_adu = saturation_adu
         self._pending: _Collection | None = None
 
     @property
@@ -106,18 +149,38 @@ class BackgroundStore:
 
         A frame whose shape differs from the first collected one restarts
         the collection with it (the camera window changed).
+
+        Raises
+        ------
+        BackgroundError
+            The collection is complete but its master cannot be used
+            (:func:`master_problem`); the collection ends and the previous
+            master stays.
         """
         p = self._pending
         if p is None:
             return False
         if p.frames and pixels.shape != p.frames[0].shape:
             p.frames.clear()
+        if p.wanted * pixels.nbytes > MAX_COLLECTION_BYTES:
+            self._pending = None
+            raise BackgroundError(
+                f"{p.wanted} background frames of {pixels.shape[0]} x {pixels.shape[1]} "
+                f"{pixels.dtype} would hold {p.wanted * pixels.nbytes / 2**30:.1f} GiB "
+                f"(at most {MAX_COLLECTION_BYTES / 2**30:g}); ask for fewer frames"
+            )
         p.frames.append(np.array(pixels, copy=True))
         if len(p.frames) < p.wanted:
             return False
         mask = self.mask if self.mask is not None and self.mask.shape == pixels.shape else None
-        self.background = master_background(np.stack(p.frames), bad_pixel_mask=mask)
+        # frames near the float32 limit overflow in the median: refused just below
+        with np.errstate(over="ignore", invalid="ignore"):
+            master = master_background(np.stack(p.frames), bad_pixel_mask=mask)
         self._pending = None
+        problem = master_problem(master, self.saturation_adu)
+        if problem is not None:
+            raise BackgroundError(f"the {len(p.frames)} background frames were refused: {problem}")
+        self.background = master
         return True
 
     def usable_for(self, shape: tuple[int, int]) -> bool:

@@ -98,6 +98,14 @@ class EndpointsConfig(BaseModel):
     sndhwm: int = Field(
         default=100_000, ge=1, description="Send high-water mark of the publish PUB, messages"
     )
+    max_message_bytes: int = Field(
+        default=64 << 20,
+        ge=1 << 16,
+        description=(
+            "Largest frame message the SUB takes, bytes (ZMQ_MAXMSGSIZE; a larger one drops "
+            "the sender's connection, which then reconnects); 64 MiB holds a 2048 x 2048 <f8 frame"
+        ),
+    )
 
     _frames = field_validator("frames", "publish", "control")(check_endpoint)
 

@@ -18,6 +18,7 @@ the state and returns.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections import deque
 from collections.abc import Callable
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from service.background import BackgroundStore
+from service.background import BackgroundError, BackgroundStore
 from service.config import DaemonConfig
 from service.control import CommandRefusedError, ControlServer
 from service.estimator import Estimator, LoadedModel
@@ -37,10 +38,13 @@ from service.frames import (
     BACKGROUND,
     INFERENCE,
     INTERNAL,
+    NONFINITE_ESTIMATE,
+    PIXEL_RANGE,
     SATURATED,
     FrameCriteria,
     check_header,
     flux_reason,
+    out_of_range_rows,
     saturated_rows,
     window_totals_adu,
 )
@@ -58,7 +62,7 @@ from service.protocol import (
     OffsetMsg,
     ProtocolError,
     decode_frame,
-    peek_frame_header,
+    peek_frame_identity,
 )
 from service.publish import Publisher
 from service.sampling import Resampling, SamplingError, resampling_to_model
@@ -195,7 +199,9 @@ class Daemon:
         self._started_mono = clocks.mono()
         self._last_state = self.loop.state
         ep = cfg.endpoints
-        self.source = FrameSource(context, ep.frames, ep.rcvhwm, clocks.wall)
+        self.source = FrameSource(
+            context, ep.frames, ep.rcvhwm, clocks.wall, max_message_bytes=ep.max_message_bytes
+        )
         self.publisher = _bind(
             lambda: Publisher(context, ep.publish, ep.sndhwm), "publish", ep.publish
         )
@@ -225,6 +231,7 @@ class Daemon:
         inflight: deque[_InFlight] = deque()
         self.notifier.ready()
         self.log.info("ready", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
+        served = False
         try:
             while not should_stop():
                 # with a batch in the model, only look for what is already waiting
@@ -246,13 +253,30 @@ class Daemon:
                     self.control.serve_pending(self)
                     self._after_change("command")
                 self.housekeeping()
+            served = True
         finally:
-            while inflight:  # frames already in the model get their estimates
-                done = inflight.popleft()
-                self._finish(done.prep, done.outcome())
-            if worker is not None:
-                worker.close()
+            try:
+                while inflight:  # frames already in the model get their estimates
+                    done = inflight.popleft()
+                    self._finish(done.prep, done.outcome())
+                if worker is not None:
+                    worker.close()
+            finally:
+                if not served:
+                    self._abort()
         return self.shutdown()
+
+    def _abort(self) -> None:
+        """Close the sockets after an error escaped :meth:`run` (the error propagates).
+
+        Without this the process would hang in ``zmq.Context.term`` on the
+        open sockets instead of exiting for systemd to restart it.
+        """
+        self.log.error("run_failed", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
+        for sock in (self.source, self.control, self.publisher):
+            # closing is best effort: the error that got us here is the one to report
+            with contextlib.suppress(Exception):
+                sock.close()
 
     def housekeeping(self) -> None:
         """Timers: stale guard, rejection summary, background deadline, watchdog."""
@@ -354,6 +378,14 @@ class Daemon:
             raw = result.raw_nm
             m.inference_latency.observe(result.duration_s)
             m.batch_size.observe(len(raw))
+            bad = ~np.isfinite(raw)
+            if bad.any():
+                # NaN or inf out of the model (a window near the float32 limit): the
+                # frame is rejected, so no non-finite value reaches the guard or the loop
+                for it in items:
+                    if it.reason is None and it.index >= 0 and bad[it.index]:
+                        it.reason = NONFINITE_ESTIMATE
+                        self._reject(NONFINITE_ESTIMATE)
             # the guard acts in the model's own units: its valid range is measured there
             est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
             if self.criteria.resample:
@@ -402,11 +434,12 @@ class Daemon:
             header, pixels = decode_frame(rec.parts)
         except ProtocolError as exc:
             self._reject(exc.reason)
-            h = peek_frame_header(rec.parts)
-            if h is None:
+            ident = peek_frame_identity(rec.parts)
+            if ident is None:
                 return None
-            self._track(h.seq)
-            return _Item(h.seq, rec.t_recv, exc.reason, -1) if h.kind is FrameKind.OBJECT else None
+            seq, kind = ident
+            self._track(seq)
+            return _Item(seq, rec.t_recv, exc.reason, -1) if kind is FrameKind.OBJECT else None
         self._track(header.seq)
         if header.kind is FrameKind.BACKGROUND:
             self._background_frame(pixels)
@@ -428,7 +461,9 @@ class Daemon:
 
     def _resampling(self, band: str, pixscale_arcsec: float) -> Resampling | None:
         """The rebinning of frames from ``band`` at ``pixscale_arcsec`` (None: refused)."""
-        key = (band, pixscale_arcsec)
+        # to 6 significant digits: a header whose scale jitters in the last bits
+        # must not log (and compute) a new rebinning for every frame
+        key = (band, float(f"{pixscale_arcsec:.6g}"))
         if key in self._resamplings:
             return self._resamplings[key]
         res: Resampling | None
@@ -476,13 +511,16 @@ class Daemon:
         for (_, _, res), rows in groups.items():
             stack = np.stack([pending[i][1] for i in rows])
             sat = saturated_rows(stack, self.criteria)
+            wild = out_of_range_rows(stack)
             live = []
-            for i, is_sat in zip(rows, sat.tolist(), strict=True):
-                if is_sat:
-                    pending[i][0].reason = SATURATED
-                    self._reject(SATURATED)
+            for i, is_sat, is_wild in zip(rows, sat.tolist(), wild.tolist(), strict=True):
+                if is_sat or is_wild:
+                    reason = SATURATED if is_sat else PIXEL_RANGE
+                    pending[i][0].reason = reason
+                    self._reject(reason)
                 else:
                     live.append(i)
+            sat |= wild
             if len(live) > 1:
                 try:
                     out = self.background.windows(
@@ -545,7 +583,13 @@ class Daemon:
             self.log.warning("source_reset", seq=seq)
 
     def _background_frame(self, pixels: np.ndarray[Any, Any]) -> None:
-        if self.background.add(pixels):
+        try:
+            built = self.background.add(pixels)
+        except BackgroundError as exc:
+            # the previous master stays; the operator takes the background again
+            self.log.error("background_refused", error=str(exc))
+            return
+        if built:
             assert self.background.background is not None
             self.log.info(
                 "background_built",
@@ -601,18 +645,21 @@ class Daemon:
     def _persist(self) -> None:
         if self.state_writer is None:
             return
-        self.state_writer.submit(
-            PersistedState(
+        try:
+            state = PersistedState(
                 offset_nm=self.loop.offset_nm,
                 state=self.loop.commanded_state,
                 update_seq=self.loop.update_seq,
             )
-        )
+        except ValueError as exc:  # pydantic's ValidationError: an offset the file cannot hold
+            self._state_save_failed(self.state_writer.path, exc)
+            return
+        self.state_writer.submit(state)
 
     def _state_save_failed(self, path: Path, exc: Exception) -> None:
         # the loop keeps running; the operator sees the event and the next save retries
         error = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        self.log.error("state_save_failed", path=str(path), error=error)
+        self.log.error("state_save_failed", path=str(path), error=(error.splitlines() or [""])[0])
 
     # ------------------------------------------------------------------ control (ControlTarget)
 
@@ -677,12 +724,12 @@ class Daemon:
 def _failed_item(rec: Received) -> _Item | None:
     """The rejected item of an object frame whose handling raised (None if not one)."""
     try:
-        h = peek_frame_header(rec.parts)
+        ident = peek_frame_identity(rec.parts)
     except Exception:
         return None
-    if h is None or h.kind is not FrameKind.OBJECT:
+    if ident is None or ident[1] is not FrameKind.OBJECT:
         return None
-    return _Item(h.seq, rec.t_recv, INTERNAL, -1)
+    return _Item(ident[0], rec.t_recv, INTERNAL, -1)
 
 
 def _to_frame_band(

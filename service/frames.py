@@ -8,6 +8,7 @@ background-subtracted model windows, both over a batch's stack at once.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Final
 
 import numpy as np
@@ -21,16 +22,26 @@ SHAPE: Final = "shape"
 BAND: Final = "band"
 PIXSCALE: Final = "pixscale"
 SATURATED: Final = "saturated"
+PIXEL_RANGE: Final = "pixel_range"  # a float pixel beyond any detector's ADU
 LOW_FLUX: Final = "low_flux"
 ZERO_FLUX: Final = "zero_flux"
 BACKGROUND: Final = "background_shape"
+NONFINITE: Final = "nonfinite"  # as the protocol's decode reason: values beyond float32
 INFERENCE: Final = "inference"  # the session call for the frame's batch failed
+NONFINITE_ESTIMATE: Final = "nonfinite_estimate"  # the model returned NaN or inf
 INTERNAL: Final = "internal"  # the frame tripped an unforeseen error in the daemon
 
 # Every reason the checks and the daemon give; the protocol's decode reasons
 # are service.protocol.DECODE_REASONS.
-CHECK_REASONS: Final = (SHAPE, BAND, PIXSCALE, BACKGROUND, SATURATED, ZERO_FLUX, LOW_FLUX)
-DAEMON_REASONS: Final = (INFERENCE, INTERNAL)
+CHECK_REASONS: Final = (
+    SHAPE, BAND, PIXSCALE, BACKGROUND, SATURATED, PIXEL_RANGE, NONFINITE, ZERO_FLUX, LOW_FLUX
+)  # fmt: skip
+
+# No integer camera gives an ADU beyond 32 bits. A float pixel past it is not a
+# detector's, and near the float32 limit the subtraction and the model's sums
+# overflow to inf and NaN.
+MAX_PIXEL_ADU: Final = float(2**32)
+DAEMON_REASONS: Final = (INFERENCE, NONFINITE_ESTIMATE, INTERNAL)
 
 
 class FrameCriteria(BaseModel):
@@ -96,10 +107,29 @@ def check_header(
 
 
 def saturated_rows(stack: npt.NDArray[Any], crit: FrameCriteria) -> npt.NDArray[np.bool_]:
-    """Per frame of an ``(n, ny, nx)`` raw stack: is any pixel at or above saturation?"""
+    """Per frame of an ``(n, ny, nx)`` raw stack: is any pixel at or above saturation?
+
+    For an integer frame the level is at most its dtype's largest value: a
+    signed 16-bit camera clips at 32767, below the default 60000 ADU.
+    """
+    level = crit.saturation_adu
+    if stack.dtype.kind in "ui":
+        level = min(level, float(np.iinfo(stack.dtype).max))
     # max() of the raw dtype is cheap and avoids a float copy of the frames
     peak = stack.reshape(stack.shape[0], -1).max(axis=1)
-    return np.asarray(peak >= crit.saturation_adu)
+    return np.asarray(peak >= level)
+
+
+def out_of_range_rows(stack: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
+    """Per frame of an ``(n, ny, nx)`` raw stack: a pixel beyond +-:data:`MAX_PIXEL_ADU`?
+
+    Only float frames can hold one (the wire's integer dtypes are 32-bit at
+    most); for them this is one pass over the pixels.
+    """
+    if stack.dtype.kind != "f":
+        return np.zeros(stack.shape[0], dtype=bool)
+    flat = stack.reshape(stack.shape[0], -1)
+    return np.asarray((flat.max(axis=1) > MAX_PIXEL_ADU) | (flat.min(axis=1) < -MAX_PIXEL_ADU))
 
 
 def window_totals_adu(windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
@@ -108,7 +138,13 @@ def window_totals_adu(windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float6
 
 
 def flux_reason(total_adu: float, crit: FrameCriteria) -> str | None:
-    """The flux rejection of a window whose sum above background is ``total_adu``."""
+    """The flux rejection of a window whose sum above background is ``total_adu``.
+
+    A sum that is not finite (pixels near the float32 limit overflow in the
+    subtraction) is ``nonfinite``: NaN would pass both comparisons below.
+    """
+    if not math.isfinite(total_adu):
+        return NONFINITE
     if total_adu <= 0.0:
         return ZERO_FLUX
     if total_adu < crit.min_flux_adu:

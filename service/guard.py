@@ -31,4 +31,6 @@ def range_guard(
     lo, hi = valid_range_nm
     raw = np.asarray(raw_nm, dtype=np.float64)
     clipped = np.clip(raw, lo, hi)
-    return clipped, clipped != raw
+    # comparisons, not clipped != raw: a NaN (which the daemon rejects before the
+    # guard) must not count as clipped
+    return clipped, (raw < lo) | (raw > hi)

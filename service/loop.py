@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.frames import SATURATED
+from service.frames import NONFINITE_ESTIMATE, SATURATED
 from service.protocol import LoopState
 
 RANGE_CLIP = "range_clip"
@@ -198,12 +198,16 @@ class FocusLoop:
     ) -> Update | None:
         """Add one object frame: its guarded estimate, or the reason it was rejected.
 
-        Returns the update when this frame completes a window.
+        Returns the update when this frame completes a window. A NaN or
+        infinite estimate counts as rejected (``nonfinite_estimate``): one
+        would make the mean, and with it the offset, NaN for good.
         """
         self.touch()
         if self._first_seq is None:
             self._first_seq = frame_seq
         self._last_seq = frame_seq
+        if reason is None and estimate_nm is not None and not math.isfinite(estimate_nm):
+            reason = NONFINITE_ESTIMATE
         if reason is None and estimate_nm is not None:
             self._values.append(float(estimate_nm))
             self._n_clipped += int(clipped)

@@ -158,6 +158,7 @@ def _names(types: type | tuple[type, ...]) -> str:
 
 
 _NUM = (int, float)
+_F32_MAX: Final = float(np.finfo(np.float32).max)
 
 
 # --------------------------------------------------------------------------- frames
@@ -241,6 +242,8 @@ def _header_checked(m: Mapping[str, Any]) -> FrameHeader:
     if seq < 0:
         raise ProtocolError("value", f"seq must be >= 0, got {seq}")
     t = float(_req(m, "t", _NUM))
+    if not math.isfinite(t):
+        raise ProtocolError("value", f"t must be a finite time, got {t}")
     exptime = float(_req(m, "exptime", _NUM))
     if not exptime > 0 or not math.isfinite(exptime):
         raise ProtocolError("value", f"exptime must be > 0, got {exptime}")
@@ -305,6 +308,7 @@ def _header_fast(m: Mapping[str, Any]) -> FrameHeader | None:
         and type(seq) is int
         and seq >= 0
         and type(t) is float
+        and -math.inf < t < math.inf
         and type(exptime) is float
         and 0.0 < exptime < math.inf
         and type(pixscale) is float
@@ -344,11 +348,16 @@ def encode_frame(header: FrameHeader, pixels: npt.NDArray[Any]) -> list[bytes]:
     """Build the three-part frame message.
 
     ``pixels`` is converted to ``header.dtype`` (C order) if it is not already.
+    The header is checked as a receiver checks it (:class:`ProtocolError`),
+    so no sender can put an invalid header on the wire.
     """
+    wire = header.to_wire()
+    if _header_fast(wire) is None:
+        _header_checked(wire)
     arr = np.ascontiguousarray(pixels, dtype=np.dtype(header.dtype))
     if arr.shape != header.shape:
         raise ValueError(f"pixels have shape {arr.shape}, header says {header.shape}")
-    return [TOPIC_FRAME, _pack(header.to_wire()), arr.tobytes()]
+    return [TOPIC_FRAME, _pack(wire), arr.tobytes()]
 
 
 def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]:
@@ -370,25 +379,37 @@ def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]
             f"needs {header.nbytes}",
         )
     pixels = np.frombuffer(raw, dtype=np.dtype(header.dtype)).reshape(header.shape)
-    if pixels.dtype.kind == "f" and not np.isfinite(pixels).all():
-        raise ProtocolError("nonfinite", "frame has NaN or inf pixels")
+    if pixels.dtype.kind == "f":
+        if not np.isfinite(pixels).all():
+            raise ProtocolError("nonfinite", "frame has NaN or inf pixels")
+        # the daemon computes in float32: a <f8 pixel beyond its range would become inf
+        if pixels.dtype.itemsize > 4 and pixels.size and np.abs(pixels).max() > _F32_MAX:
+            raise ProtocolError("nonfinite", "frame has pixels beyond the float32 range")
     return header, pixels
 
 
-def peek_frame_header(parts: Sequence[bytes]) -> FrameHeader | None:
-    """The valid header of a frame message that :func:`decode_frame` rejected, if any.
+def peek_frame_identity(parts: Sequence[bytes]) -> tuple[int, FrameKind] | None:
+    """``(seq, kind)`` of a frame message that :func:`decode_frame` rejected, if it has them.
 
-    A frame whose header is valid but whose pixels are not (wrong byte count,
-    NaN or inf) still has a ``seq`` and a ``kind``; the daemon uses them to
-    track sequence gaps and to publish a rejected ``focus.estimate``.
-    Returns None when the header itself is missing or invalid.
+    A frame whose pixels are bad (wrong byte count, NaN or inf), or whose
+    header is a map with a valid ``seq`` and ``kind`` but another key wrong
+    (a band the protocol does not know, ``exptime`` 0, ...), still says which
+    frame it is: the daemon tracks its ``seq`` (it arrived, so it is not
+    lost) and publishes a rejected ``focus.estimate`` for an object frame.
+    Returns None when the header is not a map or lacks a valid ``seq`` or
+    ``kind``: such a message is only counted.
     """
     if len(parts) < 2:
         return None
     try:
-        return FrameHeader.from_wire(_unpack_map(bytes(parts[1]), "frame header"))
+        m = _unpack_map(bytes(parts[1]), "frame header")
     except ProtocolError:
         return None
+    seq, kind = m.get("seq"), m.get("kind")
+    # type() is int rejects bool, as the header checks do
+    if type(seq) is not int or seq < 0 or type(kind) is not str or kind not in _KIND_BY_NAME:
+        return None
+    return seq, _KIND_BY_NAME[kind]
 
 
 # --------------------------------------------------------------------------- daemon output

@@ -38,13 +38,23 @@ class FrameSource:
         Receive high-water mark, messages.
     clock
         Wall clock, s since the epoch, for receipt times.
+    max_message_bytes
+        Largest message taken, bytes; ZeroMQ drops the connection of a
+        sender that exceeds it, so one huge message cannot take the memory.
     """
 
     def __init__(
-        self, context: zmq.Context, endpoint: str, rcvhwm: int, clock: Callable[[], float]
+        self,
+        context: zmq.Context,
+        endpoint: str,
+        rcvhwm: int,
+        clock: Callable[[], float],
+        *,
+        max_message_bytes: int = -1,
     ) -> None:
         self.socket: zmq.Socket = context.socket(zmq.SUB)
         self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
+        self.socket.setsockopt(zmq.MAXMSGSIZE, max_message_bytes)
         self.socket.setsockopt(zmq.LINGER, 0)
         # kernel buffer too, so a burst survives while the loop is busy
         self.socket.setsockopt(zmq.RCVBUF, 8 << 20)

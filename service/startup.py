@@ -50,10 +50,11 @@ def load_background(cfg: DaemonConfig) -> BackgroundStore:
     bc = cfg.background
     try:
         mask = load_mask(bc.bad_pixel_mask) if bc.bad_pixel_mask is not None else None
-        bg = load_background_file(bc.file, mask) if bc.file is not None else None
+        sat = cfg.checks.saturation_adu
+        bg = load_background_file(bc.file, mask, saturation_adu=sat) if bc.file else None
     except BackgroundError as exc:
         raise DaemonStartError(str(exc)) from None
-    return BackgroundStore(bg, mask)
+    return BackgroundStore(bg, mask, saturation_adu=cfg.checks.saturation_adu)
 
 
 def check_state_path(path: Path | None) -> None:
