@@ -58,8 +58,11 @@ class AOLoopConfig(BaseModel):
     wfs_wavelength_m
         WFS wavelength, m (sets the diffraction part of the spot).
     lgs_zero_point_ph_s_m2
-        Photons / s / m^2 of a magnitude-0 source in the WFS band; 9.0e9 is
-        Johnson V (3640 Jy over d lambda / lambda = 0.16).
+        Photons / s / m^2 of a magnitude-0 source in the WFS band. Johnson V
+        (3640 Jy over d lambda / lambda = 0.16) gives 3640e-26 x 0.16 / h =
+        8.79e9; the default 9.0e9 is 2.4 % above that (so 851 rather than 831
+        photons in a full subaperture and a slope noise 1.2 % low), kept so
+        that the shipped data sets reproduce.
     wfs_throughput
         Telescope + bench + WFS optics and detector QE, fraction.
     lgs_spot_fwhm_arcsec

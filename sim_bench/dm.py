@@ -7,8 +7,9 @@ function is a separable Gaussian, ``exp(ln(c) ((x/d)^2 + (y/d)^2))``, with
 coupling ``c`` (~15 %) at the neighbouring actuator: a continuous face-sheet
 mirror's influence is close to this near its peak (its wings are a little
 wider). Separability makes the surface a pair of small matrix products,
-``B_y @ C @ B_x.T`` (2 x n x 21 x (21 + n) multiply-adds, about 0.6 M at
-n = 160), instead of a (n^2 x 441) matrix product (11 M).
+``B_y @ C @ B_x.T`` (n x 21 x 21 + n x 21 x n = n x 21 x (21 + n)
+multiply-adds, about 0.61 M at n = 160), instead of a (n^2 x 441) matrix
+product (11 M).
 
 Commands and surface are OPD in metres (the reflection factor of 2 is folded
 into the command), so a command of 1 m raises the OPD by 1 m at the actuator.

@@ -23,6 +23,17 @@ the aperture.
 Grey edges: each pixel's transmission is the fraction of ``supersample**2``
 sub-pixel samples that fall inside the aperture, an area-fraction
 anti-aliasing that keeps the pupil area and the PSF wings right at 160 px.
+
+Effective spider widths (default grid: 160 px, supersample 8, so 8.55 mm
+sub-samples): the 2.6 cm vanes at 0 and 180 degrees lie along the sub-sample
+rows and cover 4 of them (3.4 cm), and the 3 mm gaps beneath parts of them
+fall between rows, so each blocks the light of a 3.6 cm vane; the four at
+60, 120, 240 and 300 degrees come out at 2.6 cm on average. The spiders take
+0.54 m^2 instead of 0.47 m^2 (13 % too much) and the transmitting area is
+72.05 m^2 against 72.11 m^2 for finely sampled vanes, 0.07-0.08 % less
+(0.075 % against supersample 24, 0.079 % against 42). The photometry's
+collecting area is taken from this same grid, and the sampling is kept so
+that the shipped data sets reproduce (docs/simulator.md, Pupil).
 """
 
 from __future__ import annotations
@@ -144,7 +155,8 @@ def keck_pupil(
     obscuration_m
         Diameter of the central obscuration, m.
     spider_width_m
-        Full width of each of the 6 spider vanes, m.
+        Full width of each of the 6 spider vanes, m (nominal: the sub-samples
+        render it wider along x, see the module docstring).
     supersample
         Sub-pixel samples per pixel along each axis for the area fraction.
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from typing import Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M
 from sim_bench.aoloop import AOLoopConfig
@@ -28,6 +28,9 @@ from sim_bench.propagation import nyquist_pixscale_arcsec
 from sim_bench.pupil import KECK_DIAMETER_M
 
 MIN_FRAME_ARCSEC: Final = 1.5
+# Noll 1-4 (piston, tip, tilt, focus) are fitted and removed from every
+# residual, and focus is the label: a diversity must be a higher mode.
+MIN_DIVERSITY_MODE: Final = 5
 
 
 class CameraConfig(BaseModel):
@@ -69,7 +72,9 @@ class CameraConfig(BaseModel):
     diversity_nm
         Phase-diversity astigmatism, nm RMS.
     diversity_mode
-        Noll index of the diversity mode (6: Z6, cos 2 theta).
+        Noll index of the diversity mode (6: Z6, cos 2 theta); at least
+        ``MIN_DIVERSITY_MODE`` (5), since Noll 1-4 are removed from the
+        residual (and focus is the label).
     subpixel_per_nyquist
         Pixel-integration sub-pixels are at most lambda/(2D) / this.
     n_wavelengths
@@ -95,9 +100,20 @@ class CameraConfig(BaseModel):
     collecting_area_m2: float = Field(default=KECK_COLLECTING_AREA_M2, gt=0.0)
     throughput: float = Field(default=DEFAULT_THROUGHPUT, gt=0.0, le=1.0)
     diversity_nm: float = 200.0
-    diversity_mode: int = Field(default=6, ge=2)
+    diversity_mode: int = 6
     subpixel_per_nyquist: float = Field(default=1.0, gt=0.0, le=8.0)
     n_wavelengths: int = Field(default=1, ge=1, le=15)
+
+    @field_validator("diversity_mode")
+    @classmethod
+    def _diversity_not_removed(cls, value: int) -> int:
+        # a field's own check: its error names the field
+        if value < MIN_DIVERSITY_MODE:
+            raise ValueError(
+                f"the diversity must be a mode that is not removed, Noll j >= {MIN_DIVERSITY_MODE}"
+                f" (1-4 are piston, tip, tilt and focus), got {value}"
+            )
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> CameraConfig:

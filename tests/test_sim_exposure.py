@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from service.sodium import sodium_focus_nm
 from service.window import preprocess
@@ -60,6 +61,19 @@ def test_camera_validation() -> None:
         scenario("S1").model_copy(update={}).model_validate(
             scenario("S1").model_dump() | {"steps_per_batch": 1035}
         )
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2, 3, 4])
+def test_camera_refuses_a_removed_diversity_mode(mode: int) -> None:
+    # Noll 1-4 are fitted and removed (focus is the label); a diversity there
+    # would leave the label projector's basis degenerate.
+    base = {"magnitude": 13, "photon_noise": False, "read_noise_e": 0, "sampling_nyquist": 1}
+    with pytest.raises(ValidationError) as err:
+        CameraConfig.model_validate(base | {"diversity_mode": mode})
+    (error,) = err.value.errors()
+    assert error["loc"] == ("diversity_mode",)
+    assert "not removed, Noll j >= 5" in error["msg"] and "\n" not in error["msg"]
+    assert CameraConfig.model_validate(base | {"diversity_mode": 5}).diversity_mode == 5
 
 
 def test_batch_labels_and_determinism() -> None:
