@@ -515,9 +515,9 @@ class Daemon:
             live = []
             for i, is_sat, is_wild in zip(rows, sat.tolist(), wild.tolist(), strict=True):
                 if is_sat or is_wild:
-                    reason = SATURATED if is_sat else PIXEL_RANGE
-                    pending[i][0].reason = reason
-                    self._reject(reason)
+                    why = SATURATED if is_sat else PIXEL_RANGE
+                    pending[i][0].reason = why
+                    self._reject(why)
                 else:
                     live.append(i)
             sat |= wild
