@@ -1,11 +1,18 @@
 """Load a simulated data set, cut the model's windows, and split it by batch.
 
 Every window comes from :func:`service.window.preprocess_batch` with the
-master background of the directory's background files, exactly as the
-daemon does it. Exposures of one simulation batch share an atmosphere, so
-the 80/20 train/test split is made over the ``BATCH`` column, never over
-exposures; the validation split used for model selection is carved out of
-the training batches only.
+master background of the directory's background files of the same frame
+shape (one master per shape, as ``focusloop estimate`` builds them), exactly
+as the daemon does it. A ramp read with ``average_cubes`` gives one window
+per focus step (:func:`service.steps.focus_steps`: the frames with the same
+focus to 1e-3 nm, whichever files hold them), the paper's on-bench scoring.
+Every object frame needs a finite true focus: a frame without one would
+poison training and scores, so it is a :class:`DataError`.
+
+Exposures of one simulation batch share an atmosphere, so the 80/20
+train/test split is made over the ``BATCH`` column, never over exposures;
+the validation split used for model selection is carved out of the training
+batches only.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from service.fitsfiles import MANIFEST_NAMES, FrameFile, split_directory, unfinished_manifest
 from service.model_meta import ModelMetadata
 from service.sampling import SamplingError, resampling_to_model
+from service.steps import focus_steps
 from service.window import master_background, preprocess_batch
 
 # Windows: 1.5 arcsec at 1/3 Nyquist in H (32 px of 46.7 mas), as the daemon's
@@ -158,16 +166,58 @@ def _column(f: FrameFile, name: str, default: float) -> npt.NDArray[np.float64]:
     col = f.table.get(name)
     if col is None:
         return np.full(f.n_frames, default, dtype=np.float64)
+    if col.ndim != 1 or col.dtype.kind not in "iuf":
+        raise DataError(f"{f.path.name}: FRAMES column {name} is not one number per frame")
     return np.asarray(col, dtype=np.float64)
 
 
 def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
+    """True focus of every frame of ``f``, nm RMS; :class:`DataError` where one is unknown."""
     col = f.table.get("FOCUSNM")
     if col is not None:
-        return np.asarray(col, dtype=np.float64)
+        focus = np.asarray(col, dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(focus))
+        if bad.size:
+            raise DataError(
+                f"{f.path.name}: frame {int(bad[0])} has FOCUSNM {focus[bad[0]]} "
+                "(no true focus): not labelled data"
+            )
+        return focus
     if f.header.focus_nm is None:
         raise DataError(f"{f.path.name}: no FOCUSNM (table column or header): not labelled data")
     return np.full(f.n_frames, f.header.focus_nm, dtype=np.float64)
+
+
+def _shape_text(shape: tuple[int, ...]) -> str:
+    return " x ".join(str(int(n)) for n in shape)
+
+
+def _masters(
+    directory: Path, backgrounds: list[FrameFile], objects: list[FrameFile]
+) -> dict[tuple[int, ...], npt.NDArray[np.float32] | None]:
+    """The master background of each object frame shape (None: the directory has no backgrounds).
+
+    One master per shape, from the background files of that shape
+    (``service.offline.Masters`` builds the same). An object file whose shape
+    no background has, while there are backgrounds, is a :class:`DataError`
+    naming the file and both shapes.
+    """
+    cubes: dict[tuple[int, ...], list[npt.NDArray[Any]]] = {}
+    for b in backgrounds:
+        cubes.setdefault(tuple(b.data.shape[1:]), []).append(b.data)
+    masters: dict[tuple[int, ...], npt.NDArray[np.float32] | None] = {}
+    for f in objects:
+        shape = tuple(f.data.shape[1:])
+        if shape in masters:
+            continue
+        if cubes and shape not in cubes:
+            have = ", ".join(_shape_text(s) for s in cubes)
+            raise DataError(
+                f"{f.path.name}: frames of {_shape_text(shape)} px, but the backgrounds of "
+                f"{directory} are {have} px"
+            )
+        masters[shape] = master_background(np.concatenate(cubes[shape])) if cubes else None
+    return masters
 
 
 def load_dataset(
@@ -186,9 +236,13 @@ def load_dataset(
     window_px
         Model window side, pixels; default :func:`default_window_px`.
     average_cubes
-        Replace each object file by the average of its frames (the paper's
+        Replace each focus step by the average of its frames (the paper's
         on-bench ramp method: one estimate per focus step from the
-        background-removed average of its shots).
+        background-removed average of its shots). The steps are
+        :func:`service.steps.focus_steps` over the directory's object
+        frames, in the order of their first frame; the label is the mean
+        true focus of the step's frames, ``ASTIGNM`` their mean, ``BATCH``
+        and ``SEED`` those of its first frame.
     resample_to
         A model whose sampling the windows are rebinned to when the data
         set's band or pixel scale differ (:mod:`service.sampling`); its
@@ -221,26 +275,42 @@ def load_dataset(
             )
         except SamplingError as exc:
             raise DataError(f"{d}: {exc}") from None
-    background = None
-    if bgs:
-        background = master_background(np.concatenate([b.data for b in bgs], axis=0))
-    windows, focus, astig, batch, seed = [], [], [], [], []
-    for i, f in enumerate(objs):
-        truth = _focus(f)
-        a = _column(f, "ASTIGNM", np.nan)
-        bt = _column(f, "BATCH", i).astype(np.int64)
-        sd = _column(f, "SEED", -1).astype(np.int64)
-        data = f.data.astype(np.float32)
-        if average_cubes:
-            data = data.mean(axis=0, keepdims=True)
-            truth, a, bt, sd = truth.mean(keepdims=True), a.mean(keepdims=True), bt[:1], sd[:1]
-        windows.append(
-            preprocess_batch(data, window_px=w, background=background, resampling=resampling)
+    masters = _masters(d, bgs, objs)
+    focus = [_focus(f) for f in objs]
+    astig = [_column(f, "ASTIGNM", np.nan) for f in objs]
+    batch = [_column(f, "BATCH", i).astype(np.int64) for i, f in enumerate(objs)]
+    seed = [_column(f, "SEED", -1).astype(np.int64) for f in objs]
+    windows = []
+    if average_cubes:
+        # one sample per focus step, from whichever files hold its frames
+        truth_all, astig_all = np.concatenate(focus), np.concatenate(astig)
+        batch_all, seed_all = np.concatenate(batch), np.concatenate(seed)
+        owner = np.repeat(np.arange(len(objs)), [f.n_frames for f in objs])
+        starts = np.cumsum([0] + [f.n_frames for f in objs])
+        steps = focus_steps(
+            truth_all.tolist(), owner.tolist(), [tuple(objs[k].data.shape[1:]) for k in owner]
         )
-        focus.append(truth)
-        astig.append(a)
-        batch.append(bt)
-        seed.append(sd)
+        focus, astig, batch, seed = [], [], [], []
+        for step in steps:
+            files = dict.fromkeys(owner[step].tolist())  # the step's files, in order
+            data = np.concatenate(
+                [objs[k].data[step[owner[step] == k] - starts[k]].astype(np.float32) for k in files]
+            ).mean(axis=0, keepdims=True)
+            bg = masters[tuple(objs[int(owner[step[0]])].data.shape[1:])]
+            windows.append(
+                preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
+            )
+            focus.append(truth_all[step].mean(keepdims=True))
+            astig.append(astig_all[step].mean(keepdims=True))
+            batch.append(batch_all[step[:1]])
+            seed.append(seed_all[step[:1]])
+    else:
+        for f in objs:
+            bg = masters[tuple(f.data.shape[1:])]
+            data = f.data.astype(np.float32)
+            windows.append(
+                preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
+            )
     h = objs[0].header
     rdn_adu = (h.rdnoise_e or 0.0) / (h.gain_e_per_adu or 1.0)
     scen = h.extra.get("SCENARIO")

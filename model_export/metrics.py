@@ -15,6 +15,8 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
+from service.steps import STEP_DECIMALS
+
 Array = npt.ArrayLike
 
 
@@ -127,18 +129,16 @@ def score(true_nm: Array, pred_nm: Array) -> Scores:
     )
 
 
-# ramp steps are told apart to 1e-3 nm RMS (far below any step a bench takes)
-STEP_DECIMALS: Final = 3
-
-
 def step_means(
     true_nm: Array, pred_nm: Array
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Distinct true focus steps (sorted) and the mean prediction at each.
 
-    The steps are the true focus rounded to 1e-3 nm, so that labels a float
-    rounding apart (a ramp's shots, averaged cubes) count as one step; export's
-    valid range and evaluate's monotonic range group them the same way.
+    The steps are the true focus rounded to 1e-3 nm
+    (:data:`service.steps.STEP_DECIMALS`, the rounding that groups a ramp's
+    frames into steps), so that labels a float rounding apart (a ramp's shots,
+    averaged steps) count as one step; export's valid range and evaluate's
+    monotonic range group them the same way.
     """
     t, p = _pair(true_nm, pred_nm)
     steps, inverse = np.unique(np.round(t, STEP_DECIMALS), return_inverse=True)

@@ -4,16 +4,24 @@ One reader and one writer, used by the simulator (data sets and ramps), the
 recorder, the replay tool, offline estimation and training. A file holds a
 2-D frame or a 3-D cube in the primary HDU, with the required keywords
 ``IMAGETYP``, ``EXPTIME``, ``FILTER`` and ``PIXSCALE``, and an optional
-``FRAMES`` binary table whose columns override the header per frame.
+``FRAMES`` binary table of per-frame values. Of its columns only
+``FOCUSNM`` overrides the header (the true focus of each frame); the others
+are read and handed out, but ``EXPTIME``, ``MAG`` and the other keywords
+always come from the header.
 
 Writes are atomic (a temporary file in the same directory, then a rename),
-so a killed writer never leaves a half-written ``.fits`` behind.
+so a killed writer never leaves a half-written ``.fits`` behind; with
+``durable`` the file is also fsynced, so that it survives a power cut. The
+writer does not compress (a ``.gz`` destination is refused); the reader
+also reads whole-file gzip (``.fits.gz``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -31,10 +39,36 @@ FITS_SUFFIXES: Final = (".fits", ".fit", ".fts", ".fits.gz")
 BACKGROUND_TYPES: Final = frozenset({"BACKGROUND", "DARK", "SKY"})
 OBJECT_TYPE: Final = "OBJECT"
 TABLE_NAME: Final = "FRAMES"
+# Names the writer refuses: it writes plain FITS, never compressed.
+COMPRESSED_SUFFIXES: Final = (".gz", ".bz2", ".zip")
+# FRAMES column formats for the numpy kinds the writer stores (strings: ``A``).
+_COLUMN_FORMATS: Final = {"f": "D", "i": "K", "u": "K", "b": "L"}
 
 
 class FitsLayoutError(ValueError):
     """A file that does not follow ``fits-frames.md``; the message is one line."""
+
+
+def _one_line(text: object) -> str:
+    """``text`` with its line breaks and runs of blanks collapsed (messages are one line)."""
+    return " ".join(str(text).split())
+
+
+def _number(key: str, value: Any) -> float:
+    """The value of numeric keyword ``key`` as a finite float.
+
+    A FITS logical (``T``/``F``, Python bool) is not a number, although
+    ``float(True)`` is 1; a numeric string is taken as its number.
+    """
+    if isinstance(value, bool | np.bool_):
+        raise FitsLayoutError(f"keyword {key} is not a number ({value!r})")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise FitsLayoutError(f"keyword {key} is not a number ({_one_line(repr(value))})") from None
+    if not math.isfinite(number):
+        raise FitsLayoutError(f"keyword {key} is {number}, not a finite number")
+    return number
 
 
 @dataclass(frozen=True)
@@ -94,38 +128,43 @@ class FileHeader:
         return FrameKind.OBJECT if self.imagetyp == OBJECT_TYPE else FrameKind.BACKGROUND
 
     def to_fits(self) -> fits.Header:
+        """The keywords as a FITS header; the numeric ones as floats.
+
+        Raises :class:`FitsLayoutError` naming the keyword for a value FITS
+        cannot hold: NaN or infinite (``EXPTIME``, ``FOCUSNM``, ..., or a
+        float of ``extra``).
+        """
         h = fits.Header()
         h["IMAGETYP"] = (self.imagetyp, "OBJECT or BACKGROUND/DARK/SKY")
-        h["EXPTIME"] = (float(self.exptime_s), "[s] exposure time of one frame")
+        h["EXPTIME"] = (_number("EXPTIME", self.exptime_s), "[s] exposure time of one frame")
         h["FILTER"] = (self.band, "H, K or Ks")
-        h["PIXSCALE"] = (float(self.pixscale_arcsec), "[arcsec/pixel]")
+        h["PIXSCALE"] = (_number("PIXSCALE", self.pixscale_arcsec), "[arcsec/pixel]")
         optional = (
             ("FOCUSNM", self.focus_nm, "[nm RMS] focus applied (Noll Z4)"),
             ("MAG", self.mag, "star magnitude in FILTER"),
             ("GAIN", self.gain_e_per_adu, "[e-/ADU]"),
             ("RDNOISE", self.rdnoise_e, "[e-] read noise"),
-            ("DATE-OBS", self.date_obs, "UTC start of the first frame"),
         )
         for key, value, comment in optional:
             if value is not None:
-                h[key] = (value, comment)
+                h[key] = (_number(key, value), comment)
+        if self.date_obs is not None:
+            h["DATE-OBS"] = (self.date_obs, "UTC start of the first frame")
         for key, value in self.extra.items():
+            if isinstance(value, float | np.floating) and not math.isfinite(value):
+                raise FitsLayoutError(f"keyword {key.upper()} is {value}, not a finite number")
             h[key.upper()] = value
         return h
 
     @classmethod
     def from_fits(cls, h: fits.Header, where: str) -> FileHeader:
+        """Parse the keywords of ``h``; errors name ``where`` (the file) and the keyword."""
         missing = [k for k in ("IMAGETYP", "EXPTIME", "FILTER", "PIXSCALE") if k not in h]
         if missing:
             raise FitsLayoutError(f"{where}: missing required keyword(s) {', '.join(missing)}")
 
         def num(key: str) -> float | None:
-            if key not in h:
-                return None
-            try:
-                return float(h[key])
-            except (TypeError, ValueError):
-                raise FitsLayoutError(f"{where}: keyword {key} is not a number") from None
+            return _number(key, h[key]) if key in h else None
 
         known = {"IMAGETYP", "EXPTIME", "FILTER", "PIXSCALE", "FOCUSNM", "MAG", "GAIN"}
         known |= {"RDNOISE", "DATE-OBS"}
@@ -135,9 +174,9 @@ class FileHeader:
         try:
             return cls(
                 imagetyp=str(h["IMAGETYP"]).strip(),
-                exptime_s=float(h["EXPTIME"]),
+                exptime_s=_number("EXPTIME", h["EXPTIME"]),
                 band=str(h["FILTER"]).strip(),
-                pixscale_arcsec=float(h["PIXSCALE"]),
+                pixscale_arcsec=_number("PIXSCALE", h["PIXSCALE"]),
                 focus_nm=num("FOCUSNM"),
                 mag=num("MAG"),
                 gain_e_per_adu=num("GAIN"),
@@ -148,7 +187,7 @@ class FileHeader:
         except FitsLayoutError as exc:
             raise FitsLayoutError(f"{where}: {exc}") from None
         except (TypeError, ValueError) as exc:
-            raise FitsLayoutError(f"{where}: bad required keyword ({exc})") from None
+            raise FitsLayoutError(f"{where}: bad header ({_one_line(exc)})") from None
 
 
 @dataclass(frozen=True)
@@ -181,10 +220,15 @@ class FrameFile:
         return self.header.kind
 
     def focus_nm(self, index: int) -> float | None:
-        """True focus of frame ``index``: the table's ``FOCUSNM``, else the header's."""
+        """True focus of frame ``index``, nm RMS: the table's ``FOCUSNM``, else the header's.
+
+        None where unknown: no ``FOCUSNM`` at all, or a NaN in the column (a
+        FITS float null), which does not fall back to the header.
+        """
         col = self.table.get("FOCUSNM")
         if col is not None:
-            return float(col[index])
+            value = float(col[index])
+            return None if math.isnan(value) else value
         return self.header.focus_nm
 
     def column(self, name: str, index: int) -> Any | None:
@@ -200,13 +244,19 @@ def write_frame_file(
     table: Mapping[str, npt.ArrayLike] | None = None,
     *,
     overwrite: bool = False,
+    durable: bool = False,
 ) -> Path:
     """Write one file of the layout atomically.
+
+    Raises :class:`FitsLayoutError` (one line, naming the file and the
+    keyword or column) before anything is written for what the layout
+    cannot hold.
 
     Parameters
     ----------
     path
-        Destination (``.fits``). Its directory must exist.
+        Destination (``.fits``). Its directory must exist. A compressed name
+        (``.gz``, ``.bz2``, ``.zip``) is refused: the writer does not compress.
     data
         ``(ny, nx)`` frame or ``(n, ny, nx)`` cube. ``uint16`` is stored as
         BITPIX 16 with BZERO 32768; int32 as 32; float32/64 as -32/-64.
@@ -214,13 +264,25 @@ def write_frame_file(
         int64 to int32, or to float64 where a value does not fit (exact up to
         2**53).
     header
-        The keywords.
+        The keywords. Numeric ones are written as floats; a NaN or infinite
+        value is refused.
     table
-        Optional per-frame columns, each of length n (1 for a 2-D frame).
+        Optional per-frame columns, each of length n (1 for a 2-D frame):
+        floats (stored as 64-bit, ``D``), integers (64-bit, ``K``; a uint64
+        value >= 2**63 is refused, never wrapped), booleans (``L``) or
+        strings (``A``). Other dtypes (complex, object, ...) are refused.
     overwrite
         Replace an existing file; otherwise an existing file is an error.
+    durable
+        fsync the file and its directory (:func:`service.atomic.write_atomic`),
+        so that it survives a power cut or a crash of the machine, not only
+        of the writer.
     """
     dest = Path(path)
+    if dest.name.lower().endswith(COMPRESSED_SUFFIXES):
+        raise FitsLayoutError(
+            f"{dest.name}: the writer does not compress; give the file a .fits name"
+        )
     arr = np.asarray(data)
     if arr.ndim not in (2, 3):
         raise FitsLayoutError(f"{dest.name}: data must be 2-D or 3-D, got {arr.ndim}-D")
@@ -240,22 +302,40 @@ def write_frame_file(
     if dest.exists() and not overwrite:
         raise FitsLayoutError(f"{dest} exists (refusing to overwrite)")
     n = 1 if arr.ndim == 2 else arr.shape[0]
-    hdus: list[Any] = [fits.PrimaryHDU(data=arr, header=header.to_fits(), uint=True)]
+    try:
+        hdus: list[Any] = [fits.PrimaryHDU(data=arr, header=header.to_fits(), uint=True)]
+    except FitsLayoutError as exc:
+        raise FitsLayoutError(f"{dest.name}: {exc}") from None
+    except ValueError as exc:  # astropy refusing an ``extra`` keyword or value
+        raise FitsLayoutError(f"{dest.name}: bad header ({_one_line(exc)})") from None
     if table:
         cols = []
         for name, values in table.items():
             col = np.asarray(values)
             if col.shape != (n,):
                 raise FitsLayoutError(f"{dest.name}: FRAMES column {name} has shape {col.shape}")
-            if col.dtype.kind in "US":
-                fmt = f"{max(1, int(np.char.str_len(col.astype(str)).max(initial=1)))}A"
-            else:
-                fmt = {"f": "D", "i": "K", "u": "K", "b": "L"}[col.dtype.kind]
+            fmt = _column_format(col, f"{dest.name}: FRAMES column {name}")
             cols.append(fits.Column(name=name.upper(), format=fmt, array=col))
         hdus.append(fits.BinTableHDU.from_columns(cols, name=TABLE_NAME))
     # No CHECKSUM cards: their comments carry the write time, and the same
     # seed must give byte-identical files.
-    return write_atomic(dest, lambda tmp: fits.HDUList(hdus).writeto(tmp, overwrite=True))
+    return write_atomic(
+        dest, lambda tmp: fits.HDUList(hdus).writeto(tmp, overwrite=True), durable=durable
+    )
+
+
+def _column_format(col: npt.NDArray[Any], what: str) -> str:
+    """The ``FRAMES`` format of a 1-D column; refuses what FITS would not store exactly."""
+    if col.dtype.kind in "US":
+        return f"{max(1, int(np.char.str_len(col.astype(str)).max(initial=1)))}A"
+    fmt = _COLUMN_FORMATS.get(col.dtype.kind)
+    if fmt is None:
+        raise FitsLayoutError(f"{what} has dtype {col.dtype}, which the writer cannot store")
+    if col.dtype.kind == "u" and col.size and int(col.max()) >= 2**63:
+        raise FitsLayoutError(
+            f"{what} holds {int(col.max())}, beyond the 64-bit signed integers of FITS"
+        )
+    return fmt
 
 
 def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
@@ -291,7 +371,12 @@ def _read_frame_file(p: Path) -> FrameFile:
             header = FileHeader.from_fits(prim.header, p.name)
             table: dict[str, npt.NDArray[Any]] = {}
             if TABLE_NAME in hdul:
-                rec = hdul[TABLE_NAME].data
+                hdu = hdul[TABLE_NAME]
+                if not isinstance(hdu, fits.BinTableHDU | fits.TableHDU):
+                    raise FitsLayoutError(
+                        f"{p.name}: the {TABLE_NAME} extension is {type(hdu).__name__}, not a table"
+                    )
+                rec = hdu.data
                 if rec is not None:
                     for name in rec.columns.names:
                         col = np.asarray(rec[name])
@@ -299,8 +384,12 @@ def _read_frame_file(p: Path) -> FrameFile:
                         table[name.upper()] = col.astype(col.dtype.newbyteorder("="))
     except FitsLayoutError:
         raise
+    except fits.VerifyError as exc:  # a header card astropy cannot parse
+        card = re.search(r"card \((.*?)\)", str(exc))
+        what = f"header card {card.group(1)}" if card else "a header card"
+        raise FitsLayoutError(f"{p.name}: {what} cannot be parsed") from None
     except (OSError, ValueError, TypeError) as exc:
-        raise FitsLayoutError(f"{p.name}: not a readable FITS file ({exc})") from None
+        raise FitsLayoutError(f"{p.name}: not a readable FITS file ({_one_line(exc)})") from None
     if data.ndim == 2:
         data = data[np.newaxis]
     if data.ndim != 3:
@@ -310,6 +399,12 @@ def _read_frame_file(p: Path) -> FrameFile:
             raise FitsLayoutError(
                 f"{p.name}: FRAMES column {name} has {len(col)} rows for {data.shape[0]} frames"
             )
+    focus = table.get("FOCUSNM")
+    if focus is not None and (focus.ndim != 1 or focus.dtype.kind not in "iuf"):
+        # found now, not as a bare ValueError when some reader asks for a frame's focus
+        raise FitsLayoutError(
+            f"{p.name}: FRAMES column FOCUSNM is not one number per frame ({focus.dtype})"
+        )
     return FrameFile(path=p, data=data, header=header, table=table)
 
 
@@ -334,9 +429,24 @@ def iter_directory(directory: str | os.PathLike[str]) -> Iterator[FrameFile]:
 
 # Manifests the simulator's writers keep beside their files (``sim_bench.outdir``):
 # ``"complete": false`` marks a run that was interrupted and can be resumed.
+# Ours carry ``"format": MANIFEST_FORMAT`` and the ``"kind"`` of their file name;
+# a file of the same name that another tool wrote says nothing to our readers.
 DATASET_MANIFEST: Final = "dataset.json"
 RAMP_MANIFEST: Final = "ramp.json"
 MANIFEST_NAMES: Final = (DATASET_MANIFEST, RAMP_MANIFEST)
+MANIFEST_FORMAT: Final = 1
+DATASET_KIND: Final = "dataset"
+RAMP_KIND: Final = "ramp"
+MANIFEST_KINDS: Final = {DATASET_MANIFEST: DATASET_KIND, RAMP_MANIFEST: RAMP_KIND}
+
+
+def is_our_manifest(manifest: object, name: str) -> bool:
+    """Whether ``manifest`` (parsed JSON of the file ``name``) was written by our writers."""
+    return (
+        isinstance(manifest, dict)
+        and manifest.get("format") == MANIFEST_FORMAT
+        and manifest.get("kind") == MANIFEST_KINDS.get(name)
+    )
 
 
 def unfinished_manifest(directory: str | os.PathLike[str]) -> Path | None:
@@ -346,6 +456,10 @@ def unfinished_manifest(directory: str | os.PathLike[str]) -> Path | None:
     writers rename finished files into place), so a reader may replay such a
     directory. Scoring one is another matter: a half-written data set or ramp
     gives a score, or a valid range, of the part that happens to exist.
+
+    Only a manifest of our writers counts (:func:`is_our_manifest`): a
+    ``dataset.json`` of another tool is one of the "other files" the layout
+    ignores, whatever it says.
     """
     d = Path(directory)
     for name in MANIFEST_NAMES:
@@ -353,8 +467,8 @@ def unfinished_manifest(directory: str | os.PathLike[str]) -> Path | None:
         try:
             manifest = json.loads(path.read_text())
         except (OSError, ValueError):
-            continue  # absent or not ours: nothing to say
-        if isinstance(manifest, dict) and manifest.get("complete") is False:
+            continue  # absent or unreadable: nothing to say
+        if is_our_manifest(manifest, name) and manifest.get("complete") is False:
             return path
     return None
 

@@ -6,15 +6,25 @@ of each directory (:func:`service.window.master_background`), then
 column 0 is focus in nm RMS. ``raw`` is the model's output; the estimate is
 ``raw`` clipped to the model's valid range (the daemon's range guard).
 
-With ``average_cubes`` each cube is estimated once from its average frame
-minus the master background (the paper's on-bench scoring of the ramps: one
-prediction per focus step from the average of its 30 shots).
+With ``average_cubes`` each focus step is estimated once from the average
+of its frames minus the master background (the paper's on-bench scoring of
+the ramps: one prediction per focus step from the average of its 30 shots).
+The steps are those of :func:`service.steps.focus_steps`: the frames of one
+directory (and camera) with the same focus to 1e-3 nm, wherever in its files
+they are; frames of unknown focus, one step per file. A step's row names the
+file of its first frame, with ``index`` ``"mean"``. A NaN ``FOCUSNM`` is an
+unknown focus (:meth:`service.fitsfiles.FrameFile.focus_nm`), as in replay.
 
-Scores: R^2 and RMSE against the true focus, raw and with the mean offset
-between predictions and truth removed (the paper removes the mean focus of
-the predictions: an uncalibrated offset between TRICK and the bench's own
-wavefront sensor). Kept here and not imported from ``model_export``, which
-``service`` must not import.
+Backgrounds: frames of a directory that has background files but none of
+their frame shape are an error (the daemon rejects such frames); a directory
+without background files uses the border-median fallback of
+:func:`service.window.preprocess`.
+
+Scores: R^2 and RMSE against the true focus, raw and with the mean
+prediction error removed (mean prediction minus mean true focus: an
+uncalibrated offset between TRICK and the bench's own wavefront sensor).
+Kept here and not imported from ``model_export``, which ``service`` must not
+import.
 """
 
 from __future__ import annotations
@@ -30,14 +40,21 @@ import numpy as np
 import numpy.typing as npt
 
 from service.atomic import write_atomic
-from service.fitsfiles import FrameFile, is_fits_name, list_frame_files, read_frame_file
+from service.fitsfiles import (
+    FitsLayoutError,
+    FrameFile,
+    is_fits_name,
+    list_frame_files,
+    read_frame_file,
+)
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
 from service.sampling import SamplingError, resampling_to_model
+from service.steps import focus_steps
 from service.window import master_background, preprocess_batch
 
 CSV_COLUMNS = ("file", "index", "estimate_nm", "raw_estimate_nm", "focus_nm")
-#: ``index`` value of a row estimated from a cube's average frame.
+#: ``index`` value of a row estimated from a focus step's average frame.
 CUBE_INDEX = "mean"
 
 
@@ -115,7 +132,11 @@ class OnnxEstimator:
 
 @dataclass(frozen=True)
 class EstimateRow:
-    """One estimate: a frame (``index``) or a cube average (``index`` = ``"mean"``)."""
+    """One estimate: a frame (``index``) or a focus step's average (``index`` = ``"mean"``).
+
+    A step's ``file`` is the file of its first frame; ``focus_nm`` is the
+    mean true focus of its frames (None where unknown).
+    """
 
     file: str
     index: int | str
@@ -156,12 +177,28 @@ class Masters:
         return self._frames[directory]
 
     def get(self, directory: Path, shape: tuple[int, int]) -> npt.NDArray[np.float32] | None:
-        """The master for frames of ``shape`` in ``directory`` (None: no backgrounds there)."""
+        """The master for frames of ``shape`` in ``directory`` (None: no backgrounds there).
+
+        Raises :class:`~service.fitsfiles.FitsLayoutError` when the directory
+        has backgrounds but none of ``shape`` (ny, nx): their frames cannot
+        be background-subtracted, and the daemon would reject them.
+        """
         key = (directory.resolve(), shape)
         if key not in self._cache:
-            cubes = [f.data for f in self._backgrounds(directory) if f.data.shape[1:] == shape]
+            bgs = self._backgrounds(directory)
+            cubes = [f.data for f in bgs if f.data.shape[1:] == shape]
+            if bgs and not cubes:
+                have = sorted({_shape_text(f.data.shape[1:]) for f in bgs})
+                raise FitsLayoutError(
+                    f"frames of {_shape_text(shape)} px, but the backgrounds of "
+                    f"{directory} are {', '.join(have)} px"
+                )
             self._cache[key] = master_background(np.concatenate(cubes)) if cubes else None
         return self._cache[key]
+
+
+def _shape_text(shape: tuple[int, ...]) -> str:
+    return " x ".join(str(int(n)) for n in shape)
 
 
 def estimate_files(
@@ -172,59 +209,126 @@ def estimate_files(
     resample: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> list[EstimateRow]:
-    """Estimate every object frame (or cube average) of ``files``; backgrounds are skipped.
+    """Estimate every object frame (or focus-step average) of ``files``; backgrounds are skipped.
 
-    With ``resample``, frames of another band or pixel scale are rebinned to
-    the model's sampling and the focus converted to nm at their band, as the
-    daemon does with ``model.resample`` (:mod:`service.sampling`; a camera
-    it cannot convert raises :class:`~service.sampling.SamplingError`).
+    Parameters
+    ----------
+    files
+        FITS files, in the order of the rows (a directory's in sorted order,
+        :func:`expand_paths`).
+    estimator
+        The model.
+    average_cubes
+        Estimate each focus step once, from the background-removed average of
+        its frames (:func:`service.steps.focus_steps`, steps found over the
+        files of each directory, in the order of their first frame). The
+        object frames are then held in memory until all files are read.
+    resample
+        Rebin frames of another band or pixel scale to the model's sampling
+        and convert the focus to nm at their band, as the daemon does with
+        ``model.resample`` (:mod:`service.sampling`; a camera it cannot
+        convert raises :class:`~service.sampling.SamplingError`).
+    progress
+        Called with 1 after each file is read.
+
+    Returns
+    -------
+    list of EstimateRow
+        Estimates in nm RMS, one per frame, or one per focus step.
     """
     masters = Masters()
-    meta = estimator.metadata
-    window_px = meta.window_px
     rows: list[EstimateRow] = []
+    objects: list[FrameFile] = []
     for path in files:
         f = read_frame_file(path)
         if f.kind is FrameKind.OBJECT:
             shape = (int(f.data.shape[1]), int(f.data.shape[2]))
-            bg = masters.get(path.parent, shape)
-            truth = [f.focus_nm(i) for i in range(f.n_frames)]
+            try:
+                masters.get(path.parent, shape)  # a background of the wrong shape: found now
+            except FitsLayoutError as exc:
+                raise FitsLayoutError(f"{path.name}: {exc}") from None
             if average_cubes:
-                images = f.data.astype(np.float64).mean(axis=0, keepdims=True)
-                known = [t for t in truth if t is not None]
-                labels: list[float | None] = [float(np.mean(known)) if known else None]
-                indices: list[int | str] = [CUBE_INDEX]
+                objects.append(f)
             else:
-                images = f.data
-                labels, indices = list(truth), list(range(f.n_frames))
-            res = None
-            if resample:
-                try:
-                    res = resampling_to_model(
-                        meta,
-                        frame_band=f.header.band,
-                        frame_pixscale_arcsec=f.header.pixscale_arcsec,
-                    )
-                except SamplingError as exc:
-                    raise SamplingError(f"{path.name}: {exc}") from None
-            wins = preprocess_batch(images, window_px=window_px, background=bg, resampling=res)
-            raw = estimator.raw(wins)
-            est = estimator.clip(raw)  # the guard acts in the model's units
-            if res is not None:
-                raw, est = raw * res.focus_scale, est * res.focus_scale
-            rows += [
-                EstimateRow(
-                    file=path.name,
-                    index=idx,
-                    estimate_nm=float(e),
-                    raw_estimate_nm=float(r),
-                    focus_nm=lab,
-                )
-                for idx, e, r, lab in zip(indices, est, raw, labels, strict=True)
-            ]
+                truth = [f.focus_nm(i) for i in range(f.n_frames)]
+                indices: list[int | str] = list(range(f.n_frames))
+                rows += _estimate(f, f.data, indices, truth, estimator, masters, resample)
         if progress is not None:
             progress(1)
+    if average_cubes:
+        rows = _estimate_steps(objects, estimator, masters, resample)
     return rows
+
+
+def _estimate_steps(
+    objects: Sequence[FrameFile], estimator: OnnxEstimator, masters: Masters, resample: bool
+) -> list[EstimateRow]:
+    """One row per focus step of the object files ``objects`` (see :func:`estimate_files`)."""
+    focus: list[float | None] = []
+    file_index: list[int] = []
+    shapes: list[tuple[int, ...]] = []
+    scope: list[tuple[Path, str, float]] = []
+    for k, f in enumerate(objects):
+        where = (f.path.parent.resolve(), f.header.band, f.header.pixscale_arcsec)
+        for i in range(f.n_frames):
+            focus.append(f.focus_nm(i))
+            file_index.append(k)
+            shapes.append(tuple(int(n) for n in f.data.shape[1:]))
+            scope.append(where)
+    starts = np.cumsum([0] + [f.n_frames for f in objects])
+    owner = np.asarray(file_index, dtype=np.intp)
+    rows: list[EstimateRow] = []
+    for step in focus_steps(focus, file_index, shapes, scope=scope):
+        owners = owner[step]
+        parts = [
+            objects[k].data[step[owners == k] - starts[k]]
+            for k in dict.fromkeys(owners.tolist())  # the step's files, in order
+        ]
+        frames = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        images = frames.astype(np.float64).mean(axis=0, keepdims=True)
+        known = [focus[j] for j in step if focus[j] is not None]
+        label: float | None = float(np.mean(known)) if known else None
+        first = objects[int(owners[0])]
+        rows += _estimate(first, images, [CUBE_INDEX], [label], estimator, masters, resample)
+    return rows
+
+
+def _estimate(
+    f: FrameFile,
+    images: npt.NDArray[Any],
+    indices: Sequence[int | str],
+    labels: Sequence[float | None],
+    estimator: OnnxEstimator,
+    masters: Masters,
+    resample: bool,
+) -> list[EstimateRow]:
+    """Rows for ``images`` (frames of ``f``'s camera and directory, or their average)."""
+    meta = estimator.metadata
+    shape = (int(images.shape[1]), int(images.shape[2]))
+    bg = masters.get(f.path.parent, shape)
+    res = None
+    if resample:
+        try:
+            res = resampling_to_model(
+                meta, frame_band=f.header.band, frame_pixscale_arcsec=f.header.pixscale_arcsec
+            )
+        except SamplingError as exc:
+            raise SamplingError(f"{f.path.name}: {exc}") from None
+    wins = preprocess_batch(images, window_px=meta.window_px, background=bg, resampling=res)
+    raw = estimator.raw(wins)
+    est = estimator.clip(raw)  # the guard acts in the model's units
+    if res is not None:
+        raw, est = raw * res.focus_scale, est * res.focus_scale
+    return [
+        EstimateRow(
+            file=f.path.name,
+            index=idx,
+            estimate_nm=float(e),
+            raw_estimate_nm=float(r),
+            focus_nm=lab,
+        )
+        for idx, e, r, lab in zip(indices, est, raw, labels, strict=True)
+    ]
 
 
 def write_csv(rows: Sequence[EstimateRow], path: Path) -> None:

@@ -26,10 +26,15 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import DATASET_MANIFEST, FileHeader, write_frame_file
+from service.fitsfiles import (
+    DATASET_KIND,
+    DATASET_MANIFEST,
+    MANIFEST_FORMAT,
+    FileHeader,
+    write_frame_file,
+)
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.outdir import (
-    MANIFEST_FORMAT,
     FileContent,
     is_complete,
     mark_complete,
@@ -123,7 +128,7 @@ class DatasetPlan(BaseModel):
         """The ``dataset.json`` content (also what a restart is compared with)."""
         return {
             "format": MANIFEST_FORMAT,
-            "kind": "dataset",
+            "kind": DATASET_KIND,
             "software_version": software_version(),
             "source_sha256": source_digest(),
             "scenario": self.scenario.model_dump(mode="json"),
@@ -201,7 +206,7 @@ def generate_dataset(
 
         def done(i: int) -> bool:
             ok = is_complete(out_dir / batch_file_name(i), sizes[i])
-            return ok and (i != 0 or (out_dir / DATASET_BACKGROUND).is_file())
+            return ok and (i != 0 or is_complete(out_dir / DATASET_BACKGROUND))
 
         todo = [i for i in range(len(sizes)) if not done(i)]
         tasks = [
@@ -225,10 +230,19 @@ def generate_dataset(
                 if bg is not None:
                     # Before the batch file: a batch 0 file implies its background.
                     write_frame_file(
-                        out_dir / DATASET_BACKGROUND, bg.data, bg.header, overwrite=True
+                        out_dir / DATASET_BACKGROUND,
+                        bg.data,
+                        bg.header,
+                        overwrite=True,
+                        durable=True,
                     )
                 write_frame_file(
-                    out_dir / batch_file_name(i), obj.data, obj.header, obj.table, overwrite=True
+                    out_dir / batch_file_name(i),
+                    obj.data,
+                    obj.header,
+                    obj.table,
+                    overwrite=True,
+                    durable=True,
                 )
                 bar.update(1)
     mark_complete(out_dir, DATASET_MANIFEST, manifest)

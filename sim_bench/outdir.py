@@ -3,7 +3,12 @@
 - Each file is written atomically (:func:`service.fitsfiles.write_frame_file`),
   so a file that exists is complete. A killed run leaves only complete files
   and perhaps hidden ``.tmp`` files, which the next run deletes; a restart
-  with the same arguments skips the files that exist.
+  with the same arguments skips the files that are complete
+  (:func:`is_complete`).
+- The writers fsync each file and the directory (``durable=True``), and the
+  manifests too, so that a lost machine (a power cut, a kernel crash) leaves
+  no renamed file that holds less than was written; a file found short
+  anyway is not complete, and is written again.
 - The manifest is written before the first file. A restart whose manifest
   differs (other scenario, seed, size or software version) is refused unless
   ``overwrite``, so two runs never mix into one directory.
@@ -14,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+import warnings
 from collections.abc import Callable, Mapping
 from importlib import metadata
 from pathlib import Path
@@ -27,7 +33,6 @@ from service.fitsfiles import FileHeader, is_fits_name
 from service.paths import output_dir_problem
 from sim_bench.planning import DatasetError
 
-MANIFEST_FORMAT: Final = 1
 # Keys of a manifest that are not compared at a restart: progress, and the
 # source digest (an edit is warned about, not refused; see prepare_output_dir).
 _VOLATILE_KEYS: Final = frozenset({"complete", "source_sha256"})
@@ -68,8 +73,8 @@ def source_digest() -> str:
 
 
 def write_json_atomic(path: Path, obj: Mapping[str, Any]) -> None:
-    """Write ``obj`` as JSON via a temporary file and a rename (never half-written)."""
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    """Write ``obj`` as JSON via a temporary file and a rename (never half-written), fsynced."""
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n", durable=True)
 
 
 def check_output_dir(out_dir: Path) -> None:
@@ -148,19 +153,29 @@ def prepare_output_dir(
     write_json_atomic(path, {**manifest, "complete": False})
 
 
-def is_complete(path: Path, n_frames: int) -> bool:
-    """Whether ``path`` is a finished file of ``n_frames`` frames.
+def is_complete(path: Path, n_frames: int | None = None) -> bool:
+    """Whether ``path`` is a finished file (of ``n_frames`` frames, when given).
 
-    Writes are atomic, so existence nearly suffices; the frame count also
-    catches a file left by a different plan.
+    Writes are atomic, so existence nearly suffices. The file must also be as
+    long as its headers say (every HDU's header and padded data): after a
+    crash of the machine a renamed file can be short. The frame count also
+    catches a file left by a different plan. Only the headers are read.
     """
     if not path.is_file():
         return False
     try:
-        h = fits.getheader(path)
-    except (OSError, ValueError):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # astropy warns of a short file: it is answered here
+            with fits.open(path, lazy_load_hdus=False) as hdul:
+                h = hdul[0].header
+                last = hdul[-1].fileinfo()
+                end = int(last["datLoc"]) + int(last["datSpan"])
+    except (OSError, ValueError, fits.VerifyError):
         return False
-    return int(h.get("NAXIS3", 1) if h.get("NAXIS") == 3 else 1) == n_frames
+    if end != path.stat().st_size:
+        return False
+    frames = int(h.get("NAXIS3", 1) if h.get("NAXIS") == 3 else 1)
+    return n_frames is None or frames == n_frames
 
 
 def mark_complete(out_dir: Path, manifest_name: str, manifest: Mapping[str, Any]) -> None:

@@ -19,10 +19,15 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import RAMP_MANIFEST, FileHeader, write_frame_file
+from service.fitsfiles import (
+    MANIFEST_FORMAT,
+    RAMP_KIND,
+    RAMP_MANIFEST,
+    FileHeader,
+    write_frame_file,
+)
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.outdir import (
-    MANIFEST_FORMAT,
     FileContent,
     is_complete,
     mark_complete,
@@ -96,7 +101,7 @@ class RampPlan(BaseModel):
         """The ``ramp.json`` content (also what a restart is compared with)."""
         return {
             "format": MANIFEST_FORMAT,
-            "kind": "ramp",
+            "kind": RAMP_KIND,
             "software_version": software_version(),
             "source_sha256": source_digest(),
             "ramp": self.ramp.model_dump(mode="json"),
@@ -178,7 +183,7 @@ def generate_ramp(
             overwrite=overwrite,
         )
         tasks: list[tuple[int, Callable[[], FileContent]]] = []
-        if not (out_dir / RAMP_BACKGROUND).is_file():
+        if not is_complete(out_dir / RAMP_BACKGROUND):
             bg_task = functools.partial(
                 simulate_background_file,
                 background_fn,
@@ -199,7 +204,12 @@ def generate_ramp(
             for key, content in ex.run(tasks):
                 fname = RAMP_BACKGROUND if key == _BACKGROUND_KEY else plan.file_name(key)
                 write_frame_file(
-                    out_dir / fname, content.data, content.header, content.table, overwrite=True
+                    out_dir / fname,
+                    content.data,
+                    content.header,
+                    content.table,
+                    overwrite=True,
+                    durable=True,
                 )
                 bar.update(1)
     mark_complete(out_dir, RAMP_MANIFEST, manifest)

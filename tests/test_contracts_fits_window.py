@@ -228,3 +228,106 @@ def test_read_gives_native_byte_order_and_plain_permissions(tmp_path: Path) -> N
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
+
+
+def _one_line_error(path: Path) -> str:
+    with pytest.raises(F.FitsLayoutError) as exc:
+        F.read_frame_file(path)
+    message = str(exc.value)
+    assert "\n" not in message and message.startswith(f"{path.name}: ")
+    return message
+
+
+def test_malformed_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> None:
+    cube = np.ones((2, 4, 5), np.float32)
+    good = F.write_frame_file(tmp_path / "good.fits", cube, _hdr())
+    raw = bytearray(good.read_bytes())
+    i = raw.find(b"EXPTIME =")
+    raw[i : i + 80] = b"EXPTIME = 1.0.0x".ljust(80)  # a card astropy cannot parse
+    (tmp_path / "badcard.fits").write_bytes(bytes(raw))
+    assert "header card EXPTIME cannot be parsed" in _one_line_error(tmp_path / "badcard.fits")
+    image = fits.ImageHDU(np.zeros(2), name="FRAMES")
+    fits.HDUList([fits.PrimaryHDU(cube, _hdr().to_fits()), image]).writeto(tmp_path / "img.fits")
+    assert "FRAMES extension is ImageHDU, not a table" in _one_line_error(tmp_path / "img.fits")
+    F.write_frame_file(tmp_path / "strfocus.fits", cube, _hdr(), {"FOCUSNM": ["x", "y"]})
+    message = _one_line_error(tmp_path / "strfocus.fits")
+    assert "FRAMES column FOCUSNM is not one number per frame" in message
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("FOCUSNM", "abc", "keyword FOCUSNM is not a number ('abc')"),
+        ("MAG", "bright", "keyword MAG is not a number ('bright')"),
+        ("EXPTIME", "abc", "keyword EXPTIME is not a number ('abc')"),
+        ("PIXSCALE", "x", "keyword PIXSCALE is not a number ('x')"),
+        ("EXPTIME", True, "keyword EXPTIME is not a number (True)"),
+        ("GAIN", False, "keyword GAIN is not a number (False)"),
+    ],
+)
+def test_bad_numeric_keywords_name_the_file_once_and_the_keyword(
+    tmp_path: Path, key: str, value: object, expected: str
+) -> None:
+    h = _hdr().to_fits()
+    h[key] = value
+    fits.PrimaryHDU(np.ones((3, 4), np.float32), h).writeto(tmp_path / "k.fits")
+    assert _one_line_error(tmp_path / "k.fits") == f"k.fits: {expected}"
+
+
+def test_writer_casts_numbers_and_refuses_what_fits_cannot_hold(tmp_path: Path) -> None:
+    frame = np.ones((3, 4), np.float32)
+    p = F.write_frame_file(tmp_path / "a.fits", frame, _hdr(focus_nm=0, mag=11, gain_e_per_adu=2))
+    with fits.open(p) as hdul:
+        for key in ("FOCUSNM", "MAG", "GAIN", "EXPTIME"):
+            assert type(hdul[0].header[key]) is float  # fits-frames.md: float keywords
+    bad: list[tuple[str, F.FileHeader, dict[str, object] | None, str]] = [
+        ("nan.fits", _hdr(focus_nm=float("nan")), None, "keyword FOCUSNM is nan"),
+        ("inf.fits", _hdr(exptime_s=float("inf")), None, "keyword EXPTIME is inf"),
+        ("x.fits", _hdr(extra={"SODIUMKM": float("nan")}), None, "keyword SODIUMKM is nan"),
+        ("c.fits", _hdr(), {"PHASE": np.array([1j])}, "FRAMES column PHASE has dtype complex"),
+        ("u.fits", _hdr(), {"ID": np.array([2**63 + 5], np.uint64)}, "FRAMES column ID holds"),
+        ("o.fits", _hdr(), {"OBJ": np.array([None], object)}, "FRAMES column OBJ has dtype"),
+        ("z.fits.gz", _hdr(), None, "the writer does not compress"),
+    ]
+    for name, header, table, expected in bad:
+        with pytest.raises(F.FitsLayoutError) as exc:
+            F.write_frame_file(tmp_path / name, frame, header, table)  # type: ignore[arg-type]
+        assert str(exc.value).startswith(f"{name}: ") and expected in str(exc.value)
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]  # nothing else written
+    ok = F.write_frame_file(
+        tmp_path / "b.fits", frame, _hdr(), {"ID": np.array([2**63 - 1], np.uint64)}
+    )
+    assert int(F.read_frame_file(ok).table["ID"][0]) == 2**63 - 1
+
+
+def test_a_nan_focus_in_the_table_is_unknown(tmp_path: Path) -> None:
+    cube = np.ones((2, 3, 3), np.float32)
+    p = F.write_frame_file(tmp_path / "n.fits", cube, _hdr(focus_nm=5.0), {"FOCUSNM": [np.nan, 2]})
+    f = F.read_frame_file(p)
+    assert f.focus_nm(0) is None and f.focus_nm(1) == 2.0  # no fall-back to the header
+
+
+def test_durable_write_fsyncs_the_file_and_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.atomic
+
+    synced: list[int] = []
+    monkeypatch.setattr(service.atomic.os, "fsync", synced.append)
+    F.write_frame_file(tmp_path / "a.fits", np.ones((2, 2), np.float32), _hdr())
+    assert synced == []
+    F.write_frame_file(tmp_path / "b.fits", np.ones((2, 2), np.float32), _hdr(), durable=True)
+    assert len(synced) == 2
+
+
+def test_only_our_manifests_say_a_run_is_unfinished(tmp_path: Path) -> None:
+    import json
+
+    assert F.unfinished_manifest(tmp_path) is None
+    (tmp_path / "dataset.json").write_text(json.dumps({"tool": "other", "complete": False}))
+    assert F.unfinished_manifest(tmp_path) is None
+    ramp = {"format": 1, "kind": "dataset", "complete": False}  # the wrong kind for its name
+    (tmp_path / "ramp.json").write_text(json.dumps(ramp))
+    assert F.unfinished_manifest(tmp_path) is None
+    (tmp_path / "ramp.json").write_text(json.dumps({**ramp, "kind": "ramp"}))
+    assert F.unfinished_manifest(tmp_path) == tmp_path / "ramp.json"

@@ -9,11 +9,18 @@ import numpy as np
 import pytest
 from conftest import TinyModel
 from test_daemon_support import star_frame
-from test_e2e_support import BAND, CODE_DX, PIXSCALE_ARCSEC, OracleStream, write_oracle_model
+from test_e2e_support import (
+    BAND,
+    CODE_DX,
+    PIXSCALE_ARCSEC,
+    OracleStream,
+    oracle_metadata,
+    write_oracle_model,
+)
 
 from service.clitools import run_cli
 from service.fitsfiles import FileHeader, write_frame_file
-from service.offline import score
+from service.offline import CUBE_INDEX, OnnxEstimator, estimate_files, score
 
 ESTIMATE = ["service.commands.estimate"]
 
@@ -83,12 +90,16 @@ def test_cli_warns_about_an_interrupted_run(
     data = tmp_path / "ramp"
     data.mkdir()
     _ramp(data, [-200.0, 200.0], shots=2)
-    (data / "ramp.json").write_text('{"complete": false}')
+    (data / "ramp.json").write_text('{"format": 1, "kind": "ramp", "complete": false}')
     model = write_oracle_model(tmp_path / "oracle.onnx", valid_range_nm=(-500.0, 500.0))
     assert _cli(str(data), "--model", str(model), "--out", str(tmp_path / "e.csv")) == 0
     err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(err) == 1 and "ramp.json" in err[0] and "interrupted" in err[0]
     assert len(_read(tmp_path / "e.csv")) == 4  # the files present are estimated
+    # a ramp.json of another tool is just another file: no warning
+    (data / "ramp.json").write_text('{"tool": "other", "complete": false}')
+    assert _cli(str(data), "--model", str(model), "--out", str(tmp_path / "e.csv")) == 0
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_cli_average_cubes_beats_single_frames(tmp_path: Path) -> None:
@@ -193,3 +204,82 @@ def test_resample_reads_another_camera_as_the_daemon_does(
     assert rc == 2 and err.startswith("focusloop: error: PATH: x.fits: frame (H, 0.5")
     assert "zoom of 0.0759" in err
     assert not out.exists()
+
+
+def _oracle_estimator(tmp_path: Path) -> OnnxEstimator:
+    import onnxruntime as ort
+
+    path = write_oracle_model(tmp_path / "oracle.onnx")
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return OnnxEstimator(session, oracle_metadata())
+
+
+def _cube(path: Path, focus: list[float], *, table: bool = True) -> Path:
+    """Noise-free oracle frames at ``focus`` (nm); the focus per frame in FRAMES."""
+    stream = OracleStream(np.random.default_rng(1), noise_adu=0.0)
+    cube = np.stack([stream.next_exposure(f)[0] for f in focus])
+    hdr = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC)
+    cols = {"FOCUSNM": np.asarray(focus, dtype=np.float64)} if table else None
+    return write_frame_file(path, cube, hdr, cols)
+
+
+def test_average_cubes_is_per_focus_step_not_per_file(tmp_path: Path) -> None:
+    """One cube of 3 steps x 4 shots: 3 rows; a step across two files: 1 row."""
+    est = _oracle_estimator(tmp_path)
+    one = tmp_path / "one"
+    one.mkdir()
+    cube = _cube(one / "ramp.fits", [-200.0] * 4 + [0.0] * 4 + [200.0] * 4)
+    rows = estimate_files([cube], est, average_cubes=True)
+    assert [(r.file, r.index, r.focus_nm) for r in rows] == [
+        ("ramp.fits", CUBE_INDEX, -200.0),
+        ("ramp.fits", CUBE_INDEX, 0.0),
+        ("ramp.fits", CUBE_INDEX, 200.0),
+    ]
+    assert [r.estimate_nm for r in rows] == pytest.approx([-200.0, 0.0, 200.0], abs=0.5)
+    # the recorder cuts cubes by frame count: the 100 nm step starts in a.fits
+    two = tmp_path / "two"
+    two.mkdir()
+    a = _cube(two / "a.fits", [-100.0] * 3 + [100.0] * 2)
+    b = _cube(two / "b.fits", [100.0] * 2 + [300.0] * 3)
+    rows = estimate_files([a, b], est, average_cubes=True)
+    assert [(r.file, r.focus_nm) for r in rows] == [
+        ("a.fits", -100.0),
+        ("a.fits", 100.0),
+        ("b.fits", 300.0),
+    ]
+    assert [r.estimate_nm for r in rows] == pytest.approx([-100.0, 100.0, 300.0], abs=0.5)
+    # frames of unknown focus (real observing data): one average per file, as before
+    rows = estimate_files(
+        [_cube(two / f"u{i}.fits", [50.0 * i] * 3, table=False) for i in range(2)],
+        est,
+        average_cubes=True,
+    )
+    assert [(r.file, r.focus_nm) for r in rows] == [("u0.fits", None), ("u1.fits", None)]
+    assert [r.estimate_nm for r in rows] == pytest.approx([0.0, 50.0], abs=0.5)
+
+
+def test_a_nan_focus_is_unknown_and_a_background_of_another_shape_is_an_error(
+    tmp_path: Path,
+) -> None:
+    from service.fitsfiles import FitsLayoutError
+
+    est = _oracle_estimator(tmp_path)
+    path = tmp_path / "n.fits"
+    stream = OracleStream(np.random.default_rng(1), noise_adu=0.0)
+    hdr = dict(exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC)
+    cube = np.stack([stream.next_exposure(f)[0] for f in (10.0, 20.0)])
+    write_frame_file(
+        path,
+        cube,
+        FileHeader(imagetyp="OBJECT", focus_nm=5.0, **hdr),  # type: ignore[arg-type]
+        {"FOCUSNM": np.array([np.nan, 20.0])},
+    )
+    rows = estimate_files([path], est)
+    assert [r.focus_nm for r in rows] == [None, 20.0]  # a NaN does not fall back to the header
+    write_frame_file(
+        tmp_path / "bg.fits",
+        np.full((3, 20, 20), 100, np.uint16),
+        FileHeader(imagetyp="BACKGROUND", **hdr),  # type: ignore[arg-type]
+    )
+    with pytest.raises(FitsLayoutError, match=r"n\.fits: frames of .* px, but the backgrounds"):
+        estimate_files([path], est)

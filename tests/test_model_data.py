@@ -53,21 +53,126 @@ def test_load_dataset_windows_and_truth(tiny_dir: Path) -> None:
     assert len(sub) == 8 and set(np.unique(sub.batch)) == {1, 3}
 
 
-def test_average_cubes_gives_one_window_per_file(tiny_dir: Path) -> None:
+def test_average_cubes_of_a_data_set_is_per_focus_step(tiny_dir: Path) -> None:
+    # every exposure of a data set has its own focus, so each is a step of its own
+    ds = load_dataset(tiny_dir, window_px=32, average_cubes=True)
+    plain = load_dataset(tiny_dir, window_px=32)
+    assert ds.windows.shape == (20, 1, 32, 32)
+    np.testing.assert_allclose(ds.windows, plain.windows)
+    np.testing.assert_array_equal(ds.focus_nm, plain.focus_nm)
+    np.testing.assert_array_equal(ds.batch, plain.batch)
+
+
+def test_average_cubes_of_a_ramp_is_one_window_per_file(tmp_path: Path) -> None:
+    from model_export.synthetic import write_ramp
     from service.fitsfiles import split_directory
     from service.window import master_background, preprocess
 
-    ds = load_dataset(tiny_dir, window_px=32, average_cubes=True)
-    assert ds.windows.shape == (5, 1, 32, 32)
-    # each file's window is the background-removed mean of its frames, its label the
-    # mean of theirs (the paper's on-bench ramp scoring)
-    bgs, objs = split_directory(tiny_dir)
+    steps = [-300.0, 0.0, 300.0]
+    d = write_ramp(tmp_path / "ramp", SyntheticConfig(frame_px=36), steps_nm=steps, shots=4, seed=2)
+    ds = load_dataset(d, window_px=32, average_cubes=True)
+    assert ds.windows.shape == (3, 1, 32, 32)
+    # each step's window is the background-removed mean of its file's frames, its
+    # label the mean of theirs (the paper's on-bench ramp scoring)
+    bgs, objs = split_directory(d)
     bg = master_background(np.concatenate([b.data for b in bgs]))
     for k, f in enumerate(objs):
         mean = f.data.astype(np.float32).mean(axis=0)
-        np.testing.assert_allclose(ds.windows[k, 0], preprocess(mean, window_px=32, background=bg))
-        assert ds.focus_nm[k] == pytest.approx(float(np.mean(f.table["FOCUSNM"])))
-        assert ds.batch[k] == int(f.table["BATCH"][0])
+        np.testing.assert_array_equal(
+            ds.windows[k, 0], preprocess(mean, window_px=32, background=bg)
+        )
+        assert ds.focus_nm[k] == float(np.mean(f.table["FOCUSNM"]))
+    np.testing.assert_allclose(ds.focus_nm, steps)
+
+
+def _star(n: int, shape: tuple[int, int] = (36, 36), seed: int = 0) -> np.ndarray:
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    cy, cx = shape[0] // 2, shape[1] // 2
+    img = 100.0 + 2000.0 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 6.0)
+    noise = np.random.default_rng(seed).normal(0.0, 5.0, (n, *shape))
+    return (img + noise).astype(np.float32)
+
+
+def _write(path: Path, frames: np.ndarray, kind: str = "OBJECT", **table: object) -> None:
+    from service.fitsfiles import FileHeader, write_frame_file
+
+    header = FileHeader(imagetyp=kind, exptime_s=0.01, band="H", pixscale_arcsec=0.05)
+    write_frame_file(path, frames, header, {k: np.asarray(v) for k, v in table.items()} or None)
+
+
+def test_average_cubes_finds_the_steps_of_one_cube(tmp_path: Path) -> None:
+    """fits-frames.md: per-frame focus in FRAMES, so one cube can hold a whole ramp."""
+    from service.window import master_background, preprocess
+
+    frames = _star(12)
+    _write(tmp_path / "bg.fits", np.full((5, 36, 36), 100.0, np.float32), "SKY")
+    _write(tmp_path / "ramp.fits", frames, FOCUSNM=np.repeat([-100.0, 0.0, 100.0], 4))
+    ds = load_dataset(tmp_path, window_px=32, average_cubes=True)
+    np.testing.assert_array_equal(ds.focus_nm, [-100.0, 0.0, 100.0])
+    bg = master_background(np.full((5, 36, 36), 100.0, np.float32))
+    for k in range(3):
+        mean = frames[4 * k : 4 * k + 4].mean(axis=0)
+        np.testing.assert_array_equal(
+            ds.windows[k, 0], preprocess(mean, window_px=32, background=bg)
+        )
+    assert len(load_dataset(tmp_path, window_px=32)) == 12
+
+
+def test_average_cubes_joins_a_step_that_spans_two_files(tmp_path: Path) -> None:
+    from service.window import preprocess
+
+    a, b = _star(6, seed=1), _star(6, seed=2)
+    _write(tmp_path / "a.fits", a, FOCUSNM=[-50.0] * 4 + [50.0] * 2, BATCH=[7] * 6)
+    _write(tmp_path / "b.fits", b, FOCUSNM=[50.0] * 2 + [150.0] * 4, BATCH=[8] * 6)
+    ds = load_dataset(tmp_path, window_px=32, average_cubes=True)
+    np.testing.assert_array_equal(ds.focus_nm, [-50.0, 50.0, 150.0])
+    np.testing.assert_array_equal(ds.batch, [7, 7, 8])  # the batch of each step's first frame
+    both = np.concatenate([a[4:], b[:2]]).mean(axis=0)
+    np.testing.assert_array_equal(ds.windows[1, 0], preprocess(both, window_px=32))
+
+
+def test_backgrounds_of_two_shapes_each_serve_their_frames(tmp_path: Path) -> None:
+    from service.window import master_background, preprocess
+
+    small, big = _star(2, (36, 36)), _star(2, (40, 40), seed=3)
+    bg_small, bg_big = np.full((3, 36, 36), 90.0, np.float32), np.full((3, 40, 40), 110.0)
+    _write(tmp_path / "bg_a.fits", bg_small, "BACKGROUND")
+    _write(tmp_path / "bg_b.fits", bg_big.astype(np.float32), "DARK")
+    _write(tmp_path / "obj_a.fits", small, FOCUSNM=[10.0, 20.0])
+    _write(tmp_path / "obj_b.fits", big, FOCUSNM=[30.0, 40.0])
+    ds = load_dataset(tmp_path, window_px=32)
+    want = preprocess(big[1], window_px=32, background=master_background(bg_big))
+    np.testing.assert_array_equal(ds.windows[3, 0], want)
+    want = preprocess(small[0], window_px=32, background=master_background(bg_small))
+    np.testing.assert_array_equal(ds.windows[0, 0], want)
+    # an object shape that no background has: one line naming the file and both shapes
+    _write(tmp_path / "obj_c.fits", _star(1, (44, 44)), FOCUSNM=[50.0])
+    with pytest.raises(DataError, match=r"obj_c\.fits: frames of 44 x 44 px.* 36 x 36, 40 x 40"):
+        load_dataset(tmp_path, window_px=32)
+
+
+def test_a_nan_label_is_refused(tmp_path: Path) -> None:
+    _write(tmp_path / "a.fits", _star(3), FOCUSNM=[1.0, np.nan, 2.0])
+    with pytest.raises(DataError, match=r"a\.fits: frame 1 has FOCUSNM nan"):
+        load_dataset(tmp_path, window_px=32)
+    (tmp_path / "a.fits").unlink()
+    _write(tmp_path / "b.fits", _star(2), FOCUSNM=[1.0, 2.0], ASTIGNM=["x", "y"])
+    with pytest.raises(DataError, match=r"b\.fits: FRAMES column ASTIGNM is not one number"):
+        load_dataset(tmp_path, window_px=32)
+
+
+def test_train_names_the_data_flag_for_backgrounds_of_another_shape(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from model_export.cli import main
+
+    _write(tmp_path / "bg.fits", np.full((3, 40, 40), 100.0, np.float32), "BACKGROUND")
+    for b in range(3):
+        _write(tmp_path / f"o{b}.fits", _star(2, seed=b), FOCUSNM=[1.0, 2.0], BATCH=[b, b])
+    argv = ["train", "--data", str(tmp_path), "--epochs", "1", "--out", str(tmp_path / "run")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("model-export: error: --data: o0.fits: frames of")
 
 
 @pytest.mark.parametrize("manifest", ["dataset.json", "ramp.json"])
@@ -78,10 +183,14 @@ def test_an_interrupted_run_is_not_scored(tiny_dir: Path, tmp_path: Path, manife
 
     d = tmp_path / "partial"
     shutil.copytree(tiny_dir, d)
-    (d / manifest).write_text(json.dumps({"seed": 3, "complete": False}))
+    ours = {"format": 1, "kind": manifest.removesuffix(".json"), "seed": 3}
+    (d / manifest).write_text(json.dumps({**ours, "complete": False}))
     with pytest.raises(DataError, match=f"{manifest} says the run .* was interrupted"):
         load_dataset(d, window_px=32)
-    (d / manifest).write_text(json.dumps({"seed": 3, "complete": True}))
+    (d / manifest).write_text(json.dumps({**ours, "complete": True}))
+    assert len(load_dataset(d, window_px=32)) == 20
+    # a file of that name another tool wrote is one of the files the layout ignores
+    (d / manifest).write_text(json.dumps({"tool": "other", "complete": False}))
     assert len(load_dataset(d, window_px=32)) == 20
 
 

@@ -96,3 +96,41 @@ def test_bad_config(tmp_path: Path) -> None:
         Recorder(RecordConfig(out_dir=tmp_path / "file"))
     with pytest.raises(ValueError, match="frames_per_file"):
         RecordConfig(out_dir=tmp_path, frames_per_file=0)
+
+
+def test_a_recorded_ramp_averages_per_focus_step(tmp_path: Path) -> None:
+    """sim-bench replay -> focusloop record -> evaluate --ramp: 100-frame cubes cut steps."""
+    from model_export.data import load_dataset
+    from service.window import master_background, preprocess
+
+    rng = np.random.default_rng(4)
+    yy, xx = np.mgrid[:36, :36]
+    star = 3000.0 * np.exp(-((yy - 18) ** 2 + (xx - 18) ** 2) / 5.0)
+    rec = Recorder(RecordConfig(out_dir=tmp_path, frames_per_file=100, prefix="ramp"))
+    steps = [-200.0, -100.0, 0.0, 100.0, 200.0]
+    shape = {"shape": (36, 36), "band": "H"}
+    seq = 0
+    backgrounds = []
+    for _ in range(10):
+        bg = rng.poisson(100.0, (36, 36)).astype("<u2")
+        backgrounds.append(bg)
+        rec.add(_header(seq, FrameKind.BACKGROUND, None, **shape), bg)
+        seq += 1
+    shots: list[list[np.ndarray]] = []
+    for focus in steps:
+        shots.append([])
+        for _ in range(30):
+            img = (100.0 + star * (1.0 + focus / 1000.0) + rng.normal(0, 3, (36, 36))).astype("<u2")
+            shots[-1].append(img)
+            rec.add(_header(seq, FrameKind.OBJECT, focus, **shape), img)
+            seq += 1
+    rec.flush()
+    _, objs = split_directory(tmp_path)
+    assert [f.n_frames for f in objs] == [100, 50]  # the 0 nm step spans both files
+    ds = load_dataset(tmp_path, window_px=32, average_cubes=True)
+    np.testing.assert_array_equal(ds.focus_nm, steps)
+    master = master_background(np.stack(backgrounds))
+    for k, frames in enumerate(shots):
+        mean = np.stack(frames).astype(np.float32).mean(axis=0)
+        want = preprocess(mean, window_px=32, background=master)
+        np.testing.assert_allclose(ds.windows[k, 0], want, rtol=1e-6, atol=1e-3)

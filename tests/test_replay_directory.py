@@ -135,7 +135,7 @@ def test_cli_names_the_rate_flag_and_warns_about_an_interrupted_run(
     assert main(["replay", str(tmp_path), "--rate", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("sim-bench: error: --rate:")
-    (tmp_path / "dataset.json").write_text('{"complete": false}')
+    (tmp_path / "dataset.json").write_text('{"format": 1, "kind": "dataset", "complete": false}')
     endpoint = f"ipc://{tmp_path}/replay.sock"
     argv = ["replay", str(tmp_path), "--rate", "1000", "--endpoint", endpoint]
     assert main([*argv, "--startup-delay-s", "0"]) == 0

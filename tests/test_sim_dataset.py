@@ -334,3 +334,38 @@ def test_resume_after_a_source_edit_warns(
     assert "source changed" in capsys.readouterr().err
     generate_dataset(plan(4), tmp_path, execution=IN_PROCESS, batch_fn=fake_batch, progress=False)
     assert "source changed" not in capsys.readouterr().err
+
+
+def test_a_truncated_file_is_not_complete_and_is_written_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A crash of the machine can leave a renamed file short: resume must redo it."""
+    import service.atomic
+    from sim_bench.outdir import is_complete
+
+    synced: list[int] = []
+    real_fsync = os.fsync
+
+    def counting_fsync(fd: int) -> None:
+        synced.append(fd)
+        real_fsync(fd)
+
+    monkeypatch.setattr(service.atomic.os, "fsync", counting_fsync)
+    generate_dataset(plan(8), tmp_path, execution=IN_PROCESS, batch_fn=fake_batch, progress=False)
+    # durable writes: each of the 3 files (and the directory) fsynced, and the manifests
+    assert len(synced) >= 2 * 3
+    monkeypatch.undo()
+    before = contents(tmp_path)
+    batch = tmp_path / "batch_00001.fits"
+    assert is_complete(batch, 4) and not is_complete(batch, 5)
+    whole = batch.read_bytes()
+    batch.write_bytes(whole[: len(whole) - 3000])  # a complete header, a short file
+    assert not is_complete(batch, 4)
+    batch.write_bytes(whole + b"\0" * 2880)  # longer than its headers say: not ours either
+    assert not is_complete(batch, 4)
+    background = tmp_path / "background.fits"
+    background.write_bytes(background.read_bytes()[:2880])
+    assert not is_complete(background)
+    generate_dataset(plan(8), tmp_path, execution=IN_PROCESS, batch_fn=fake_batch, progress=False)
+    assert contents(tmp_path) == before
+    assert is_complete(batch, 4) and is_complete(background)

@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ramp", action="store_true", help="a ramp: score per step (implies averaging)")
     p.add_argument(
         "--average-cubes", action="store_true",
-        help="estimate each file once from its background-removed average",
+        help="estimate each focus step once from its background-removed average",
     )  # fmt: skip
     p.add_argument(
         "--resample", action="store_true",

@@ -26,7 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--average-cubes",
         action="store_true",
-        help="estimate each cube once from its background-removed average (the paper's ramps)",
+        help=(
+            "estimate each focus step (frames of one FOCUSNM, in any file of the directory) "
+            "once from its background-removed average (the paper's ramps)"
+        ),
     )
     p.add_argument(
         "--resample",
