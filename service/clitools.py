@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -62,10 +63,26 @@ def build_parser(prog: str, description: str, modules: Sequence[str]) -> argpars
     return parser
 
 
+# onnxruntime (1.32) writes a device id and a growing queue of telemetry events
+# under $HOME/.cache/Microsoft at import unless this is set; under systemd $HOME
+# is the state directory, and the unit's IPAddressDeny keeps the queue from
+# ever draining.
+ORT_TELEMETRY_ENV: Final = "ORT_DISABLE_TELEMETRY"
+
+
+def quiet_onnxruntime() -> None:
+    """Turn onnxruntime's telemetry off before anything imports it.
+
+    An operator's explicit setting of the variable wins.
+    """
+    os.environ.setdefault(ORT_TELEMETRY_ENV, "1")
+
+
 def run_cli(
     prog: str, description: str, modules: Sequence[str], argv: Sequence[str] | None = None
 ) -> int:
     """Parse ``argv``, run the chosen subcommand, and map errors to exit codes."""
+    quiet_onnxruntime()
     parser = build_parser(prog, description, modules)
     args = parser.parse_args(argv)
     try:

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import zmq
@@ -83,6 +83,10 @@ class Clocks:
 
     wall: Callable[[], float] = time.time
     mono: Callable[[], float] = time.monotonic
+
+
+# Seconds between refreshes of the systemd STATUS= line (and at every state change).
+STATUS_INTERVAL_S: Final = 5.0
 
 
 @dataclass
@@ -198,6 +202,7 @@ class Daemon:
         self.frames_rejected = 0
         self._started_mono = clocks.mono()
         self._last_state = self.loop.state
+        self._status_due_s = 0.0  # monotonic time of the next STATUS= refresh
         ep = cfg.endpoints
         self.source = FrameSource(
             context, ep.frames, ep.rcvhwm, clocks.wall, max_message_bytes=ep.max_message_bytes
@@ -284,9 +289,14 @@ class Daemon:
         if upd is not None:
             self._publish_update(upd)
         self.summary.maybe_log()
-        if self.background.expire(self.clocks.mono()):
+        now = self.clocks.mono()
+        if self.background.expire(now):
             self.log.warning("background_timeout", timeout_s=self.cfg.runtime.background_timeout_s)
         self.notifier.watchdog()
+        if now >= self._status_due_s:
+            # systemctl status shows the last STATUS=: keep its offset current
+            self._status_due_s = now + STATUS_INTERVAL_S
+            self._report_status()
 
     def shutdown(self) -> int:
         """Final ``focus.offset``, persist, close; returns the exit code 0."""
@@ -640,7 +650,10 @@ class Daemon:
             )
             self._last_state = state
             self.metrics.loop_state.state(str(state))
-            self.notifier.status(f"state {state}, offset {self.loop.offset_nm:.1f} nm")
+            self._report_status()
+
+    def _report_status(self) -> None:
+        self.notifier.status(f"state {self.loop.state}, offset {self.loop.offset_nm:.1f} nm")
 
     def _persist(self) -> None:
         if self.state_writer is None:

@@ -90,6 +90,13 @@ def write_tiny_model(
     return TinyModel(path=path, meta=meta, scale_nm_per_adu=scale_nm_per_adu, bias_nm=bias_nm)
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Telemetry off before the test modules import onnxruntime, as the CLIs do."""
+    from service.clitools import quiet_onnxruntime
+
+    quiet_onnxruntime()
+
+
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> TinyModel:
     """The default tiny model (16 px window, K band, 0.05 arcsec/px, 0.01 nm per ADU)."""

@@ -338,3 +338,21 @@ def test_an_oversized_message_is_not_taken(tiny_model: TinyModel, tmp_path: Path
         pub.close(linger=0)
     finally:
         ctx.destroy(linger=0)
+
+
+def test_the_systemd_status_line_follows_the_offset(rig: Rig) -> None:
+    from service.daemon import STATUS_INTERVAL_S, Clocks
+
+    t = [100.0]
+    shown: list[str] = []
+    rig.d.clocks = Clocks(mono=lambda: t[0])
+    rig.d.notifier.status = lambda text: shown.append(text) or True  # type: ignore[method-assign]
+    rig.d.housekeeping()
+    assert shown == ["state closed, offset 0.0 nm"]
+    rig.d.loop.offset_nm = -12.34
+    t[0] += 0.5 * STATUS_INTERVAL_S
+    rig.d.housekeeping()
+    assert len(shown) == 1  # not on every pass of the loop
+    t[0] += STATUS_INTERVAL_S
+    rig.d.housekeeping()
+    assert shown[-1] == "state closed, offset -12.3 nm"

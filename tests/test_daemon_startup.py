@@ -6,6 +6,9 @@ the real process to show that no traceback reaches stderr.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -154,3 +157,19 @@ def test_background_file_at_start(
     (tmp_path / "junk.fits").write_bytes(b"SIMPLE  = nonsense")
     bad.write_text(cfg.read_text() + '[background]\nfile = "junk.fits"\n')
     _check_line(*_main(capsys, "serve", "--config", str(bad))[::2], "background.file")
+
+
+def test_onnxruntime_writes_nothing_under_home(tmp_path: Path, tiny_model: TinyModel) -> None:
+    # onnxruntime's telemetry would write under $HOME at import; under systemd
+    # $HOME is the state directory. The CLI turns it off before the import.
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "ORT_DISABLE_TELEMETRY"}
+    env["HOME"] = str(home)
+    cfg = _cfg(tmp_path, tiny_model.path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "check-config", str(cfg)],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert list(home.rglob("*")) == []

@@ -268,13 +268,28 @@ def dashboard_queries(dash: dict[str, Any]) -> list[tuple[str, str]]:
     return out
 
 
+def alert_rules() -> list[dict[str, Any]]:
+    """The rules of ``deploy/focusloop-alerts.yml``."""
+    import yaml
+
+    doc = yaml.safe_load((DEPLOY / "focusloop-alerts.yml").read_text())
+    return [r for g in doc["groups"] for r in g["rules"]]
+
+
 def documented_alerts() -> list[str]:
-    """The expressions of the ```promql block in docs/operations.md (one a line)."""
+    """The alert expressions of ``deploy/focusloop-alerts.yml``."""
+    return [str(r["expr"]) for r in alert_rules()]
+
+
+def test_docs_show_the_shipped_alerts() -> None:
+    # docs/operations.md shows each rule's name and expression, as the file has them
     text = (DOCS / "operations.md").read_text()
     blocks = re.findall(r"^```promql\n(.*?)^```", text, re.M | re.S)
-    assert blocks, "docs/operations.md has no promql block of alerts"
-    lines = [ln.strip() for b in blocks for ln in b.splitlines()]
-    return [ln for ln in lines if ln and not ln.startswith("#")]
+    shown = {ln.strip() for b in blocks for ln in b.splitlines()}
+    for rule in alert_rules():
+        assert rule["alert"] in text, rule["alert"]
+        assert str(rule["expr"]) in shown, rule["expr"]
+        assert rule["labels"]["severity"] in {"warning", "critical"}
 
 
 def target_labels() -> set[str]:
@@ -410,13 +425,13 @@ def test_queries_and_config_pass_promtool(tmp_path: Path) -> None:
                 e = e.replace(var, value)
             exprs.append(e)
     rules = [{"record": f"focusloop_check_{i}", "expr": e} for i, e in enumerate(exprs)]
-    rules += [{"alert": f"FocusloopCheck{i}", "expr": e} for i, e in enumerate(documented_alerts())]
     # JSON is YAML: no YAML writer needed
     path = tmp_path / "rules.yml"
     path.write_text(json.dumps({"groups": [{"name": "focusloop_checks", "rules": rules}]}))
-    check = [promtool, "check", "rules", str(path)]
-    proc = subprocess.run(check, capture_output=True, text=True, timeout=60, check=False)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for rules_file in (path, DEPLOY / "focusloop-alerts.yml"):
+        check = [promtool, "check", "rules", str(rules_file)]
+        proc = subprocess.run(check, capture_output=True, text=True, timeout=60, check=False)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
 def test_dashboard_is_a_grafana_dashboard() -> None:
