@@ -18,6 +18,7 @@ batches only.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -79,6 +80,22 @@ def manifest_diversity_mode(directory: str | os.PathLike[str]) -> int | None:
         if isinstance(mode, int):
             return mode
     return None
+
+
+def _check_frames_hold_window(objs: Sequence[FrameFile], span_px: int) -> None:
+    """Refuse frames smaller than the model window (or, resampled, its span), px.
+
+    The window cut would pad them with zeros, and the daemon rejects such
+    frames (``shape``): a model trained or scored on them could never run.
+    """
+    for f in objs:
+        ny, nx = int(f.data.shape[1]), int(f.data.shape[2])
+        if min(ny, nx) < span_px:
+            raise DataError(
+                f"{f.path.name}: frames of {ny} x {nx} px are smaller than the model's "
+                f"{span_px} px window, so the daemon would reject them (shape): a model "
+                f"window of {min(ny, nx)} px or less (train --window), or larger frames"
+            )
 
 
 def default_window_px(pixscale_arcsec: float) -> int:
@@ -275,6 +292,7 @@ def load_dataset(
             )
         except SamplingError as exc:
             raise DataError(f"{d}: {exc}") from None
+    _check_frames_hold_window(objs, resampling.span_px if resampling is not None else w)
     masters = _masters(d, bgs, objs)
     focus = [_focus(f) for f in objs]
     astig = [_column(f, "ASTIGNM", np.nan) for f in objs]

@@ -484,6 +484,8 @@ def train(
         start_epoch, history = int(last["epoch"]), list(last["history"])
         best_rmse, best_epoch = float(last["best_val_rmse_nm"]), int(last["best_epoch"])
         log(f"resuming {run_dir} after epoch {start_epoch}")
+        if start_epoch >= config.epochs:
+            log(f"nothing to do: {start_epoch} of {config.epochs} epochs are done")
 
     def checkpoint(epoch: int) -> dict[str, Any]:
         return {

@@ -103,7 +103,8 @@ class EndpointsConfig(BaseModel):
         ge=1 << 16,
         description=(
             "Largest frame message the SUB takes, bytes (ZMQ_MAXMSGSIZE; a larger one drops "
-            "the sender's connection, which then reconnects); 64 MiB is twice a 2048 x 2048 <f8 frame"
+            "the sender's connection, which then reconnects); 64 MiB is twice a 2048 x 2048 "
+            "<f8 frame"
         ),
     )
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -203,6 +203,7 @@ class Daemon:
         self._started_mono = clocks.mono()
         self._last_state = self.loop.state
         self._status_due_s = 0.0  # monotonic time of the next STATUS= refresh
+        self._rejected_by_reason: Counter[str] = Counter()  # since start, for status
         ep = cfg.endpoints
         self.source = FrameSource(
             context, ep.frames, ep.rcvhwm, clocks.wall, max_message_bytes=ep.max_message_bytes
@@ -581,6 +582,7 @@ class Daemon:
 
     def _reject(self, reason: str) -> None:
         self.frames_rejected += 1
+        self._rejected_by_reason[reason] += 1
         self.metrics.frames_rejected.labels(reason=reason).inc()
         self.summary.add(reason)
 
@@ -635,18 +637,22 @@ class Daemon:
         for g in upd.guards:
             if g != RANGE_CLIP:  # range_clip is counted per frame in _finish
                 m.guard_actions.labels(guard=g).inc()
-        self._after_change(self.loop.auto_hold or "update")
+        self._after_change(self.loop.auto_hold or "update", dict(upd.rejected_by))
         self._persist()
 
-    def _after_change(self, cause: str) -> None:
+    def _after_change(self, cause: str, rejected_by: dict[str, int] | None = None) -> None:
         state = self.loop.state
         if state is not self._last_state:
+            # an automatic hold's cause is low_flux or saturated; the window's
+            # rejections by reason say what actually happened (pixscale, band, ...)
+            extra = {"rejected_by": rejected_by} if rejected_by else {}
             self.log.info(
                 "state_changed",
                 previous=str(self._last_state),
                 state=str(state),
                 cause=cause,
                 offset_nm=self.loop.offset_nm,
+                **extra,
             )
             self._last_state = state
             self.metrics.loop_state.state(str(state))
@@ -687,6 +693,10 @@ class Daemon:
             "frames_received": self.frames_received,
             "frames_rejected": self.frames_rejected,
             "uptime_s": self.clocks.mono() - self._started_mono,
+            # beyond protocol.md's keys (receivers ignore unknown keys): why frames
+            # are rejected, and what holds the loop
+            "rejected_by_reason": dict(self._rejected_by_reason.most_common()),
+            "hold_cause": self.loop.auto_hold,
             "model": {
                 "id": self.model.id,
                 "band": meta.band,

@@ -71,6 +71,9 @@ class Update:
     delta_nm: float
     offset_nm: float
     guards: tuple[str, ...]
+    # (reason, count) of the window's rejected frames, most frequent first: an
+    # invalid window's guard says only low_flux or saturated, these say why
+    rejected_by: tuple[tuple[str, int], ...] = ()
 
 
 def sigma_clipped_mean(
@@ -299,4 +302,5 @@ class FocusLoop:
             delta_nm=delta,
             offset_nm=self.offset_nm,
             guards=guards,
+            rejected_by=tuple(self._reasons.most_common()),
         )

@@ -58,6 +58,10 @@ class ModelMetadata(BaseModel):
         lo, hi = self.valid_range_nm
         if not lo < hi:
             raise ValueError(f"valid_range_nm must be (lo, hi) with lo < hi, got {lo}, {hi}")
+        if not lo <= 0.0 <= hi:
+            # the range guard clips every estimate into it: without 0 the loop could
+            # never settle on a focused star
+            raise ValueError(f"valid_range_nm must contain 0, got {lo}, {hi}")
         if min(self.input_shape) < 1:
             raise ValueError(f"input_shape must be positive, got {self.input_shape}")
         if not self.outputs or self.outputs[0] != "focus_nm":

@@ -201,6 +201,63 @@ def _shape_text(shape: tuple[int, ...]) -> str:
     return " x ".join(str(int(n)) for n in shape)
 
 
+class CameraMismatchError(ValueError):
+    """Frames the model cannot take at all (one line naming the file)."""
+
+
+def daemon_verdict(
+    meta: ModelMetadata,
+    *,
+    band: str,
+    pixscale_arcsec: float,
+    shape: tuple[int, int] | None,
+    resample: bool,
+) -> str | None:
+    """The reason the daemon would reject frames of this camera; None if it takes them.
+
+    The daemon's own header check (:func:`service.frames.check_header`) with
+    its default model settings (``model.accept_bands`` the model's band,
+    ``model.pixscale_rtol``), or with ``model.resample`` and every band, so
+    that offline scores never silently cover frames the loop would not use.
+
+    Parameters
+    ----------
+    meta
+        The model's metadata.
+    band, pixscale_arcsec, shape
+        The frames' band, pixel scale (arcsec/px) and ``(ny, nx)`` (px);
+        ``shape`` None judges the band and pixel scale only.
+    resample
+        Whether the frames are rebinned to the model's sampling.
+    """
+    from service.config import ModelConfig
+    from service.frames import FrameCriteria, check_header
+    from service.protocol import BANDS, FrameHeader, FrameKind
+
+    res = None
+    if resample:
+        try:
+            res = resampling_to_model(meta, frame_band=band, frame_pixscale_arcsec=pixscale_arcsec)
+        except SamplingError:
+            return "pixscale"
+    crit = FrameCriteria(
+        window_px=meta.window_px,
+        accept_bands=frozenset(BANDS) if resample else frozenset({meta.band}),
+        pixscale_arcsec=meta.pixscale_arcsec,
+        pixscale_rtol=ModelConfig.model_fields["pixscale_rtol"].default,
+        saturation_adu=math.inf,
+        min_flux_adu=0.0,
+        resample=resample,
+    )
+    if shape is None:
+        shape = (2**31 - 1, 2**31 - 1)  # larger than any window's span: not judged
+    header = FrameHeader(
+        seq=0, t=0.0, exptime_s=1.0, shape=shape, dtype="<f4", kind=FrameKind.OBJECT,
+        band=band, pixscale_arcsec=pixscale_arcsec,
+    )  # fmt: skip
+    return check_header(header, crit, res)
+
+
 def estimate_files(
     files: Sequence[Path],
     estimator: OnnxEstimator,
@@ -208,8 +265,15 @@ def estimate_files(
     average_cubes: bool = False,
     resample: bool = False,
     progress: Callable[[int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> list[EstimateRow]:
     """Estimate every object frame (or focus-step average) of ``files``; backgrounds are skipped.
+
+    Frames the daemon would reject for their band or pixel scale
+    (:func:`daemon_verdict`) are still estimated, as the paper scores
+    another camera's ramps, but ``warn`` is told, once per camera. Frames
+    smaller than the model window raise :class:`CameraMismatchError`: the
+    window cut would pad them with zeros.
 
     Parameters
     ----------
@@ -230,6 +294,8 @@ def estimate_files(
         convert raises :class:`~service.sampling.SamplingError`).
     progress
         Called with 1 after each file is read.
+    warn
+        Called with a one-line message for each camera the daemon would reject.
 
     Returns
     -------
@@ -239,10 +305,16 @@ def estimate_files(
     masters = Masters()
     rows: list[EstimateRow] = []
     objects: list[FrameFile] = []
+    warned: set[tuple[str, float, tuple[int, int]]] = set()
+    meta = estimator.metadata
     for path in files:
         f = read_frame_file(path)
         if f.kind is FrameKind.OBJECT:
             shape = (int(f.data.shape[1]), int(f.data.shape[2]))
+            camera = (f.header.band, f.header.pixscale_arcsec, shape)
+            if camera not in warned:
+                warned.add(camera)
+                _check_camera(path, f, meta, resample, warn)
             try:
                 masters.get(path.parent, shape)  # a background of the wrong shape: found now
             except FitsLayoutError as exc:
@@ -258,6 +330,32 @@ def estimate_files(
     if average_cubes:
         rows = _estimate_steps(objects, estimator, masters, resample)
     return rows
+
+
+def _check_camera(
+    path: Path,
+    f: FrameFile,
+    meta: ModelMetadata,
+    resample: bool,
+    warn: Callable[[str], None] | None,
+) -> None:
+    """Refuse frames smaller than the window; tell ``warn`` of a camera the daemon refuses."""
+    h = f.header
+    shape = (int(f.data.shape[1]), int(f.data.shape[2]))
+    verdict = daemon_verdict(
+        meta, band=h.band, pixscale_arcsec=h.pixscale_arcsec, shape=shape, resample=resample
+    )
+    if verdict == "shape":
+        raise CameraMismatchError(
+            f"{path.name}: frames of {shape[0]} x {shape[1]} px are smaller than the model's "
+            f"window{' span' if resample else ''}, so the daemon would reject them (shape)"
+        )
+    if verdict is not None and warn is not None:
+        warn(
+            f"{path.name}: {h.band} frames at {h.pixscale_arcsec:.4g} arcsec/px, the model is "
+            f"{meta.band} at {meta.pixscale_arcsec:.4g}: the daemon would reject them "
+            f"({verdict})" + ("" if resample else "; --resample rebins them as model.resample does")
+        )
 
 
 def _estimate_steps(

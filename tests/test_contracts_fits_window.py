@@ -215,6 +215,10 @@ def test_model_metadata_round_trip_and_validation() -> None:
     bad["valid_range_nm"] = (5.0, -5.0)
     with pytest.raises(M.ModelMetadataError, match=r"valid_range_nm|lo < hi"):
         M.parse_metadata({M.METADATA_KEY: M.ModelMetadata.model_construct(**bad).model_dump_json()})
+    # the range guard clips every estimate into the range: it must hold 0
+    bad["valid_range_nm"] = (200.0, 300.0)
+    with pytest.raises(M.ModelMetadataError, match="must contain 0"):
+        M.parse_metadata({M.METADATA_KEY: M.ModelMetadata.model_construct(**bad).model_dump_json()})
     assert M.model_id("ab" * 32) == "ab" * 6
 
 

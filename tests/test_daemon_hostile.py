@@ -356,3 +356,26 @@ def test_the_systemd_status_line_follows_the_offset(rig: Rig) -> None:
     t[0] += STATUS_INTERVAL_S
     rig.d.housekeeping()
     assert shown[-1] == "state closed, offset -12.3 nm"
+
+
+def test_an_automatic_hold_says_which_rejections_caused_it(rig: Rig) -> None:
+    # frames of another pixel scale: the invalid window's guard is low_flux, but
+    # the log and status say pixscale
+    events: list[tuple[str, dict[str, Any]]] = []
+    real_info = rig.d.log.info
+
+    def info(event: str, **kw: Any) -> Any:
+        events.append((event, kw))
+        return real_info(event, **kw)
+
+    rig.d.log.info = info  # type: ignore[method-assign]
+    rig.d.process([rig.frame(star_frame(5000.0), pixscale=0.07) for _ in range(20)])
+    st = rig.d.status()
+    assert st["state"] == "hold" and st["hold_cause"] == "low_flux"
+    assert st["rejected_by_reason"] == {"pixscale": 20}
+    (changed,) = [kw for e, kw in events if e == "state_changed"]
+    assert changed["cause"] == "low_flux" and changed["rejected_by"] == {"pixscale": 20}
+    from service.commands.control import format_status
+
+    text = format_status({"ok": True, **st})
+    assert "hold (automatic: low_flux)" in text and "(pixscale 20)" in text

@@ -334,7 +334,7 @@ def test_operator_hold_stays(live: tuple[Bench, DaemonProcess]) -> None:
 def test_status_reply_keys(live: tuple[Bench, DaemonProcess], tiny_model: TinyModel) -> None:
     bench, _ = live
     st = bench.cmd("status")
-    assert set(st) == {
+    spec = {
         "ok",
         "state",
         "offset_nm",
@@ -345,6 +345,10 @@ def test_status_reply_keys(live: tuple[Bench, DaemonProcess], tiny_model: TinyMo
         "uptime_s",
         "model",
     }
+    # every key protocol.md names, plus two that say why (receivers ignore unknown keys)
+    assert set(st) == spec | {"rejected_by_reason", "hold_cause"}
+    assert sum(st["rejected_by_reason"].values()) == st["frames_rejected"]
+    assert st["hold_cause"] in (None, "low_flux", "saturated", "stale")
     assert set(st["model"]) == {"id", "band", "pixscale", "input_shape", "valid_range_nm"}
     assert st["model"]["id"] == tiny_model_id(tiny_model)
     assert st["model"]["band"] == "K" and st["model"]["input_shape"] == [W, W]

@@ -283,3 +283,42 @@ def test_a_nan_focus_is_unknown_and_a_background_of_another_shape_is_an_error(
     )
     with pytest.raises(FitsLayoutError, match=r"n\.fits: frames of .* px, but the backgrounds"):
         estimate_files([path], est)
+
+
+def test_a_camera_the_daemon_refuses_is_estimated_with_a_warning(
+    tiny_model: TinyModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import onnxruntime as ort
+
+    from service.offline import CameraMismatchError, daemon_verdict
+
+    meta = tiny_model.meta  # K, 0.05 arcsec/px, 16 px window
+    frames = np.stack([star_frame(4000.0, shape=(24, 24)) for _ in range(3)])
+    for name, band, pix in (("h.fits", "H", 0.05), ("coarse.fits", "K", 0.07)):
+        hdr = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band=band, pixscale_arcsec=pix)
+        write_frame_file(tmp_path / name, frames, hdr)
+    session = ort.InferenceSession(str(tiny_model.path), providers=["CPUExecutionProvider"])
+    said: list[str] = []
+    rows = estimate_files(
+        [tmp_path / "h.fits", tmp_path / "coarse.fits"],
+        OnnxEstimator(session, meta),
+        warn=said.append,
+    )
+    assert len(rows) == 6  # still estimated, as the paper scores another camera
+    assert len(said) == 2  # once per camera, not per frame
+    assert "(band)" in said[0] and "(pixscale)" in said[1] and "--resample" in said[0]
+    # the daemon's verdict itself: its band and its 10 % pixel-scale tolerance
+    same = dict(band="K", shape=(24, 24), resample=False)
+    assert daemon_verdict(meta, pixscale_arcsec=0.054, **same) is None  # type: ignore[arg-type]
+    assert daemon_verdict(meta, pixscale_arcsec=0.056, **same) == "pixscale"  # type: ignore[arg-type]
+    # frames smaller than the window: refused, one line, no CSV
+    small = tmp_path / "small"
+    small.mkdir()
+    write_frame_file(small / "s.fits", frames[:, :12, :12], FileHeader(
+        imagetyp="OBJECT", exptime_s=0.01, band="K", pixscale_arcsec=0.05))  # fmt: skip
+    with pytest.raises(CameraMismatchError, match="12 x 12 px are smaller"):
+        estimate_files([small / "s.fits"], OnnxEstimator(session, meta))
+    out = tmp_path / "s.csv"
+    assert _cli(str(small), "--model", str(tiny_model.path), "--out", str(out)) == 2
+    assert "smaller than the model's window" in capsys.readouterr().err
+    assert not out.exists()

@@ -158,7 +158,8 @@ def test_train_refuses_an_unreadable_last_checkpoint_on_resume(
 # --------------------------------------------------------------------- export
 
 
-@pytest.mark.parametrize("kind", ["proc", "directory", "no parent", "parent is a file", "suffix"])
+# a missing parent is no longer refused: export makes it (test_model_end_to_end)
+@pytest.mark.parametrize("kind", ["proc", "directory", "parent is a file", "suffix"])
 def test_export_refuses_an_unwritable_out_before_work(
     kind: str,
     run_dir: Path,
@@ -172,7 +173,6 @@ def test_export_refuses_an_unwritable_out_before_work(
     out = {
         "proc": Path("/proc/x.onnx"),
         "directory": tmp_path / "dir.onnx",
-        "no parent": tmp_path / "missing" / "m.onnx",
         "parent is a file": tmp_path / "file" / "m.onnx",
         "suffix": tmp_path / "m.txt",
     }[kind]
@@ -205,7 +205,9 @@ def test_export_untrained_names_the_bad_flag(
     refused(argv, flag, tmp_path, capsys)
 
 
-@pytest.mark.parametrize("lo_hi", [("0", "inf"), ("nan", "1"), ("-1000", "1e400"), ("5", "-5")])
+@pytest.mark.parametrize(
+    "lo_hi", [("0", "inf"), ("nan", "1"), ("-1000", "1e400"), ("5", "-5"), ("200", "300")]
+)
 def test_export_refuses_a_non_finite_or_empty_valid_range(
     lo_hi: tuple[str, str],
     run_dir: Path,

@@ -159,7 +159,7 @@ def test_cli_prints_writes_json_and_figure(
     argv = ["compare", str(tmp_path / "base"), str(tmp_path / "cand"), "--out", str(out)]
     assert main([*argv, "--resamples", "300"]) == 0
     printed = capsys.readouterr().out
-    assert "candidate - baseline RMSE" in printed and "600 exposures" in printed
+    assert "candidate - baseline RMSE" in printed and "600 estimates" in printed
     report = json.loads((out / "compare.json").read_text())
     assert report["rmse_difference_nm"] == pytest.approx(-0.2 * report["baseline"]["rmse_nm"])
     assert report["ci_nm"][1] < 0.0 and report["n_resamples"] == 300

@@ -252,3 +252,12 @@ def test_load_dataset_resampled_to_a_model(tmp_path: Path) -> None:
     far = meta.model_copy(update={"pixscale_arcsec": 0.5})
     with pytest.raises(DataError, match="zoom of"):
         load_dataset(d, resample_to=far)
+
+
+def test_frames_smaller_than_the_window_are_refused(tmp_path: Path) -> None:
+    # the window cut would pad them with zeros, and the daemon rejects such frames
+    d = write_dataset(tmp_path / "small", SyntheticConfig(frame_px=20), n_batches=2, per_batch=2,
+                      seed=1)  # fmt: skip
+    with pytest.raises(DataError, match=r"20 x 20 px are smaller than the model's 24 px window"):
+        load_dataset(d, window_px=24)
+    assert load_dataset(d, window_px=20).windows.shape[-1] == 20

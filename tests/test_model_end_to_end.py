@@ -70,6 +70,11 @@ def test_resume_continues_after_last_epoch(
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "resuming" in out and "epoch 3/3" in out and "epoch 1/3" not in out
+    assert "nothing to do" not in out
+    # again: every epoch is done, and it says so
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "nothing to do: 3 of 3 epochs are done" in out and "epoch 3/3" not in out
 
 
 def test_evaluate_scores_only_unseen_batches(run: dict[str, Path]) -> None:
@@ -146,7 +151,10 @@ def test_compare_pairs_evaluate_reports_of_the_same_exposures(
     assert main(["compare", str(one), str(two), "--resamples", "200", "--out", str(out)]) == 0
     report = json.loads((out / "compare.json").read_text())
     assert report["rmse_difference_nm"] == 0.0 and report["ci_nm"] == [0.0, 0.0]
-    capsys.readouterr()
+    # both reports name the file they scored, and compare shows it
+    scored = json.loads((one / "report.json").read_text())
+    assert scored["model_path"] == str(run["model"].resolve()) and len(scored["model_id"]) == 12
+    assert f"({scored['model_id']}) on {run['data']}" in capsys.readouterr().out
     # a ramp's report holds other exposures: refused, one line
     ramp = run["root"] / "cmp_ramp"
     assert main(["evaluate", "--model", str(run["model"]), "--data", str(run["ramp"]),
@@ -311,3 +319,23 @@ def test_export_of_a_constant_focus_test_split_is_readable(
     meta = read_metadata(ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]))
     assert "test_r2" not in meta.metrics and "test_slope" not in meta.metrics
     assert np.isfinite(meta.metrics["test_rmse_nm"])
+
+
+def test_evaluate_warns_of_a_camera_the_daemon_would_reject(
+    run: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    other = write_dataset(run["root"] / "finer", SyntheticConfig(frame_px=56, bin_factor=2),
+                          n_batches=1, per_batch=4, seed=2)  # fmt: skip
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(other)]
+    assert main([*args, "--out", str(run["root"] / "finer_report")]) == 0
+    err = capsys.readouterr().err
+    assert "the daemon would reject these frames (pixscale)" in err and "--resample" in err
+    assert main([*args, "--resample", "--out", str(run["root"] / "finer_resampled")]) == 0
+    assert "would reject" not in capsys.readouterr().err
+
+
+def test_export_makes_its_output_directory(run: dict[str, Path]) -> None:
+    out = run["root"] / "new" / "models" / "m.onnx"
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(out)]) == 0
+    assert out.is_file()

@@ -57,13 +57,20 @@ def check_valid_range(flag: str, value: tuple[float, float] | list[float] | None
         raise UserError(f"{flag}: LO and HI must be finite numbers, got {lo} {hi}")
     if not lo < hi:
         raise UserError(f"{flag}: LO {lo} must be < HI {hi}")
+    if not lo <= 0.0 <= hi:
+        # the daemon clips every estimate into the range: it must hold a focused star
+        raise UserError(f"{flag}: {lo} .. {hi} must contain 0 (the range guard clips into it)")
 
 
-def check_out_file(path: Path, flag: str = "--out") -> None:
-    """``path`` can be written: not a directory, in an existing writable directory."""
+def check_out_file(path: Path, flag: str = "--out", *, create_parents: bool = False) -> None:
+    """``path`` can be written: not a directory, in a writable directory.
+
+    With ``create_parents`` the directory may be missing (the writer makes
+    it); otherwise it must exist.
+    """
     from service.paths import output_file_problem
 
-    problem = output_file_problem(path)
+    problem = output_file_problem(path, create_parents=create_parents)
     if problem is not None:
         raise UserError(f"{flag} {path}: {problem}")
 

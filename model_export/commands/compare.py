@@ -76,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
         confidence=args.confidence,
     )
     names = (_name(args.baseline), _name(args.candidate))
-    print(f"{cmp.baseline.n} exposures, the same for both")
+    for role, p in (("baseline", a.source), ("candidate", b.source)):
+        print(f"{role:9s} {_model_of(p)}")
+    print(f"{cmp.baseline.n} estimates of the same exposures or ramp steps")
     print(f"{'':34s}{'baseline':>12s}{'candidate':>12s}")
     rows = (
         ("RMSE [nm]", cmp.baseline.rmse_nm, cmp.candidate.rmse_nm, "{:12.1f}"),
@@ -90,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
          100 * cmp.candidate_sign_errors, "{:12.2f}"),
     )  # fmt: skip
     for label, va, vb, fmt in rows:
-        print(f"{label:34s}{fmt.format(va)}{fmt.format(vb)}")
+        cells = ["n/a".rjust(12) if math.isnan(v) else fmt.format(v) for v in (va, vb)]
+        print(f"{label:34s}{cells[0]}{cells[1]}")
     pct = 100 * cmp.confidence
     print(
         f"candidate - baseline RMSE: {cmp.rmse_difference_nm:+.1f} nm "
@@ -131,6 +134,19 @@ def run(args: argparse.Namespace) -> int:
     path = write_json_report(args.out / "compare.json", report)
     print(f"report: {path}")
     return 0
+
+
+def _model_of(predictions: Path) -> str:
+    """The model and data an evaluate report names, read from its ``report.json``."""
+    import json
+
+    try:
+        report = json.loads((predictions.parent / "report.json").read_text())
+    except (OSError, ValueError):
+        return f"{predictions} (no report.json beside it)"
+    model = report.get("model", "?")
+    ident = report.get("model_id")
+    return f"{model}{f' ({ident})' if ident else ''} on {report.get('data', '?')}"
 
 
 def _name(path: Path) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -50,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     from model_export.evaluate import evaluate, write_report
     from service.clitools import UserError
     from service.fitsfiles import FitsLayoutError
-    from service.model_meta import ModelMetadataError
+    from service.model_meta import ModelMetadataError, model_id, sha256_file
+    from service.offline import daemon_verdict
 
     if not args.model.is_file():
         raise UserError(f"--model: {args.model} is not a file")
@@ -80,16 +82,32 @@ def run(args: argparse.Namespace) -> int:
             f"resampled: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px to the model's "
             f"{meta.band} {meta.pixscale_arcsec:.4f} arcsec/px, focus x {ds.focus_scale:.4f}"
         )
-    elif ds.band != meta.band or abs(ds.pixscale_arcsec - meta.pixscale_arcsec) > 1e-3:
-        print(
-            f"note: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px, model {meta.band} "
-            f"{meta.pixscale_arcsec:.4f} arcsec/px"
+    else:
+        # scored as they are (the paper's way with another camera), but said plainly
+        verdict = daemon_verdict(
+            meta, band=ds.band, pixscale_arcsec=ds.pixscale_arcsec, shape=None, resample=False
         )
+        if verdict is not None:
+            print(
+                f"model-export: warning: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px, "
+                f"model {meta.band} {meta.pixscale_arcsec:.4f} arcsec/px: the daemon would "
+                f"reject these frames ({verdict}) unless model.resample; --resample scores "
+                "them as it would use them",
+                file=sys.stderr,
+            )
     label = args.label or args.data.resolve().name
-    path = write_report(args.out, ev, meta, ds, label=label, extra={"data": str(args.data)})
+    extra = {
+        "data": str(args.data),
+        # which file was scored: two retrained models often share a name
+        "model_path": str(args.model.resolve()),
+        "model_id": model_id(sha256_file(args.model)),
+    }
+    path = write_report(args.out, ev, meta, ds, label=label, extra=extra)
     s = ev.scores
     print(
-        f"{label}: n={s.n} (excluded {ev.n_excluded} training/validation exposures)  "
+        f"{label}: n={s.n}"
+        + (f" (excluded {ev.n_excluded} training/validation exposures)" if ev.n_excluded else "")
+        + "  "
         f"R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}  "
         f"| mean-removed R2 {s.r2_mean_removed:.4f} RMSE {s.rmse_mean_removed_nm:.1f} nm "
         f"| median |error| {s.median_abs_error_nm:.1f} nm, "

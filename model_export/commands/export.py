@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -76,7 +77,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
     if args.out.suffix != ".onnx":
         raise UserError(f"--out {args.out} must end in .onnx")
-    check_out_file(args.out)
+    check_out_file(args.out, create_parents=True)
     check_valid_range("--valid-range", args.valid_range)
     if args.untrained:
         if args.valid_range is None:
@@ -229,10 +230,17 @@ def _write_checked(
         write_onnx(model, tmp, meta)
         rel.append(check_export(model, tmp, windows, reference=reference))
 
+    missing = [p for p in (out.parent, *out.parent.parents) if not p.exists()]
+    out.parent.mkdir(parents=True, exist_ok=True)  # as generate, train and evaluate do
     try:
         write_atomic(out, write)
-    except ExportCheckError as exc:
-        raise UserError(str(exc)) from None
+    except BaseException as exc:
+        for p in missing:  # a failed export leaves no directory behind either
+            with contextlib.suppress(OSError):
+                p.rmdir()
+        if isinstance(exc, ExportCheckError):
+            raise UserError(str(exc)) from None
+        raise
     return rel[0]
 
 

@@ -130,6 +130,14 @@ def _num(reply: dict[str, Any], key: str, fmt: str, unit: str = "") -> str:
     return "?" if value is None else str(value)
 
 
+def _reasons(reply: dict[str, Any]) -> str:
+    """``  (pixscale 49, low_flux 2)``: the rejections by reason, if the daemon gave them."""
+    by = reply.get("rejected_by_reason")
+    if not isinstance(by, dict) or not by:
+        return ""
+    return "  (" + ", ".join(f"{k} {v}" for k, v in by.items()) + ")"
+
+
 def format_status(reply: dict[str, Any]) -> str:
     """Readable multi-line rendering of a ``status`` reply."""
     model = reply.get("model") if isinstance(reply.get("model"), dict) else {}
@@ -141,13 +149,15 @@ def format_status(reply: dict[str, Any]) -> str:
     shape = model.get("input_shape")
     shape_s = "x".join(str(s) for s in shape) if isinstance(shape, list | tuple) else "?"
     uptime = reply.get("uptime_s")
+    hold = reply.get("hold_cause")
     lines = [
-        f"state              {reply.get('state', '?')}",
+        f"state              {reply.get('state', '?')}"
+        + (f" (automatic: {hold})" if isinstance(hold, str) else ""),
         f"offset             {_num(reply, 'offset_nm', '+.1f', ' nm RMS')}",
         f"gain               {_num(reply, 'gain', 'g')}",
         f"frames per update  {_num(reply, 'frames_per_update', 'd')}",
         f"frames received    {_num(reply, 'frames_received', 'd')}",
-        f"frames rejected    {_num(reply, 'frames_rejected', 'd')}",
+        f"frames rejected    {_num(reply, 'frames_rejected', 'd')}{_reasons(reply)}",
         "uptime             "
         + (_fmt_duration(float(uptime)) if isinstance(uptime, int | float) else "?"),
         f"model              {model.get('id', '?')}  band {model.get('band', '?')}  "

@@ -51,7 +51,14 @@ def _run(args: argparse.Namespace) -> int:
     from service.clitools import UserError
     from service.fitsfiles import FitsLayoutError, unfinished_manifest
     from service.model_meta import default_model_path
-    from service.offline import OnnxEstimator, estimate_files, expand_paths, score_rows, write_csv
+    from service.offline import (
+        CameraMismatchError,
+        OnnxEstimator,
+        estimate_files,
+        expand_paths,
+        score_rows,
+        write_csv,
+    )
     from service.paths import output_file_problem
     from service.sampling import SamplingError
 
@@ -86,8 +93,9 @@ def _run(args: argparse.Namespace) -> int:
                 average_cubes=args.average_cubes,
                 resample=args.resample,
                 progress=bar.update,
+                warn=lambda msg: bar.write(f"focusloop: warning: {msg}", file=sys.stderr),
             )
-        except (FitsLayoutError, SamplingError) as exc:
+        except (FitsLayoutError, SamplingError, CameraMismatchError) as exc:
             raise UserError(f"PATH: {exc}") from None
     if not rows:
         raise UserError("PATH: no object frames found")
