@@ -71,6 +71,12 @@ def run_stage(
     check_flips_allowed(data_dir, augment_config)
     log(f"[{scenario}] loading {data_dir}")
     ds = load_dataset(data_dir, window_px=window_px)
+    if ds.scenario and ds.scenario != scenario:
+        # the label names the model (focus-<scenario>-resnet18) and its recipe
+        log(
+            f"[{scenario}] warning: the data's SCENARIO header says {ds.scenario}; the model "
+            f"is labelled {scenario} (--scenario), and named for it unless export --name"
+        )
     split = split_batches(ds.batch, split_config)
     train_ds = ds.subset(in_batches(ds, split.train))
     val_ds = ds.subset(in_batches(ds, split.val))

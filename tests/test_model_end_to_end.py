@@ -339,3 +339,19 @@ def test_export_makes_its_output_directory(run: dict[str, Path]) -> None:
     args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
     assert main([*args, "--valid-range", "-1000", "1000", "--out", str(out)]) == 0
     assert out.is_file()
+
+
+def test_train_says_when_the_scenario_label_is_not_the_datas(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from astropy.io import fits
+
+    data = write_dataset(tmp_path / "d", SyntheticConfig(frame_px=36), n_batches=5, per_batch=4,
+                         seed=4)  # fmt: skip
+    for f in sorted(data.glob("*.fits")):
+        fits.setval(f, "SCENARIO", value="S4")
+    args = ["train", "--data", str(data), "--epochs", "1", "--batch-size", "8", "--width", "8"]
+    assert main([*args, "--threads", "1", "--scenario", "S8", "--out", str(tmp_path / "r8")]) == 0
+    assert "the data's SCENARIO header says S4" in capsys.readouterr().out
+    assert main([*args, "--threads", "1", "--scenario", "S4", "--out", str(tmp_path / "r4")]) == 0
+    assert "SCENARIO header" not in capsys.readouterr().out
