@@ -32,9 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--epochs", type=int, default=40, help="epochs per stage (default 40)")
     p.add_argument("--seed", type=int, default=0, help="torch/numpy seed (default 0)")
-    p.add_argument("--split-seed", type=int, default=0, help="seed of the batch split")
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=3e-3, help="peak AdamW learning rate")
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the batch split (default 0)")
+    p.add_argument("--batch-size", type=int, default=128, help="windows per step (default 128)")
+    p.add_argument("--lr", type=float, default=3e-3, help="peak AdamW learning rate (default 3e-3)")
     p.add_argument(
         "--loss", choices=("huber", "mse", "cross-entropy"),
         help="huber (the regression head's default) or mse; cross-entropy, the bins head's "
@@ -53,10 +53,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="centres of the first and last bin, nm RMS (default -1600 1600)",
     )  # fmt: skip
     p.add_argument("--patience", type=int, default=0, help="early-stopping patience (0: off)")
-    p.add_argument("--width", type=int, default=16, help="channels of the first stage")
-    p.add_argument("--dropout", type=float, default=0.05)
+    p.add_argument(
+        "--width", type=int, default=16, help="channels of the first stage (default 16)"
+    )
+    p.add_argument(
+        "--dropout", type=float, default=0.05, help="dropout before the head (default 0.05)"
+    )
     p.add_argument("--outputs", type=int, choices=(1, 2), default=1, help="2 adds astigmatism")
-    p.add_argument("--window", type=int, help="window side, px (default from the pixel scale)")
+    p.add_argument(
+        "--window", type=int,
+        help=(
+            "window side, px (default 48 for pixels under 0.03 arcsec, else 32; at most "
+            "the frames' side, which the daemon requires)"
+        ),
+    )  # fmt: skip
     p.add_argument(
         "--shift-px", type=float, default=0.0,
         help="max random sub-pixel shift, px (bilinear; 0 = off, the default: interpolation "
