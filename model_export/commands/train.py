@@ -53,9 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="centres of the first and last bin, nm RMS (default -1600 1600)",
     )  # fmt: skip
     p.add_argument("--patience", type=int, default=0, help="early-stopping patience (0: off)")
-    p.add_argument(
-        "--width", type=int, default=16, help="channels of the first stage (default 16)"
-    )
+    p.add_argument("--width", type=int, default=16, help="channels of the first stage (default 16)")
     p.add_argument(
         "--dropout", type=float, default=0.05, help="dropout before the head (default 0.05)"
     )
