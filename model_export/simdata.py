@@ -2,7 +2,9 @@
 
 - The validity ramp: a focus ramp well beyond the sodium range (default
   -1500..+1500 nm in 50 nm steps, 10 shots a step) seen by a scenario's own
-  camera, on which export measures the model's valid (monotonic) range.
+  camera, on which export measures the model's valid (monotonic) range. The
+  scenario may carry ``sim-bench generate``'s overrides (magnitude, sampling,
+  diversity), so that a retrained bench gets a ramp of its own camera.
 - The K-band training set: scenario S4 with TRICK in K at its real 50 mas
   pixels (the on-bench ramps T1/T2 are in K), derived with
   ``model_validate`` of an updated S4 configuration.
@@ -15,9 +17,13 @@ layout, resumably. Run as ``python -m model_export.simdata``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.clitools import run_cli
+
+if TYPE_CHECKING:
+    from sim_bench.ramp import RampConfig
+    from sim_bench.scenarios import ScenarioConfig
 
 COMMANDS = ("model_export.commands.valid_ramp", "model_export.commands.kdata")
 
@@ -29,34 +35,54 @@ K_BACKGROUND_E_PER_PX = 5.0
 
 
 def validity_ramp_config(
-    scenario_name: str,
+    scenario: str | ScenarioConfig,
     *,
     start_nm: float = -1500.0,
     stop_nm: float = 1500.0,
     step_nm: float = 50.0,
     shots: int = 10,
-) -> Any:
-    """A ``sim_bench.ramp.RampConfig`` with ``scenario_name``'s camera and no bench NCPA/offset.
+) -> RampConfig:
+    """A ``sim_bench.ramp.RampConfig`` with ``scenario``'s camera and no bench NCPA/offset.
 
-    ``scenario_name`` is one of the paper's S1..S8 or ``K4`` (:func:`k_band_scenario`).
+    Parameters
+    ----------
+    scenario
+        One of the paper's S1..S8 or ``K4`` (:func:`k_band_scenario`) by
+        name, or a scenario with ``sim-bench generate``'s overrides applied
+        (``sim_bench.arguments.scenario_from_args``): the ramp takes its
+        camera (band, star, pixels) and its ``diversity_range_nm``, which
+        each ramp step then draws from.
+    start_nm, stop_nm, step_nm
+        The commanded focus ramp, nm RMS (Noll Z4), both ends included.
+    shots
+        Exposures per focus step.
+
+    Raises
+    ------
+    ValueError
+        An unknown scenario name, or a ramp its configuration refuses.
     """
     from sim_bench.ramp import RampConfig
-    from sim_bench.scenarios import scenario
+    from sim_bench.scenarios import scenario as paper_scenario
 
-    cam = k_band_scenario().camera if scenario_name == "K4" else scenario(scenario_name).camera
+    if isinstance(scenario, str):
+        scenario = k_band_scenario() if scenario == "K4" else paper_scenario(scenario)
     return RampConfig(
-        name=f"{scenario_name}-validity",
-        camera=cam,
+        name=f"{scenario.name}-validity",
+        camera=scenario.camera,
         start_nm=start_nm,
         stop_nm=stop_nm,
         step_nm=step_nm,
         shots_per_step=shots,
         ncpa_nm=(),
         focus_offset_nm=0.0,
+        diversity_range_nm=scenario.diversity_range_nm,
     )
 
 
-def k_band_scenario(*, magnitude: float = K_MAGNITUDE, n_exposures: int | None = None) -> Any:
+def k_band_scenario(
+    *, magnitude: float = K_MAGNITUDE, n_exposures: int | None = None
+) -> ScenarioConfig:
     """S4 with TRICK in K at 50 mas (a ``sim_bench.scenarios.ScenarioConfig`` named 'K4')."""
     from sim_bench.scenarios import CameraConfig, ScenarioConfig, scenario
 

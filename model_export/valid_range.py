@@ -35,7 +35,9 @@ def ramp_valid_range(
     model
         The trained network.
     ramp_dir
-        A ramp of the model's own camera (``model-export valid-ramp``).
+        A ramp of the model's own camera (``model-export valid-ramp`` with
+        the ``--scenario`` and the overrides, such as ``--sampling``, that
+        its training data was generated with).
     window_px, band, pixscale_arcsec
         The model's window and camera (its checkpoint's ``info``).
 
@@ -49,7 +51,8 @@ def ramp_valid_range(
     if ramp.band != band or not np.isclose(ramp.pixscale_arcsec, pixscale_arcsec, rtol=1e-3):
         raise DataError(
             f"{ramp_dir}: a ramp in {ramp.band} at {ramp.pixscale_arcsec:.4f} arcsec/px, but the "
-            f"model is for {band} at {pixscale_arcsec:.4f} arcsec/px (use a ramp of its camera)"
+            f"model is for {band} at {pixscale_arcsec:.4f} arcsec/px (use a ramp of its camera: "
+            "model-export valid-ramp with the --scenario and overrides of its data)"
         )
     steps, means = step_means(ramp.focus_nm, predict(model, ramp.windows)[:, 0])
     return monotonic_range(steps, means)

@@ -6,6 +6,7 @@ message names the command-line flag, not the pydantic field.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
@@ -88,13 +89,34 @@ def resolve_scenario(
     sampling: float | None = None,
     sodium_range_km: tuple[float, float] | None = None,
     diversity_range_nm: tuple[float, float] | None = None,
+    extra: Mapping[str, ScenarioConfig] | None = None,
 ) -> ScenarioConfig:
-    """The scenario ``name`` with the command line's overrides (DatasetError names the flag)."""
+    """The scenario ``name`` with the command line's overrides (DatasetError names the flag).
+
+    Parameters
+    ----------
+    name
+        The paper's S1..S8, or a key of ``extra``.
+    magnitude
+        The star's magnitude in the camera's band.
+    sampling
+        Pixel as a fraction of Nyquist (the pixel scale follows).
+    sodium_range_km
+        Sodium altitudes drawn per exposure, km (70 <= LO < HI <= 110).
+    diversity_range_nm
+        Diversity drawn per batch, nm RMS (0 < LO <= HI <= 1000; LO == HI
+        is a fixed diversity).
+    extra
+        Scenarios a command knows besides the paper's (``valid-ramp``'s K4),
+        listed with them when ``name`` is unknown.
+    """
     from sim_bench.scenarios import SCENARIOS, scenario
 
-    if name not in SCENARIOS:
-        raise DatasetError(f"--scenario {name!r} is unknown; known: {', '.join(SCENARIOS)}")
-    config = scenario(name)
+    others = dict(extra or {})
+    if name not in SCENARIOS and name not in others:
+        known = ", ".join([*SCENARIOS, *others])
+        raise DatasetError(f"--scenario {name!r} is unknown; known: {known}")
+    config = others[name] if name in others else scenario(name)
     camera = resolve_camera(config.camera, magnitude=magnitude, sampling=sampling)
     update: dict[str, Any] = {"camera": camera.model_dump()}
     if sodium_range_km is not None:
@@ -107,10 +129,11 @@ def resolve_scenario(
         update["sodium_range_m"] = (lo_km * 1e3, hi_km * 1e3)  # km -> m at the boundary
     if diversity_range_nm is not None:
         lo_nm, hi_nm = diversity_range_nm
-        # beyond 1000 nm RMS the diversity would swamp the focus it is there to sign
-        if not (np.isfinite([lo_nm, hi_nm]).all() and 0.0 < lo_nm < hi_nm <= 1000.0):
+        # beyond 1000 nm RMS the diversity would swamp the focus it is there to sign;
+        # LO == HI is a fixed diversity (another bench's own astigmatism)
+        if not (np.isfinite([lo_nm, hi_nm]).all() and 0.0 < lo_nm <= hi_nm <= 1000.0):
             raise DatasetError(
-                f"--diversity-range-nm must be LO HI with 0 < LO < HI <= 1000, got {lo_nm} {hi_nm}"
+                f"--diversity-range-nm must be LO HI with 0 < LO <= HI <= 1000, got {lo_nm} {hi_nm}"
             )
         update["diversity_range_nm"] = (float(lo_nm), float(hi_nm))
     flags = {"sodium_range_m": "--sodium-range-km", "diversity_range_nm": "--diversity-range-nm"}
@@ -147,11 +170,16 @@ def resolve_ramp(
         raise DatasetError(validation_message(exc, {"step_nm": "--step-nm"})) from None
 
 
-def add_scenario_overrides(p: argparse.ArgumentParser) -> None:
-    """The flags that change a scenario: ``generate`` and ``bound`` take the same ones.
+def add_scenario_overrides(p: argparse.ArgumentParser, *, sodium: bool = True) -> None:
+    """The flags that change a scenario, one definition for every command that takes them.
 
-    So that ``bound`` can observe the very exposures of any data set
-    ``generate`` writes (:func:`scenario_from_args` reads them back).
+    ``generate`` and ``bound`` take them all, so that ``bound`` can observe
+    the very exposures of any data set ``generate`` writes
+    (:func:`scenario_from_args` reads them back). ``valid-ramp`` and
+    ``serve`` take them too, less ``--sodium-range-km`` (``sodium=False``:
+    a ramp commands its focus, a live bench drifts it), so that a bench
+    retrained with other overrides gets a validity ramp and a live camera of
+    its own.
     """
     p.add_argument(
         "--magnitude", type=float, default=None, help="override the star's magnitude in its band"
@@ -165,17 +193,18 @@ def add_scenario_overrides(p: argparse.ArgumentParser) -> None:
             "(a fraction is exact; 0.333 is a slightly coarser camera)"
         ),
     )
-    p.add_argument(
-        "--sodium-range-km",
-        type=float,
-        nargs=2,
-        metavar=("LO", "HI"),
-        default=None,
-        help=(
-            "sodium altitudes drawn per exposure, km (default 88 92); 87.28 92.90 gives "
-            "focus labels over -1500..+1500 nm, beyond the sodium range"
-        ),
-    )
+    if sodium:
+        p.add_argument(
+            "--sodium-range-km",
+            type=float,
+            nargs=2,
+            metavar=("LO", "HI"),
+            default=None,
+            help=(
+                "sodium altitudes drawn per exposure, km (default 88 92); 87.28 92.90 gives "
+                "focus labels over -1500..+1500 nm, beyond the sodium range"
+            ),
+        )
     p.add_argument(
         "--diversity-range-nm",
         type=float,
@@ -183,18 +212,27 @@ def add_scenario_overrides(p: argparse.ArgumentParser) -> None:
         metavar=("LO", "HI"),
         default=None,
         help=(
-            "draw each batch's diversity uniformly from LO..HI nm RMS instead of the "
-            "camera's 200 nm (the batch's value is in the DIVERSNM column)"
+            "draw the diversity uniformly from LO..HI nm RMS instead of the camera's 200 nm, "
+            "once per data set batch, ramp step or live bench (the files' DIVERSNM column "
+            "records it); LO == HI is a fixed diversity"
         ),
     )
 
 
-def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
-    """``args.scenario`` with the flags of :func:`add_scenario_overrides` (DatasetError)."""
+def scenario_from_args(
+    args: argparse.Namespace, *, extra: Mapping[str, ScenarioConfig] | None = None
+) -> ScenarioConfig:
+    """``args.scenario`` with the flags of :func:`add_scenario_overrides` (DatasetError).
+
+    ``extra``: scenarios the command knows besides S1..S8 (:func:`resolve_scenario`).
+    A parser without ``--sodium-range-km`` (``sodium=False``) keeps the scenario's.
+    """
+    sodium_range_km = getattr(args, "sodium_range_km", None)
     return resolve_scenario(
         args.scenario,
         magnitude=args.magnitude,
         sampling=None if args.sampling is None else sampling_factor(args.sampling),
-        sodium_range_km=tuple(args.sodium_range_km) if args.sodium_range_km else None,
+        sodium_range_km=tuple(sodium_range_km) if sodium_range_km else None,
         diversity_range_nm=tuple(args.diversity_range_nm) if args.diversity_range_nm else None,
+        extra=extra,
     )

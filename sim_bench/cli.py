@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from service.clitools import run_cli
+from sim_bench.interrupts import sigterm_as_interrupt
 
 COMMANDS = (
     "sim_bench.commands.generate",
@@ -17,8 +18,9 @@ COMMANDS = (
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``sim-bench``."""
-    return run_cli("sim-bench", __doc__ or "", COMMANDS, argv)
+    """Entry point of ``sim-bench``; SIGTERM stops a run as Ctrl-C does (no orphaned workers)."""
+    with sigterm_as_interrupt():
+        return run_cli("sim-bench", __doc__ or "", COMMANDS, argv)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,9 @@ from service.clitools import validation_message
 from service.config import render_toml
 from service.figures import save_figure_atomic
 from service.loopback import free_endpoint
+from sim_bench.arguments import add_scenario_overrides, scenario_from_args
 from sim_bench.live import TruthRows, read_truth_log
+from sim_bench.planning import DatasetError
 
 T = TypeVar("T")
 
@@ -59,6 +61,11 @@ class DemoConfig(BaseModel):
     out_dir: Path = Field(default=Path("runs/demo"), description="Run directory")
     figure: Path | None = Field(default=None, description="Figure path (default out_dir/...)")
     scenario: str = Field(default="S4", description="Bench scenario")
+    magnitude: float | None = Field(default=None, description="Star magnitude override")
+    sampling: str | None = Field(default=None, description="Sampling override, e.g. '1/2'")
+    diversity_range_nm: tuple[float, float] | None = Field(
+        default=None, description="Diversity drawn once from LO..HI, nm RMS (override)"
+    )
     model: Path | None = Field(default=None, description="ONNX model (default: the shipped one)")
     rate_hz: float = Field(default=5.0, gt=0.0, le=1000.0, description="Bench frame rate")
     frames_per_update: int = Field(default=10, ge=1, description="Daemon frames per update")
@@ -260,7 +267,20 @@ def bench_argv(cfg: DemoConfig, endpoints: Endpoints, truth_log: Path) -> list[s
         "--time-compression", str(cfg.time_compression),
         "--truth-log", str(truth_log),
         "--seed", str(cfg.seed),
+        *bench_overrides(cfg),
     ]  # fmt: skip
+
+
+def bench_overrides(cfg: DemoConfig) -> list[str]:
+    """The camera overrides of ``cfg`` as ``sim-bench serve`` flags (none: the scenario's)."""
+    out: list[str] = []
+    if cfg.magnitude is not None:
+        out += ["--magnitude", repr(cfg.magnitude)]
+    if cfg.sampling is not None:
+        out += ["--sampling", cfg.sampling]
+    if cfg.diversity_range_nm is not None:
+        out += ["--diversity-range-nm", *(repr(v) for v in cfg.diversity_range_nm)]
+    return out
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -416,7 +436,8 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
                 alive=bench.alive,
             )
             t_start = time.time()
-            _say(f"bench publishing {cfg.scenario} frames at {cfg.rate_hz:g} Hz")
+            camera = " ".join([cfg.scenario, *bench_overrides(cfg)])
+            _say(f"bench publishing {camera} frames at {cfg.rate_hz:g} Hz")
             if watch:
                 kids.start(
                     "watch",
@@ -503,7 +524,8 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
         rows,
         t_close=t_close,
         path=fig,
-        title=f"focusloop demo: {cfg.scenario} bench, {model_name}, "
+        title=f"focusloop demo: {' '.join([cfg.scenario, *bench_overrides(cfg)])} bench, "
+        f"{model_name}, "
         f"{cfg.drift} drift x{cfg.time_compression:g}",
         scores=scores,
     )
@@ -520,6 +542,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--figure", default=None, help="figure path (default OUT/closed_loop.png)")
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped model)")
     p.add_argument("--scenario", default="S4", help="bench scenario (default S4)")
+    # the live bench's camera overrides, as sim-bench serve (and generate) take them
+    add_scenario_overrides(p, sodium=False)
     p.add_argument("--rate", type=float, default=5.0, help="bench frame rate, Hz (default 5)")
     p.add_argument("--frames-per-update", type=int, default=10, help="daemon frames per update")
     p.add_argument("--gain", type=float, default=0.5, help="integrator gain (default 0.5)")
@@ -540,6 +564,7 @@ def main(argv: Sequence[str] | None = None) -> int:
              "frames_per_update": "--frames-per-update", "gain": "--gain",
              "time_compression": "--time-compression", "seed": "--seed",
              "drift_start_km": "--drift-start-km"}  # fmt: skip
+    diversity = None if args.diversity_range_nm is None else tuple(args.diversity_range_nm)
     try:
         cfg = DemoConfig(
             duration_s=args.duration_s,
@@ -548,6 +573,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             figure=None if args.figure is None else Path(args.figure),
             model=None if args.model is None else Path(args.model),
             scenario=args.scenario,
+            magnitude=args.magnitude,
+            sampling=args.sampling,
+            diversity_range_nm=diversity,
             rate_hz=args.rate,
             frames_per_update=args.frames_per_update,
             gain=args.gain,
@@ -559,6 +587,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except ValidationError as exc:
         print(f"demo: error: {validation_message(exc, flags)}", file=sys.stderr)
+        return 2
+    try:
+        # the bench would refuse them only once started: its one line here instead
+        scenario_from_args(args)
+    except DatasetError as exc:
+        print(f"demo: error: {exc}", file=sys.stderr)
         return 2
     if cfg.model is not None and not cfg.model.is_file():
         print(f"demo: error: --model: {cfg.model} does not exist", file=sys.stderr)

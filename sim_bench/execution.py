@@ -2,12 +2,20 @@
 
 Batches run in spawned processes (each with one BLAS thread) or on a Dask
 cluster; results come back to this process, which alone writes files.
+
+A run that stops on an exception (Ctrl-C, or SIGTERM turned into the same
+``KeyboardInterrupt`` by :func:`sim_bench.interrupts.sigterm_as_interrupt`)
+terminates its workers rather than waiting for their tasks, and a worker
+whose parent has died (``kill -9``) exits by itself
+(:func:`exit_with_parent`): no run leaves processes behind.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, Final, TypeVar
@@ -27,6 +35,12 @@ BLAS_THREAD_VARS: Final = (
     "BLIS_NUM_THREADS",
     "NUMEXPR_NUM_THREADS",
 )
+
+
+# How often a worker checks that its parent is alive, s.
+PARENT_POLL_S: Final = 0.5
+# How long terminated workers may take to exit before they are killed, s.
+TERMINATE_WAIT_S: Final = 5.0
 
 
 def usable_cores() -> int:
@@ -80,6 +94,46 @@ def single_thread_blas_env() -> Iterator[None]:
                 os.environ[key] = value
 
 
+def exit_with_parent(parent_pid: int) -> None:
+    """Exit this (worker) process as soon as the process ``parent_pid`` is no longer its parent.
+
+    The pool's initializer: a parent killed by SIGKILL cannot stop its
+    workers, which would otherwise wait for tasks forever. A daemon thread
+    polls ``os.getppid()`` every ``PARENT_POLL_S`` s; the orphan is adopted
+    by another process, and then exits (code 1) without cleanup, as the
+    parent would have terminated it.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _terminate_pool(pool: Any) -> None:
+    """Stop a ``ProcessPoolExecutor`` now: cancel its queue, terminate and reap its workers.
+
+    ``shutdown(wait=True)`` would wait for the tasks that are running, which
+    can take minutes, and a worker that missed the signal (SIGTERM reaches
+    only the parent) would run them to the end.
+    """
+    # Python 3.14 has pool.terminate_workers(); before it the processes are only
+    # reachable through this attribute (pid -> multiprocessing.Process)
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    deadline = time.monotonic() + TERMINATE_WAIT_S
+    for proc in processes:
+        proc.join(max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1.0)
+
+
 def _call(task: Callable[[], T]) -> T:
     return task()
 
@@ -102,10 +156,14 @@ class Executor:
             self._client = _dask_client(self.config.scheduler, self.config.connect_timeout_s)
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+            pool, self._pool = self._pool, None
+            if exc_type is None:
+                pool.shutdown(wait=True, cancel_futures=True)
+            else:
+                # interrupted or failed: the running tasks' results would be lost anyway
+                _terminate_pool(pool)
         if self._client is not None:
             self._client.close()
             self._client = None
@@ -132,7 +190,12 @@ class Executor:
                 # BLAS state in this process (fork is not). The pool lives as
                 # long as the Executor, so workers stay warm between runs.
                 ctx = multiprocessing.get_context("spawn")
-                self._pool = ProcessPoolExecutor(max_workers=self.config.workers, mp_context=ctx)
+                self._pool = ProcessPoolExecutor(
+                    max_workers=self.config.workers,
+                    mp_context=ctx,
+                    initializer=exit_with_parent,
+                    initargs=(os.getpid(),),
+                )
             # With 'spawn' the pool starts all its workers at the first submit.
             futures = {self._pool.submit(_call, task): key for key, task in tasks}
         try:

@@ -96,6 +96,36 @@ def _first_difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> str:
     return ""
 
 
+def _leaf_differences(old: Any, new: Any, path: str) -> list[tuple[str, Any, Any]]:
+    """``(dotted path, old, new)`` of the entries that differ below ``path`` (itself for leaves)."""
+    if not (isinstance(old, Mapping) and isinstance(new, Mapping)):
+        return [(path, old, new)] if old != new else []
+    out: list[tuple[str, Any, Any]] = []
+    for key in [*new, *(k for k in old if k not in new)]:
+        out += _leaf_differences(old.get(key), new.get(key), f"{path}.{key}")
+    return out
+
+
+def difference_message(old: Mapping[str, Any], new: Mapping[str, Any], manifest_name: str) -> str:
+    """What differs between an existing manifest ``old`` and the run's ``new``, in words.
+
+    The fields inside the first differing entry, dotted (``ramp.step_nm``,
+    ``scenario.camera.magnitude``): that entry holds the arguments, those
+    after it only derive from them. One scalar field also gets both values,
+    e.g. ``ramp.step_nm differs from ramp.json: 250.0 there, 500.0 now``.
+    """
+    key = _first_difference(old, new)
+    diffs = _leaf_differences(old.get(key), new.get(key), key) or [(key, None, None)]
+    if len(diffs) > 1:
+        return f"{', '.join(path for path, _, _ in diffs)} differ from {manifest_name}"
+    path, there, now = diffs[0]
+    message = f"{path} differs from {manifest_name}"
+    scalars = all(v is None or isinstance(v, str | int | float | bool) for v in (there, now))
+    if scalars and there != now:
+        message += f": {json.dumps(there)} there, {json.dumps(now)} now"
+    return message
+
+
 def prepare_output_dir(
     out_dir: Path,
     manifest: Mapping[str, Any],
@@ -126,10 +156,10 @@ def prepare_output_dir(
         ours = {k: v for k, v in manifest.items() if k not in _VOLATILE_KEYS}
         theirs = {k: v for k, v in old.items() if k not in _VOLATILE_KEYS}
         if ours != theirs:
-            key = _first_difference(theirs, ours)
             raise DatasetError(
                 f"--out {out_dir} holds a run made with different arguments "
-                f"({key} differs from {manifest_name}); use --overwrite to replace it"
+                f"({difference_message(theirs, ours, manifest_name)}); use --overwrite to "
+                "replace it, or another --out"
             )
         if old.get("source_sha256") != manifest.get("source_sha256"):
             print(

@@ -9,7 +9,8 @@ vibration), plus TRICK's 200 nm RMS Z6 diversity. The ramp commands focus
 ``start_nm .. stop_nm`` in ``step_nm`` steps; each step gives
 ``shots_per_step`` exposures, and ``n_background`` star-free frames are taken
 once. The label of a step is the commanded focus (the offset is what the
-paper's mean removal absorbs).
+paper's mean removal absorbs). With ``diversity_range_nm`` each step draws
+its diversity from that range, as each batch of a data set does.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sim_bench.exposure import ExposureRenderer, detector_frames, shared_pupil
-from sim_bench.scenarios import CameraConfig
+from sim_bench.scenarios import CameraConfig, check_diversity_range
 from sim_bench.zernike import zernike_basis
 
 TRICK_PIXSCALE_ARCSEC: Final = 0.05
@@ -68,6 +69,11 @@ class RampConfig(BaseModel):
         RMS of the weak per-step residual, nm, spread equally over Z5..Z21.
     pupil_px
         Pupil grid size.
+    diversity_range_nm
+        None: every step has the camera's ``diversity_nm``. (lo, hi): each
+        step draws its diversity uniformly from it, nm RMS (recorded in the
+        step's ``DIVERSNM`` column), like a data set made with the same
+        range; lo == hi is a fixed diversity.
     """
 
     # NaN and infinity are never a focus: refused here rather than met in the maths
@@ -84,9 +90,12 @@ class RampConfig(BaseModel):
     focus_offset_nm: float = 20.0
     residual_rms_nm: float = Field(default=10.0, ge=0.0)
     pupil_px: int = Field(default=160, ge=16, le=512)
+    diversity_range_nm: tuple[float, float] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> RampConfig:
+        if self.diversity_range_nm is not None:
+            check_diversity_range(*self.diversity_range_nm)
         if self.stop_nm < self.start_nm:
             raise ValueError(f"stop_nm ({self.stop_nm}) must be >= start_nm ({self.start_nm})")
         check_ramp_size(self.start_nm, self.stop_nm, self.step_nm)
@@ -163,13 +172,28 @@ def _bench_static_m(config: RampConfig) -> npt.NDArray[np.float32]:
     return np.tensordot(coeff_m, basis, axes=1).astype(np.float32)
 
 
+def ramp_step_diversity_nm(config: RampConfig, *, step_index: int, seed: int) -> float:
+    """The diversity of step ``step_index``, nm RMS: the camera's, or the step's draw.
+
+    With ``config.diversity_range_nm`` the draw comes from a stream of its
+    own, ``SeedSequence([seed, 1, step_index, 1])``, so that the step's other
+    draws are those of a fixed diversity.
+    """
+    if config.diversity_range_nm is None:
+        return config.camera.diversity_nm
+    lo_nm, hi_nm = config.diversity_range_nm
+    ss_div = np.random.SeedSequence([seed, 1, step_index, 1])
+    return float(np.random.default_rng(ss_div).uniform(lo_nm, hi_nm))
+
+
 def simulate_ramp_step(
     config: RampConfig, *, step_index: int, seed: int
 ) -> tuple[npt.NDArray[np.uint16] | npt.NDArray[np.float32], float]:
     """Shots ``(shots_per_step, ny, nx)`` ADU of step ``step_index`` and its commanded focus (nm).
 
     Deterministic in ``(config, step_index, seed)``; streams from
-    ``SeedSequence([seed, 1, step_index])``.
+    ``SeedSequence([seed, 1, step_index])`` (and the diversity's,
+    :func:`ramp_step_diversity_nm`).
     """
     focus = ramp_focus_values_nm(config)
     if not 0 <= step_index < len(focus):
@@ -177,6 +201,9 @@ def simulate_ramp_step(
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     cam = config.camera
+    if config.diversity_range_nm is not None:
+        diversity_nm = ramp_step_diversity_nm(config, step_index=step_index, seed=seed)
+        cam = cam.model_copy(update={"diversity_nm": diversity_nm})
     ss_res, ss_det = np.random.SeedSequence([seed, 1, step_index]).spawn(2)
     renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(config.pupil_px))
     static = _bench_static_m(config)

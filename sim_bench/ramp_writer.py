@@ -99,12 +99,17 @@ class RampPlan(BaseModel):
 
     def manifest(self) -> dict[str, Any]:
         """The ``ramp.json`` content (also what a restart is compared with)."""
+        ramp = self.ramp.model_dump(mode="json")
+        if "diversity_range_nm" in ramp and ramp["diversity_range_nm"] is None:
+            # the camera's own diversity: recorded as before the field existed, so
+            # that a ramp written then still resumes (and reruns as complete)
+            del ramp["diversity_range_nm"]
         return {
             "format": MANIFEST_FORMAT,
             "kind": RAMP_KIND,
             "software_version": software_version(),
             "source_sha256": source_digest(),
-            "ramp": self.ramp.model_dump(mode="json"),
+            "ramp": ramp,
             "seed": self.seed,
             "shots_per_step": self.shots_per_step,
             "background_file": RAMP_BACKGROUND,
@@ -118,7 +123,13 @@ class RampPlan(BaseModel):
 def simulate_step_file(
     step_fn: RampStepFunction, config: BaseModel, step_index: int, seed: int, header: FileHeader
 ) -> FileContent:
-    """Simulate the shots of one ramp step as an OBJECT cube (runs in a worker)."""
+    """Simulate the shots of one ramp step as an OBJECT cube (runs in a worker).
+
+    A ramp whose steps draw their diversity (``RampConfig.diversity_range_nm``)
+    records the step's draw in the ``DIVERSNM`` column, nm RMS.
+    """
+    from sim_bench.ramp import RampConfig, ramp_step_diversity_nm
+
     shots, focus_nm = step_fn(config, step_index=step_index, seed=seed)
     cube = np.asarray(shots)
     if cube.ndim == 2:
@@ -129,6 +140,9 @@ def simulate_step_file(
         "STEP": np.full(n, step_index),
         "SHOT": np.arange(n),
     }
+    if isinstance(config, RampConfig) and config.diversity_range_nm is not None:
+        diversity_nm = ramp_step_diversity_nm(config, step_index=step_index, seed=seed)
+        table["DIVERSNM"] = np.full(n, diversity_nm)
     extra = {**header.extra, "STEP": step_index, "SEED": seed}
     h = dataclasses.replace(header, imagetyp="OBJECT", focus_nm=float(focus_nm), extra=extra)
     return FileContent(cube, h, table)

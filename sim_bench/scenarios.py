@@ -33,6 +33,17 @@ MIN_FRAME_ARCSEC: Final = 1.5
 MIN_DIVERSITY_MODE: Final = 5
 
 
+def check_diversity_range(lo_nm: float, hi_nm: float) -> None:
+    """Refuse a diversity range that is not ``0 < lo <= hi``, finite (ValueError, one line).
+
+    ``lo == hi`` is a fixed diversity; a uniform draw from it gives ``lo``.
+    """
+    if not (math.isfinite(lo_nm) and math.isfinite(hi_nm) and 0.0 < lo_nm <= hi_nm):
+        raise ValueError(
+            f"diversity_range_nm must be (lo, hi) with 0 < lo <= hi, got {lo_nm}, {hi_nm}"
+        )
+
+
 class CameraConfig(BaseModel):
     """The simulated TRICK camera and the star it sees.
 
@@ -210,7 +221,8 @@ class ScenarioConfig(BaseModel):
         None: every batch has the camera's ``diversity_nm``. (lo, hi): each
         batch draws its diversity uniformly from it, nm RMS, so that a model
         learns to read frames whose diversity, in its own waves, differs
-        (another band's camera: 200 nm in K is 152 nm in H waves).
+        (another band's camera: 200 nm in K is 152 nm in H waves); lo == hi
+        is a fixed diversity (``DIVERSNM`` records it all the same).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -237,10 +249,7 @@ class ScenarioConfig(BaseModel):
             )
         if self.diversity_range_nm is not None:
             lo_nm, hi_nm = self.diversity_range_nm
-            if not (math.isfinite(lo_nm) and math.isfinite(hi_nm) and 0.0 < lo_nm < hi_nm):
-                raise ValueError(
-                    f"diversity_range_nm must be (lo, hi) with 0 < lo < hi, got {lo_nm}, {hi_nm}"
-                )
+            check_diversity_range(lo_nm, hi_nm)
         kept = self.steps_per_batch - self.discard_steps
         if kept < self.camera.steps_per_exposure:
             raise ValueError(

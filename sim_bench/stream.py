@@ -26,6 +26,9 @@ class ExposureStream:
     config
         Scenario: camera, atmosphere, AO loop; ``discard_steps`` are run at
         construction so the loop has converged before the first exposure.
+        With ``diversity_range_nm`` the bench draws its diversity from it
+        once, at construction (a live bench is one continuing loop, as a
+        data set's batch is): :attr:`diversity_nm`.
     rng
         Random generator for the loop, the residuals and the detector.
     seed
@@ -47,11 +50,19 @@ class ExposureStream:
             raise ValueError("give exactly one of rng and seed")
         gen = rng if rng is not None else np.random.default_rng(seed)
         self._config = config
-        self._camera = config.camera
         pupil = shared_pupil(config.pupil_px)
         loop_rng, self._det_rng = gen.spawn(2)
+        camera = config.camera
+        if config.diversity_range_nm is not None:
+            # spawned after the loop's and the detector's: their streams stay those of
+            # a fixed diversity
+            (div_rng,) = gen.spawn(1)
+            lo_nm, hi_nm = config.diversity_range_nm
+            drawn_nm = float(div_rng.uniform(lo_nm, hi_nm))
+            camera = camera.model_copy(update={"diversity_nm": drawn_nm})
+        self._camera = camera
         self._source = residual_source(config, pupil=pupil, rng=loop_rng)
-        self._renderer = ExposureRenderer(camera=config.camera, pupil=pupil)
+        self._renderer = ExposureRenderer(camera=camera, pupil=pupil)
         self._step = 0
         self._advance(config.discard_steps)
 
@@ -74,6 +85,11 @@ class ExposureStream:
     def exptime_s(self) -> float:
         """Exposure time of one frame, s."""
         return self._camera.exptime_s
+
+    @property
+    def diversity_nm(self) -> float:
+        """The bench's diversity, nm RMS (the camera's, or the draw from the scenario's range)."""
+        return self._camera.diversity_nm
 
     @property
     def frame_shape(self) -> tuple[int, int]:

@@ -31,6 +31,10 @@ def _sim_bench(*args: str) -> subprocess.CompletedProcess[str]:
         (["serve", "--drift", "profile"], "--drift"),
         (["serve", "--drift", "profile", "--profile", "/nonexistent.csv"], "--profile"),
         (["serve", "--truth-log", "/nonexistent/dir/t.csv", "--duration-s", "1"], "--truth-log"),
+        (["serve", "--scenario", "S9"], "--scenario"),
+        (["serve", "--sampling", "0"], "--sampling"),
+        (["serve", "--magnitude", "nan"], "--magnitude"),
+        (["serve", "--diversity-range-nm", "250", "150"], "--diversity-range-nm"),
         (["replay", "/nonexistent"], "DIR"),
         (["replay", ".", "--rate", "-1"], "--rate"),
     ],
@@ -45,6 +49,39 @@ def test_bad_arguments_give_one_line_and_exit_2(args: list[str], flag: str) -> N
 def test_replay_of_a_directory_without_frames(tmp_path: Path) -> None:
     r = _sim_bench("replay", str(tmp_path))
     assert r.returncode == 2 and "no FITS frames" in r.stderr
+
+
+def test_serve_takes_generates_overrides_for_a_retrained_camera() -> None:
+    """The live camera of a bench retrained with generate's overrides (1/2 Nyquist, H = 14)."""
+    ep = loopback()
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
+    sub.connect(ep)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bench.cli", "serve", "--rate", "10", "--frames-endpoint", ep,
+         "--offsets-endpoint", "none", "--control-endpoint", "none", "--duration-s", "30",
+         "--seed", "3", "--magnitude", "14", "--sampling", "1/2",
+         "--diversity-range-nm", "150", "150"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    got = []
+    try:
+        t_end = time.monotonic() + 30
+        while len(got) < 2 and time.monotonic() < t_end:
+            if sub.poll(200):
+                got.append(decode_frame(sub.recv_multipart()))
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=20)
+        sub.close(0)
+        ctx.term()
+    assert proc.returncode == 0 and len(got) == 2, out
+    h, pix = got[-1]
+    # the pixel scale generate --sampling 1/2 writes (31.2 mas), in 49 px frames
+    assert h.band == "H" and h.pixscale_arcsec == pytest.approx(0.0312, abs=1e-4)
+    assert pix.shape == (49, 49)
+    assert "H = 14.00, 0.0312 arcsec/px, 49 px frames, diversity 150.0 nm RMS" in out
 
 
 @pytest.mark.slow

@@ -236,3 +236,40 @@ def test_generate_cli_sigkill_then_resume_is_bit_identical(tmp_path: Path) -> No
     assert not (out / "batch_00002.fits").exists()
     assert main([*argv, "--workers", "1", "--out", str(out)]) == 0
     assert contents(out) == contents(ref)
+
+
+def test_a_fixed_diversity_lo_equal_hi_gives_frames_of_that_diversity() -> None:
+    """``--diversity-range-nm 150 150``: a bench whose diversity is simply 150 nm."""
+    from sim_bench.exposure import simulate_batch
+
+    cfg = resolve_scenario("S3", diversity_range_nm=(150.0, 150.0))
+    small = cfg.model_copy(update={"residual": "none", "steps_per_batch": 50, "discard_steps": 0})
+    batch = simulate_batch(small, batch_index=0, seed=4)
+    np.testing.assert_array_equal(batch.table["DIVERSNM"], np.full(5, 150.0))
+    # no residual: the exposure's coefficient of the diversity mode is the diversity alone
+    np.testing.assert_allclose(batch.table["ASTIGNM"], 150.0, atol=1e-6)
+    # the very frames of a camera whose diversity is 150 nm (the draw has its own stream)
+    camera = small.camera.model_copy(update={"diversity_nm": 150.0})
+    plain = small.model_copy(update={"diversity_range_nm": None, "camera": camera})
+    np.testing.assert_array_equal(batch.frames, simulate_batch(plain, batch_index=0, seed=4).frames)
+
+
+def test_generate_fixed_diversity_and_the_refusal_names_the_differing_fields(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "ds"
+    argv = ["generate", "--scenario", "S1", "--exposures", "1", "--workers", "1", "--quiet"]
+    fixed = ["--diversity-range-nm", "150", "150"]
+    assert main([*argv, *fixed, "--out", str(out)]) == 0
+    scenario = json.loads((out / "dataset.json").read_text())["scenario"]
+    assert scenario["diversity_range_nm"] == [150.0, 150.0]
+    assert read_frame_file(out / "batch_00000.fits").table["DIVERSNM"].tolist() == [150.0]
+    capsys.readouterr()
+    assert main([*argv, *fixed, "--magnitude", "14", "--out", str(out)]) == 2
+    line = one_line_error(capsys)
+    assert "scenario.camera.magnitude differs from dataset.json: 13.0 there, 14.0 now" in line
+    assert "--overwrite" in line
+    assert main([*argv, "--magnitude", "14", "--sampling", "1/2", "--out", str(out)]) == 2
+    line = one_line_error(capsys)
+    fields = "scenario.camera.magnitude, scenario.camera.sampling_nyquist, "
+    assert fields + "scenario.diversity_range_nm differ from dataset.json" in line, line

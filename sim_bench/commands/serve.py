@@ -21,15 +21,20 @@ ENDPOINT_FLAGS = {
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sim_bench.arguments import add_scenario_overrides
+
     p = subparsers.add_parser(
         "serve",
         help="run the live simulated bench: publish frames, apply the daemon's offsets",
         description=(
             "Publish simulated TRICK frames in real time while the sodium layer drifts, apply "
-            "the focus offsets the daemon publishes, and log the true residual focus."
+            "the focus offsets the daemon publishes, and log the true residual focus. The "
+            "camera is the scenario's, with generate's overrides (--magnitude, --sampling, "
+            "--diversity-range-nm), so that a model retrained on such data can be run live."
         ),
     )
     p.add_argument("--scenario", default="S4", help="scenario S1-S8 (default S4)")
+    add_scenario_overrides(p, sodium=False)
     p.add_argument("--rate", type=float, default=10.0, help="frames per second (default 10)")
     p.add_argument("--frames-endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB bind")
     p.add_argument(
@@ -215,13 +220,14 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"--profile: {exc}") from None
 
-    from sim_bench.scenarios import scenario
+    from sim_bench.arguments import scenario_from_args
+    from sim_bench.planning import DatasetError
     from sim_bench.stream import ExposureStream
 
     try:
-        scen = scenario(args.scenario)
-    except (KeyError, ValueError) as exc:
-        raise UserError(f"--scenario: {exc}") from None
+        scen = scenario_from_args(args)
+    except DatasetError as exc:
+        raise UserError(str(exc)) from None
     stream = ExposureStream(config=scen, rng=np.random.default_rng(stream_seed))
 
     ctx = zmq.Context()
@@ -238,6 +244,17 @@ def _run(args: argparse.Namespace) -> int:
             truth_file, truth = _open_truth_log(truth_path)
         # after the checks above, so that bad input gets its one line and nothing else
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        cam = scen.camera
+        logging.getLogger("sim_bench.live").info(
+            "camera of %s: %s = %.2f, %.4f arcsec/px, %d px frames, diversity %.1f nm RMS%s",
+            scen.name,
+            cam.band,
+            cam.magnitude,
+            cam.pixel_arcsec,
+            cam.frame_shape[1],
+            stream.diversity_nm,
+            "" if scen.diversity_range_nm is None else " (drawn from --diversity-range-nm)",
+        )
         bench = LiveBench(config=config, stream=stream, drift=drift, sockets=sockets, truth=truth)
         bench.run(stop_on_signals())
     finally:
