@@ -42,6 +42,7 @@ def write_tiny_model(
     pixscale_arcsec: float = 0.05,
     valid_range_nm: tuple[float, float] = (-600.0, 600.0),
     with_metadata: bool = True,
+    recipe: dict[str, object] | None = None,
 ) -> TinyModel:
     """Build the tiny model with the ``onnx`` helper API and write it to ``path``."""
     import numpy as np
@@ -55,6 +56,7 @@ def write_tiny_model(
         input_shape=(window_px, window_px),
         scenario="test",
         valid_range_nm=valid_range_nm,
+        recipe=dict(recipe or {}),
     )
     inits = [
         numpy_helper.from_array(np.array([1, 2, 3], dtype=np.int64), "axes"),

@@ -173,3 +173,14 @@ def test_onnxruntime_writes_nothing_under_home(tmp_path: Path, tiny_model: TinyM
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert list(home.rglob("*")) == []
+
+
+def test_check_config_says_when_the_valid_range_was_not_measured(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    given = write_tiny_model(tmp_path / "given.onnx", recipe={"valid_range_source": "given"})
+    rc, out, _ = _main(capsys, "check-config", str(_cfg(tmp_path, given.path)))
+    assert rc == 0 and "(given at export, not measured)" in out
+    measured = write_tiny_model(tmp_path / "m.onnx", recipe={"valid_range_source": "ramp r"})
+    rc, out, _ = _main(capsys, "check-config", str(_cfg(tmp_path, measured.path)))
+    assert rc == 0 and "not measured" not in out

@@ -58,7 +58,13 @@ def _run(args: argparse.Namespace) -> int:
         + ("  sha256 pin matches" if cfg.model.sha256 else "  (no sha256 pin)"),
         f"model io    band {meta.band} pixscale {meta.pixscale_arcsec:g} arcsec/px "
         f"window {meta.input_shape[0]}x{meta.input_shape[1]} valid range "
-        f"{meta.valid_range_nm[0]:g}..{meta.valid_range_nm[1]:g} nm",
+        f"{meta.valid_range_nm[0]:g}..{meta.valid_range_nm[1]:g} nm"
+        # export records whether it measured the range on a ramp or was given it
+        + (
+            "  (given at export, not measured)"
+            if meta.recipe.get("valid_range_source") == "given"
+            else ""
+        ),
         f"accept      bands {bands}, "
         + (
             "other pixel scales and bands resampled to the model's, "
