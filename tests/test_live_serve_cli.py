@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zmq
@@ -51,24 +52,22 @@ def test_replay_of_a_directory_without_frames(tmp_path: Path) -> None:
     assert r.returncode == 2 and "no FITS frames" in r.stderr
 
 
-def test_serve_takes_generates_overrides_for_a_retrained_camera() -> None:
-    """The live camera of a bench retrained with generate's overrides (1/2 Nyquist, H = 14)."""
+def _serve_frames(args: list[str], n_frames: int, timeout_s: float) -> tuple[list[Any], int, str]:
+    """Run ``sim-bench serve ARGS`` until ``n_frames`` frames arrive; (frames, rc, output)."""
     ep = loopback()
     ctx = zmq.Context()
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
     sub.connect(ep)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_bench.cli", "serve", "--rate", "10", "--frames-endpoint", ep,
-         "--offsets-endpoint", "none", "--control-endpoint", "none", "--duration-s", "30",
-         "--seed", "3", "--magnitude", "14", "--sampling", "1/2",
-         "--diversity-range-nm", "150", "150"],
+        [sys.executable, "-m", "sim_bench.cli", "serve", "--frames-endpoint", ep,
+         "--offsets-endpoint", "none", "--control-endpoint", "none", *args],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
-    got = []
+    got: list[Any] = []
     try:
-        t_end = time.monotonic() + 30
-        while len(got) < 2 and time.monotonic() < t_end:
+        t_end = time.monotonic() + timeout_s
+        while len(got) < n_frames and time.monotonic() < t_end:
             if sub.poll(200):
                 got.append(decode_frame(sub.recv_multipart()))
     finally:
@@ -76,7 +75,15 @@ def test_serve_takes_generates_overrides_for_a_retrained_camera() -> None:
         out, _ = proc.communicate(timeout=20)
         sub.close(0)
         ctx.term()
-    assert proc.returncode == 0 and len(got) == 2, out
+    return got, proc.returncode, out
+
+
+def test_serve_takes_generates_overrides_for_a_retrained_camera() -> None:
+    """The live camera of a bench retrained with generate's overrides (1/2 Nyquist, H = 14)."""
+    args = ["--rate", "10", "--duration-s", "30", "--seed", "3", "--magnitude", "14",
+            "--sampling", "1/2", "--diversity-range-nm", "150", "150"]  # fmt: skip
+    got, rc, out = _serve_frames(args, 2, 30)
+    assert rc == 0 and len(got) == 2, out
     h, pix = got[-1]
     # the pixel scale generate --sampling 1/2 writes (31.2 mas), in 49 px frames
     assert h.band == "H" and h.pixscale_arcsec == pytest.approx(0.0312, abs=1e-4)
@@ -86,31 +93,11 @@ def test_serve_takes_generates_overrides_for_a_retrained_camera() -> None:
 
 @pytest.mark.slow
 def test_real_s4_bench_publishes_frames(tmp_path: Path) -> None:
-    ep = loopback()
     truth = tmp_path / "truth.csv"
-    ctx = zmq.Context()
-    sub = ctx.socket(zmq.SUB)
-    sub.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
-    sub.connect(ep)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim_bench.cli", "serve", "--rate", "5", "--frames-endpoint", ep,
-         "--offsets-endpoint", "none", "--control-endpoint", "none", "--duration-s", "40",
-         "--truth-log", str(truth), "--seed", "3", "--background-every-s", "100",
-         "--background-frames", "3"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    got = []
-    try:
-        t_end = time.monotonic() + 60
-        while len(got) < 8 and time.monotonic() < t_end:
-            if sub.poll(200):
-                got.append(decode_frame(sub.recv_multipart()))
-    finally:
-        proc.terminate()
-        out, _ = proc.communicate(timeout=20)
-        sub.close(0)
-        ctx.term()
-    assert proc.returncode == 0, out
+    args = ["--rate", "5", "--duration-s", "40", "--truth-log", str(truth), "--seed", "3",
+            "--background-every-s", "100", "--background-frames", "3"]  # fmt: skip
+    got, rc, out = _serve_frames(args, 8, 60)
+    assert rc == 0, out
     assert len(got) == 8, out
     assert [h.kind for h, _ in got[:3]] == [FrameKind.BACKGROUND] * 3
     h, pix = got[-1]
