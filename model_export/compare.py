@@ -70,10 +70,14 @@ def load_predictions(path: str | os.PathLike[str]) -> Predictions:
         raise ComparisonError(f"{p}: no {PREDICTIONS_FILE} (write one with model-export evaluate)")
     try:
         # allow_pickle=False: an archive from elsewhere must not run code
-        with np.load(f, allow_pickle=False) as z:
+        loaded = np.load(f, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise ValueError("a single array, not an archive of named arrays")
+        with loaded as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError) as exc:
-        raise ComparisonError(f"{f}: not a readable .npz archive ({exc})") from None
+    except Exception as exc:  # numpy and zipfile raise several types for a bad file
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ComparisonError(f"{f}: not a readable .npz archive ({detail})") from None
     missing = [k for k in ("true_nm", "pred_nm") if k not in arrays]
     if missing:
         raise ComparisonError(f"{f}: has no {' or '.join(missing)} (not written by evaluate?)")
@@ -85,9 +89,12 @@ def load_predictions(path: str | os.PathLike[str]) -> Predictions:
         raise ComparisonError(f"{f}: true_nm or pred_nm holds NaN or infinite values")
     keys = None
     if "seed" in arrays and "batch" in arrays:
-        keys = np.stack([arrays["seed"].ravel(), arrays["batch"].ravel()], axis=1).astype(np.int64)
-        if keys.shape[0] != t.size:
-            raise ComparisonError(f"{f}: seed/batch hold {keys.shape[0]} rows for {t.size}")
+        seed, batch = arrays["seed"].ravel(), arrays["batch"].ravel()
+        if seed.size != t.size or batch.size != t.size:
+            raise ComparisonError(
+                f"{f}: seed/batch hold {seed.size}/{batch.size} rows for {t.size} estimates"
+            )
+        keys = np.stack([seed, batch], axis=1).astype(np.int64)
     return Predictions(t, pred, keys, f)
 
 

@@ -26,8 +26,15 @@ class BackgroundError(ValueError):
     """A background or mask file that cannot be used (one line)."""
 
 
-# Frames a collection holds in memory before the median, bytes.
+# Memory a collection may take at its peak, bytes: the frames as received, their
+# float32 stack, and the median's working copy of it (PEAK_F32_COPIES of it).
 MAX_COLLECTION_BYTES: Final = 2 << 30
+_PEAK_F32_COPIES: Final = 3
+
+
+def collection_peak_bytes(n_frames: int, pixels: npt.NDArray[Any]) -> int:
+    """Estimated peak memory of collecting ``n_frames`` frames like ``pixels`` and their median."""
+    return n_frames * (pixels.nbytes + _PEAK_F32_COPIES * 4 * pixels.size)
 
 
 def master_problem(master: npt.NDArray[Any], saturation_adu: float) -> str | None:
@@ -162,11 +169,12 @@ class BackgroundStore:
             return False
         if p.frames and pixels.shape != p.frames[0].shape:
             p.frames.clear()
-        if p.wanted * pixels.nbytes > MAX_COLLECTION_BYTES:
+        need = collection_peak_bytes(p.wanted, pixels)
+        if need > MAX_COLLECTION_BYTES:
             self._pending = None
             raise BackgroundError(
                 f"{p.wanted} background frames of {pixels.shape[0]} x {pixels.shape[1]} "
-                f"{pixels.dtype} would hold {p.wanted * pixels.nbytes / 2**30:.1f} GiB "
+                f"{pixels.dtype} would need about {need / 2**30:.1f} GiB for their median "
                 f"(at most {MAX_COLLECTION_BYTES / 2**30:g}); ask for fewer frames"
             )
         p.frames.append(np.array(pixels, copy=True))

@@ -38,6 +38,7 @@ from service.frames import (
     BACKGROUND,
     INFERENCE,
     INTERNAL,
+    MAX_PIXEL_ADU,
     NONFINITE_ESTIMATE,
     PIXEL_RANGE,
     SATURATED,
@@ -237,40 +238,40 @@ class Daemon:
         inflight: deque[_InFlight] = deque()
         self.notifier.ready()
         self.log.info("ready", state=str(self.loop.state), offset_nm=self.loop.offset_nm)
-        served = False
         try:
-            while not should_stop():
-                # with a batch in the model, only look for what is already waiting
-                events = dict(self.poller.poll(0 if inflight else poll_ms))
-                prep = None
-                if self.source.socket in events:
-                    batch = self.source.drain(max_batch)
-                    if batch:
-                        prep = self._prepare_batch(batch)
-                if worker is not None and (
-                    inflight or (prep is not None and self.source.waiting())
-                ):
-                    self._advance(worker, inflight, prep)
-                elif prep is not None:
-                    # nothing else waiting: a hand-off to the worker would only add
-                    # two thread wake-ups to this batch's latency
-                    self._finish(prep, self._infer_now(prep))
-                if self.control.socket in events:
-                    self.control.serve_pending(self)
-                    self._after_change("command")
-                self.housekeeping()
-            served = True
-        finally:
             try:
+                while not should_stop():
+                    # with a batch in the model, only look for what is already waiting
+                    events = dict(self.poller.poll(0 if inflight else poll_ms))
+                    prep = None
+                    if self.source.socket in events:
+                        batch = self.source.drain(max_batch)
+                        if batch:
+                            prep = self._prepare_batch(batch)
+                    if worker is not None and (
+                        inflight or (prep is not None and self.source.waiting())
+                    ):
+                        self._advance(worker, inflight, prep)
+                    elif prep is not None:
+                        # nothing else waiting: a hand-off to the worker would only add
+                        # two thread wake-ups to this batch's latency
+                        self._finish(prep, self._infer_now(prep))
+                    if self.control.socket in events:
+                        self.control.serve_pending(self)
+                        self._after_change("command")
+                    self.housekeeping()
+            finally:
                 while inflight:  # frames already in the model get their estimates
                     done = inflight.popleft()
                     self._finish(done.prep, done.outcome())
                 if worker is not None:
                     worker.close()
-            finally:
-                if not served:
-                    self._abort()
-        return self.shutdown()
+            return self.shutdown()
+        except BaseException:
+            # the loop, the last batches or the shutdown failed: close the sockets
+            # so that the context can terminate, then let the error end the process
+            self._abort()
+            raise
 
     def _abort(self) -> None:
         """Close the sockets after an error escaped :meth:`run` (the error propagates).
@@ -399,12 +400,14 @@ class Daemon:
                         self._reject(NONFINITE_ESTIMATE)
             # the guard acts in the model's own units: its valid range is measured there
             est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
+            clipped &= ~bad  # a rejected inf is not a range_clip
             if self.criteria.resample:
                 raw, est = _to_frame_band(items, raw, est)
             n_clip = int(clipped.sum())
             if n_clip:
                 m.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
         latencies: list[float] = []
+        last_accepted: float | None = None
         for it in items:
             ok = it.reason is None and est is not None
             e = float(est[it.index]) if ok and est is not None else None
@@ -424,12 +427,14 @@ class Daemon:
                 )
             )
             latencies.append(latency)
+            if e is not None:
+                last_accepted = e
             upd = self.loop.add(it.seq, e, reason=it.reason, clipped=c)
             if upd is not None:
                 self._publish_update(upd)
         m.end_to_end_latency.observe_many(latencies)
-        if est is not None and len(est):
-            m.estimate_nm.set(float(est[-1]))
+        if last_accepted is not None:  # the gauge shows accepted estimates only
+            m.estimate_nm.set(last_accepted)
 
     def _prepare(
         self, rec: Received, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
@@ -522,7 +527,8 @@ class Daemon:
         for (_, _, res), rows in groups.items():
             stack = np.stack([pending[i][1] for i in rows])
             sat = saturated_rows(stack, self.criteria)
-            wild = out_of_range_rows(stack)
+            # saturation at or below the limit flags every frame above it already
+            wild = out_of_range_rows(stack, above=self.criteria.saturation_adu > MAX_PIXEL_ADU)
             live = []
             for i, is_sat, is_wild in zip(rows, sat.tolist(), wild.tolist(), strict=True):
                 if is_sat or is_wild:

@@ -120,16 +120,19 @@ def saturated_rows(stack: npt.NDArray[Any], crit: FrameCriteria) -> npt.NDArray[
     return np.asarray(peak >= level)
 
 
-def out_of_range_rows(stack: npt.NDArray[Any]) -> npt.NDArray[np.bool_]:
+def out_of_range_rows(stack: npt.NDArray[Any], *, above: bool = True) -> npt.NDArray[np.bool_]:
     """Per frame of an ``(n, ny, nx)`` raw stack: a pixel beyond +-:data:`MAX_PIXEL_ADU`?
 
     Only float frames can hold one (the wire's integer dtypes are 32-bit at
-    most); for them this is one pass over the pixels.
+    most). ``above=False`` looks below only: where the saturation level is
+    under the limit, :func:`saturated_rows` has already caught every frame
+    with a pixel above it, and one pass over the pixels is saved.
     """
     if stack.dtype.kind != "f":
         return np.zeros(stack.shape[0], dtype=bool)
     flat = stack.reshape(stack.shape[0], -1)
-    return np.asarray((flat.max(axis=1) > MAX_PIXEL_ADU) | (flat.min(axis=1) < -MAX_PIXEL_ADU))
+    low = flat.min(axis=1) < -MAX_PIXEL_ADU
+    return np.asarray(low | (flat.max(axis=1) > MAX_PIXEL_ADU) if above else low)
 
 
 def window_totals_adu(windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:

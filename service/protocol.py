@@ -383,7 +383,12 @@ def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]
         if not np.isfinite(pixels).all():
             raise ProtocolError("nonfinite", "frame has NaN or inf pixels")
         # the daemon computes in float32: a <f8 pixel beyond its range would become inf
-        if pixels.dtype.itemsize > 4 and pixels.size and np.abs(pixels).max() > _F32_MAX:
+        # max and min, not abs(): no copy of the frame
+        if (
+            pixels.dtype.itemsize > 4
+            and pixels.size
+            and (pixels.max() > _F32_MAX or pixels.min() < -_F32_MAX)
+        ):
             raise ProtocolError("nonfinite", "frame has pixels beyond the float32 range")
     return header, pixels
 

@@ -8,19 +8,25 @@ also cuts its cubes every ``frames_per_file`` frames whatever the focus, so
 one step can span two files. Steps are therefore found from the frames'
 focus:
 
-- Frames of the same frame shape whose focus, rounded to 1e-3 nm RMS
-  (:data:`STEP_DECIMALS`), is the same make one step, across all the files
-  given (the object files of one directory).
+- A step is a run of consecutive frames (in file order, across the files
+  given: the object files of one directory) of the same frame shape whose
+  focus agrees to 1e-3 nm RMS (:data:`STEP_DECIMALS`); the run may cross
+  from one file into the next.
+- A frame whose focus differs from the one before starts a new step. So a
+  ramp that comes back to a focus gives a new step for the second visit,
+  and a data set's continuous labels (every exposure its own focus) never
+  merge exposures of different batches, even where two labels agree to
+  1e-3 nm.
 - Frames whose focus is unknown (no ``FOCUSNM``, or NaN) make one step per
   file, as each cube was before. Real observing data has no focus.
 
-Steps come in the order of their first frame. So a simulated ramp, with one
-cube per step, gives one step per file, in file order.
+Steps come in file order. So a simulated ramp, with one cube per step,
+gives one step per file.
 
 Used by ``focusloop estimate --average-cubes`` (:mod:`service.offline`) and
 ``model-export evaluate --ramp`` (``model_export.data.load_dataset``).
 ``model_export.metrics`` tells the steps of the scores apart by the same
-rounding.
+1e-3 nm.
 """
 
 from __future__ import annotations
@@ -35,16 +41,6 @@ import numpy.typing as npt
 #: Decimals (of nm RMS) to which two focus values are told apart: 1e-3 nm, far
 #: below any step a bench takes, so labels a float rounding apart are one step.
 STEP_DECIMALS: Final = 3
-
-
-def step_focus(focus_nm: float | None) -> float | None:
-    """The focus that tells a frame's step, nm RMS: rounded to :data:`STEP_DECIMALS`.
-
-    None where the focus is unknown (None or NaN). -0.0 and 0.0 are the same step.
-    """
-    if focus_nm is None or math.isnan(focus_nm):
-        return None
-    return float(np.round(float(focus_nm), STEP_DECIMALS))
 
 
 def focus_steps(
@@ -79,10 +75,26 @@ def focus_steps(
     n = len(focus_nm)
     if len(file_index) != n or len(shapes) != n or (scope is not None and len(scope) != n):
         raise ValueError("focus_nm, file_index, shapes (and scope) must have one entry per frame")
-    groups: dict[Hashable, list[int]] = {}
+    tol = 10.0**-STEP_DECIMALS
+    steps: list[list[int]] = []
+    start: tuple[Hashable, tuple[int, ...], int, float | None] | None = None
     for i in range(n):
-        where = (None if scope is None else scope[i], tuple(shapes[i]))
-        focus = step_focus(focus_nm[i])
-        key = (*where, "file", int(file_index[i])) if focus is None else (*where, "focus", focus)
-        groups.setdefault(key, []).append(i)
-    return [np.asarray(g, dtype=np.intp) for g in groups.values()]
+        where = None if scope is None else scope[i]
+        shape = tuple(shapes[i])
+        f = focus_nm[i]
+        focus = None if f is None or math.isnan(f) else float(f)
+        same = start is not None and start[0] == where and start[1] == shape
+        if same and start is not None:
+            first = start[3]
+            if focus is None or first is None:
+                # unknown focus: one step per file
+                same = focus is None and first is None and start[2] == int(file_index[i])
+            else:
+                # compared with the step's first frame, not rounded: two labels a float
+                # step apart at a rounding boundary are still one step
+                same = abs(focus - first) <= tol / 2
+        if not same:
+            start = (where, shape, int(file_index[i]), focus)
+            steps.append([])
+        steps[-1].append(i)
+    return [np.asarray(g, dtype=np.intp) for g in steps]

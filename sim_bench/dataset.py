@@ -205,7 +205,7 @@ def generate_dataset(
         )
 
         def done(i: int) -> bool:
-            ok = is_complete(out_dir / batch_file_name(i), sizes[i])
+            ok = is_complete(out_dir / batch_file_name(i), sizes[i], with_table=True)
             return ok and (i != 0 or is_complete(out_dir / DATASET_BACKGROUND))
 
         todo = [i for i in range(len(sizes)) if not done(i)]

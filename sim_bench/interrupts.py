@@ -46,4 +46,6 @@ def sigterm_as_interrupt() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        # None: a handler set outside Python, which cannot be put back; the default
+        # action is the nearest
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)

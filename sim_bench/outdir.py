@@ -29,7 +29,7 @@ import numpy.typing as npt
 from astropy.io import fits
 
 from service.atomic import remove_stale_temps, write_text_atomic
-from service.fitsfiles import FileHeader, is_fits_name
+from service.fitsfiles import TABLE_NAME, FileHeader, is_fits_name
 from service.paths import output_dir_problem
 from sim_bench.planning import DatasetError
 
@@ -183,13 +183,15 @@ def prepare_output_dir(
     write_json_atomic(path, {**manifest, "complete": False})
 
 
-def is_complete(path: Path, n_frames: int | None = None) -> bool:
+def is_complete(path: Path, n_frames: int | None = None, *, with_table: bool = False) -> bool:
     """Whether ``path`` is a finished file (of ``n_frames`` frames, when given).
 
     Writes are atomic, so existence nearly suffices. The file must also be as
     long as its headers say (every HDU's header and padded data): after a
     crash of the machine a renamed file can be short. The frame count also
-    catches a file left by a different plan. Only the headers are read.
+    catches a file left by a different plan. With ``with_table``, the file
+    must hold its ``FRAMES`` table: a file cut exactly after the pixels
+    would otherwise pass, without its labels. Only the headers are read.
     """
     if not path.is_file():
         return False
@@ -198,11 +200,12 @@ def is_complete(path: Path, n_frames: int | None = None) -> bool:
             warnings.simplefilter("ignore")  # astropy warns of a short file: it is answered here
             with fits.open(path, lazy_load_hdus=False) as hdul:
                 h = hdul[0].header
+                has_table = TABLE_NAME in hdul
                 last = hdul[-1].fileinfo()
                 end = int(last["datLoc"]) + int(last["datSpan"])
     except (OSError, ValueError, fits.VerifyError):
         return False
-    if end != path.stat().st_size:
+    if end != path.stat().st_size or (with_table and not has_table):
         return False
     frames = int(h.get("NAXIS3", 1) if h.get("NAXIS") == 3 else 1)
     return n_frames is None or frames == n_frames

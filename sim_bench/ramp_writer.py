@@ -207,7 +207,7 @@ def generate_ramp(
             )
             tasks.append((_BACKGROUND_KEY, bg_task))
         for i in range(n_steps):
-            if not is_complete(out_dir / plan.file_name(i), plan.shots_per_step):
+            if not is_complete(out_dir / plan.file_name(i), plan.shots_per_step, with_table=True):
                 task = functools.partial(
                     simulate_step_file, step_fn, plan.ramp, i, plan.step_seed(i), plan.header
                 )

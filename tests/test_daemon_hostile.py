@@ -25,7 +25,12 @@ from conftest import TinyModel
 from test_daemon_support import header, inproc_daemon, star_frame
 
 from service import protocol as P
-from service.background import MAX_COLLECTION_BYTES, BackgroundError, BackgroundStore
+from service.background import (
+    MAX_COLLECTION_BYTES,
+    BackgroundError,
+    BackgroundStore,
+    collection_peak_bytes,
+)
 from service.config import DaemonConfig
 from service.estimator import load_model
 from service.frames import MAX_PIXEL_ADU, FrameCriteria, out_of_range_rows, saturated_rows
@@ -169,6 +174,9 @@ def test_a_model_returning_nan_rejects_those_frames_only(
         counted = r.d.metrics.frames_rejected.labels(reason="nonfinite_estimate")._value.get()
         assert counted == 6
         assert math.isfinite(r.d.loop.offset_nm)
+        # the gauge shows the last accepted estimate, and a rejected inf is no range_clip
+        assert r.d.metrics.estimate_nm._value.get() == pytest.approx(est[4].estimate_nm)
+        assert r.d.metrics.guard_actions.labels(guard="range_clip")._value.get() == 0
     finally:
         r.close()
 
@@ -249,6 +257,9 @@ def test_float_pixels_beyond_any_detector_are_flagged() -> None:
     stack[1, 2, 2] = -2 * MAX_PIXEL_ADU
     stack[2, 0, 0] = 0.5 * MAX_PIXEL_ADU  # large, but a 32-bit camera's value
     assert out_of_range_rows(stack).tolist() == [False, True, False]
+    stack[0, 1, 1] = 2 * MAX_PIXEL_ADU  # above: saturated_rows' job when saturation is lower
+    assert out_of_range_rows(stack).tolist() == [True, True, False]
+    assert out_of_range_rows(stack, above=False).tolist() == [False, True, False]
     ints = np.full((2, 4, 4), np.iinfo(np.int32).min, dtype="<i4")
     assert out_of_range_rows(ints).tolist() == [False, False]  # 32 bits: never beyond
 
@@ -271,7 +282,7 @@ def test_a_bad_master_background_is_refused_and_the_old_one_kept() -> None:
 def test_a_background_collection_is_bounded_in_memory() -> None:
     store = BackgroundStore()
     frame = np.zeros((2048, 2048), dtype="<f8")  # 32 MiB
-    n = MAX_COLLECTION_BYTES // frame.nbytes + 1
+    n = MAX_COLLECTION_BYTES // collection_peak_bytes(1, frame) + 1
     store.start(int(n), deadline_s=1e9)
     with pytest.raises(BackgroundError, match="ask for fewer"):
         store.add(frame)
@@ -289,9 +300,18 @@ def test_the_daemon_logs_a_refused_background_and_goes_on(rig: Rig) -> None:
 
 
 def test_a_state_that_cannot_be_saved_never_stops_the_loop(rig: Rig) -> None:
+    errors: list[tuple[str, dict[str, Any]]] = []
+    rig.d.log.error = lambda event, **kw: errors.append((event, kw))  # type: ignore[method-assign]
+    submitted: list[Any] = []
+    assert rig.d.state_writer is not None
+    rig.d.state_writer.submit = submitted.append  # type: ignore[method-assign]
     rig.d.loop.offset_nm = float("nan")  # what the guards above keep out
-    rig.d._persist()  # logged, not raised
+    rig.d._persist()  # logged, not raised, and nothing handed to the writer
+    assert [e for e, _ in errors] == ["state_save_failed"] and submitted == []
+    assert "\n" not in errors[0][1]["error"]  # one line, not pydantic's full report
     rig.d.loop.offset_nm = 0.0
+    rig.d._persist()
+    assert len(submitted) == 1
 
 
 def test_an_error_escaping_the_loop_closes_the_sockets(rig: Rig) -> None:
@@ -379,3 +399,14 @@ def test_an_automatic_hold_says_which_rejections_caused_it(rig: Rig) -> None:
 
     text = format_status({"ok": True, **st})
     assert "hold (automatic: low_flux)" in text and "(pixscale 20)" in text
+
+
+def test_an_error_in_the_shutdown_closes_the_sockets_too(rig: Rig) -> None:
+    def broken() -> None:
+        raise RuntimeError("stopping exploded")
+
+    rig.d.notifier.stopping = broken  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="stopping exploded"):
+        rig.d.run(lambda: True)  # stops at once: the error comes from shutdown()
+    assert rig.d.source.socket.closed and rig.d.control.socket.closed
+    assert rig.d.publisher.socket.closed

@@ -130,6 +130,17 @@ def test_load_refuses_what_evaluate_did_not_write(tmp_path: Path) -> None:
     f = _write(tmp_path / "r.npz", true_nm=np.zeros(2), pred_nm=np.array([0.0, np.nan]))
     with pytest.raises(ComparisonError, match="NaN"):
         load_predictions(f)
+    np.save(tmp_path / "single.npy", np.zeros(3))  # an array, not an archive
+    with pytest.raises(ComparisonError, match="not an archive"):
+        load_predictions(tmp_path / "single.npy")
+    whole = _write(tmp_path / "w.npz", true_nm=np.zeros(3), pred_nm=np.zeros(3)).read_bytes()
+    (tmp_path / "cut.npz").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ComparisonError, match=r"not a readable \.npz"):
+        load_predictions(tmp_path / "cut.npz")
+    f = _write(tmp_path / "k.npz", true_nm=np.zeros(3), pred_nm=np.zeros(3), seed=np.zeros(3),
+               batch=np.zeros(2))  # fmt: skip
+    with pytest.raises(ComparisonError, match="seed/batch hold 3/2 rows"):
+        load_predictions(f)
 
 
 def test_pairs_must_be_the_same_exposures(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -363,6 +364,13 @@ def test_a_truncated_file_is_not_complete_and_is_written_again(
     assert not is_complete(batch, 4)
     batch.write_bytes(whole + b"\0" * 2880)  # longer than its headers say: not ours either
     assert not is_complete(batch, 4)
+    from astropy.io import fits
+
+    with fits.open(io.BytesIO(whole)) as hdul:  # cut exactly after the pixels: no FRAMES
+        info = hdul[0].fileinfo()
+    assert info is not None
+    batch.write_bytes(whole[: int(info["datLoc"]) + int(info["datSpan"])])
+    assert is_complete(batch, 4) and not is_complete(batch, 4, with_table=True)
     background = tmp_path / "background.fits"
     background.write_bytes(background.read_bytes()[:2880])
     assert not is_complete(background)

@@ -152,3 +152,18 @@ def test_sigterm_as_interrupt_leaves_an_ignored_sigterm_ignored() -> None:
             os.kill(os.getpid(), signal.SIGTERM)  # ignored, as asked
     finally:
         signal.signal(signal.SIGTERM, before)
+
+
+def test_a_handler_set_outside_python_is_replaced_by_the_default(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # signal.getsignal gives None for a handler installed from C: it cannot be restored
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(signal, "getsignal", lambda signum: None)
+    try:
+        with sigterm_as_interrupt():
+            pass
+        monkeypatch.undo()
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, before)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 
-from service.steps import STEP_DECIMALS, focus_steps, step_focus
+from service.steps import STEP_DECIMALS, focus_steps
 
 
 def _groups(focus: list[float | None], files: list[int], shape: tuple[int, int] = (8, 8)) -> list:
@@ -42,10 +43,27 @@ def test_labels_a_rounding_apart_are_one_step_other_shapes_and_scopes_are_not() 
     assert _groups([-tiny, 0.0, tiny, 1.0], [0, 0, 1, 1]) == [[0, 1, 2], [3]]
     shapes = [(8, 8), (8, 8), (6, 6)]
     assert [g.tolist() for g in focus_steps([5.0] * 3, [0, 1, 2], shapes)] == [[0, 1], [2]]
-    scoped = focus_steps([5.0] * 3, [0, 1, 2], [(8, 8)] * 3, scope=["a", "b", "a"])
-    assert [g.tolist() for g in scoped] == [[0, 2], [1]]
-    assert step_focus(None) is None and step_focus(math.nan) is None
-    assert step_focus(-1e-9) == 0.0 and step_focus(12.34567) == pytest.approx(12.346)
+    scoped = focus_steps([5.0] * 4, [0, 1, 2, 3], [(8, 8)] * 4, scope=["a", "a", "b", "a"])
+    assert [g.tolist() for g in scoped] == [[0, 1], [2], [3]]
+    # a rounding boundary does not split two labels a float step apart
+    assert _groups([12.3455, float(np.nextafter(12.3455, 0.0))], [0, 0]) == [[0, 1]]
+
+
+def test_a_revisited_focus_is_a_new_step() -> None:
+    assert _groups([0.0, 0.0, 100.0, 100.0, 0.0, 0.0], [0, 0, 1, 1, 2, 2]) == [
+        [0, 1], [2, 3], [4, 5]
+    ]  # fmt: skip
+
+
+def test_continuous_labels_never_merge_exposures() -> None:
+    # a data set: every exposure its own focus; some agree to 1e-3 nm by chance
+    rng = np.random.default_rng(1)
+    focus = np.round(rng.uniform(-1100.0, 1100.0, 44000), 2).tolist()
+    files = np.repeat(np.arange(440), 100).tolist()
+    assert len(set(focus)) < len(focus)  # grouping by value alone would merge these
+    steps = focus_steps(focus, files, [(8, 8)] * len(focus))
+    adjacent_equal = sum(a == b for a, b in itertools.pairwise(focus))
+    assert len(steps) == len(focus) - adjacent_equal
 
 
 def test_every_frame_in_exactly_one_step_and_lengths_checked() -> None:

@@ -144,6 +144,8 @@ def _model_of(predictions: Path) -> str:
         report = json.loads((predictions.parent / "report.json").read_text())
     except (OSError, ValueError):
         return f"{predictions} (no report.json beside it)"
+    if not isinstance(report, dict):
+        return f"{predictions} (its report.json is not an evaluate report)"
     model = report.get("model", "?")
     ident = report.get("model_id")
     return f"{model}{f' ({ident})' if ident else ''} on {report.get('data', '?')}"
