@@ -27,8 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--average-cubes",
         action="store_true",
         help=(
-            "estimate each focus step (frames of one FOCUSNM, in any file of the directory) "
-            "once from its background-removed average (the paper's ramps)"
+            "estimate each focus step (consecutive frames of one FOCUSNM, across the files "
+            "of a directory) once from its background-removed average (the paper's ramps)"
         ),
     )
     p.add_argument(
