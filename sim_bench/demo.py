@@ -34,10 +34,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType, TracebackType
-from typing import IO, Any, TypeVar
+from typing import IO, Any, Final, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from service.clitools import validation_message
 from service.config import render_toml
@@ -82,6 +82,16 @@ class DemoConfig(BaseModel):
     pixscale_rtol: float = Field(default=0.10, ge=0.0, lt=1.0, description="Pixel-scale tolerance")
     seed: int = Field(default=1, ge=0, description="Bench random seed")
     watch: bool | None = Field(default=None, description="Run the live view (None: if a tty)")
+
+    @model_validator(mode="after")
+    def _closes(self) -> DemoConfig:
+        # a run that ends before the loop closes shows nothing of what the demo is for
+        if self.open_s >= self.duration_s:
+            raise ValueError(
+                f"open_s ({self.open_s:g} s) must be shorter than duration_s "
+                f"({self.duration_s:g} s), or the loop never closes"
+            )
+        return self
 
     @property
     def figure_path(self) -> Path:
@@ -295,6 +305,10 @@ class LoopScores:
     open_phase_rms_nm: float
     n_closed: int
     max_abs_offset_nm: float
+    # the residual over the run's last FINAL_WINDOW_S: after a large acquisition
+    # (the S8 bench starts ~1000 nm out) the settled loop, which the slew hides
+    final_rms_nm: float = math.nan
+    largest_offset_nm: float = 0.0  # the offset of largest magnitude, signed
 
     @property
     def ratio(self) -> float:
@@ -302,6 +316,10 @@ class LoopScores:
         return (
             self.closed_loop_rms_nm / self.open_loop_rms_nm if self.open_loop_rms_nm else math.nan
         )
+
+
+# The last part of a run scored on its own, s (wall clock of the truth log).
+FINAL_WINDOW_S: Final = 30.0
 
 
 def _rms(x: np.ndarray[Any, Any]) -> float:
@@ -315,12 +333,16 @@ def loop_scores(rows: TruthRows, *, t_close: float, settle_s: float) -> LoopScor
     i.e. the residual the bench would have shown with no correction.
     """
     scored = rows.t >= t_close + settle_s
+    final = scored & (rows.t >= (rows.t[-1] if rows.t.size else 0.0) - FINAL_WINDOW_S)
+    k = int(np.argmax(np.abs(rows.offset_nm))) if rows.t.size else -1
     return LoopScores(
         open_loop_rms_nm=_rms(rows.sodium_focus_nm[scored]),
         closed_loop_rms_nm=_rms(rows.residual_focus_nm[scored]),
         open_phase_rms_nm=_rms(rows.residual_focus_nm[rows.t < t_close]),
         n_closed=int(scored.sum()),
-        max_abs_offset_nm=float(np.max(np.abs(rows.offset_nm))) if rows.t.size else 0.0,
+        max_abs_offset_nm=float(abs(rows.offset_nm[k])) if k >= 0 else 0.0,
+        final_rms_nm=_rms(rows.residual_focus_nm[final]),
+        largest_offset_nm=float(rows.offset_nm[k]) if k >= 0 else 0.0,
     )
 
 
@@ -409,6 +431,10 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     )
     (out / "daemon-state.json").unlink(missing_ok=True)  # start from a zero offset
     truth_path = out / "truth.csv"
+    # a run's files are its own: a stale truth log would be scored and drawn as
+    # this run's if it stopped before the bench started
+    for stale in (truth_path, out / "daemon.log", out / "bench.log", out / "watch.png"):
+        stale.unlink(missing_ok=True)
     watch = sys.stdout.isatty() if cfg.watch is None else cfg.watch
     t_close: float | None = None
     model_id = ""
@@ -421,13 +447,21 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     try:
         with Children() as kids:
             _say(f"run directory {out}; daemon log daemon.log, bench log bench.log")
+            _say(
+                f"running {cfg.duration_s:g} s: the loop open for {cfg.open_s:g} s after the "
+                "background, then closed; Ctrl-C stops everything"
+            )
             daemon = kids.start("daemon", daemon_argv(config_path), out / "daemon.log")
             status = wait_for(
                 "daemon status", daemon_ctl.status, timeout_s=60.0, alive=daemon.alive
             )
             model = status.get("model", {})
             model_id = str(model.get("id", ""))
-            _say(f"daemon ready: model {model.get('id')} ({model.get('band')} band)")
+            _say(
+                f"daemon ready: model {model.get('id')} ({model.get('band')} band); frames in "
+                f"on {ep.frames}, estimates and offsets out on {ep.publish}, control on "
+                f"{ep.control} (focusloop status --endpoint {ep.control})"
+            )
             bench = kids.start("bench", bench_argv(cfg, ep, truth_path), out / "bench.log")
             wait_for(
                 "bench status",
@@ -438,6 +472,9 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
             t_start = time.time()
             camera = " ".join([cfg.scenario, *bench_overrides(cfg)])
             _say(f"bench publishing {camera} frames at {cfg.rate_hz:g} Hz")
+            if not watch:
+                why = "--no-watch" if cfg.watch is False else "output is not a terminal"
+                _say(f"live view off ({why}); a status line every 10 s")
             if watch:
                 kids.start(
                     "watch",
@@ -478,7 +515,8 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
                 if t_close is None and now >= t_open_end:
                     daemon_ctl.close_loop()
                     t_close = now
-                    _say("loop closed")
+                    if not watch:  # the live view shows CLOSED; a line would tear its screen
+                        _say("loop closed")
                 if now >= next_note and not watch:  # the live view shows the same
                     st = daemon_ctl.status()
                     _say(
@@ -513,7 +551,8 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
             f"true residual focus after settling: {scores.closed_loop_rms_nm:.1f} nm RMS "
             f"closed loop vs {scores.open_loop_rms_nm:.1f} nm RMS open loop "
             f"(ratio {scores.ratio:.3f}; {scores.n_closed} frames; largest offset "
-            f"{scores.max_abs_offset_nm:.1f} nm)"
+            f"{scores.largest_offset_nm:+.1f} nm); over the last {FINAL_WINDOW_S:g} s: "
+            f"{scores.final_rms_nm:.1f} nm RMS"
         )
     fig = cfg.figure_path
     fig.parent.mkdir(parents=True, exist_ok=True)
@@ -526,7 +565,12 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
         path=fig,
         title=f"focusloop demo: {' '.join([cfg.scenario, *bench_overrides(cfg)])} bench, "
         f"{model_name}, "
-        f"{cfg.drift} drift x{cfg.time_compression:g}",
+        # a constant drift has no time scale to compress
+        + (
+            f"{cfg.drift} drift"
+            if cfg.drift == "constant"
+            else f"{cfg.drift} drift x{cfg.time_compression:g}"
+        ),
         scores=scores,
     )
     _say(f"wrote {fig}")

@@ -126,6 +126,24 @@ def test_demo_cli_rejects_bad_values(capsys: pytest.CaptureFixture[str], tmp_pat
     assert main(["--drift-start-km", "70", "--out", str(tmp_path)]) == 2
     assert "--drift-start-km" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # refused before any child or file
+    assert main(["--open-s", "100", "--duration-s", "90", "--out", str(tmp_path)]) == 2
+    assert "loop never closes" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_loop_scores_give_the_settled_loop_and_the_signed_largest_offset() -> None:
+    # a long acquisition, as on the S8 bench: the slew dominates the "after settling"
+    # RMS, the last 30 s show the loop as it settled
+    t = np.arange(0.0, 90.0, 0.2)
+    sodium = np.full(t.size, -994.0)
+    offset = np.where(t < 20.0, 0.0, -994.0 * (1 - np.exp(-(t - 20.0) / 10.0)))
+    rows = TruthRows(t=t, sodium_focus_nm=sodium, offset_nm=offset,
+                     residual_focus_nm=sodium - offset, seq=np.arange(t.size))  # fmt: skip
+    s = loop_scores(rows, t_close=20.0, settle_s=15.0)
+    last = t >= t[-1] - 30.0
+    assert s.final_rms_nm == pytest.approx(np.sqrt(np.mean((sodium - offset)[last] ** 2)))
+    assert s.final_rms_nm < 0.2 * s.closed_loop_rms_nm
+    assert s.largest_offset_nm == pytest.approx(offset.min()) and s.largest_offset_nm < 0
 
 
 @pytest.mark.slow
