@@ -581,7 +581,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m sim_bench.demo``."""
     p = argparse.ArgumentParser(prog="python -m sim_bench.demo", description=__doc__.split("\n")[0])
     p.add_argument("--duration-s", type=float, default=90.0, help="run time, s (default 90)")
-    p.add_argument("--open-s", type=float, default=20.0, help="open-loop period first, s")
+    p.add_argument(
+        "--open-s", type=float, default=20.0,
+        help="open-loop period after the background, s (default 20)",
+    )  # fmt: skip
     p.add_argument("--out", default="runs/demo", help="run directory (default runs/demo)")
     p.add_argument("--figure", default=None, help="figure path (default OUT/closed_loop.png)")
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped model)")
@@ -589,20 +592,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the live bench's camera overrides, as sim-bench serve (and generate) take them
     add_scenario_overrides(p, sodium=False)
     p.add_argument("--rate", type=float, default=5.0, help="bench frame rate, Hz (default 5)")
-    p.add_argument("--frames-per-update", type=int, default=10, help="daemon frames per update")
+    p.add_argument(
+        "--frames-per-update", type=int, default=10, help="daemon frames per update (default 10)"
+    )
     p.add_argument("--gain", type=float, default=0.5, help="integrator gain (default 0.5)")
-    p.add_argument("--drift", choices=("constant", "ramp", "random-walk"), default="ramp")
-    p.add_argument("--time-compression", type=float, default=60.0, help="drift speed-up")
+    p.add_argument(
+        "--drift", choices=("constant", "ramp", "random-walk"), default="ramp",
+        help="sodium drift: constant, ramp (-0.4 km/h) or random walk (default ramp)",
+    )  # fmt: skip
+    p.add_argument(
+        "--time-compression", type=float, default=60.0,
+        help="drift clock / wall clock (default 60: an hour's drift in a minute)",
+    )  # fmt: skip
     p.add_argument(
         "--drift-start-km",
         type=float,
         default=89.4,
         help="sodium altitude at start, km (85-95, default 89.4)",
     )
-    p.add_argument("--seed", type=int, default=1, help="bench seed")
+    p.add_argument("--seed", type=int, default=1, help="bench seed (default 1)")
     view = p.add_mutually_exclusive_group()
-    view.add_argument("--watch", dest="watch", action="store_true", default=None)
-    view.add_argument("--no-watch", dest="watch", action="store_false")
+    view.add_argument(
+        "--watch", dest="watch", action="store_true", default=None,
+        help="run the live view (default: when the output is a terminal)",
+    )  # fmt: skip
+    view.add_argument("--no-watch", dest="watch", action="store_false", help="no live view")
     args = p.parse_args(argv)
     flags = {"duration_s": "--duration-s", "open_s": "--open-s", "rate_hz": "--rate",
              "frames_per_update": "--frames-per-update", "gain": "--gain",
