@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from model_export.metrics import Scores, score, sign_error_fraction
+from service.clitools import error_line
 
 PREDICTIONS_FILE: Final = "predictions.npz"
 # Resamples drawn at a time: (chunk, n) indices stay a few tens of MB at the
@@ -76,8 +77,7 @@ def load_predictions(path: str | os.PathLike[str]) -> Predictions:
         with loaded as z:
             arrays = {k: np.asarray(z[k]) for k in z.files}
     except Exception as exc:  # numpy and zipfile raise several types for a bad file
-        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ComparisonError(f"{f}: not a readable .npz archive ({detail})") from None
+        raise ComparisonError(f"{f}: not a readable .npz archive ({error_line(exc)})") from None
     missing = [k for k in ("true_nm", "pred_nm") if k not in arrays]
     if missing:
         raise ComparisonError(f"{f}: has no {' or '.join(missing)} (not written by evaluate?)")

@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from service.fitsfiles import MANIFEST_NAMES, FrameFile, split_directory, unfinished_manifest
 from service.model_meta import ModelMetadata
 from service.sampling import SamplingError, resampling_to_model
-from service.steps import focus_steps
+from service.steps import focus_steps, step_parts
 from service.window import master_background, preprocess_batch
 
 # Windows: 1.5 arcsec at 1/3 Nyquist in H (32 px of 46.7 mas), as the daemon's
@@ -303,18 +303,18 @@ def load_dataset(
         # one sample per focus step, from whichever files hold its frames
         truth_all, astig_all = np.concatenate(focus), np.concatenate(astig)
         batch_all, seed_all = np.concatenate(batch), np.concatenate(seed)
-        owner = np.repeat(np.arange(len(objs)), [f.n_frames for f in objs])
-        starts = np.cumsum([0] + [f.n_frames for f in objs])
+        n_frames = [f.n_frames for f in objs]
+        owner = np.repeat(np.arange(len(objs)), n_frames)
         steps = focus_steps(
             truth_all.tolist(), owner.tolist(), [tuple(objs[k].data.shape[1:]) for k in owner]
         )
         focus, astig, batch, seed = [], [], [], []
         for step in steps:
-            files = dict.fromkeys(owner[step].tolist())  # the step's files, in order
-            data = np.concatenate(
-                [objs[k].data[step[owner[step] == k] - starts[k]].astype(np.float32) for k in files]
-            ).mean(axis=0, keepdims=True)
-            bg = masters[tuple(objs[int(owner[step[0]])].data.shape[1:])]
+            where = step_parts(n_frames, step)
+            data = np.concatenate([objs[k].data[i].astype(np.float32) for k, i in where]).mean(
+                axis=0, keepdims=True
+            )
+            bg = masters[tuple(objs[where[0][0]].data.shape[1:])]
             windows.append(
                 preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
             )

@@ -30,6 +30,16 @@ class UserError(Exception):
     """Bad input from the user: reported as one line, exit code 2."""
 
 
+def error_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message, or its type's name if it has none.
+
+    For errors of third-party code (onnxruntime, numpy, zipfile) quoted in one
+    of our one-line messages.
+    """
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def validation_message(
     exc: ValidationError, flags: Mapping[str, str], default: str | None = None
 ) -> str:

@@ -31,6 +31,7 @@ import numpy as np
 import zmq
 
 from service.background import BackgroundError, BackgroundStore
+from service.clitools import error_line
 from service.config import DaemonConfig
 from service.control import CommandRefusedError, ControlServer
 from service.estimator import Estimator, LoadedModel
@@ -200,7 +201,6 @@ class Daemon:
         )
         self.summary = RejectionSummary(log, cfg.logging.rejection_summary_s, clocks.mono)
         self.frames_received = 0
-        self.frames_rejected = 0
         self._started_mono = clocks.mono()
         self._last_state = self.loop.state
         self._status_due_s = 0.0  # monotonic time of the next STATUS= refresh
@@ -380,8 +380,7 @@ class Daemon:
         items = prep.items
         est = raw = clipped = None
         if isinstance(result, Exception):
-            first = str(result).splitlines()[0] if str(result) else type(result).__name__
-            self.log.error("inference_failed", error=first)
+            self.log.error("inference_failed", error=error_line(result))
             for it in items:
                 if it.reason is None:
                     it.reason = INFERENCE
@@ -586,8 +585,12 @@ class Daemon:
             self._failures_logged.add(error)
             self.log.error("frame_failed", error=error)
 
+    @property
+    def frames_rejected(self) -> int:
+        """Object frames rejected since start, all reasons."""
+        return sum(self._rejected_by_reason.values())
+
     def _reject(self, reason: str) -> None:
-        self.frames_rejected += 1
         self._rejected_by_reason[reason] += 1
         self.metrics.frames_rejected.labels(reason=reason).inc()
         self.summary.add(reason)

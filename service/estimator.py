@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from service.clitools import error_line
 from service.model_meta import (
     ModelMetadata,
     ModelMetadataError,
@@ -95,8 +96,9 @@ def load_model(
     try:
         session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own unrelated exception types
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelLoadError(f"{key}: {path.name} is not a loadable ONNX model ({first})") from None
+        raise ModelLoadError(
+            f"{key}: {path.name} is not a loadable ONNX model ({error_line(exc)})"
+        ) from None
     try:
         meta = read_metadata(session, where=f"{key}: {path.name}")
     except ModelMetadataError as exc:

@@ -9,9 +9,10 @@ column 0 is focus in nm RMS. ``raw`` is the model's output; the estimate is
 With ``average_cubes`` each focus step is estimated once from the average
 of its frames minus the master background (the paper's on-bench scoring of
 the ramps: one prediction per focus step from the average of its 30 shots).
-The steps are those of :func:`service.steps.focus_steps`: the frames of one
-directory (and camera) with the same focus to 1e-3 nm, wherever in its files
-they are; frames of unknown focus, one step per file. A step's row names the
+The steps are those of :func:`service.steps.focus_steps`: runs of
+consecutive frames of one directory (and camera) with the same focus to
+1e-3 nm, which may cross from one file into the next; frames of unknown
+focus, one step per file. A step's row names the
 file of its first frame, with ``index`` ``"mean"``. A NaN ``FOCUSNM`` is an
 unknown focus (:meth:`service.fitsfiles.FrameFile.focus_nm`), as in replay.
 
@@ -50,7 +51,7 @@ from service.fitsfiles import (
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
 from service.sampling import SamplingError, resampling_to_model
-from service.steps import focus_steps
+from service.steps import focus_steps, step_parts
 from service.window import master_background, preprocess_batch
 
 CSV_COLUMNS = ("file", "index", "estimate_nm", "raw_estimate_nm", "focus_nm")
@@ -373,20 +374,16 @@ def _estimate_steps(
             file_index.append(k)
             shapes.append(tuple(int(n) for n in f.data.shape[1:]))
             scope.append(where)
-    starts = np.cumsum([0] + [f.n_frames for f in objects])
-    owner = np.asarray(file_index, dtype=np.intp)
+    n_frames = [f.n_frames for f in objects]
     rows: list[EstimateRow] = []
     for step in focus_steps(focus, file_index, shapes, scope=scope):
-        owners = owner[step]
-        parts = [
-            objects[k].data[step[owners == k] - starts[k]]
-            for k in dict.fromkeys(owners.tolist())  # the step's files, in order
-        ]
+        held = step_parts(n_frames, step)
+        parts = [objects[k].data[i] for k, i in held]
         frames = parts[0] if len(parts) == 1 else np.concatenate(parts)
         images = frames.astype(np.float64).mean(axis=0, keepdims=True)
         known = [focus[j] for j in step if focus[j] is not None]
         label: float | None = float(np.mean(known)) if known else None
-        first = objects[int(owners[0])]
+        first = objects[held[0][0]]
         rows += _estimate(first, images, [CUBE_INDEX], [label], estimator, masters, resample)
     return rows
 

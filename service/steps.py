@@ -98,3 +98,20 @@ def focus_steps(
             steps.append([])
         steps[-1].append(i)
     return [np.asarray(g, dtype=np.intp) for g in steps]
+
+
+def step_parts(
+    n_frames: Sequence[int], step: npt.NDArray[np.intp]
+) -> list[tuple[int, npt.NDArray[np.intp]]]:
+    """Where the frames of ``step`` are: ``(file, frame indices in it)``, files in order.
+
+    Parameters
+    ----------
+    n_frames
+        Frames of each file, in the order :func:`focus_steps` was given them.
+    step
+        One step of :func:`focus_steps`: positions in the files' frames, end to end.
+    """
+    starts = np.cumsum([0, *n_frames])
+    owner = np.searchsorted(starts, step, side="right") - 1
+    return [(int(k), step[owner == k] - starts[k]) for k in dict.fromkeys(owner.tolist())]

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from service.steps import STEP_DECIMALS, focus_steps
+from service.steps import STEP_DECIMALS, focus_steps, step_parts
 
 
 def _groups(focus: list[float | None], files: list[int], shape: tuple[int, int] = (8, 8)) -> list:
@@ -74,3 +74,10 @@ def test_every_frame_in_exactly_one_step_and_lengths_checked() -> None:
     assert sorted(np.concatenate(steps).tolist()) == list(range(50))
     with pytest.raises(ValueError, match="one entry per frame"):
         focus_steps([1.0, 2.0], [0], [(4, 4)] * 2)
+
+
+def test_step_parts_say_which_files_hold_a_step() -> None:
+    # files of 3, 2 and 4 frames; a step from the last frame of file 0 into file 2
+    held = step_parts([3, 2, 4], np.array([2, 3, 4, 5]))
+    assert [(k, i.tolist()) for k, i in held] == [(0, [2]), (1, [0, 1]), (2, [0])]
+    assert [(k, i.tolist()) for k, i in step_parts([3], np.array([0, 1]))] == [(0, [0, 1])]
