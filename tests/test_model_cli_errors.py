@@ -245,6 +245,8 @@ TRAIN_BAD = [
     ("--epochs", "0"),
     ("--threads", "0"),
     ("--width", "2"),
+    ("--stem-stride", "3"),
+    ("--stem-stride", "0"),
     ("--shift-px", "5"),
     ("--shift-px", "nan"),
     ("--int-shift-px", "50"),
@@ -301,6 +303,14 @@ def test_train_resume_refuses_another_network(
     argv = ["train", "--data", str(data), "--out", str(run_dir), "--resume", "--width", "8"]
     line = refused(argv, "--resume", run_dir, capsys)
     assert "--width 4" in line
+
+
+def test_train_resume_refuses_another_stem_stride(
+    run_dir: Path, data: Path, no_long_work: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["train", "--data", str(data), "--out", str(run_dir), "--resume", "--width", "4"]
+    line = refused([*argv, "--stem-stride", "1"], "--resume", run_dir, capsys)
+    assert "--stem-stride 2" in line
 
 
 @pytest.mark.parametrize(

@@ -244,6 +244,29 @@ def test_astigmatism_output_end_to_end(tmp_path: Path) -> None:
     assert np.isfinite(astig["rmse_nm"]) and astig["rmse_nm"] > 0
 
 
+def test_stem_stride_one_reaches_the_checkpoint_and_the_graph(run: dict[str, Path]) -> None:
+    """``--stem-stride 1``: a full-resolution first layer, exported and matched by onnxruntime."""
+    rundir = run["root"] / "stride1"
+    args = ["train", "--scenario", "S4", "--data", str(run["data"]), "--out", str(rundir)]
+    args += ["--epochs", "1", "--batch-size", "8", "--width", "8", "--threads", "1"]
+    assert main([*args, "--stem-stride", "1"]) == 0
+    ckpt = load_checkpoint(rundir / "best.pt")
+    assert ckpt["resnet_config"]["stem_stride"] == 1
+    net = model_from_checkpoint(ckpt).eval()
+    assert net.conv1.stride == (1, 1)
+    model_path = run["root"] / "stride1.onnx"
+    args = ["export", "--checkpoint", str(rundir / "best.pt"), "--data", str(run["data"])]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(model_path)]) == 0
+    sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    meta = read_metadata(sess)
+    assert meta.recipe["resnet"]["stem_stride"] == 1
+    ds = load_dataset(run["data"], window_px=32)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(ds.windows[:8])).numpy()
+    got = sess.run(None, {meta.input_name: ds.windows[:8]})[0]
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+
+
 def test_export_checks_onnxruntime_on_the_whole_test_split(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

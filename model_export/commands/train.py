@@ -55,6 +55,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--patience", type=int, default=0, help="early-stopping patience (0: off)")
     p.add_argument("--width", type=int, default=16, help="channels of the first stage (default 16)")
     p.add_argument(
+        "--stem-stride", type=int, default=2,
+        help="stride of the 3x3 stem, 1 or 2 (default 2; 1 costs four times the compute)",
+    )  # fmt: skip
+    p.add_argument(
         "--dropout", type=float, default=0.05, help="dropout before the head (default 0.05)"
     )
     p.add_argument("--outputs", type=int, choices=(1, 2), default=1, help="2 adds astigmatism")
@@ -101,6 +105,7 @@ TRAIN_FLAGS: dict[str, str] = {
 }
 RESNET_FLAGS: dict[str, str] = {
     "width": "--width",
+    "stem_stride": "--stem-stride",
     "dropout": "--dropout",
     "n_outputs": "--outputs",
     "head": "--head",
@@ -206,6 +211,7 @@ def _configs(args: argparse.Namespace, head: str) -> dict[str, Any]:
             ResNetConfig,
             {
                 "width": args.width,
+                "stem_stride": args.stem_stride,
                 "dropout": args.dropout,
                 "n_outputs": args.outputs,
                 "head": head,
