@@ -15,6 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# The model's share of the daemon's 5 ms p99 budget at 1000 frames/s on 2 cores:
+# one window at batch 1 on one thread (the daemon's worst case, a lone frame).
+BUDGET_S = 0.25e-3
+
 
 @dataclass(frozen=True)
 class Timing:
@@ -73,3 +77,22 @@ def time_onnx(
                 )
             )
     return out
+
+
+def over_budget(timings: Sequence[Timing], budget_s: float = BUDGET_S) -> str | None:
+    """Say why a model is too slow for the daemon at 1000 frames/s, or None.
+
+    Judged on the median of batch 1 on one thread, the case the budget is
+    written for. A model over it still works, but at a full-rate camera the
+    daemon's p99 latency leaves its 5 ms budget: a stride-1 stem (2.6 times
+    the default's cost) gave 20 ms (docs/results.md, "Width and stem").
+    """
+    lone = [t for t in timings if t.batch == 1 and t.threads == 1]
+    if not lone or lone[0].median_s <= budget_s:
+        return None
+    return (
+        f"batch 1 on one thread takes {lone[0].median_s * 1e3:.3f} ms, over the daemon's "
+        f"{budget_s * 1e3:.2f} ms budget: at 1000 frames/s the daemon's p99 latency may "
+        "exceed 5 ms (a slower camera may not mind; measure with focusloop bench "
+        "--start-daemon --rate R --model M)"
+    )

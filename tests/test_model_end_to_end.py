@@ -267,6 +267,29 @@ def test_stem_stride_one_reaches_the_checkpoint_and_the_graph(run: dict[str, Pat
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
 
 
+def test_export_time_warns_of_a_model_over_the_daemons_budget(
+    run: dict[str, Path], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--time`` prints every timing, and a slow lone window gets one warning line."""
+    from model_export import timing
+
+    slow = [
+        timing.Timing(batch=1, threads=1, median_s=0.6e-3, p99_s=0.9e-3),
+        timing.Timing(batch=32, threads=1, median_s=15e-3, p99_s=20e-3),
+    ]
+    monkeypatch.setattr(timing, "time_onnx", lambda *_a, **_k: slow)
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
+    args += ["--valid-range", "-1000", "1000", "--out", str(run["root"] / "slow.onnx"), "--time"]
+    assert main(args) == 0
+    out = capsys.readouterr()
+    assert "threads=1 batch=32: median 15.000 ms" in out.out
+    warnings = [ln for ln in out.err.splitlines() if ln.startswith("model-export: warning:")]
+    assert len(warnings) == 1 and "0.600 ms" in warnings[0]
+    monkeypatch.setattr(timing, "time_onnx", lambda *_a, **_k: slow[1:])
+    assert main(args) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_export_checks_onnxruntime_on_the_whole_test_split(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -265,11 +265,22 @@ def run(args: argparse.Namespace) -> int:
         f"on {len(check_windows)} windows"
     )
     if args.time:
-        from model_export.timing import time_onnx
-
-        for t in time_onnx(args.out):
-            print(
-                f"onnxruntime threads={t.threads} batch={t.batch}: median {t.median_s * 1e3:.3f} ms"
-                f" (p99 {t.p99_s * 1e3:.3f} ms), {t.per_window_s * 1e3:.4f} ms/window"
-            )
+        _report_timing(args.out)
     return 0
+
+
+def _report_timing(model_path: Path) -> None:
+    """Print onnxruntime's latency, and warn when it is over the daemon's budget."""
+    import sys
+
+    from model_export.timing import over_budget, time_onnx
+
+    timings = time_onnx(model_path)
+    for t in timings:
+        print(
+            f"onnxruntime threads={t.threads} batch={t.batch}: median {t.median_s * 1e3:.3f} ms"
+            f" (p99 {t.p99_s * 1e3:.3f} ms), {t.per_window_s * 1e3:.4f} ms/window"
+        )
+    verdict = over_budget(timings)
+    if verdict is not None:
+        print(f"model-export: warning: {verdict}", file=sys.stderr)
