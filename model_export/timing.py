@@ -84,8 +84,8 @@ def over_budget(timings: Sequence[Timing], budget_s: float = BUDGET_S) -> str | 
 
     Judged on the median of batch 1 on one thread, the case the budget is
     written for. A model over it still works, but at a full-rate camera the
-    daemon's p99 latency leaves its 5 ms budget: a stride-1 stem (2.6 times
-    the default's cost) gave 20 ms (docs/results.md, "Width and stem").
+    daemon's p99 latency can leave its 5 ms budget: a stride-1 stem (2.6
+    times the default's cost) gave 20 ms (docs/results.md, "Width and stem").
     """
     lone = [t for t in timings if t.batch == 1 and t.threads == 1]
     if not lone or lone[0].median_s <= budget_s:
