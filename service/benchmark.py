@@ -36,7 +36,7 @@ import numpy.typing as npt
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.loopback import free_port
+from service.loopback import free_endpoints
 from service.model_meta import ModelMetadata
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
@@ -521,11 +521,8 @@ def started_daemon(model_path: Path, *, timeout_s: float = 60.0) -> Iterator[Dae
     from service.client import ControlClient, ControlClientConfig, ControlTimeoutError
 
     with tempfile.TemporaryDirectory(prefix="focusloop-bench-") as tmp:
-        ep = DaemonEndpoints(
-            frames=f"tcp://127.0.0.1:{free_port()}",
-            publish=f"tcp://127.0.0.1:{free_port()}",
-            control=f"tcp://127.0.0.1:{free_port()}",
-        )
+        frames, publish, control = free_endpoints(3)
+        ep = DaemonEndpoints(frames=frames, publish=publish, control=control)
         cfg = Path(tmp) / "focusloop.toml"
         cfg.write_text(daemon_toml(model_path.resolve(), Path(tmp) / "state.json", ep))
         log_path = Path(tmp) / "daemon.log"

@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from service.clitools import validation_message
 from service.config import render_toml
 from service.figures import save_figure_atomic
-from service.loopback import free_endpoint
+from service.loopback import free_endpoints
 from sim_bench.arguments import add_scenario_overrides, scenario_from_args
 from sim_bench.live import TruthRows, read_truth_log
 from sim_bench.planning import DatasetError
@@ -218,7 +218,7 @@ class Endpoints:
 
     @classmethod
     def free(cls) -> Endpoints:
-        return cls(free_endpoint(), free_endpoint(), free_endpoint(), free_endpoint())
+        return cls(*free_endpoints(4))
 
 
 def daemon_toml(

@@ -27,7 +27,6 @@ from test_daemon_support import (
 )
 
 from service import protocol as P
-from service.loopback import free_endpoint, free_port
 from service.sodium import sodium_change_km
 
 GAIN = 0.5
@@ -38,7 +37,7 @@ W = 16
 
 
 def _endpoints() -> Endpoints:
-    return Endpoints(free_endpoint(), free_endpoint(), free_endpoint(), free_port())
+    return Endpoints.free()
 
 
 def _config(tmp: Path, model: TinyModel, ep: Endpoints, **loop: Any) -> Path:

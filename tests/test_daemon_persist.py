@@ -20,7 +20,6 @@ from test_daemon_support import Endpoints, write_config
 
 from service.config import load_config
 from service.daemon import DaemonStartError
-from service.loopback import free_endpoint, free_port
 from service.persist import StateWriter
 from service.protocol import LoopState
 from service.startup import check_state_path, restore_state, start
@@ -218,7 +217,7 @@ def test_serve_keeps_the_original_of_a_bad_state_file(
     """Start, stop (which saves), and the operator's file is still there under its new name."""
     path = tmp_path / "state.json"
     path.write_text("hello")
-    ep = Endpoints(free_endpoint(), free_endpoint(), free_endpoint(), free_port())
+    ep = Endpoints.free()
     sections = ep.sections()
     sections["metrics"]["enabled"] = False
     sections["model"] = {"path": str(tiny_model.path), "warmup_runs": 1}

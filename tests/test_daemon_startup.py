@@ -17,12 +17,12 @@ from conftest import TinyModel, write_tiny_model
 from test_daemon_support import Endpoints, run_cli, write_config
 
 from service.cli import main
-from service.loopback import free_endpoint, free_port
+from service.loopback import free_endpoint
 from service.model_meta import sha256_file
 
 
 def _cfg(tmp: Path, model_path: Path, **model: Any) -> Path:
-    ep = Endpoints(free_endpoint(), free_endpoint(), free_endpoint(), free_port())
+    ep = Endpoints.free()
     sections = ep.sections()
     sections["model"] = {"path": str(model_path), "warmup_runs": 1, **model}
     return write_config(tmp / "c.toml", sections)

@@ -25,6 +25,7 @@ import zmq
 
 from service import protocol as P
 from service.config import render_toml
+from service.loopback import free_ports
 from service.window import preprocess
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,6 +85,13 @@ class Endpoints:
     publish: str
     control: str
     metrics_port: int
+
+    @classmethod
+    def free(cls) -> Endpoints:
+        """Four distinct ports that were free a moment ago."""
+        *ports, metrics_port = free_ports(4)
+        frames, publish, control = (f"tcp://127.0.0.1:{port}" for port in ports)
+        return cls(frames, publish, control, metrics_port)
 
     def sections(self) -> dict[str, dict[str, Any]]:
         return {

@@ -15,6 +15,7 @@ import zmq
 
 from service import benchmark as bm
 from service.clitools import run_cli
+from service.loopback import free_endpoint, free_endpoints
 from service.model_meta import ModelMetadata
 from service.protocol import (
     TOPIC_FRAME,
@@ -111,7 +112,7 @@ class EchoDaemon:
 
 @pytest.fixture
 def echo() -> Iterator[tuple[str, EchoDaemon]]:
-    frames_endpoint = f"tcp://127.0.0.1:{bm.free_port()}"
+    frames_endpoint = free_endpoint()
     daemon = EchoDaemon(frames_endpoint)
     yield frames_endpoint, daemon
     daemon.stop()
@@ -232,9 +233,10 @@ def test_run_bench_matches_estimates_by_seq(echo: tuple[str, EchoDaemon]) -> Non
 
 
 def test_run_bench_without_daemon_is_a_bench_error() -> None:
+    frames_endpoint, results_endpoint = free_endpoints(2)
     cfg = bm.BenchConfig(
-        frames_endpoint=f"tcp://127.0.0.1:{bm.free_port()}",
-        results_endpoint=f"tcp://127.0.0.1:{bm.free_port()}",
+        frames_endpoint=frames_endpoint,
+        results_endpoint=results_endpoint,
         connect_timeout_s=0.3,
     )
     with pytest.raises(bm.BenchError, match=r"no focus\.estimate"):

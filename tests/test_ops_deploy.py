@@ -25,7 +25,6 @@ from prometheus_client.parser import text_string_to_metric_families
 from test_daemon_support import Bench, DaemonProcess, Endpoints, star_frame
 
 from service.config import DaemonConfig, load_config
-from service.loopback import free_endpoint, free_port
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 UNIT = DEPLOY / "focusloop.service"
@@ -218,7 +217,7 @@ def shipped_run(tiny_model: Any, tmp_path_factory: pytest.TempPathFactory) -> It
     comes from the environment: the model, the state file and free ports.
     """
     tmp = tmp_path_factory.mktemp("shipped")
-    ep = Endpoints(free_endpoint(), free_endpoint(), free_endpoint(), free_port())
+    ep = Endpoints.free()
     state_file = tmp / "state.json"
     env = {
         "FOCUSLOOP_MODEL__PATH": str(tiny_model.path),
