@@ -18,7 +18,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal
 
@@ -338,9 +338,9 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
 def _first_difference(had: Any, want: dict[str, Any], fields: list[str]) -> str | None:
     """``"field had, not want"`` for the first of ``fields`` that differs, else None."""
     had = had if isinstance(had, dict) else {}
-    for field in fields:
-        if had.get(field) != want.get(field):
-            return f"{field} {had.get(field)!r}, not {want.get(field)!r}"
+    for name in fields:
+        if had.get(name) != want.get(name):
+            return f"{name} {had.get(name)!r}, not {want.get(name)!r}"
     return None
 
 
@@ -427,6 +427,77 @@ def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") ->
     return model.eval()
 
 
+@dataclass
+class _RunState:
+    """Where a run stands: epochs done, their log and the best validation so far."""
+
+    start_epoch: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+    best_rmse: float = math.inf  # nm RMS
+    best_epoch: int = -1  # 1-based; -1: none yet
+
+
+def _resumed_state(
+    model: FocusResNet,
+    opt: torch.optim.Optimizer,
+    path: Path,
+    *,
+    config: TrainConfig,
+    augment_config: AugmentConfig,
+    info: dict[str, Any],
+) -> _RunState:
+    """Load ``path`` (a ``last.pt``) into ``model`` and ``opt``; refuse another run's."""
+    last = load_checkpoint(path)
+    try:
+        model.load_state_dict(last["model"])
+        opt.load_state_dict(last["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise CheckpointError(
+            f"{path}: made by a run with another network ({type(exc).__name__})"
+        ) from None
+    conflict = resume_conflict(last, config=config, augment_config=augment_config, info=info)
+    if conflict is not None:
+        raise ResumeError(f"{path}: cannot resume, it was made with {conflict}")
+    return _RunState(
+        start_epoch=int(last["epoch"]),
+        history=list(last["history"]),
+        best_rmse=float(last["best_val_rmse_nm"]),
+        best_epoch=int(last["best_epoch"]),
+    )
+
+
+def _train_epoch(
+    model: FocusResNet,
+    opt: torch.optim.Optimizer,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    *,
+    epoch: int,
+    config: TrainConfig,
+    augment_config: AugmentConfig,
+    gen: torch.Generator,
+) -> tuple[float, float]:
+    """One pass over the training windows in a seeded order; (mean loss, last learning rate)."""
+    n = x_train.shape[0]
+    steps_per_epoch = max(n // config.batch_size, 1)
+    perm = torch.randperm(n, generator=gen)
+    model.train()
+    total, count, lr = 0.0, 0, config.lr
+    for k in range(steps_per_epoch):
+        idx = perm[k * config.batch_size : (k + 1) * config.batch_size]
+        lr = learning_rate(epoch * steps_per_epoch + k, steps_per_epoch, config)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        xb = augment(x_train[idx], augment_config, gen)
+        loss = _loss(model, model.head_output(xb), y_train[idx], config)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += float(loss.detach()) * idx.numel()
+        count += idx.numel()
+    return total / count, lr
+
+
 def train(
     model: FocusResNet,
     train_ds: Dataset,
@@ -464,37 +535,24 @@ def train(
     x_train = torch.from_numpy(train_ds.windows)
     y_train = torch.from_numpy(targets(train_ds, mcfg))
     y_val = targets(val_ds, mcfg)
-    n = x_train.shape[0]
-    steps_per_epoch = max(n // config.batch_size, 1)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    history: list[dict[str, float]] = []
-    start_epoch, best_rmse, best_epoch = 0, math.inf, -1
+    st = _RunState()
     if resume and (run_dir / LAST).exists():
-        last = load_checkpoint(run_dir / LAST)
-        try:
-            model.load_state_dict(last["model"])
-            opt.load_state_dict(last["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise CheckpointError(
-                f"{run_dir / LAST}: made by a run with another network ({type(exc).__name__})"
-            ) from None
-        conflict = resume_conflict(last, config=config, augment_config=augment_config, info=info)
-        if conflict is not None:
-            raise ResumeError(f"{run_dir / LAST}: cannot resume, it was made with {conflict}")
-        start_epoch, history = int(last["epoch"]), list(last["history"])
-        best_rmse, best_epoch = float(last["best_val_rmse_nm"]), int(last["best_epoch"])
-        log(f"resuming {run_dir} after epoch {start_epoch}")
-        if start_epoch >= config.epochs:
-            log(f"nothing to do: {start_epoch} of {config.epochs} epochs are done")
+        st = _resumed_state(
+            model, opt, run_dir / LAST, config=config, augment_config=augment_config, info=info
+        )
+        log(f"resuming {run_dir} after epoch {st.start_epoch}")
+        if st.start_epoch >= config.epochs:
+            log(f"nothing to do: {st.start_epoch} of {config.epochs} epochs are done")
 
     def checkpoint(epoch: int) -> dict[str, Any]:
         return {
             "model": model.state_dict(),
             "optimizer": opt.state_dict(),
             "epoch": epoch,
-            "best_val_rmse_nm": best_rmse,
-            "best_epoch": best_epoch,
-            "history": history,
+            "best_val_rmse_nm": st.best_rmse,
+            "best_epoch": st.best_epoch,
+            "history": st.history,
             "resnet_config": mcfg.model_dump(mode="json"),
             "train_config": config.model_dump(mode="json"),
             "augment_config": augment_config.model_dump(mode="json"),
@@ -503,30 +561,25 @@ def train(
 
     # Epochs without improvement so far count against the patience, as they
     # would have in an uninterrupted run; a run that stopped early stays stopped.
-    patience_left = config.patience - (start_epoch - max(best_epoch, 0))
-    if config.patience and start_epoch > 0 and patience_left <= 0:
+    patience_left = config.patience - (st.start_epoch - max(st.best_epoch, 0))
+    if config.patience and st.start_epoch > 0 and patience_left <= 0:
         log(f"early stop: no better validation RMSE for {config.patience} epochs (before resuming)")
         return load_checkpoint(run_dir / BEST)
-    for epoch in range(start_epoch, config.epochs):
+    for epoch in range(st.start_epoch, config.epochs):
         t0 = time.perf_counter()
         # Per-epoch seeds: a resumed run draws the same shuffles and noise.
         torch.manual_seed(config.seed * 100_003 + epoch)
         gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
-        perm = torch.randperm(n, generator=gen)
-        model.train()
-        total, count = 0.0, 0
-        for k in range(steps_per_epoch):
-            idx = perm[k * config.batch_size : (k + 1) * config.batch_size]
-            lr = learning_rate(epoch * steps_per_epoch + k, steps_per_epoch, config)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            xb = augment(x_train[idx], augment_config, gen)
-            loss = _loss(model, model.head_output(xb), y_train[idx], config)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * idx.numel()
-            count += idx.numel()
+        train_loss, lr = _train_epoch(
+            model,
+            opt,
+            x_train,
+            y_train,
+            epoch=epoch,
+            config=config,
+            augment_config=augment_config,
+            gen=gen,
+        )
         if config.bn_batches:
             recompute_batchnorm(
                 model,
@@ -539,11 +592,11 @@ def train(
         pred_val, val_loss = validation_pass(model, val_ds.windows, y_val, config)
         val_rmse = float(np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2)))
         val_rmse *= mcfg.target_scale_nm
-        entry = EpochLog(epoch + 1, total / count, val_loss, val_rmse, lr, time.perf_counter() - t0)
-        history.append(entry.__dict__)
-        improved = val_rmse < best_rmse
+        entry = EpochLog(epoch + 1, train_loss, val_loss, val_rmse, lr, time.perf_counter() - t0)
+        st.history.append(entry.__dict__)
+        improved = val_rmse < st.best_rmse
         if improved:
-            best_rmse, best_epoch = val_rmse, epoch + 1
+            st.best_rmse, st.best_epoch = val_rmse, epoch + 1
             patience_left = config.patience
         else:
             patience_left -= 1
@@ -551,7 +604,7 @@ def train(
         if improved:
             _save(ck, run_dir / BEST)
         _save(ck, run_dir / LAST)
-        write_text_atomic(run_dir / HISTORY, json.dumps(history, indent=1))
+        write_text_atomic(run_dir / HISTORY, json.dumps(st.history, indent=1))
         log(
             f"epoch {epoch + 1}/{config.epochs}  train {entry.train_loss:.5f}  "
             f"val {val_loss:.5f}  val RMSE {val_rmse:.1f} nm{' *' if improved else ''}  "

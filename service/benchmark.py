@@ -14,6 +14,9 @@ With ``rate_hz = 0`` the benchmark runs closed-loop instead: at most
 ``inflight`` frames are outstanding, a new one is sent as each estimate
 arrives. That measures the daemon's capacity without a busy publisher
 stealing the CPU the daemon needs.
+
+The frames and their pacing, and the receipt of the estimates, are in
+:mod:`service.bench_load`; the figures of a run in :mod:`service.bench_stats`.
 """
 
 from __future__ import annotations
@@ -36,26 +39,19 @@ import numpy.typing as npt
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.loopback import free_endpoints
-from service.model_meta import ModelMetadata
-from service.protocol import (
-    DEFAULT_FRAME_ENDPOINT,
-    DEFAULT_PUB_ENDPOINT,
-    TOPIC_ESTIMATE,
-    WIRE_DTYPES,
-    EstimateMsg,
-    FrameHeader,
-    FrameKind,
-    ProtocolError,
-    decode_published,
-    encode_frame,
+from service.bench_load import (
+    BenchError,
+    Clock,
+    EstimateCollector,
+    FrameTemplate,
+    frame_parts,
+    publish_paced,
 )
+from service.bench_stats import summarise
+from service.loopback import free_endpoints
+from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT, TOPIC_ESTIMATE
 
-Clock = Callable[[], float]
-
-
-class BenchError(RuntimeError):
-    """The benchmark could not run (no daemon answering, no frames...); one line."""
+__all__ = ["BenchConfig", "BenchError", "raw_onnxruntime", "run_bench", "started_daemon"]
 
 
 class BenchConfig(BaseModel):
@@ -107,275 +103,6 @@ class BenchConfig(BaseModel):
     ort_threads: int = Field(default=1, ge=0)
     ort_time_s: float = Field(default=2.0, gt=0.0)
     seed: int = 0
-
-
-@dataclass(frozen=True)
-class FrameTemplate:
-    """One frame to send (its header fields other than ``seq`` and ``t``)."""
-
-    pixels: npt.NDArray[Any]
-    kind: FrameKind
-    band: str
-    pixscale_arcsec: float
-    exptime_s: float
-    focus_nm: float | None = None
-
-
-# --------------------------------------------------------------------------- frames
-
-
-def synthetic_templates(
-    meta: ModelMetadata, rng: np.random.Generator, *, n: int = 16, exptime_s: float = 0.01
-) -> list[FrameTemplate]:
-    """``n`` noisy star frames the size of the model window, in uint16 ADU.
-
-    An elliptical Gaussian star (the diversity astigmatism makes real
-    spots elongated) of about 2e5 ADU total on a 1000 ADU bias with Gaussian
-    read noise, centred within a pixel of the middle so the window search has
-    work to do. The physics does not matter here, only that the daemon treats
-    them like real frames (none saturated, none below the flux floor).
-    """
-    ny, nx = meta.input_shape
-    yy, xx = np.mgrid[0:ny, 0:nx].astype(np.float64)
-    out = []
-    for _ in range(n):
-        cy, cx = ny / 2 + rng.uniform(-1, 1), nx / 2 + rng.uniform(-1, 1)
-        sy, sx = rng.uniform(1.5, 3.0), rng.uniform(1.5, 3.0)
-        star = np.exp(-0.5 * (((yy - cy) / sy) ** 2 + ((xx - cx) / sx) ** 2))
-        star *= 2e5 / star.sum()
-        img = 1000.0 + star + rng.normal(0.0, 5.0, size=star.shape)
-        out.append(
-            FrameTemplate(
-                pixels=np.clip(np.rint(img), 0, 65535).astype("<u2"),
-                kind=FrameKind.OBJECT,
-                band=meta.band,
-                pixscale_arcsec=meta.pixscale_arcsec,
-                exptime_s=exptime_s,
-            )
-        )
-    return out
-
-
-def fits_templates(directory: Path, *, max_frames: int = 2000) -> list[FrameTemplate]:
-    """Object frames of a recorded ramp or data set (``fits-frames.md``), in file order."""
-    from service.fitsfiles import FitsLayoutError, split_directory
-
-    try:
-        _, objects = split_directory(directory)
-    except FitsLayoutError as exc:
-        raise BenchError(f"--data {directory}: {exc}") from None
-    out: list[FrameTemplate] = []
-    for f in objects:
-        for i in range(f.n_frames):
-            if len(out) >= max_frames:
-                return out
-            arr = f.data[i]
-            # the wire takes little-endian dtypes only; FITS gives big-endian
-            wire = arr.dtype.newbyteorder("<")
-            if wire.str not in WIRE_DTYPES:
-                wire = np.dtype("<f4")
-            out.append(
-                FrameTemplate(
-                    pixels=arr.astype(wire),
-                    kind=FrameKind.OBJECT,
-                    band=f.header.band,
-                    pixscale_arcsec=f.header.pixscale_arcsec,
-                    exptime_s=f.header.exptime_s,
-                    focus_nm=f.focus_nm(i),
-                )
-            )
-    if not out:
-        raise BenchError(f"--data {directory}: no OBJECT frames")
-    return out
-
-
-def frame_parts(tpl: FrameTemplate, seq: int, t: float) -> list[bytes]:
-    """The wire message of ``tpl`` with sequence number ``seq`` and time ``t``."""
-    header = FrameHeader(
-        seq=seq,
-        t=t,
-        exptime_s=tpl.exptime_s,
-        shape=(int(tpl.pixels.shape[0]), int(tpl.pixels.shape[1])),
-        dtype=tpl.pixels.dtype.str,
-        kind=tpl.kind,
-        band=tpl.band,
-        pixscale_arcsec=tpl.pixscale_arcsec,
-        focus_nm=tpl.focus_nm,
-        source="focusloop-bench",
-    )
-    return encode_frame(header, tpl.pixels)
-
-
-# --------------------------------------------------------------------------- receive
-
-
-class EstimateCollector:
-    """Receives ``focus.estimate`` in a thread and records when each ``frame_seq`` came.
-
-    Parameters
-    ----------
-    sock
-        A SUB socket already connected to the daemon's results endpoint.
-    clock
-        Monotonic clock shared with the publisher (send-to-receive latency).
-    on_estimate
-        Called (in the receiver thread) after each recorded estimate.
-    """
-
-    def __init__(
-        self,
-        sock: zmq.Socket[Any],
-        *,
-        clock: Clock = time.monotonic,
-        on_estimate: Callable[[], None] | None = None,
-    ) -> None:
-        self._sock = sock
-        self._clock = clock
-        self._on_estimate = on_estimate
-        self.recv_s: dict[int, float] = {}
-        self.latency_s: dict[int, float] = {}
-        self.reason: dict[int, str | None] = {}
-        self.invalid = 0
-        self.first = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="bench-collector", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(5.0)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            if self._sock.poll(20):
-                self.receive_ready()
-
-    def receive_ready(self) -> int:
-        """Record every message already waiting; returns how many estimates came.
-
-        The thread calls it; so does the closed-loop run, in its own thread,
-        after :meth:`stop` (a ZeroMQ socket belongs to one thread at a time).
-        """
-        n = 0
-        while True:
-            try:
-                parts = self._sock.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                return n
-            now = self._clock()
-            try:
-                msg = decode_published(parts)
-            except ProtocolError:
-                self.invalid += 1
-                continue
-            if not isinstance(msg, EstimateMsg):
-                continue
-            self.recv_s[msg.frame_seq] = now
-            self.latency_s[msg.frame_seq] = msg.latency_s
-            self.reason[msg.frame_seq] = None if msg.accepted else (msg.reason or "?")
-            self.first.set()
-            n += 1
-            if self._on_estimate is not None:
-                self._on_estimate()
-
-
-# --------------------------------------------------------------------------- send
-
-
-def publish_paced(
-    sock: zmq.Socket[Any],
-    templates: Sequence[FrameTemplate],
-    *,
-    seq0: int,
-    n_frames: int,
-    rate_hz: float,
-    clock: Clock = time.monotonic,
-    wall: Clock = time.time,
-    sleep: Callable[[float], None] = time.sleep,
-    permits: threading.Semaphore | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> tuple[npt.NDArray[np.float64], int]:
-    """Send ``n_frames`` frames with seq ``seq0 ...``; return their send times and late count.
-
-    Frame i is due at ``t0 + i / rate_hz`` (absolute schedule on the monotonic
-    clock: a late frame does not delay the ones after it). A frame sent more
-    than one period after its due time counts as late. With ``rate_hz = 0``
-    each send first takes one of ``permits`` (released per estimate), giving
-    up after 50 ms so that a lost frame cannot stall the run.
-    """
-    send_s = np.empty(n_frames, dtype=np.float64)
-    period_s = 1.0 / rate_hz if rate_hz > 0 else 0.0
-    late = 0
-    t0 = clock()
-    for i in range(n_frames):
-        if rate_hz > 0:
-            due = t0 + i * period_s
-            wait = due - clock()
-            if wait > 0:
-                sleep(wait)
-            elif -wait > period_s:
-                late += 1
-        elif permits is not None:
-            permits.acquire(timeout=0.05)
-        parts = frame_parts(templates[i % len(templates)], seq0 + i, wall())
-        send_s[i] = clock()
-        sock.send_multipart(parts, copy=False)
-        if progress is not None and i % 1000 == 0:
-            progress(i)
-    return send_s, late
-
-
-# --------------------------------------------------------------------------- stats
-
-
-def quantiles_ms(values_s: npt.ArrayLike) -> dict[str, float | None]:
-    """p50/p90/p99/max of durations given in s, reported in ms (None when empty)."""
-    v = np.asarray(values_s, dtype=np.float64)
-    if v.size == 0:
-        return {"p50_ms": None, "p90_ms": None, "p99_ms": None, "max_ms": None}
-    p50, p90, p99 = np.percentile(v, [50, 90, 99]) * 1e3  # s -> ms for the report
-    return {
-        "p50_ms": float(p50),
-        "p90_ms": float(p90),
-        "p99_ms": float(p99),
-        "max_ms": float(v.max() * 1e3),
-    }
-
-
-def summarise(
-    *,
-    seq0: int,
-    send_s: npt.NDArray[np.float64],
-    collector: EstimateCollector,
-    late: int,
-) -> dict[str, Any]:
-    """Rates, losses and latencies of the measured frames ``seq0 .. seq0 + len(send_s) - 1``."""
-    n = int(send_s.size)
-    seqs = [s for s in range(seq0, seq0 + n) if s in collector.recv_s]
-    recv = np.array([collector.recv_s[s] for s in seqs], dtype=np.float64)
-    sent_at = np.array([send_s[s - seq0] for s in seqs], dtype=np.float64)
-    daemon = np.array([collector.latency_s[s] for s in seqs], dtype=np.float64)
-    reasons: dict[str, int] = {}
-    for s in seqs:
-        r = collector.reason[s]
-        if r is not None:
-            reasons[r] = reasons.get(r, 0) + 1
-    span_pub = float(send_s[-1] - send_s[0]) if n > 1 else 0.0
-    span_est = float(recv.max() - send_s[0]) if recv.size else 0.0
-    return {
-        "frames_published": n,
-        "frames_estimated": len(seqs),
-        "frames_lost": n - len(seqs),
-        "frames_accepted": len(seqs) - sum(reasons.values()),
-        "rejected_by_reason": reasons,
-        "late_sends": late,
-        "published_fps": (n - 1) / span_pub if span_pub > 0 else None,
-        "estimated_fps": len(seqs) / span_est if span_est > 0 else None,
-        "latency_daemon": quantiles_ms(daemon),
-        "latency_send_to_receive": quantiles_ms(recv - sent_at),
-    }
 
 
 # --------------------------------------------------------------------------- raw onnxruntime
@@ -444,44 +171,6 @@ def lower_priority(increment: int) -> None:
     leaves, as a camera on another machine would.
     """
     os.nice(increment)
-
-
-def round_summaries(
-    results: Sequence[dict[str, Any]], raws: Sequence[dict[str, Any]]
-) -> list[dict[str, Any]]:
-    """One line per measured run: its rates, losses and ratio to the raw timings around it.
-
-    ``raws`` has one more entry than ``results``: the raw onnxruntime timing
-    before the first run, then one after each run. A run's ratio is its
-    estimated frames/s over the mean batch throughput of the timings just
-    before and just after it, so a drift of the machine's speed during a
-    session affects both sides alike.
-    """
-    if len(raws) != len(results) + 1:
-        raise ValueError(f"want {len(results) + 1} raw timings, got {len(raws)}")
-    out = []
-    for i, res in enumerate(results):
-        before, after = raws[i]["batch_fps"], raws[i + 1]["batch_fps"]
-        ref = 0.5 * (before + after)
-        est = res["estimated_fps"]
-        out.append(
-            {
-                "estimated_fps": est,
-                "frames_lost": res["frames_lost"],
-                "raw_batch_fps_before": before,
-                "raw_batch_fps_after": after,
-                "throughput_ratio": est / ref if est and ref > 0 else None,
-                "latency_daemon_p99_ms": res["latency_daemon"]["p99_ms"],
-            }
-        )
-    return out
-
-
-def median_round(rounds: Sequence[dict[str, Any]]) -> int:
-    """Index of the round whose throughput ratio is the median (the lower one if even)."""
-    ratios = [r["throughput_ratio"] if r["throughput_ratio"] is not None else -1.0 for r in rounds]
-    order = sorted(range(len(ratios)), key=ratios.__getitem__)
-    return order[(len(order) - 1) // 2]
 
 
 # --------------------------------------------------------------------------- daemon subprocess

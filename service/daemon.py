@@ -2,9 +2,10 @@
 
 :class:`Daemon` wires the stages, each a small typed callable or a class
 holding state: :class:`~service.source.FrameSource` (SUB, drained into
-micro-batches) -> :func:`~service.protocol.decode_frame` -> sequence
-tracking -> :mod:`service.frames` checks -> :class:`~service.background.BackgroundStore`
-window -> :class:`~service.estimator.Estimator` (one session call per
+micro-batches) -> :class:`~service.intake.FrameIntake` (decoding, sequence
+tracking, the :mod:`service.frames` checks and the
+:class:`~service.background.BackgroundStore` window) ->
+:class:`~service.estimator.Estimator` (one session call per
 batch) -> :func:`~service.guard.range_guard` -> :class:`~service.loop.FocusLoop`
 -> :class:`~service.publish.Publisher`. The control REP socket shares the
 poller with the SUB socket, so one thread does everything and a control
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -30,49 +31,25 @@ from typing import Any, Final
 import numpy as np
 import zmq
 
-from service.background import BackgroundError, BackgroundStore
+from service.background import BackgroundStore
 from service.clitools import error_line
 from service.config import DaemonConfig
 from service.control import CommandRefusedError, ControlServer
 from service.estimator import Estimator, LoadedModel
-from service.frames import (
-    BACKGROUND,
-    INFERENCE,
-    INTERNAL,
-    MAX_PIXEL_ADU,
-    NONFINITE_ESTIMATE,
-    PIXEL_RANGE,
-    SATURATED,
-    FrameCriteria,
-    check_header,
-    flux_reason,
-    out_of_range_rows,
-    saturated_rows,
-    window_totals_adu,
-)
+from service.frames import INFERENCE, NONFINITE_ESTIMATE, FrameCriteria
 from service.guard import range_guard
 from service.inference import Inference, InferenceWorker, run_timed
+from service.intake import FrameIntake, Prepared, Rejections, to_frame_band
 from service.logs import RejectionSummary
 from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
 from service.persist import StateWriter
-from service.protocol import (
-    EstimateMsg,
-    FrameKind,
-    LoopState,
-    OffsetMsg,
-    ProtocolError,
-    decode_frame,
-    peek_frame_identity,
-)
+from service.protocol import EstimateMsg, LoopState, OffsetMsg
 from service.publish import Publisher
-from service.sampling import Resampling, SamplingError, resampling_to_model
 from service.sodium import sodium_change_km
-from service.source import FrameSource, Received, SequenceTracker
-from service.state import (
-    PersistedState,
-)
+from service.source import FrameSource, Received
+from service.state import PersistedState
 
 
 class DaemonStartError(RuntimeError):
@@ -91,30 +68,11 @@ class Clocks:
 STATUS_INTERVAL_S: Final = 5.0
 
 
-@dataclass
-class _Item:
-    """One object frame of a batch, in arrival order."""
-
-    seq: int
-    t_recv: float
-    reason: str | None
-    index: int  # row in the batch's window stack, -1 if rejected
-    resampling: Resampling | None = None  # model.resample: the frame camera's
-
-
-@dataclass
-class _Prepared:
-    """A decoded, checked micro-batch: its object frames and the accepted ones' windows."""
-
-    items: list[_Item]
-    stack: np.ndarray[Any, Any] | None  # (n, 1, w, w) float32, row = _Item.index; None if n = 0
-
-
 @dataclass(frozen=True)
 class _InFlight:
     """A batch handed to the inference thread (``future`` None: no windows, nothing to run)."""
 
-    prep: _Prepared
+    prep: Prepared
     future: Future[Inference] | None
 
     def done(self) -> bool:
@@ -158,7 +116,7 @@ class Daemon:
         self.clocks = clocks
         meta = model.meta
         self.estimator = Estimator(model.session, meta)
-        self.criteria = FrameCriteria(
+        criteria = FrameCriteria(
             window_px=meta.window_px,
             accept_bands=frozenset(cfg.model.accept_bands or (meta.band,)),
             pixscale_arcsec=meta.pixscale_arcsec,
@@ -167,9 +125,6 @@ class Daemon:
             min_flux_adu=cfg.checks.min_flux_adu,
             resample=cfg.model.resample,
         )
-        # model.resample: each camera's rebinning, found once (None: refused)
-        self._resamplings: dict[tuple[str, float], Resampling | None] = {}
-        self._failures_logged: set[str] = set()  # frame_failed: once per distinct error
         lc = cfg.loop
         params = LoopParams(
             gain=lc.gain,
@@ -191,7 +146,6 @@ class Daemon:
             )
         else:
             self.loop = FocusLoop(params, clock=clocks.mono, state=LoopState(lc.initial_state))
-        self.seq = SequenceTracker()
         path = cfg.state.path
         # fsync at every update would stall the loop: a thread writes the newest state
         self.state_writer = (
@@ -200,11 +154,19 @@ class Daemon:
             else None
         )
         self.summary = RejectionSummary(log, cfg.logging.rejection_summary_s, clocks.mono)
+        self.rejections = Rejections(metrics, self.summary, log)
+        self.intake = FrameIntake(
+            criteria,
+            meta,
+            background=background,
+            rejections=self.rejections,
+            metrics=metrics,
+            log=log,
+        )
         self.frames_received = 0
         self._started_mono = clocks.mono()
         self._last_state = self.loop.state
         self._status_due_s = 0.0  # monotonic time of the next STATUS= refresh
-        self._rejected_by_reason: Counter[str] = Counter()  # since start, for status
         ep = cfg.endpoints
         self.source = FrameSource(
             context, ep.frames, ep.rcvhwm, clocks.wall, max_message_bytes=ep.max_message_bytes
@@ -325,27 +287,14 @@ class Daemon:
         if prep is not None:
             self._finish(prep, self._infer_now(prep))
 
-    def _prepare_batch(self, batch: list[Received]) -> _Prepared | None:
+    def _prepare_batch(self, batch: list[Received]) -> Prepared | None:
         """Decode and check a micro-batch and cut its windows (everything before the model)."""
         self.metrics.frames_received.inc(len(batch))
         self.frames_received += len(batch)
         self.loop.touch()
-        items: list[_Item] = []
-        pending: list[tuple[_Item, np.ndarray[Any, Any]]] = []
-        for rec in batch:
-            try:
-                item = self._prepare(rec, pending)
-            except Exception as exc:
-                self._frame_failed(exc)
-                item = _failed_item(rec)
-            if item is not None:
-                items.append(item)
-        stack = self._windows(pending)
-        if not items:
-            return None
-        return _Prepared(items=items, stack=stack)
+        return self.intake.prepare(batch)
 
-    def _infer_now(self, prep: _Prepared) -> Inference | Exception | None:
+    def _infer_now(self, prep: Prepared) -> Inference | Exception | None:
         """The session call in this thread: the result, the model's exception, or None."""
         if prep.stack is None:
             return None
@@ -355,7 +304,7 @@ class Daemon:
             return exc
 
     def _advance(
-        self, worker: InferenceWorker, inflight: deque[_InFlight], prep: _Prepared | None
+        self, worker: InferenceWorker, inflight: deque[_InFlight], prep: Prepared | None
     ) -> None:
         """One pipeline step: queue ``prep`` behind the running batch, publish the oldest.
 
@@ -374,7 +323,7 @@ class Daemon:
             done = inflight.popleft()
             self._finish(done.prep, done.outcome())
 
-    def _finish(self, prep: _Prepared, result: Inference | Exception | None) -> None:
+    def _finish(self, prep: Prepared, result: Inference | Exception | None) -> None:
         """Guard the estimates, publish one ``focus.estimate`` per frame and feed the loop."""
         m = self.metrics
         items = prep.items
@@ -384,7 +333,7 @@ class Daemon:
             for it in items:
                 if it.reason is None:
                     it.reason = INFERENCE
-                    self._reject(INFERENCE)
+                    self.rejections.reject(INFERENCE)
         elif result is not None:
             raw = result.raw_nm
             m.inference_latency.observe(result.duration_s)
@@ -396,12 +345,12 @@ class Daemon:
                 for it in items:
                     if it.reason is None and it.index >= 0 and bad[it.index]:
                         it.reason = NONFINITE_ESTIMATE
-                        self._reject(NONFINITE_ESTIMATE)
+                        self.rejections.reject(NONFINITE_ESTIMATE)
             # the guard acts in the model's own units: its valid range is measured there
             est, clipped = range_guard(raw, self.model.meta.valid_range_nm)
             clipped &= ~bad  # a rejected inf is not a range_clip
-            if self.criteria.resample:
-                raw, est = _to_frame_band(items, raw, est)
+            if self.intake.criteria.resample:
+                raw, est = to_frame_band(items, raw, est)
             n_clip = int(clipped.sum())
             if n_clip:
                 m.guard_actions.labels(guard=RANGE_CLIP).inc(n_clip)
@@ -435,188 +384,10 @@ class Daemon:
         if last_accepted is not None:  # the gauge shows accepted estimates only
             m.estimate_nm.set(last_accepted)
 
-    def _prepare(
-        self, rec: Received, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
-    ) -> _Item | None:
-        """Decode and check one message; a frame that passes waits in ``pending``.
-
-        Returns the object frame's item (passed or rejected), or None for a
-        background frame or a message without a valid header. The pixel
-        checks (saturation, then the window's flux) and the window come later,
-        in :meth:`_windows`, with array operations over all frames of a shape.
-        """
-        try:
-            header, pixels = decode_frame(rec.parts)
-        except ProtocolError as exc:
-            self._reject(exc.reason)
-            ident = peek_frame_identity(rec.parts)
-            if ident is None:
-                return None
-            seq, kind = ident
-            self._track(seq)
-            return _Item(seq, rec.t_recv, exc.reason, -1) if kind is FrameKind.OBJECT else None
-        self._track(header.seq)
-        if header.kind is FrameKind.BACKGROUND:
-            self._background_frame(pixels)
-            return None
-        res = (
-            self._resampling(header.band, header.pixscale_arcsec)
-            if self.criteria.resample and header.band in self.criteria.accept_bands
-            else None
-        )
-        reason = check_header(header, self.criteria, res)
-        if reason is None and not self.background.usable_for(header.shape):
-            reason = BACKGROUND
-        if reason is None:
-            item = _Item(header.seq, rec.t_recv, None, -1, res)
-            pending.append((item, pixels))
-            return item
-        self._reject(reason)
-        return _Item(header.seq, rec.t_recv, reason, -1)
-
-    def _resampling(self, band: str, pixscale_arcsec: float) -> Resampling | None:
-        """The rebinning of frames from ``band`` at ``pixscale_arcsec`` (None: refused)."""
-        # to 6 significant digits: a header whose scale jitters in the last bits
-        # must not log (and compute) a new rebinning for every frame
-        key = (band, float(f"{pixscale_arcsec:.6g}"))
-        if key in self._resamplings:
-            return self._resamplings[key]
-        res: Resampling | None
-        try:
-            res = resampling_to_model(
-                self.model.meta, frame_band=band, frame_pixscale_arcsec=pixscale_arcsec
-            )
-        except SamplingError as exc:
-            res = None
-            self.log.warning(
-                "resampling_refused", band=band, pixscale_arcsec=pixscale_arcsec, error=str(exc)
-            )
-        else:
-            self.log.info(
-                "resampling",
-                band=band,
-                pixscale_arcsec=pixscale_arcsec,
-                zoom=res.zoom,
-                focus_scale=res.focus_scale,
-            )
-        if len(self._resamplings) >= 64:  # a camera whose scale wanders: keep the memo small
-            self._resamplings.clear()
-        self._resamplings[key] = res
-        return res
-
-    def _windows(
-        self, pending: list[tuple[_Item, np.ndarray[Any, Any]]]
-    ) -> np.ndarray[Any, Any] | None:
-        """Saturation check, windows and flux check of the header-checked frames.
-
-        Frames of one shape and dtype are checked for saturation in one array
-        operation and go through ``preprocess_batch`` in one call
-        (bit-identical to ``preprocess`` per frame); a lone frame takes the
-        per-frame path, which has less fixed overhead. Sets each item's
-        ``index`` (its row in the returned ``(n, 1, w, w)`` stack, in arrival
-        order) or its rejection reason (``internal`` for a frame whose
-        preprocessing failed, as for a failure in :meth:`_prepare`).
-        Returns None when no window passes.
-        """
-        w = self.criteria.window_px
-        wins: list[np.ndarray[Any, Any] | None] = [None] * len(pending)
-        groups: dict[tuple[tuple[int, ...], str, Resampling | None], list[int]] = {}
-        for i, (it, px) in enumerate(pending):
-            groups.setdefault((px.shape, px.dtype.str, it.resampling), []).append(i)
-        for (_, _, res), rows in groups.items():
-            stack = np.stack([pending[i][1] for i in rows])
-            sat = saturated_rows(stack, self.criteria)
-            # saturation at or below the limit flags every frame above it already
-            wild = out_of_range_rows(stack, above=self.criteria.saturation_adu > MAX_PIXEL_ADU)
-            live = []
-            for i, is_sat, is_wild in zip(rows, sat.tolist(), wild.tolist(), strict=True):
-                if is_sat or is_wild:
-                    why = SATURATED if is_sat else PIXEL_RANGE
-                    pending[i][0].reason = why
-                    self._reject(why)
-                else:
-                    live.append(i)
-            sat |= wild
-            if len(live) > 1:
-                try:
-                    out = self.background.windows(
-                        stack[~sat] if len(live) < len(rows) else stack, w, res
-                    )
-                except Exception:
-                    pass  # one bad frame must not cost the group: redo it frame by frame
-                else:
-                    for k, i in enumerate(live):
-                        wins[i] = out[k, 0]
-                    continue
-            for i in live:
-                try:
-                    wins[i] = self.background.window(pending[i][1], w, res)
-                except Exception as exc:
-                    self._frame_failed(exc)
-                    pending[i][0].reason = INTERNAL
-        found = [(j, win) for j, win in enumerate(wins) if win is not None]
-        if not found:
-            return None
-        arr = np.stack([win for _, win in found])
-        keep: list[int] = []
-        for k, ((j, _), total) in enumerate(
-            zip(found, window_totals_adu(arr).tolist(), strict=True)
-        ):
-            item = pending[j][0]
-            reason = flux_reason(total, self.criteria)
-            if reason is None:
-                item.index = len(keep)
-                keep.append(k)
-            else:
-                item.reason = reason
-                item.index = -1
-                self._reject(reason)
-        if not keep:
-            return None
-        return arr[keep][:, np.newaxis] if len(keep) < len(arr) else arr[:, np.newaxis]
-
-    def _frame_failed(self, exc: Exception) -> None:
-        # a frame that trips an unforeseen error is rejected, never the daemon stopped
-        self._reject(INTERNAL)
-        error = repr(exc)[:200]
-        # a systematic fault would fail every frame: log each distinct error once, and
-        # leave the counting to the rejection summary (never one line per frame)
-        if error not in self._failures_logged and len(self._failures_logged) < 100:
-            self._failures_logged.add(error)
-            self.log.error("frame_failed", error=error)
-
     @property
     def frames_rejected(self) -> int:
         """Object frames rejected since start, all reasons."""
-        return sum(self._rejected_by_reason.values())
-
-    def _reject(self, reason: str) -> None:
-        self._rejected_by_reason[reason] += 1
-        self.metrics.frames_rejected.labels(reason=reason).inc()
-        self.summary.add(reason)
-
-    def _track(self, seq: int) -> None:
-        ev = self.seq.observe(seq)
-        if ev.lost:
-            self.metrics.frames_lost.inc(ev.lost)
-        if ev.reset:
-            self.metrics.source_resets.inc()
-            self.log.warning("source_reset", seq=seq)
-
-    def _background_frame(self, pixels: np.ndarray[Any, Any]) -> None:
-        try:
-            built = self.background.add(pixels)
-        except BackgroundError as exc:
-            # the previous master stays; the operator takes the background again
-            self.log.error("background_refused", error=str(exc))
-            return
-        if built:
-            assert self.background.background is not None
-            self.log.info(
-                "background_built",
-                shape=list(self.background.background.shape),
-                median_adu=float(np.median(self.background.background)),
-            )
+        return self.rejections.total
 
     # ------------------------------------------------------------------ output
 
@@ -704,7 +475,7 @@ class Daemon:
             "uptime_s": self.clocks.mono() - self._started_mono,
             # beyond protocol.md's keys (receivers ignore unknown keys): why frames
             # are rejected, and what holds the loop
-            "rejected_by_reason": dict(self._rejected_by_reason.most_common()),
+            "rejected_by_reason": dict(self.rejections.by_reason.most_common()),
             "hold_cause": self.loop.auto_hold,
             "model": {
                 "id": self.model.id,
@@ -751,28 +522,6 @@ class Daemon:
         self.background.start(frames, self.clocks.mono() + self.cfg.runtime.background_timeout_s)
         self.log.info("background_started", frames=frames)
         return {"frames": frames}
-
-
-def _failed_item(rec: Received) -> _Item | None:
-    """The rejected item of an object frame whose handling raised (None if not one)."""
-    try:
-        ident = peek_frame_identity(rec.parts)
-    except Exception:
-        return None
-    if ident is None or ident[1] is not FrameKind.OBJECT:
-        return None
-    return _Item(ident[0], rec.t_recv, INTERNAL, -1)
-
-
-def _to_frame_band(
-    items: list[_Item], raw: np.ndarray[Any, Any], est: np.ndarray[Any, Any]
-) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
-    """Raw and guarded estimates times each frame's ``focus_scale`` (nm at its band)."""
-    scale = np.ones(len(raw), dtype=np.float64)
-    for it in items:
-        if it.index >= 0 and it.reason is None and it.resampling is not None:
-            scale[it.index] = it.resampling.focus_scale
-    return raw * scale, est * scale
 
 
 def _bind(make: Callable[[], Any], key: str, endpoint: str) -> Any:

@@ -23,31 +23,25 @@ this orchestrator, which then stops the children in order.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import math
-import os
 import signal
-import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType, TracebackType
-from typing import IO, Any, Final, TypeVar
+from types import FrameType
+from typing import Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from service.clitools import validation_message
 from service.config import render_toml
-from service.figures import save_figure_atomic
 from service.loopback import free_endpoints
 from sim_bench.arguments import add_scenario_overrides, scenario_from_args
-from sim_bench.live import TruthRows, read_truth_log
+from sim_bench.children import Child, Children, wait_for
+from sim_bench.demo_scores import FINAL_WINDOW_S, LoopScores, closed_loop_figure, loop_scores
+from sim_bench.live import read_truth_log
 from sim_bench.planning import DatasetError
-
-T = TypeVar("T")
 
 
 class DemoConfig(BaseModel):
@@ -96,112 +90,6 @@ class DemoConfig(BaseModel):
     @property
     def figure_path(self) -> Path:
         return self.figure if self.figure is not None else self.out_dir / "closed_loop.png"
-
-
-# ----------------------------------------------------------------------------- processes
-
-
-class Child:
-    """A child process in its own session (process group), with its output in a log file."""
-
-    def __init__(
-        self, name: str, argv: Sequence[str], *, log_path: Path | None, env: dict[str, str]
-    ) -> None:
-        self.name = name
-        self.log_path = log_path
-        self._log: IO[bytes] | None = None if log_path is None else log_path.open("ab")
-        out = self._log if self._log is not None else None
-        self.proc = subprocess.Popen(
-            list(argv),
-            stdout=out,
-            stderr=subprocess.STDOUT if out is not None else None,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,  # Ctrl-C reaches the orchestrator only; it stops us in order
-            env=env,
-        )
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def log_tail(self, n_chars: int = 2000) -> str:
-        if self.log_path is None or not self.log_path.exists():
-            return ""
-        return self.log_path.read_text(errors="replace")[-n_chars:]
-
-    def stop(self, timeout_s: float = 10.0) -> int:
-        """SIGTERM the child's process group, wait, SIGKILL if it does not stop."""
-        if self.alive():
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=5.0)
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-        return int(self.proc.returncode)
-
-
-class Children:
-    """Started children, stopped in reverse order on exit (also on errors and Ctrl-C)."""
-
-    def __init__(self) -> None:
-        self.children: list[Child] = []
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-    def start(self, name: str, argv: Sequence[str], log_path: Path | None) -> Child:
-        child = Child(name, argv, log_path=log_path, env=self.env)
-        self.children.append(child)
-        return child
-
-    def stop_all(self) -> dict[str, int]:
-        codes: dict[str, int] = {}
-        for child in reversed(self.children):
-            codes[child.name] = child.stop()
-        self.children.clear()
-        return codes
-
-    def __enter__(self) -> Children:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        # Ctrl-C while stopping must not leave children behind
-        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            self.stop_all()
-        finally:
-            signal.signal(signal.SIGINT, old)
-
-
-def wait_for(
-    what: str,
-    probe: Callable[[], T | None],
-    *,
-    timeout_s: float,
-    alive: Callable[[], bool] = lambda: True,
-    interval_s: float = 0.2,
-) -> T:
-    """Call ``probe`` until it returns a value; raise ``RuntimeError`` on timeout or death."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if not alive():
-            raise RuntimeError(f"{what}: the process exited")
-        try:
-            value = probe()
-        except (TimeoutError, OSError):
-            value = None
-        if value is not None:
-            return value
-        time.sleep(interval_s)
-    raise RuntimeError(f"{what}: no answer within {timeout_s:.0f} s")
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -293,105 +181,6 @@ def bench_overrides(cfg: DemoConfig) -> list[str]:
     return out
 
 
-# ----------------------------------------------------------------------------- scoring
-
-
-@dataclass(frozen=True)
-class LoopScores:
-    """True residual focus statistics from a truth log (nm RMS)."""
-
-    open_loop_rms_nm: float
-    closed_loop_rms_nm: float
-    open_phase_rms_nm: float
-    n_closed: int
-    max_abs_offset_nm: float
-    # the residual over the run's last FINAL_WINDOW_S: after a large acquisition
-    # (the S8 bench starts ~1000 nm out) the settled loop, which the slew hides
-    final_rms_nm: float = math.nan
-    largest_offset_nm: float = 0.0  # the offset of largest magnitude, signed
-
-    @property
-    def ratio(self) -> float:
-        """Closed-loop residual RMS over the open-loop (uncorrected) focus RMS."""
-        return (
-            self.closed_loop_rms_nm / self.open_loop_rms_nm if self.open_loop_rms_nm else math.nan
-        )
-
-
-# The last part of a run scored on its own, s (wall clock of the truth log).
-FINAL_WINDOW_S: Final = 30.0
-
-
-def _rms(x: np.ndarray[Any, Any]) -> float:
-    return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
-
-
-def loop_scores(rows: TruthRows, *, t_close: float, settle_s: float) -> LoopScores:
-    """Score a run: after ``t_close + settle_s``, the residual against the sodium focus.
-
-    The open-loop RMS is that of the sodium focus over the scored interval,
-    i.e. the residual the bench would have shown with no correction.
-    """
-    scored = rows.t >= t_close + settle_s
-    final = scored & (rows.t >= (rows.t[-1] if rows.t.size else 0.0) - FINAL_WINDOW_S)
-    k = int(np.argmax(np.abs(rows.offset_nm))) if rows.t.size else -1
-    return LoopScores(
-        open_loop_rms_nm=_rms(rows.sodium_focus_nm[scored]),
-        closed_loop_rms_nm=_rms(rows.residual_focus_nm[scored]),
-        open_phase_rms_nm=_rms(rows.residual_focus_nm[rows.t < t_close]),
-        n_closed=int(scored.sum()),
-        max_abs_offset_nm=float(abs(rows.offset_nm[k])) if k >= 0 else 0.0,
-        final_rms_nm=_rms(rows.residual_focus_nm[final]),
-        largest_offset_nm=float(rows.offset_nm[k]) if k >= 0 else 0.0,
-    )
-
-
-def closed_loop_figure(
-    rows: TruthRows,
-    *,
-    t_close: float | None,
-    path: Path,
-    title: str,
-    scores: LoopScores | None = None,
-) -> Path:
-    """True residual focus versus time, open and closed loop, as a PNG (atomic write)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t0 = float(rows.t[0]) if rows.t.size else 0.0
-    t = rows.t - t0
-    fig, (ax1, ax2) = plt.subplots(
-        2, 1, figsize=(8, 6), sharex=True, constrained_layout=True, height_ratios=(1, 1)
-    )
-    ax1.plot(t, rows.sodium_focus_nm, color="tab:gray", label="sodium focus (open-loop residual)")
-    ax1.plot(t, rows.offset_nm, color="tab:red", label="applied offset")
-    ax1.set_ylabel("focus (nm RMS)")
-    ax1.legend(loc="best", fontsize="small")
-    ax2.plot(t, rows.residual_focus_nm, color="tab:blue", lw=0.8, label="true residual focus")
-    ax2.axhline(0.0, color="k", lw=0.5)
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("residual focus (nm RMS)")
-    for ax in (ax1, ax2):
-        if t_close is not None:
-            ax.axvspan(float(t[0]) if t.size else 0.0, t_close - t0, color="0.92", zorder=0)
-            ax.axvline(t_close - t0, color="k", ls="--", lw=0.8)
-    if t_close is not None:
-        top = ax1.get_ylim()[1]
-        ax1.text(t_close - t0, top, " loop closed", va="top", fontsize="small")
-        ax1.text(0.0, top, " open loop", va="top", fontsize="small")
-    if scores is not None:
-        ax2.set_title(
-            f"after settling: residual {scores.closed_loop_rms_nm:.1f} nm RMS vs "
-            f"{scores.open_loop_rms_nm:.1f} nm RMS open loop",
-            fontsize="small",
-        )
-    ax2.legend(loc="best", fontsize="small")
-    fig.suptitle(title)
-    return save_figure_atomic(fig, path, dpi=120)
-
-
 # ----------------------------------------------------------------------------- the run
 
 
@@ -407,14 +196,18 @@ def _say(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def run_demo(cfg: DemoConfig) -> LoopScores | None:
-    """Run the demo; returns the scores (None if it was stopped before the loop closed)."""
-    from service.client import ControlClient, ControlClientConfig, ControlRefusedError
-    from service.protocol import Command, ControlRequest
+@dataclass
+class _Progress:
+    """What a run has reached; kept when it is interrupted (times: s since the epoch)."""
 
+    t_close: float | None = None  # when the loop was closed (None: not yet)
+    model_id: str = ""  # the daemon's model, from its first status
+
+
+def _fresh_run_dir(cfg: DemoConfig, ep: Endpoints) -> tuple[Path, Path]:
+    """Write the daemon's configuration and clear the last run's files; (config, truth log)."""
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    ep = Endpoints.free()
     config_path = out / "daemon.toml"
     config_path.write_text(
         daemon_toml(
@@ -435,111 +228,133 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     # this run's if it stopped before the bench started
     for stale in (truth_path, out / "daemon.log", out / "bench.log", out / "watch.png"):
         stale.unlink(missing_ok=True)
-    watch = sys.stdout.isatty() if cfg.watch is None else cfg.watch
-    t_close: float | None = None
-    model_id = ""
-    t_start = time.time()
-    old_term = signal.signal(signal.SIGTERM, _on_sigterm)
-    # Ctrl-C raises KeyboardInterrupt even where SIGINT came in ignored (a background job)
-    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    daemon_ctl = ControlClient(ControlClientConfig(endpoint=ep.control, timeout_s=1.0))
-    bench_ctl = ControlClient(ControlClientConfig(endpoint=ep.bench_control, timeout_s=1.0))
-    try:
-        with Children() as kids:
-            _say(f"run directory {out}; daemon log daemon.log, bench log bench.log")
+    return config_path, truth_path
+
+
+class _Controls:
+    """The daemon's and the bench's control clients (1 s timeouts)."""
+
+    def __init__(self, ep: Endpoints) -> None:
+        from service.client import ControlClient, ControlClientConfig
+
+        self.daemon = ControlClient(ControlClientConfig(endpoint=ep.control, timeout_s=1.0))
+        self.bench = ControlClient(ControlClientConfig(endpoint=ep.bench_control, timeout_s=1.0))
+
+    def bench_status(self) -> dict[str, Any]:
+        from service.protocol import Command, ControlRequest
+
+        return self.bench.request(ControlRequest(cmd=Command.STATUS))
+
+    def bench_background(self, frames: int) -> None:
+        from service.protocol import Command, ControlRequest
+
+        self.bench.request(ControlRequest(cmd=Command.BACKGROUND, frames=frames))
+
+    def close(self) -> None:
+        self.daemon.close()
+        self.bench.close()
+
+
+def _start_children(
+    kids: Children,
+    cfg: DemoConfig,
+    ep: Endpoints,
+    ctl: _Controls,
+    paths: tuple[Path, Path],
+    *,
+    watch: bool,
+    progress: _Progress,
+) -> tuple[Child, Child]:
+    """Start the daemon, then the bench, then the live view; (daemon, bench) once they answer."""
+    config_path, truth_path = paths
+    out = cfg.out_dir
+    daemon = kids.start("daemon", daemon_argv(config_path), out / "daemon.log")
+    status = wait_for("daemon status", ctl.daemon.status, timeout_s=60.0, alive=daemon.alive)
+    model = status.get("model", {})
+    progress.model_id = str(model.get("id", ""))
+    _say(
+        f"daemon ready: model {model.get('id')} ({model.get('band')} band); frames in "
+        f"on {ep.frames}, estimates and offsets out on {ep.publish}, control on "
+        f"{ep.control} (focusloop status --endpoint {ep.control})"
+    )
+    bench = kids.start("bench", bench_argv(cfg, ep, truth_path), out / "bench.log")
+    wait_for("bench status", ctl.bench_status, timeout_s=120.0, alive=bench.alive)
+    camera = " ".join([cfg.scenario, *bench_overrides(cfg)])
+    _say(f"bench publishing {camera} frames at {cfg.rate_hz:g} Hz")
+    if watch:
+        kids.start(
+            "watch",
+            [sys.executable, "-m", "service.cli", "watch", "--endpoint", ep.publish,
+             "--control-endpoint", ep.control, "--plot", str(out / "watch.png")],
+            None,
+        )  # fmt: skip
+    else:
+        why = "--no-watch" if cfg.watch is False else "output is not a terminal"
+        _say(f"live view off ({why}); a status line every 10 s")
+    return daemon, bench
+
+
+def _take_background(cfg: DemoConfig, ctl: _Controls, bench: Child) -> None:
+    """Have the daemon build its master background from the bench's background frames."""
+    # slow joiner: the daemon's SUB may miss the first frames; ask for the
+    # background only once frames reach it, or the master would never complete
+    wait_for(
+        "frames at the daemon",
+        lambda: ctl.daemon.status()["frames_received"] > 0 or None,
+        timeout_s=60.0,
+        alive=bench.alive,
+    )
+    ctl.daemon.background(cfg.background_frames)
+    ctl.bench_background(cfg.background_frames)
+    _say(f"building the master background from {cfg.background_frames} frames")
+    wait_for(
+        "bench backgrounds",
+        lambda: True if ctl.bench_status()["pending_backgrounds"] == 0 else None,
+        timeout_s=60.0 + 2 * cfg.background_frames / cfg.rate_hz,
+        alive=bench.alive,
+    )
+
+
+def _open_then_closed(
+    cfg: DemoConfig,
+    ctl: _Controls,
+    children: tuple[Child, Child],
+    *,
+    t_end: float,
+    watch: bool,
+    progress: _Progress,
+) -> None:
+    """Leave the loop open for ``cfg.open_s``, close it, and run until ``t_end`` (epoch s)."""
+    t_open_end = time.time() + cfg.open_s
+    next_note = time.time()
+    while time.time() < t_end:
+        for child in children:
+            if not child.alive():
+                raise RuntimeError(f"{child.name} exited:\n{child.log_tail()}")
+        now = time.time()
+        if progress.t_close is None and now >= t_open_end:
+            ctl.daemon.close_loop()
+            progress.t_close = now
+            if not watch:  # the live view shows CLOSED; a line would tear its screen
+                _say("loop closed")
+        if now >= next_note and not watch:  # the live view shows the same
+            st = ctl.daemon.status()
             _say(
-                f"running {cfg.duration_s:g} s: the loop open for {cfg.open_s:g} s after the "
-                "background, then closed; Ctrl-C stops everything"
+                f"state {st['state']}, offset {st['offset_nm']:+.1f} nm, "
+                f"{st['frames_received']} frames received, {st['frames_rejected']} rejected"
             )
-            daemon = kids.start("daemon", daemon_argv(config_path), out / "daemon.log")
-            status = wait_for(
-                "daemon status", daemon_ctl.status, timeout_s=60.0, alive=daemon.alive
-            )
-            model = status.get("model", {})
-            model_id = str(model.get("id", ""))
-            _say(
-                f"daemon ready: model {model.get('id')} ({model.get('band')} band); frames in "
-                f"on {ep.frames}, estimates and offsets out on {ep.publish}, control on "
-                f"{ep.control} (focusloop status --endpoint {ep.control})"
-            )
-            bench = kids.start("bench", bench_argv(cfg, ep, truth_path), out / "bench.log")
-            wait_for(
-                "bench status",
-                lambda: bench_ctl.request(ControlRequest(cmd=Command.STATUS)),
-                timeout_s=120.0,
-                alive=bench.alive,
-            )
-            t_start = time.time()
-            camera = " ".join([cfg.scenario, *bench_overrides(cfg)])
-            _say(f"bench publishing {camera} frames at {cfg.rate_hz:g} Hz")
-            if not watch:
-                why = "--no-watch" if cfg.watch is False else "output is not a terminal"
-                _say(f"live view off ({why}); a status line every 10 s")
-            if watch:
-                kids.start(
-                    "watch",
-                    [sys.executable, "-m", "service.cli", "watch", "--endpoint", ep.publish,
-                     "--control-endpoint", ep.control, "--plot", str(out / "watch.png")],
-                    None,
-                )  # fmt: skip
-            # slow joiner: the daemon's SUB may miss the first frames; ask for the
-            # background only once frames reach it, or the master would never complete
-            wait_for(
-                "frames at the daemon",
-                lambda: daemon_ctl.status()["frames_received"] > 0 or None,
-                timeout_s=60.0,
-                alive=bench.alive,
-            )
-            daemon_ctl.background(cfg.background_frames)
-            bench_ctl.request(ControlRequest(cmd=Command.BACKGROUND, frames=cfg.background_frames))
-            _say(f"building the master background from {cfg.background_frames} frames")
-            wait_for(
-                "bench backgrounds",
-                lambda: (
-                    True
-                    if bench_ctl.request(ControlRequest(cmd=Command.STATUS))["pending_backgrounds"]
-                    == 0
-                    else None
-                ),
-                timeout_s=60.0 + 2 * cfg.background_frames / cfg.rate_hz,
-                alive=bench.alive,
-            )
-            t_end = t_start + cfg.duration_s
-            t_open_end = time.time() + cfg.open_s
-            next_note = time.time()
-            while time.time() < t_end:
-                for child in (daemon, bench):
-                    if not child.alive():
-                        raise RuntimeError(f"{child.name} exited:\n{child.log_tail()}")
-                now = time.time()
-                if t_close is None and now >= t_open_end:
-                    daemon_ctl.close_loop()
-                    t_close = now
-                    if not watch:  # the live view shows CLOSED; a line would tear its screen
-                        _say("loop closed")
-                if now >= next_note and not watch:  # the live view shows the same
-                    st = daemon_ctl.status()
-                    _say(
-                        f"state {st['state']}, offset {st['offset_nm']:+.1f} nm, "
-                        f"{st['frames_received']} frames received, {st['frames_rejected']} rejected"
-                    )
-                    next_note = now + 10.0
-                time.sleep(0.2)
-            _say("stopping")
-    except (KeyboardInterrupt, _TerminatedError):
-        _say("interrupted: children stopped")
-    except ControlRefusedError as exc:
-        raise RuntimeError(f"the daemon refused a command: {exc}") from None
-    finally:
-        daemon_ctl.close()
-        bench_ctl.close()
-        signal.signal(signal.SIGTERM, old_term)
-        signal.signal(signal.SIGINT, old_int)
+            next_note = now + 10.0
+        time.sleep(0.2)
+
+
+def _report(cfg: DemoConfig, truth_path: Path, progress: _Progress) -> LoopScores | None:
+    """Score the run from its truth log, print the scores, draw the figure."""
     if not truth_path.exists():
         return None
     rows = read_truth_log(truth_path)
     if rows.t.size < 2:
         return None
+    t_close = progress.t_close
     scores = None
     if t_close is not None:
         scores = loop_scores(rows, t_close=t_close, settle_s=cfg.settle_s)
@@ -557,24 +372,59 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     fig = cfg.figure_path
     fig.parent.mkdir(parents=True, exist_ok=True)
     model_name = (cfg.model or Path("focus_default.onnx")).name
-    if model_id:
-        model_name += f" ({model_id})"
+    if progress.model_id:
+        model_name += f" ({progress.model_id})"
+    # a constant drift has no time scale to compress
+    drift = (
+        f"{cfg.drift} drift"
+        if cfg.drift == "constant"
+        else f"{cfg.drift} drift x{cfg.time_compression:g}"
+    )
+    camera = " ".join([cfg.scenario, *bench_overrides(cfg)])
     closed_loop_figure(
         rows,
         t_close=t_close,
         path=fig,
-        title=f"focusloop demo: {' '.join([cfg.scenario, *bench_overrides(cfg)])} bench, "
-        f"{model_name}, "
-        # a constant drift has no time scale to compress
-        + (
-            f"{cfg.drift} drift"
-            if cfg.drift == "constant"
-            else f"{cfg.drift} drift x{cfg.time_compression:g}"
-        ),
+        title=f"focusloop demo: {camera} bench, {model_name}, {drift}",
         scores=scores,
     )
     _say(f"wrote {fig}")
     return scores
+
+
+def run_demo(cfg: DemoConfig) -> LoopScores | None:
+    """Run the demo; returns the scores (None if it was stopped before the loop closed)."""
+    from service.client import ControlRefusedError
+
+    ep = Endpoints.free()
+    paths = _fresh_run_dir(cfg, ep)
+    watch = sys.stdout.isatty() if cfg.watch is None else cfg.watch
+    progress = _Progress()
+    old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+    # Ctrl-C raises KeyboardInterrupt even where SIGINT came in ignored (a background job)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    ctl = _Controls(ep)
+    try:
+        with Children() as kids:
+            _say(f"run directory {cfg.out_dir}; daemon log daemon.log, bench log bench.log")
+            _say(
+                f"running {cfg.duration_s:g} s: the loop open for {cfg.open_s:g} s after the "
+                "background, then closed; Ctrl-C stops everything"
+            )
+            children = _start_children(kids, cfg, ep, ctl, paths, watch=watch, progress=progress)
+            t_end = time.time() + cfg.duration_s  # the run's time counts from the bench's start
+            _take_background(cfg, ctl, children[1])
+            _open_then_closed(cfg, ctl, children, t_end=t_end, watch=watch, progress=progress)
+            _say("stopping")
+    except (KeyboardInterrupt, _TerminatedError):
+        _say("interrupted: children stopped")
+    except ControlRefusedError as exc:
+        raise RuntimeError(f"the daemon refused a command: {exc}") from None
+    finally:
+        ctl.close()
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+    return _report(cfg, paths[1], progress)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -103,7 +103,7 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         failed = [m for m in est if not m.accepted]
         assert [(m.frame_seq, m.reason, m.estimate_nm) for m in failed] == [(35, "internal", None)]
         # and an error in the header checks rejects that frame alone, with its seq
-        import service.daemon as D
+        import service.intake as D
 
         real_check = D.check_header
 
@@ -113,17 +113,14 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
             return real_check(h, *args)
 
         events: list[str] = []
-        real_log = d.log
+        real_error = d.log.error
 
-        class Recorder:
-            def __getattr__(self, level: str) -> Any:
-                def record(event: str, **kw: Any) -> None:
-                    events.append(event)
-                    getattr(real_log, level)(event, **kw)
+        def record(event: str, **kw: Any) -> Any:
+            events.append(event)
+            return real_error(event, **kw)
 
-                return record
-
-        d.log = Recorder()
+        # the logger object is shared by the daemon's parts: patch its method
+        d.log.error = record
 
         D.check_header = flaky_check  # type: ignore[assignment]
         try:

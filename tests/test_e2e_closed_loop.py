@@ -25,7 +25,9 @@ from test_e2e_support import OracleStream, write_oracle_model
 from service.client import ControlClient, ControlClientConfig
 from service.model_meta import default_model_path
 from service.protocol import TOPIC_OFFSET, Command, ControlRequest, decode_offset
-from sim_bench.demo import Children, Endpoints, daemon_argv, daemon_toml, loop_scores, wait_for
+from sim_bench.children import Children, wait_for
+from sim_bench.demo import Endpoints, daemon_argv, daemon_toml
+from sim_bench.demo_scores import loop_scores
 from sim_bench.drift import DriftConfig, DriftKind, make_drift
 from sim_bench.live import LiveBench, LiveConfig, TruthLog, open_sockets, read_truth_log
 

@@ -12,16 +12,9 @@ import numpy as np
 import pytest
 
 from service.config import load_config
-from sim_bench.demo import (
-    Children,
-    DemoConfig,
-    Endpoints,
-    bench_argv,
-    closed_loop_figure,
-    daemon_toml,
-    loop_scores,
-    main,
-)
+from sim_bench.children import Children
+from sim_bench.demo import DemoConfig, Endpoints, bench_argv, daemon_toml, main
+from sim_bench.demo_scores import closed_loop_figure, loop_scores
 from sim_bench.live import TruthRows
 
 

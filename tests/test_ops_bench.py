@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import zmq
 
+from service import bench_load as load
+from service import bench_stats as stats
 from service import benchmark as bm
 from service.clitools import run_cli
 from service.loopback import free_endpoint, free_endpoints
@@ -119,7 +121,7 @@ def echo() -> Iterator[tuple[str, EchoDaemon]]:
 
 
 def test_synthetic_frames_look_like_the_model_wants() -> None:
-    tpls = bm.synthetic_templates(META, np.random.default_rng(1), n=4)
+    tpls = load.synthetic_templates(META, np.random.default_rng(1), n=4)
     for t in tpls:
         assert t.pixels.shape == META.input_shape and t.pixels.dtype.str == "<u2"
         assert t.band == "K" and t.pixscale_arcsec == 0.05
@@ -156,8 +158,8 @@ class FakePub:
 def test_pacing_follows_an_absolute_schedule_without_drift() -> None:
     clock = FakeClock(oversleep_s=0.3e-3)
     pub = FakePub()
-    tpls = bm.synthetic_templates(META, np.random.default_rng(0), n=2)
-    send_s, late = bm.publish_paced(
+    tpls = load.synthetic_templates(META, np.random.default_rng(0), n=2)
+    send_s, late = load.publish_paced(
         pub,  # type: ignore[arg-type]
         tpls,
         seq0=7,
@@ -177,14 +179,14 @@ def test_pacing_follows_an_absolute_schedule_without_drift() -> None:
 def test_pacing_counts_late_frames_without_slowing_down() -> None:
     clock = FakeClock(oversleep_s=0.0)
     pub = FakePub()
-    tpls = bm.synthetic_templates(META, np.random.default_rng(0), n=1)
+    tpls = load.synthetic_templates(META, np.random.default_rng(0), n=1)
 
     def stall_once(dt: float) -> None:
         clock.sleep(dt)
         if len(pub.sent) == 10:
             clock.now += 5e-3  # a 5 ms hiccup after frame 10
 
-    send_s, late = bm.publish_paced(
+    send_s, late = load.publish_paced(
         pub,  # type: ignore[arg-type]
         tpls,
         seq0=0,
@@ -199,10 +201,10 @@ def test_pacing_counts_late_frames_without_slowing_down() -> None:
 
 
 def test_quantiles_ms() -> None:
-    q = bm.quantiles_ms(np.linspace(0.0, 1e-3, 1001))
+    q = stats.quantiles_ms(np.linspace(0.0, 1e-3, 1001))
     assert q["p50_ms"] == pytest.approx(0.5) and q["p99_ms"] == pytest.approx(0.99)
     assert q["max_ms"] == pytest.approx(1.0)
-    assert bm.quantiles_ms([])["p50_ms"] is None
+    assert stats.quantiles_ms([])["p50_ms"] is None
 
 
 def test_run_bench_matches_estimates_by_seq(echo: tuple[str, EchoDaemon]) -> None:
@@ -215,7 +217,7 @@ def test_run_bench_matches_estimates_by_seq(echo: tuple[str, EchoDaemon]) -> Non
         warmup_s=0.1,
         connect_timeout_s=5.0,
     )
-    tpls = bm.synthetic_templates(META, np.random.default_rng(0), n=4)
+    tpls = load.synthetic_templates(META, np.random.default_rng(0), n=4)
     res = bm.run_bench(cfg, tpls)
     n = res["frames_published"]
     assert n == 200
@@ -240,7 +242,7 @@ def test_run_bench_without_daemon_is_a_bench_error() -> None:
         connect_timeout_s=0.3,
     )
     with pytest.raises(bm.BenchError, match=r"no focus\.estimate"):
-        bm.run_bench(cfg, bm.synthetic_templates(META, np.random.default_rng(0), n=1))
+        bm.run_bench(cfg, load.synthetic_templates(META, np.random.default_rng(0), n=1))
 
 
 def test_raw_onnxruntime_timing(model_path: Path) -> None:
@@ -318,12 +320,12 @@ def test_round_summaries_and_the_median_round() -> None:
         return {"estimated_fps": fps, "frames_lost": 0, "latency_daemon": {"p99_ms": 1.0}}
 
     raws = [{"batch_fps": v} for v in (1000.0, 3000.0, 1000.0, 1000.0)]
-    rounds = bm.round_summaries([res(1000.0), res(1500.0), res(0.0)], raws)
+    rounds = stats.round_summaries([res(1000.0), res(1500.0), res(0.0)], raws)
     assert [r["throughput_ratio"] for r in rounds] == [0.5, 0.75, None]
-    assert bm.median_round(rounds) == 0  # None sorts lowest; median of (None, 0.5, 0.75)
-    assert bm.median_round(rounds[:2]) == 0  # even count: the lower of the two middle ones
+    assert stats.median_round(rounds) == 0  # None sorts lowest; median of (None, 0.5, 0.75)
+    assert stats.median_round(rounds[:2]) == 0  # even count: the lower of the two middle ones
     with pytest.raises(ValueError, match="raw timings"):
-        bm.round_summaries([res(1.0)], raws)
+        stats.round_summaries([res(1.0)], raws)
 
 
 @pytest.mark.parametrize(
@@ -362,7 +364,7 @@ def write_ramp(directory: Path) -> None:
     from service.fitsfiles import FileHeader, write_frame_file
 
     rng = np.random.default_rng(3)
-    stars = np.stack([t.pixels for t in bm.synthetic_templates(META, rng, n=3)])
+    stars = np.stack([t.pixels for t in load.synthetic_templates(META, rng, n=3)])
     for i, focus in enumerate((-100.0, 100.0)):
         header = FileHeader(imagetyp="OBJECT", exptime_s=0.02, band="K", pixscale_arcsec=0.05)
         table = {"FOCUSNM": np.full(3, focus)}
@@ -373,12 +375,12 @@ def write_ramp(directory: Path) -> None:
 
 def test_fits_templates_take_object_frames_in_order(tmp_path: Path) -> None:
     write_ramp(tmp_path)
-    tpls = bm.fits_templates(tmp_path)
+    tpls = load.fits_templates(tmp_path)
     assert len(tpls) == 6  # the dark is not sent
     assert [t.focus_nm for t in tpls] == [-100.0] * 3 + [100.0] * 3
     assert all(t.pixels.dtype.str == "<u2" and t.exptime_s == 0.02 for t in tpls)
     # the wire message round-trips with the file's truth
-    header, pixels = decode_frame(bm.frame_parts(tpls[4], 9, 0.0))
+    header, pixels = decode_frame(load.frame_parts(tpls[4], 9, 0.0))
     assert header.focus_nm == 100.0 and np.array_equal(pixels, tpls[4].pixels)
 
 

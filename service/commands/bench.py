@@ -92,6 +92,8 @@ def _run(args: argparse.Namespace) -> int:
     import onnxruntime as ort
     from pydantic import ValidationError
 
+    from service import bench_load as load
+    from service import bench_stats as stats
     from service import benchmark as bm
     from service.model_meta import (
         ModelMetadataError,
@@ -135,9 +137,9 @@ def _run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(cfg.seed)
     try:
         templates = (
-            bm.fits_templates(args.data)
+            load.fits_templates(args.data)
             if args.data is not None
-            else bm.synthetic_templates(meta, rng)
+            else load.synthetic_templates(meta, rng)
         )
     except bm.BenchError as exc:
         raise UserError(str(exc)) from None
@@ -186,8 +188,8 @@ def _run(args: argparse.Namespace) -> int:
                 raws.append(time_raw())
     except bm.BenchError as exc:
         raise UserError(str(exc)) from None
-    rounds = bm.round_summaries(results, raws)
-    pick = bm.median_round(rounds)
+    rounds = stats.round_summaries(results, raws)
+    pick = stats.median_round(rounds)
     result, raw = results[pick], raws[pick + 1]
     est = result["estimated_fps"]
     report: dict[str, Any] = {
