@@ -11,11 +11,18 @@ whose intensities are sampled at their centres and summed (midpoint rule);
 divided by ``subpixel_per_nyquist``. One code path thus serves sampling
 factor 1 (q = 1 by default), 1/3 (q = 3) and TRICK's 50 mas in K (q = 3).
 
-Normalisation (Parseval): with pupil pitch dx and sub-pixel pitch dtheta, a
-sub-pixel holds |E|^2 (dx dtheta / lambda)^2 / sum(A^2) of the energy, so
-that the PSF summed over one alias period lambda / dx (5 arcsec in H, far
-larger than any window) is exactly 1. :attr:`MFTPropagator.window_fraction`
-states the diffraction-limited energy inside the window.
+Normalisation: with pupil pitch dx and sub-pixel pitch dtheta, a sub-pixel
+holds |E|^2 (dx dtheta / lambda)^2 / sum(A) of the light collected by the
+aperture (area sum(A) dx^2). Near the core the field of the grey-edged
+(area-fraction) pupil equals that of the true sharp-edged aperture, so this
+is the true PSF: its peak is area dtheta^2 / lambda^2, as Airy's. Summed over
+one alias period lambda / dx (5 arcsec in H) it gives sum(A^2) / sum(A)
+(Parseval), 0.985 for the Keck pupil at 160 px: the rest is the light the
+aperture's sharp edges and gaps scatter beyond the period, which the grid
+cannot hold. Dividing by sum(A^2) instead, as a plain Parseval
+normalisation would, hands that light back to the core (1.5 % too much).
+:attr:`MFTPropagator.window_fraction` states the diffraction-limited energy
+inside the window.
 
 One wavelength per propagator (the camera may average several; see
 docs/simulator.md). The optical axis falls on the centre of pixel
@@ -158,8 +165,10 @@ class MFTPropagator:
         self._yi = np.ascontiguousarray(mxt.imag, dtype=f32)
         self._yr_plus_yi = np.ascontiguousarray(mxt.real + mxt.imag, dtype=f32)
         dtheta_rad = pixscale_arcsec / ARCSEC_PER_RAD / self.q
-        # Parseval: energy per sub-pixel = |E|^2 (dx dtheta / lambda)^2 / sum(A^2).
-        self._norm = float((pupil.pixel_m * dtheta_rad / wavelength_m) ** 2 / np.sum(amp**2))
+        # Fraction per sub-pixel = |E|^2 (dx dtheta / lambda)^2 / sum(A): the collected
+        # light (the area sum(A) dx^2), not Parseval's sum(A^2), which would credit the
+        # core with the light the sharp edges scatter beyond the alias period
+        self._norm = float((pupil.pixel_m * dtheta_rad / wavelength_m) ** 2 / np.sum(amp))
         self._k = np.float32(2.0 * math.pi / wavelength_m)
         self.window_fraction = float(self.psf(np.zeros((n, n), dtype=np.float32)).sum())
 

@@ -230,24 +230,37 @@ def test_focus_is_left_uncorrected(run: ClosedLoopRun) -> None:
     assert np.sqrt(np.mean(c_open**2)) > 3 * np.sqrt(np.mean(c_closed**2))
 
 
-def test_long_exposure_strehl_matches_marechal(run: ClosedLoopRun) -> None:
-    # H-band PSF of the focus-free residual, 2x zero-padded FFT, 40 frames
-    # spread over the run. Marechal exp(-(2 pi sigma / lambda)^2) with the
-    # mean phase variance; measured ratio 1.002-1.005 (3 seeds), tolerance 4 %.
+def test_long_exposure_strehl_of_the_residual_through_the_propagator(run: ClosedLoopRun) -> None:
+    # The H-band long-exposure Strehl of the focus-free residual, 40 frames spread
+    # over the run, imaged by the simulator's own propagator (the on-axis pixel,
+    # point-sampled, against the unaberrated one). It must equal the exact
+    # on-axis value |sum A exp(i phi)|^2 / (sum A)^2 of each frame: that checks
+    # the propagator on the loop's real residuals. The error budget (previous
+    # test) puts it at 0.3-0.9, a partially corrected H-band PSF; and a
+    # near-Gaussian residual follows Marechal exp(-sigma^2) to within a few %
+    # (measured ratio 1.002-1.005, 3 seeds), which fails for a residual
+    # dominated by a few large modes (the uncorrected low orders).
+    from sim_bench.propagation import MFTPropagator, nyquist_pixscale_arcsec
+
     w = run.pupil.amplitude.astype(np.float64)
     proj = ModeProjector(basis=zernike_basis([1, 2, 3, 4], n_px=N_PX), weights=w)
     frames = proj.remove(run.residual_m[SETTLE::10].astype(np.float64))
-    pad = 2 * N_PX
-    field = np.zeros((len(frames), pad, pad), dtype=np.complex128)
-    field[:, :N_PX, :N_PX] = w * np.exp(2j * np.pi * frames / H_BAND_M)
-    psf = np.mean(np.abs(np.fft.fft2(field)) ** 2, axis=0)
-    perfect = np.zeros((pad, pad), dtype=np.complex128)
-    perfect[:N_PX, :N_PX] = w
-    strehl = psf.max() / (np.abs(np.fft.fft2(perfect)) ** 2).max()
+    prop = MFTPropagator(
+        pupil=run.pupil,
+        wavelength_m=H_BAND_M,
+        pixscale_arcsec=nyquist_pixscale_arcsec(H_BAND_M, run.pupil.diameter_m) / 2,
+        frame_shape=(5, 5),
+    )
+    assert prop.q == 1
+    perfect = float(prop.psf(np.zeros((N_PX, N_PX), dtype=np.float32))[2, 2])
+    per_frame = prop.psf(frames.astype(np.float32))[:, 2, 2].astype(np.float64) / perfect
+    phasor = np.exp(2j * np.pi * frames / H_BAND_M)
+    exact = np.abs((w * phasor).sum(axis=(1, 2))) ** 2 / w.sum() ** 2
+    np.testing.assert_allclose(per_frame, exact, rtol=2e-3)
+    strehl = float(per_frame.mean())
+    assert 0.3 < strehl < 0.9
     sigma2_rad2 = (2 * np.pi * weighted_rms(frames, w) / H_BAND_M) ** 2
-    marechal = math.exp(-sigma2_rad2)
-    assert 0.3 < strehl < 0.9  # a partially corrected H-band PSF
-    assert strehl == pytest.approx(marechal, rel=0.04)
+    assert strehl == pytest.approx(math.exp(-sigma2_rad2), rel=0.04)
 
 
 def test_time_loop_times_exactly_the_requested_steps(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -30,6 +30,23 @@ def test_photons_follow_the_formula() -> None:
         photons_per_exposure(band="J", magnitude=10.0, exptime_s=0.01)
 
 
+def test_photometric_defaults_are_the_documented_budget() -> None:
+    # docs/simulator.md: 3887 photons at H = 13 and 616 at H = 15 in 10 ms, from the
+    # pupil's transmitting area and an end-to-end throughput of 0.30 (by hand here)
+    from sim_bench.pupil import keck_pupil
+    from sim_bench.scenarios import scenario
+
+    by_hand = 2.85e9 * 10 ** (-0.4 * 13) * 72.05 * 0.01 * 0.30
+    assert by_hand == pytest.approx(3886.87, rel=1e-5)
+    assert photons_per_exposure(band="H", magnitude=13.0, exptime_s=0.01) == pytest.approx(
+        by_hand, rel=1e-9
+    )
+    assert scenario("S1").camera.photons_per_exposure == pytest.approx(3886.87, rel=1e-5)
+    assert scenario("S5").camera.photons_per_exposure == pytest.approx(616.03, rel=1e-5)
+    # the photometry and the PSF see the same aperture
+    assert keck_pupil().area_m2 == pytest.approx(72.05, rel=1e-3)
+
+
 def _flat(electrons: float, **kw: float | bool) -> np.ndarray:
     rng = np.random.default_rng(42)
     args = {"photon_noise": True, "read_noise_e": 5.0, "background_e_per_px": 0.0}

@@ -204,10 +204,15 @@ def test_polychromatic_fills_the_dark_ring() -> None:
     cuts = []
     for cam in (mono, poly):
         cam = cam.model_copy(update={"diversity_nm": 0.0})
-        img = ExposureRenderer(camera=cam, pupil=shared_pupil(160)).electrons(zeros, 0.0)
+        renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(160))
+        img = renderer.electrons(zeros, 0.0)
         c = img.shape[0] // 2
         cuts.append(img[c, c : c + 9] / img[c, c])  # along +x from the peak
-        assert img.sum() == pytest.approx(cam.photons_per_exposure, rel=0.02)
+        # the star's light that falls in the window (noiseless frames: exactly)
+        assert 0.97 < renderer.window_fraction < 0.985
+        assert img.sum() == pytest.approx(
+            cam.photons_per_exposure * renderer.window_fraction, rel=1e-4
+        )
     dark = 2 + int(np.argmin(cuts[0][2:]))  # the darkest pixel of the first rings
     assert cuts[1][dark] > 2.0 * cuts[0][dark]
     with pytest.raises(ValueError, match="odd"):

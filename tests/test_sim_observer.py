@@ -203,10 +203,12 @@ def test_bound_cli_observes_the_exposures_generate_writes(
 
 def test_telling_the_residual_helps_in_a_closed_loop() -> None:
     """The observer told the residual errs less than the one that is not (the bound's point)."""
-    cfg = _short("S8", exposures=4, pupil_px=80)
-    told = observe_batch(cfg, batch_index=0, seed=2, n_keep=4, grid=FAST_GRID)
+    # 16 exposures: on 4 the comparison is a coin toss at the 10 nm grid (measured
+    # 20.6 against 33.3 nm RMS here, and 19.0 against 474.9 nm with seed 3)
+    cfg = _short("S8", exposures=16, pupil_px=80)
+    told = observe_batch(cfg, batch_index=0, seed=2, n_keep=16, grid=FAST_GRID)
     untold = observe_batch(
-        cfg, batch_index=0, seed=2, n_keep=4, grid=FAST_GRID, residual_known=False
+        cfg, batch_index=0, seed=2, n_keep=16, grid=FAST_GRID, residual_known=False
     )
     assert np.abs(told.mean_nm - untold.mean_nm).max() > 10.0  # the residual is used
 

@@ -69,7 +69,7 @@ def test_circumscribed_diameter() -> None:
     coord = (np.arange(p.n_px) - (p.n_px - 1) / 2) * p.pixel_m
     yy, xx = np.meshgrid(coord, coord, indexing="ij")
     r_lit = np.hypot(xx, yy)[p.amplitude > 0].max()
-    assert p.diameter_m / 2 - p.pixel_m < r_lit <= p.diameter_m / 2 * math.sqrt(2)
+    assert p.diameter_m / 2 - p.pixel_m < r_lit <= 10.968 / 2 + p.pixel_m
     assert abs(2 * r_lit - 10.95) < 2 * p.pixel_m
     # Flat sides along x: a column of 3 segments per side along y ends on a
     # flat at 3 p + f / 2; along x the edge is the end of a gap at

@@ -77,3 +77,16 @@ def test_projector_float32_stack() -> None:
     c = proj.coefficients(np.stack([opd, 2 * opd]))
     assert c.dtype == np.float32 and c.shape == (2, 3)
     np.testing.assert_allclose(c[1], [100e-9, -40e-9, 400e-9], rtol=1e-4)
+
+
+def test_unit_modes_on_the_lit_keck_pupil_have_the_documented_rms() -> None:
+    # docs/conventions.md: the RMS is over the unit disk; over the lit Keck pupil
+    # (transmission-weighted, piston removed) a unit Z4 is 0.809 and Z5/Z6 0.878,
+    # so the 200 nm diversity is 176 nm of actual wavefront
+    amp = keck_pupil().amplitude.astype(np.float64)
+    w = amp / amp.sum()
+    rms = []
+    for z in zernike_basis([4, 5, 6], n_px=amp.shape[0]):
+        mean = float((w * z).sum())
+        rms.append(float(np.sqrt((w * (z - mean) ** 2).sum())))
+    assert rms == pytest.approx([0.809, 0.878, 0.878], abs=2e-3)
