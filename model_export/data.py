@@ -18,7 +18,7 @@ batches only.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -379,22 +379,46 @@ class Split:
     test: tuple[int, ...]
 
 
-def split_batches(batch_ids: npt.ArrayLike, config: SplitConfig) -> Split:
+def split_batches(
+    batch_ids: npt.ArrayLike, config: SplitConfig, fixed: Mapping[int, str] | None = None
+) -> Split:
     """Deterministic train/val/test split of the distinct batch ids.
 
-    Needs at least 3 batches; each split gets at least one.
+    Needs at least 3 batches; each split gets at least one. ``fixed`` maps
+    batch ids to the split (``"train"``, ``"val"`` or ``"test"``) they must
+    keep: a curriculum stage's batches that an earlier stage already split
+    (the same atmospheres), so that no test batch of the final stage was
+    trained or selected on before, and no earlier test batch is trained on
+    now. The other ids are drawn as without it, filling each split up to
+    its fraction of all the ids; without ``fixed`` the split depends only
+    on the ids and the seed.
     """
     ids = np.unique(np.asarray(batch_ids, dtype=np.int64))
     if ids.size < 3:
         raise DataError(f"need at least 3 simulation batches to split, got {ids.size}")
-    perm = np.random.default_rng(config.seed).permutation(ids)
+    fixed = {int(k): v for k, v in (fixed or {}).items() if int(k) in set(ids.tolist())}
+    bad = sorted({v for v in fixed.values()} - {"train", "val", "test"})
+    if bad:
+        raise ValueError(f"fixed splits must be train, val or test, got {bad}")
+    free = np.asarray([i for i in ids.tolist() if i not in fixed], dtype=np.int64)
+    perm = np.random.default_rng(config.seed).permutation(free)
     n_test = min(max(1, round(config.test_fraction * ids.size)), ids.size - 2)
-    test, rest = perm[:n_test], perm[n_test:]
-    n_val = min(max(1, round(config.val_fraction * rest.size)), rest.size - 1)
-    val, train = rest[:n_val], rest[n_val:]
+    n_val = min(max(1, round(config.val_fraction * (ids.size - n_test))), ids.size - n_test - 1)
+    kept = {role: [i for i, r in fixed.items() if r == role] for role in ("train", "val", "test")}
+    take_test = max(0, n_test - len(kept["test"]))
+    take_val = max(0, n_val - len(kept["val"]))
+    test = [*kept["test"], *perm[:take_test].tolist()]
+    val = [*kept["val"], *perm[take_test : take_test + take_val].tolist()]
+    train = [*kept["train"], *perm[take_test + take_val :].tolist()]
+    for name, part in (("test", test), ("val", val), ("train", train)):
+        if not part:
+            raise DataError(
+                f"no simulation batch left for the {name} split: an earlier stage's split "
+                f"took all {ids.size} (give this stage's data set its own generate --seed)"
+            )
 
-    def as_tuple(a: npt.NDArray[np.int64]) -> tuple[int, ...]:
-        return tuple(int(v) for v in np.sort(a))
+    def as_tuple(a: list[int]) -> tuple[int, ...]:
+        return tuple(sorted(int(v) for v in a))
 
     return Split(train=as_tuple(train), val=as_tuple(val), test=as_tuple(test))
 

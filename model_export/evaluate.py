@@ -3,8 +3,11 @@
 Data sets are scored per exposure; ramps (``average_cubes``) per focus step,
 from the background-removed average of the step's shots, and reported both
 raw and with the mean error removed. Exposures from the model's own
-training or validation batches are always excluded, so scoring the
-training scenario's directory scores its test split only.
+training or validation batches (of any stage, recognised by their
+simulation batch, whatever the data set) are always excluded. Scoring the
+training directory thus scores every batch the model never trained or
+selected on: its recorded test split, and any batches added since, which
+the report counts apart (``n_recorded_test``).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from model_export.metrics import (
     score,
     spread_cuts,
     step_means,
+    step_standard_errors,
 )
 from model_export.plots import plot_prediction, plot_residuals, plot_spread_cuts
 from model_export.report_json import write_json_report
@@ -47,23 +51,41 @@ class Evaluation:
     # scores of the frames kept below each limit
     spread_nm: npt.NDArray[np.float64] | None = None
     spread_cuts: tuple[SpreadCut, ...] = ()
+    # scored exposures in the model's recorded test split (the last stage's)
+    n_recorded_test: int = 0
 
 
 def training_keys(meta: ModelMetadata, ds: Dataset) -> npt.NDArray[np.int64]:
-    """``(k, 2)`` (seed, batch) pairs of ``ds``'s data set that the model trained or selected on.
+    """``(k, 2)`` (seed, batch) pairs of ``ds`` that the model trained or selected on.
 
-    A training data set is recognised by its directory, or by its
-    ``SCENARIO`` header keyword together with a shared seed (a copy).
+    A key is a simulation batch's own derived seed and its index: the
+    batch's atmosphere and focus labels follow from it alone, whatever the
+    scenario or camera. So the training and validation keys of every stage
+    of the recipe are excluded from any data set that holds them: an S8
+    set generated with the S4 training set's ``--seed`` repeats its
+    atmospheres and labels at another magnitude, and scoring those would
+    score the training data.
     """
     keys: list[list[int]] = []
-    seeds = {int(s) for s in np.unique(ds.seed)}
     for entry in meta.recipe.get("data", []):
-        same_dir = entry.get("source") == ds.source
-        scen = entry.get("header_scenario") or ""
-        same_scen = bool(scen) and scen == ds.scenario and bool(seeds & set(entry.get("seeds", [])))
-        if same_dir or same_scen:
-            keys += list(entry.get("train_keys", [])) + list(entry.get("val_keys", []))
-    return np.asarray(keys, dtype=np.int64).reshape(-1, 2)
+        keys += list(entry.get("train_keys", [])) + list(entry.get("val_keys", []))
+    if not keys:
+        return np.zeros((0, 2), dtype=np.int64)
+    used = np.asarray(keys, dtype=np.int64).reshape(-1, 2)
+    have = np.unique(ds.keys(), axis=0)
+    return used[(used[:, None, :] == have[None, :, :]).all(axis=2).any(axis=1)]
+
+
+def recorded_test_count(meta: ModelMetadata, ds: Dataset) -> int:
+    """Exposures of ``ds`` in the model's recorded test split (its last stage's test keys)."""
+    entries = meta.recipe.get("data", [])
+    if not entries or len(ds) == 0:
+        return 0
+    test = np.asarray(entries[-1].get("test_keys", []), dtype=np.int64).reshape(-1, 2)
+    if test.size == 0:
+        return 0
+    k = ds.keys()
+    return int((k[:, None, :] == test[None, :, :]).all(axis=2).any(axis=1).sum())
 
 
 def exclude_training(ds: Dataset, meta: ModelMetadata) -> tuple[Dataset, int]:
@@ -142,7 +164,7 @@ def evaluate(
     is_ramp = average_cubes or repeats_labels(ds.focus_nm)
     if is_ramp and steps.size >= 2 and steps[0] <= 0.0 <= steps[-1]:
         try:
-            mono = monotonic_range(steps, means)
+            mono = monotonic_range(steps, means, step_standard_errors(ds.focus_nm, pred))
         except ValueError:
             mono = None  # not increasing across 0: no valid interval
     astig = None
@@ -154,7 +176,17 @@ def evaluate(
         spread = out[:, meta.outputs.index("focus_sd_nm")] * ds.focus_scale
         cuts = tuple(spread_cuts(ds.focus_nm, pred, spread))
     scores = score(ds.focus_nm, pred)
-    ev = Evaluation(ds.focus_nm, pred, scores, n_excluded, mono, astig, spread, cuts)
+    ev = Evaluation(
+        ds.focus_nm,
+        pred,
+        scores,
+        n_excluded,
+        mono,
+        astig,
+        spread,
+        cuts,
+        n_recorded_test=recorded_test_count(meta, ds),
+    )
     return ev, meta, ds
 
 
@@ -203,6 +235,7 @@ def write_report(
         "data_pixscale_arcsec": ds.pixscale_arcsec,
         "focus_scale": ds.focus_scale,
         "n_excluded_training": ev.n_excluded,
+        "n_recorded_test": ev.n_recorded_test,
         "scores": s.as_dict(),
         "astig_scores": ev.astig_scores.as_dict() if ev.astig_scores is not None else None,
         "spread_cuts": [c.as_dict() for c in ev.spread_cuts] or None,

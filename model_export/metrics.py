@@ -147,7 +147,27 @@ def step_means(
     return steps, sums / counts
 
 
-def monotonic_range(steps_nm: Array, mean_pred_nm: Array) -> tuple[float, float]:
+# A ramp step counts as a rise of the mean response only when it exceeds this many
+# standard errors of the difference of the two steps' means: a rise lost in the
+# shots' noise does not show that the response still increases.
+RISE_SIGMA: Final = 2.0
+
+
+def step_standard_errors(true_nm: Array, pred_nm: Array) -> npt.NDArray[np.float64]:
+    """Standard error of the mean prediction at each step of :func:`step_means` (0: one shot)."""
+    t, p = _pair(true_nm, pred_nm)
+    _, inverse = np.unique(np.round(t, STEP_DECIMALS), return_inverse=True)
+    counts = np.bincount(inverse).astype(np.float64)
+    mean = np.bincount(inverse, weights=p) / counts
+    ss = np.bincount(inverse, weights=(p - mean[inverse]) ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.where(counts > 1, ss / (counts - 1), 0.0)
+    return np.sqrt(var / counts)
+
+
+def monotonic_range(
+    steps_nm: Array, mean_pred_nm: Array, sem_nm: Array | None = None
+) -> tuple[float, float]:
     """Largest interval of steps containing 0 over which the response strictly increases.
 
     Parameters
@@ -156,15 +176,27 @@ def monotonic_range(steps_nm: Array, mean_pred_nm: Array) -> tuple[float, float]
         Sorted, distinct true focus of each ramp step, nm; must bracket 0.
     mean_pred_nm
         Mean prediction at each step, nm.
+    sem_nm
+        Standard error of each step's mean, nm (:func:`step_standard_errors`).
+        With it, a step rises only where the difference of the means exceeds
+        :data:`RISE_SIGMA` times its standard error; without it (or with
+        zeros: one shot per step), any positive difference counts.
 
     Returns
     -------
-    ``(lo, hi)``: the first and last steps of the interval, nm.
+    ``(lo, hi)``: the first and last steps of the interval, nm. An end that is
+    the ramp's own first or last step says only that the response still
+    rose there.
     """
     s = np.asarray(steps_nm, dtype=np.float64)
     m = np.asarray(mean_pred_nm, dtype=np.float64)
     if s.shape != m.shape or s.size < 2:
         raise ValueError("steps and mean predictions must be equal arrays of >= 2 steps")
+    se = np.zeros_like(m) if sem_nm is None else np.asarray(sem_nm, dtype=np.float64)
+    if se.shape != m.shape:
+        raise ValueError("sem_nm must have one value per step")
+    # rises[i]: the response rises from step i to step i + 1
+    rises = np.diff(m) > RISE_SIGMA * np.hypot(se[:-1], se[1:])
     if np.any(np.diff(s) <= 0):
         raise ValueError("steps must be sorted and distinct")
     if not s[0] <= 0.0 <= s[-1]:
@@ -172,17 +204,17 @@ def monotonic_range(steps_nm: Array, mean_pred_nm: Array) -> tuple[float, float]
     # Start from the segment that contains 0 (the step at or just below 0).
     i0 = int(np.searchsorted(s, 0.0, side="right")) - 1
     i0 = min(max(i0, 0), s.size - 2)
-    if s[i0] == 0.0 and i0 > 0 and not m[i0 + 1] > m[i0] and m[i0] > m[i0 - 1]:
+    if s[i0] == 0.0 and i0 > 0 and not rises[i0] and rises[i0 - 1]:
         # 0 is a step: the segment that ends there contains 0 as well
         i0 -= 1
-    if not m[i0 + 1] > m[i0]:
+    if not rises[i0]:
         raise ValueError(
             f"the mean response does not increase between {s[i0]:.0f} and {s[i0 + 1]:.0f} nm"
         )
     lo, hi = i0, i0 + 1
-    while lo > 0 and m[lo - 1] < m[lo]:
+    while lo > 0 and rises[lo - 1]:
         lo -= 1
-    while hi < s.size - 1 and m[hi + 1] > m[hi]:
+    while hi < s.size - 1 and rises[hi]:
         hi += 1
     return float(s[lo]), float(s[hi])
 

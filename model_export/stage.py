@@ -69,6 +69,13 @@ def run_stage(
     t0 = time.perf_counter()
     augment_config = augment_config or AugmentConfig()
     check_flips_allowed(data_dir, augment_config)
+    diversity_mode = manifest_diversity_mode(data_dir)
+    if augment_config.flips and diversity_mode is None:
+        log(
+            f"[{scenario}] warning: {data_dir} has no manifest naming its diversity mode; the "
+            f"x/y flips keep the focus sign of a Z{FLIP_DIVERSITY_MODE} diversity only "
+            "(train with --no-flips for another)"
+        )
     log(f"[{scenario}] loading {data_dir}")
     ds = load_dataset(data_dir, window_px=window_px)
     if ds.scenario and ds.scenario != scenario:
@@ -77,7 +84,18 @@ def run_stage(
             f"[{scenario}] warning: the data's SCENARIO header says {ds.scenario}; the model "
             f"is labelled {scenario} (--scenario), and named for it unless export --name"
         )
-    split = split_batches(ds.batch, split_config)
+    lineage: list[dict[str, Any]] = []
+    prev: dict[str, Any] | None = None
+    if init is not None:
+        prev = load_checkpoint(init)
+        lineage = list(prev["info"].get("data", []))
+    fixed = inherited_splits(ds, lineage)
+    if fixed:
+        log(
+            f"[{scenario}] {len(fixed)} of its batches hold atmospheres an earlier stage "
+            "already split: they keep their split there"
+        )
+    split = split_batches(ds.batch, split_config, fixed)
     train_ds = ds.subset(in_batches(ds, split.train))
     val_ds = ds.subset(in_batches(ds, split.val))
     test_ds = ds.subset(in_batches(ds, split.test))
@@ -87,13 +105,10 @@ def run_stage(
         f"{w} px windows: train {len(train_ds)}, val {len(val_ds)}, test {len(test_ds)} "
         f"({time.perf_counter() - t0:.1f} s)"
     )
-    lineage: list[dict[str, Any]] = []
     torch.manual_seed(train_config.seed)
-    if init is not None:
-        prev = load_checkpoint(init)
+    if prev is not None:
         # the previous stage's network, whatever resnet_config was asked for
         model = model_from_checkpoint(prev, where=str(init))
-        lineage = list(prev["info"].get("data", []))
         log(f"[{scenario}] initialised from {init}")
     else:
         model = resnet18_focus(resnet_config)
@@ -111,6 +126,7 @@ def run_stage(
         "source": ds.source,
         "seeds": sorted({int(s) for s in ds.seed}),
         "dataset_seed": manifest_seed(data_dir),
+        "diversity_mode": diversity_mode,  # Noll index from the manifest; None: unknown
         "split": {"train": list(split.train), "val": list(split.val), "test": list(split.test)},
         "train_keys": _keys(train_ds),
         "val_keys": _keys(val_ds),
@@ -142,6 +158,34 @@ def run_stage(
         log=lambda msg: log(f"[{scenario}] {msg}"),
     )
     return run_dir / BEST
+
+
+def inherited_splits(ds: Dataset, lineage: Sequence[dict[str, Any]]) -> dict[int, str]:
+    """Batch ids of ``ds`` that earlier stages split, with the split each must keep.
+
+    A batch's key (its derived seed and index) fixes its atmosphere and focus
+    labels, so a stage's data generated with an earlier stage's ``--seed``
+    repeats that stage's batches at another camera or magnitude. Were they
+    split afresh, the final test split could hold atmospheres trained on
+    before. An earlier test key stays in the test split even where another
+    stage trained on it (it cannot have: every stage inherits it).
+    """
+    role_of: dict[tuple[int, int], str] = {}
+    for entry in lineage:
+        for role in ("train", "val", "test"):
+            for seed, batch in entry.get(f"{role}_keys", []):
+                key = (int(seed), int(batch))
+                # test wins: a test atmosphere must never be trained on later
+                if role == "test" or key not in role_of:
+                    role_of[key] = role
+    if not role_of:
+        return {}
+    fixed: dict[int, str] = {}
+    for seed, batch in np.unique(ds.keys(), axis=0).tolist():
+        kept = role_of.get((int(seed), int(batch)))
+        if kept is not None:
+            fixed[int(batch)] = kept
+    return fixed
 
 
 def check_flips_allowed(data_dir: str | os.PathLike[str], augment_config: AugmentConfig) -> None:

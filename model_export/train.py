@@ -125,7 +125,8 @@ class TrainConfig(BaseModel):
     patience
         Stop after this many epochs without a better validation RMSE (0: never).
     seed
-        Seeds torch (init, dropout, shuffling, augmentation) and numpy.
+        Seeds torch (init, dropout, shuffling, augmentation); nothing in training draws
+        from numpy's global generator (the split has its own).
     threads
         ``torch.set_num_threads``: the machine has 2 cores.
     bn_batches

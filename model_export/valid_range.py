@@ -4,7 +4,10 @@ The valid range is the interval of true focus over which the model's mean
 response strictly increases, measured on a simulated ramp that extends
 beyond the sodium range (several exposures per step, same camera as the
 model): outside it an estimate cannot be trusted, since a larger focus
-would give a smaller (or equal) answer.
+would give a smaller (or equal) answer. A step counts as a rise only where
+it exceeds twice the standard error of the two steps' means
+(:data:`~model_export.metrics.RISE_SIGMA`): near saturation a noise-level
+difference does not show that the response still increases.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from model_export.data import DataError, Dataset, load_dataset
-from model_export.metrics import monotonic_range, step_means
+from model_export.metrics import monotonic_range, step_means, step_standard_errors
 from model_export.resnet import FocusResNet
 from model_export.train import predict
 
@@ -54,19 +57,54 @@ def ramp_valid_range(
             f"model is for {band} at {pixscale_arcsec:.4f} arcsec/px (use a ramp of its camera: "
             "model-export valid-ramp with the --scenario and overrides of its data)"
         )
-    steps, means = step_means(ramp.focus_nm, predict(model, ramp.windows)[:, 0])
-    return monotonic_range(steps, means)
+    pred = predict(model, ramp.windows)[:, 0]
+    steps, means = step_means(ramp.focus_nm, pred)
+    return monotonic_range(steps, means, step_standard_errors(ramp.focus_nm, pred))
 
 
 def test_split(ckpt: dict[str, Any], data_dir: str | os.PathLike[str]) -> Dataset:
-    """The exposures of ``data_dir`` in the checkpoint's test split (same data set only)."""
-    entry = ckpt["info"]["data"][-1]
-    ds = load_dataset(data_dir, window_px=int(ckpt["info"]["window_px"]))
+    """The exposures of ``data_dir`` in the checkpoint's test split: all of them, or an error.
+
+    The test metrics stored in the model are only the test split's if
+    ``data_dir`` is the data set the checkpoint was trained on (or a copy):
+    the same camera, the same ``SCENARIO`` and every recorded test batch.
+    Another camera's or scenario's set generated with the same seed repeats
+    the test batches' atmospheres, and a partial copy holds only some of
+    them; either would be recorded as "the test split".
+
+    Raises
+    ------
+    DataError
+        One line naming what differs.
+    """
+    info = ckpt["info"]
+    entry = info["data"][-1]
+    ds = load_dataset(data_dir, window_px=int(info["window_px"]))
     if ds.source != entry["source"] and not set(entry["seeds"]) & set(ds.seed.tolist()):
         raise DataError(f"{data_dir} is not the data set the checkpoint was trained on")
+    band, pix = info.get("band"), info.get("pixscale_arcsec")
+    if (
+        band is not None
+        and pix is not None
+        and (ds.band != band or not np.isclose(ds.pixscale_arcsec, float(pix), rtol=1e-3))
+    ):
+        raise DataError(
+            f"{data_dir}: frames in {ds.band} at {ds.pixscale_arcsec:.4f} arcsec/px, but the "
+            f"checkpoint was trained in {band} at {float(pix):.4f} arcsec/px: not its test split"
+        )
+    scen = entry.get("header_scenario") or ""
+    if scen and ds.scenario and ds.scenario != scen:
+        raise DataError(
+            f"{data_dir}: a {ds.scenario} data set, but the checkpoint was trained on {scen} "
+            "data: not its test split"
+        )
     keys = np.asarray(entry["test_keys"], dtype=np.int64).reshape(-1, 2)
     k = ds.keys()
+    found = (keys[:, None, :] == np.unique(k, axis=0)[None, :, :]).all(axis=2).any(axis=1)
+    if not found.all():
+        raise DataError(
+            f"{data_dir}: holds {int(found.sum())} of the checkpoint's {len(keys)} test "
+            "batches; the test metrics need all of them"
+        )
     mask = (k[:, None, :] == keys[None, :, :]).all(axis=2).any(axis=1)
-    if not mask.any():
-        raise DataError(f"{data_dir}: none of the checkpoint's test batches found")
     return ds.subset(mask)

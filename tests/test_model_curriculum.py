@@ -74,3 +74,40 @@ def test_a_missing_stage_directory_is_one_line(
     assert main([*args, "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "S2" in err[0]
+
+
+def test_stages_that_share_atmospheres_keep_their_splits(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Both stages' data made with one seed: their batches 0-4 are the same
+    # atmospheres and labels (the keys), and the S4 stage has 3 more. Split
+    # afresh, S4's test batches could be ones the S1 stage trained on.
+    root = tmp_path / "data"
+    write_dataset(root / "S1", STAGES["S1"], n_batches=5, per_batch=4, seed=31)
+    write_dataset(root / "S4", STAGES["S4"], n_batches=8, per_batch=4, seed=31)
+    args = ["train", "--curriculum", "S1,S4", "--data-root", str(root)]
+    args += ["--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "8", "--width", "8"]
+    args += ["--window", "24", "--threads", "1"]
+    assert main(args) == 0
+    assert "5 of its batches hold atmospheres an earlier stage already split" in (
+        capsys.readouterr().out
+    )
+    s1, s4 = load_checkpoint(tmp_path / "run" / "S4" / "best.pt")["info"]["data"]
+
+    def keys(entry: dict[str, list[list[int]]], *roles: str) -> set[tuple[int, ...]]:
+        return {tuple(k) for r in roles for k in entry[f"{r}_keys"]}
+
+    assert keys(s1, "train", "val", "test") <= keys(s4, "train", "val", "test")
+    assert not keys(s4, "test") & keys(s1, "train", "val")
+    assert keys(s1, "test") <= keys(s4, "test")
+    assert keys(s1, "train") <= keys(s4, "train") and keys(s1, "val") <= keys(s4, "val")
+    # and evaluation excludes the stages' training batches from any data set
+    # holding them, here the S1 set scored with the final model
+    out = tmp_path / "m.onnx"
+    exported = ["export", "--checkpoint", str(tmp_path / "run" / "S4" / "best.pt")]
+    assert main([*exported, "--valid-range", "-1000", "1000", "--out", str(out)]) == 0
+    rep = tmp_path / "rep"
+    evaluated = ["evaluate", "--model", str(out), "--data", str(root / "S1"), "--out", str(rep)]
+    assert main(evaluated) == 0
+    n_s1_trained = 4 * len(keys(s1, "train", "val"))
+    assert f"excluded {n_s1_trained} training/validation exposures" in capsys.readouterr().out

@@ -261,3 +261,19 @@ def test_frames_smaller_than_the_window_are_refused(tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"20 x 20 px are smaller than the model's 24 px window"):
         load_dataset(d, window_px=24)
     assert load_dataset(d, window_px=20).windows.shape[-1] == 20
+
+
+def test_split_keeps_the_batches_an_earlier_stage_split() -> None:
+    ids = np.arange(20)
+    cfg = SplitConfig(seed=3)
+    fixed = {0: "test", 1: "test", 2: "val", 3: "train", 4: "train"}
+    s = split_batches(ids, cfg, fixed)
+    assert {0, 1} <= set(s.test) and 2 in s.val and {3, 4} <= set(s.train)
+    # the free batches fill each split up to its fraction of all 20
+    assert (len(s.test), len(s.val), len(s.train)) == (4, 2, 14)
+    assert set(s.train) | set(s.val) | set(s.test) == set(range(20))
+    # without fixed batches, the split of before
+    assert split_batches(ids, cfg, {}) == split_batches(ids, cfg)
+    # an earlier stage that took every batch for training leaves no test split
+    with pytest.raises(DataError, match="no simulation batch left for the test split"):
+        split_batches([0, 1, 2], cfg, {0: "train", 1: "train", 2: "train"})

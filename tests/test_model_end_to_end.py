@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -401,3 +402,46 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     assert "the data's SCENARIO header says S4" in capsys.readouterr().out
     assert main([*args, "--threads", "1", "--scenario", "S4", "--out", str(tmp_path / "r4")]) == 0
     assert "SCENARIO header" not in capsys.readouterr().out
+
+
+def test_export_refuses_data_that_is_not_the_whole_test_split(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the test metrics stored in the model must be those of its test split:
+    # a partial copy, or another camera's set made with the same seed (the
+    # same atmospheres), is refused in one line and nothing is written
+    split = load_checkpoint(run["run"] / "best.pt")["info"]["data"][-1]["split"]
+    partial = tmp_path / "partial"
+    shutil.copytree(run["data"], partial)
+    dropped = split["test"][0]
+    for f in partial.glob(f"batch{dropped:04d}.fits"):
+        f.unlink()
+    nyquist = write_dataset(
+        tmp_path / "nyquist",
+        SyntheticConfig(frame_px=36, bin_factor=1, photons=3e4, read_noise_e=5.0),
+        n_batches=6,
+        per_batch=8,
+        seed=5,
+    )
+    for data, says in (
+        (partial, f"holds {len(split['test']) - 1} of the checkpoint's {len(split['test'])}"),
+        (nyquist, "arcsec/px: not its test split"),
+    ):
+        out = tmp_path / f"{data.name}.onnx"
+        args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(data)]
+        assert main([*args, "--valid-range", "-1000", "1000", "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
+        assert not out.exists()
+
+
+def test_export_without_data_says_the_model_has_no_test_metrics(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "draft.onnx"
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--out", str(out)]
+    assert main([*args, "--valid-range", "-1000", "1000"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no --data" in err[0] and "4 synthetic windows" in err[0]
+    meta = read_metadata(ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]))
+    assert meta.metrics == {}

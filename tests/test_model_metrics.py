@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_export.metrics import monotonic_range, r2, remove_mean, rmse, score, slope, step_means
+from model_export.metrics import (
+    monotonic_range,
+    r2,
+    remove_mean,
+    rmse,
+    score,
+    slope,
+    step_means,
+    step_standard_errors,
+)
 
 
 def test_perfect_prediction() -> None:
@@ -142,3 +151,23 @@ def test_a_data_set_with_labels_within_the_step_rounding_is_not_a_ramp() -> None
     assert step_means(labels, labels)[0].size == 3  # one "step" for the close pair
     assert not repeats_labels(labels)
     assert repeats_labels(np.repeat([-300.0, 0.0, 300.0], 30))
+
+
+def test_step_standard_errors_by_hand() -> None:
+    t = [0.0, 0.0, 0.0, 50.0, 50.0, 100.0]
+    p = [1.0, 2.0, 6.0, 40.0, 60.0, 99.0]
+    # step 0: sd of (1, 2, 6) = sqrt(7), / sqrt(3); step 50: sd sqrt(200) / sqrt(2); one shot: 0
+    np.testing.assert_allclose(step_standard_errors(t, p), [np.sqrt(7 / 3), 10.0, 0.0], rtol=1e-12)
+
+
+def test_a_rise_within_the_noise_ends_the_valid_range() -> None:
+    s = np.arange(-300.0, 301.0, 50.0)
+    m = s.copy()
+    m[-1] = m[-2] + 7.0  # the last step rises 7 nm ...
+    se = np.full(s.shape, 8.0)  # ... against a standard error of the difference of 11.3 nm
+    assert monotonic_range(s, m) == (-300.0, 300.0)  # any positive difference
+    assert monotonic_range(s, m, se) == (-300.0, 250.0)
+    m[-1] = m[-2] + 30.0  # 2.7 standard errors: a rise
+    assert monotonic_range(s, m, se) == (-300.0, 300.0)
+    with pytest.raises(ValueError, match="one value per step"):
+        monotonic_range(s, m, se[:-1])

@@ -107,6 +107,12 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{label}: n={s.n}"
         + (f" (excluded {ev.n_excluded} training/validation exposures)" if ev.n_excluded else "")
+        + (
+            f" ({ev.n_recorded_test} in the model's recorded test split, the others in "
+            "batches it never saw)"
+            if 0 < ev.n_recorded_test < s.n
+            else ""
+        )
         + "  "
         f"R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}  "
         f"| mean-removed R2 {s.r2_mean_removed:.4f} RMSE {s.rmse_mean_removed_nm:.1f} nm "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -193,6 +194,15 @@ def _trained(
     except ValidationError as exc:
         flags = {"name": "--name", "valid_range_nm": "--ramp" if args.ramp else "--valid-range"}
         raise UserError(validation_message(exc, flags, f"--checkpoint {args.checkpoint}")) from None
+    if args.data is None:
+        # a model exported without its test metrics and the check on its test split
+        # is a draft, and says so where the operator reads it
+        print(
+            "model-export export: warning: no --data, so the model holds no test metrics "
+            "and onnxruntime is checked on 4 synthetic windows only (pass the training "
+            "data set to check it on the whole test split)",
+            file=sys.stderr,
+        )
     return model, meta, check
 
 
