@@ -13,6 +13,7 @@ difference does not show that the response still increases.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,23 @@ from model_export.resnet import FocusResNet
 from model_export.train import predict
 
 
+@dataclass(frozen=True)
+class ValidRange:
+    """The monotonic interval of a model's mean response on a ramp.
+
+    Attributes
+    ----------
+    interval_nm
+        ``(lo, hi)``, true focus, nm RMS.
+    at_ramp_end
+        Whether ``lo`` and ``hi`` are the ramp's own first and last steps: there
+        the response still rose, and the range may go on beyond the ramp.
+    """
+
+    interval_nm: tuple[float, float]
+    at_ramp_end: tuple[bool, bool]
+
+
 def ramp_valid_range(
     model: FocusResNet,
     ramp_dir: str | os.PathLike[str],
@@ -30,7 +48,7 @@ def ramp_valid_range(
     window_px: int,
     band: str,
     pixscale_arcsec: float,
-) -> tuple[float, float]:
+) -> ValidRange:
     """Monotonic interval (nm) of ``model``'s mean response over a ramp directory.
 
     Parameters
@@ -59,7 +77,8 @@ def ramp_valid_range(
         )
     pred = predict(model, ramp.windows)[:, 0]
     steps, means = step_means(ramp.focus_nm, pred)
-    return monotonic_range(steps, means, step_standard_errors(ramp.focus_nm, pred))
+    lo, hi = monotonic_range(steps, means, step_standard_errors(ramp.focus_nm, pred))
+    return ValidRange((lo, hi), (lo == float(steps[0]), hi == float(steps[-1])))
 
 
 def test_split(ckpt: dict[str, Any], data_dir: str | os.PathLike[str]) -> Dataset:

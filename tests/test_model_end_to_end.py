@@ -331,7 +331,8 @@ def test_valid_range_is_measured_on_a_ramp_of_the_model_camera(
     monkeypatch.setattr(vr, "predict", lambda _model, _windows: response[:, None])
     model = model_from_checkpoint(ckpt)
     camera = {"band": info["band"], "pixscale_arcsec": info["pixscale_arcsec"]}
-    assert vr.ramp_valid_range(model, run["ramp"], window_px=32, **camera) == (-400.0, 200.0)
+    got = vr.ramp_valid_range(model, run["ramp"], window_px=32, **camera)
+    assert got.interval_nm == (-400.0, 200.0) and got.at_ramp_end == (True, False)
     with pytest.raises(DataError, match="arcsec/px"):
         vr.ramp_valid_range(model, run["ramp"], window_px=32, band="K", pixscale_arcsec=0.05)
 

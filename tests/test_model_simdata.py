@@ -122,7 +122,8 @@ def test_valid_ramp_of_generates_overrides_is_accepted_for_the_model_of_that_dat
     monkeypatch.setattr(vr, "predict", lambda _m, w: np.arange(len(w), dtype=float)[:, None])
     model = FocusResNet(ResNetConfig(width=4))
     camera = {"band": ds.band, "pixscale_arcsec": ds.pixscale_arcsec}
-    assert vr.ramp_valid_range(model, ramp, window_px=32, **camera) == (-1500.0, 1500.0)
+    got = vr.ramp_valid_range(model, ramp, window_px=32, **camera)
+    assert got.interval_nm == (-1500.0, 1500.0) and got.at_ramp_end == (True, True)
     # the S4 camera's model (46.7 mas) is still refused this ramp
     with pytest.raises(DataError, match="use a ramp of its camera"):
         vr.ramp_valid_range(model, ramp, window_px=32, band="H", pixscale_arcsec=0.0467)

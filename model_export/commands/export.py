@@ -6,7 +6,7 @@ import argparse
 import contextlib
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import numpy as np
@@ -166,9 +166,11 @@ def _trained(
             f"test split ({s.n} exposures): R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  "
             f"bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}"
         )
+    open_ends = ""
+    extra_recipe: dict[str, Any] = {}
     if args.ramp is not None:
         try:
-            valid = ramp_valid_range(
+            measured = ramp_valid_range(
                 model,
                 args.ramp,
                 window_px=window_px,
@@ -177,10 +179,15 @@ def _trained(
             )
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--ramp: {exc}") from None
-        source = f"ramp {args.ramp}"
+        valid, source = measured.interval_nm, f"ramp {args.ramp}"
+        # an end at the ramp's own end is where the ramp stopped, not the response
+        extra_recipe["valid_range_at_ramp_end"] = list(measured.at_ramp_end)
+        ends = [f"{v:+.0f}" for v, e in zip(valid, measured.at_ramp_end, strict=True) if e]
+        if ends:
+            open_ends = f"; {' and '.join(ends)} nm the ramp's own end: it may extend beyond"
     else:
         valid, source = (float(args.valid_range[0]), float(args.valid_range[1])), "given"
-    print(f"valid (monotonic) range: {valid[0]:.0f} .. {valid[1]:.0f} nm ({source})")
+    print(f"valid (monotonic) range: {valid[0]:.0f} .. {valid[1]:.0f} nm ({source}{open_ends})")
     name = args.name or f"focus-{'>'.join(ckpt['info']['curriculum'])}-resnet18"
     try:
         meta = metadata_from_checkpoint(
@@ -189,7 +196,7 @@ def _trained(
             metrics=metrics,
             valid_range_nm=valid,
             git_revision=rev,
-            extra_recipe={"valid_range_source": source},
+            extra_recipe={"valid_range_source": source, **extra_recipe},
         )
     except ValidationError as exc:
         flags = {"name": "--name", "valid_range_nm": "--ramp" if args.ramp else "--valid-range"}
