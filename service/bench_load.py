@@ -9,10 +9,10 @@ when its ``focus.estimate`` came, its own latency and its rejection reason.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,15 +21,8 @@ import numpy.typing as npt
 import zmq
 
 from service.model_meta import ModelMetadata
-from service.protocol import (
-    WIRE_DTYPES,
-    EstimateMsg,
-    FrameHeader,
-    FrameKind,
-    ProtocolError,
-    decode_published,
-    encode_frame,
-)
+from service.outgoing import OutgoingFrame
+from service.protocol import EstimateMsg, FrameKind, ProtocolError, decode_published
 
 Clock = Callable[[], float]
 
@@ -38,21 +31,12 @@ class BenchError(RuntimeError):
     """The benchmark could not run (no daemon answering, no frames...); one line."""
 
 
-@dataclass(frozen=True)
-class FrameTemplate:
-    """One frame to send (its header fields other than ``seq`` and ``t``)."""
-
-    pixels: npt.NDArray[Any]
-    kind: FrameKind
-    band: str
-    pixscale_arcsec: float
-    exptime_s: float
-    focus_nm: float | None = None
+# --------------------------------------------------------------------------- frames
 
 
 def synthetic_templates(
     meta: ModelMetadata, rng: np.random.Generator, *, n: int = 16, exptime_s: float = 0.01
-) -> list[FrameTemplate]:
+) -> list[OutgoingFrame]:
     """``n`` noisy star frames the size of the model window, in uint16 ADU.
 
     An elliptical Gaussian star (the diversity astigmatism makes real
@@ -71,7 +55,7 @@ def synthetic_templates(
         star *= 2e5 / star.sum()
         img = 1000.0 + star + rng.normal(0.0, 5.0, size=star.shape)
         out.append(
-            FrameTemplate(
+            OutgoingFrame(
                 pixels=np.clip(np.rint(img), 0, 65535).astype("<u2"),
                 kind=FrameKind.OBJECT,
                 band=meta.band,
@@ -82,54 +66,31 @@ def synthetic_templates(
     return out
 
 
-def fits_templates(directory: Path, *, max_frames: int = 2000) -> list[FrameTemplate]:
+def fits_templates(directory: Path, *, max_frames: int = 2000) -> list[OutgoingFrame]:
     """Object frames of a recorded ramp or data set (``fits-frames.md``), in file order."""
     from service.fitsfiles import FitsLayoutError, split_directory
+    from service.outgoing import file_frames, wire_dtype
 
     try:
         _, objects = split_directory(directory)
     except FitsLayoutError as exc:
         raise BenchError(f"--data {directory}: {exc}") from None
-    out: list[FrameTemplate] = []
+    out: list[OutgoingFrame] = []
     for f in objects:
-        for i in range(f.n_frames):
+        for frame in file_frames(f):
             if len(out) >= max_frames:
                 return out
-            arr = f.data[i]
-            # the wire takes little-endian dtypes only; FITS gives big-endian
-            wire = arr.dtype.newbyteorder("<")
-            if wire.str not in WIRE_DTYPES:
-                wire = np.dtype("<f4")
-            out.append(
-                FrameTemplate(
-                    pixels=arr.astype(wire),
-                    kind=FrameKind.OBJECT,
-                    band=f.header.band,
-                    pixscale_arcsec=f.header.pixscale_arcsec,
-                    exptime_s=f.header.exptime_s,
-                    focus_nm=f.focus_nm(i),
-                )
-            )
+            # in the wire dtype now (FITS is big-endian), not once per send in the paced loop
+            wire = np.ascontiguousarray(frame.pixels, dtype=wire_dtype(frame.pixels.dtype))
+            out.append(dataclasses.replace(frame, pixels=wire))
     if not out:
         raise BenchError(f"--data {directory}: no OBJECT frames")
     return out
 
 
-def frame_parts(tpl: FrameTemplate, seq: int, t: float) -> list[bytes]:
-    """The wire message of ``tpl`` with sequence number ``seq`` and time ``t``."""
-    header = FrameHeader(
-        seq=seq,
-        t=t,
-        exptime_s=tpl.exptime_s,
-        shape=(int(tpl.pixels.shape[0]), int(tpl.pixels.shape[1])),
-        dtype=tpl.pixels.dtype.str,
-        kind=tpl.kind,
-        band=tpl.band,
-        pixscale_arcsec=tpl.pixscale_arcsec,
-        focus_nm=tpl.focus_nm,
-        source="focusloop-bench",
-    )
-    return encode_frame(header, tpl.pixels)
+def frame_parts(tpl: OutgoingFrame, seq: int, t: float) -> list[bytes]:
+    """The wire message of ``tpl`` with sequence number ``seq`` and time ``t`` (s)."""
+    return tpl.parts(seq=seq, t=t, source="focusloop-bench")
 
 
 # --------------------------------------------------------------------------- receive
@@ -212,7 +173,7 @@ class EstimateCollector:
 
 def publish_paced(
     sock: zmq.Socket[Any],
-    templates: Sequence[FrameTemplate],
+    templates: Sequence[OutgoingFrame],
     *,
     seq0: int,
     n_frames: int,

@@ -43,12 +43,12 @@ from service.bench_load import (
     BenchError,
     Clock,
     EstimateCollector,
-    FrameTemplate,
     frame_parts,
     publish_paced,
 )
 from service.bench_stats import summarise
 from service.loopback import free_endpoints
+from service.outgoing import OutgoingFrame
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT, TOPIC_ESTIMATE
 
 __all__ = ["BenchConfig", "BenchError", "raw_onnxruntime", "run_bench", "started_daemon"]
@@ -256,7 +256,7 @@ def started_daemon(model_path: Path, *, timeout_s: float = 60.0) -> Iterator[Dae
 
 def run_bench(
     cfg: BenchConfig,
-    templates: Sequence[FrameTemplate],
+    templates: Sequence[OutgoingFrame],
     *,
     context: zmq.Context[Any] | None = None,
     progress: Callable[[str], None] | None = None,
@@ -354,7 +354,7 @@ def _closed_loop(
     pub: zmq.Socket[Any],
     sub: zmq.Socket[Any],
     collector: EstimateCollector,
-    templates: Sequence[FrameTemplate],
+    templates: Sequence[OutgoingFrame],
     seq0: int,
     duration_s: float,
     inflight: int,

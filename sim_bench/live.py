@@ -36,6 +36,7 @@ import numpy.typing as npt
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.outgoing import wire_dtype
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
@@ -50,7 +51,7 @@ from service.protocol import (
     encode_reply,
 )
 from sim_bench.drift import Drift, in_sodium_range
-from sim_bench.replay import Clock, wire_dtype
+from sim_bench.replay import Clock
 
 log = logging.getLogger("sim_bench.live")
 

@@ -14,7 +14,8 @@ import zmq
 from test_e2e_support import loopback
 
 from service.fitsfiles import FileHeader, list_frame_files, split_directory, write_frame_file
-from sim_bench.replay import ReplayConfig, directory_frames, replay
+from service.outgoing import directory_frames
+from sim_bench.replay import ReplayConfig, replay
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from service.fitsfiles import split_directory
+from service.outgoing import directory_frames
 from service.protocol import FrameHeader, FrameKind
 from service.record import RecordConfig, Recorder
-from sim_bench.replay import directory_frames
 
 
 def _header(seq: int, kind: FrameKind, focus: float | None, **kw: object) -> FrameHeader:

@@ -13,8 +13,9 @@ import zmq
 from test_e2e_support import loopback
 
 from service.fitsfiles import FileHeader, write_frame_file
+from service.outgoing import directory_frames, wire_dtype
 from service.protocol import TOPIC_FRAME, FrameKind, decode_frame
-from sim_bench.replay import ReplayConfig, directory_frames, replay, wire_dtype
+from sim_bench.replay import ReplayConfig, replay
 
 
 def _write_set(d: Path) -> None:

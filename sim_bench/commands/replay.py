@@ -43,7 +43,8 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError, stop_on_signals, validation_message
     from service.fitsfiles import FitsLayoutError, unfinished_manifest
-    from sim_bench.replay import ReplayConfig, directory_frames, replay
+    from service.outgoing import directory_frames
+    from sim_bench.replay import ReplayConfig, replay
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
