@@ -84,6 +84,7 @@ def k_band_scenario(
     *, magnitude: float = K_MAGNITUDE, n_exposures: int | None = None
 ) -> ScenarioConfig:
     """S4 with TRICK in K at 50 mas (a ``sim_bench.scenarios.ScenarioConfig`` named 'K4')."""
+    from sim_bench.ramp import TRICK_K_FRAME_PX
     from sim_bench.scenarios import CameraConfig, ScenarioConfig, scenario
 
     s4 = scenario("S4")
@@ -95,6 +96,9 @@ def k_band_scenario(
             "sampling_nyquist": None,
             "pixscale_arcsec": K_PIXSCALE_ARCSEC,
             "background_e_per_px": K_BACKGROUND_E_PER_PX,
+            # the T1/T2 ramps' frames: at 50 mas the 1.5 arcsec minimum is 31 px,
+            # which the models' 32 px window (and the daemon) would refuse
+            "frame_px": TRICK_K_FRAME_PX,
         }
     )
     update: dict[str, Any] = {"name": "K4", "camera": cam.model_dump()}

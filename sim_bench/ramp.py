@@ -26,6 +26,10 @@ from sim_bench.scenarios import CameraConfig, check_diversity_range
 from sim_bench.zernike import zernike_basis
 
 TRICK_PIXSCALE_ARCSEC: Final = 0.05
+# 41 px = 2.05 arcsec: the 1.5 arcsec minimum would give 31 px, smaller than the
+# 32 px window of the shipped models, so the daemon would reject every frame for
+# its shape. Odd keeps the axis on a pixel.
+TRICK_K_FRAME_PX: Final = 41
 # Bench NCPA (Noll j, nm RMS): about 38 nm RMS in all, astigmatism, coma,
 # trefoil and spherical, the order of a well-aligned AO bench's NCPA.
 DEFAULT_NCPA_NM: Final = (
@@ -142,10 +146,7 @@ def _trick_k(magnitude: float) -> CameraConfig:
         photon_noise=True,
         read_noise_e=5.0,
         pixscale_arcsec=TRICK_PIXSCALE_ARCSEC,
-        # 41 px = 2.05 arcsec: the 1.5 arcsec minimum would give 31 px, smaller
-        # than the 32 px window of the shipped models, so the daemon would
-        # reject every ramp frame for its shape. Odd keeps the axis on a pixel.
-        frame_px=41,
+        frame_px=TRICK_K_FRAME_PX,
         # Thermal background of the warm bench optics in K over 10 ms, per 50 mas pixel.
         background_e_per_px=5.0,
     )

@@ -34,6 +34,12 @@ def test_k_band_scenario_is_s4_in_k_at_50_mas() -> None:
     assert k4.n_exposures == s4.n_exposures
     assert default_window_px(k4.camera.pixel_arcsec) == 32
     assert validity_ramp_config("K4").camera.band == "K"
+    # frames the model window fits in (31 px, the 1.5 arcsec minimum, would be
+    # refused by train and the daemon), the T1/T2 ramps' own size
+    from sim_bench.ramp import ramp_preset
+
+    assert k4.camera.frame_shape == ramp_preset("T1").camera.frame_shape == (41, 41)
+    assert validity_ramp_config("K4").camera.frame_shape == (41, 41)
 
 
 def test_unknown_scenario_is_an_error() -> None:
