@@ -168,7 +168,7 @@ def step_standard_errors(true_nm: Array, pred_nm: Array) -> npt.NDArray[np.float
 def monotonic_range(
     steps_nm: Array, mean_pred_nm: Array, sem_nm: Array | None = None
 ) -> tuple[float, float]:
-    """Largest interval of steps containing 0 over which the response strictly increases.
+    """Largest interval of steps containing 0 over which the response rises beyond its noise.
 
     Parameters
     ----------

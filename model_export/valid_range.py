@@ -1,7 +1,7 @@
 """The model's valid range, and the test split of its training data.
 
 The valid range is the interval of true focus over which the model's mean
-response strictly increases, measured on a simulated ramp that extends
+response increases at every step, measured on a simulated ramp that extends
 beyond the sodium range (several exposures per step, same camera as the
 model): outside it an estimate cannot be trusted, since a larger focus
 would give a smaller (or equal) answer. A step counts as a rise only where

@@ -49,7 +49,10 @@ class ModelMetadata(BaseModel):
     git_revision: str = "unknown"
     metrics: dict[str, float] = Field(default_factory=dict)
     valid_range_nm: tuple[float, float] = Field(
-        description="True-focus interval over which the mean response is strictly monotonic"
+        description=(
+            "True-focus interval over which the mean response rises at every ramp step "
+            "by more than twice its standard error (model_export.metrics.RISE_SIGMA)"
+        )
     )
     created_utc: str = ""
 

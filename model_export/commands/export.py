@@ -28,7 +28,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--checkpoint", type=Path, help="best.pt of a training run")
     p.add_argument("--out", type=Path, required=True, help="output .onnx file")
-    p.add_argument("--data", type=Path, help="the training data set: test-split metrics + check")
+    p.add_argument(
+        "--data",
+        type=Path,
+        help="the training data set itself (all its test batches): test-split metrics + check",
+    )
     p.add_argument(
         "--ramp", type=Path, help="ramp directory beyond the sodium range, for the valid range"
     )
