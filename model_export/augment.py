@@ -5,7 +5,9 @@ with the Z6 diversity (cos 2 theta) a positive focus stretches the PSF along
 one axis and a negative focus along the other. The x-flip, the y-flip and
 the 180 degree rotation leave cos 2 theta unchanged, so they keep the label;
 a transpose or a 90 degree rotation maps cos 2 theta to -cos 2 theta, which
-looks like the opposite focus, so they are never used. Besides the allowed
+looks like the opposite focus, so they are never used. A Z5 diversity
+(sin 2 theta) is inverted by the x and y flips themselves; only the 180
+degree rotation keeps it (``flip_set = "rotate"``). Besides the allowed
 flips: sub-pixel shifts (the window centre is only good to a pixel), flux
 scaling, extra Gaussian read noise for the noisy scenarios, and the "fainter
 star" transform: scale the star's signal down by up to ``faint_max_mag``
@@ -20,6 +22,8 @@ is injected.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
@@ -32,7 +36,11 @@ class AugmentConfig(BaseModel):
     Attributes
     ----------
     flips
-        Random x-flip and y-flip (their product is the 180 degree rotation).
+        Random diversity-preserving flips, as ``flip_set`` says.
+    flip_set
+        ``"xy"``: random x-flip and y-flip (their product is the 180 degree
+        rotation), for a Z6 diversity; ``"rotate"``: the 180 degree rotation
+        only, for Z5, whose sign the x and y flips invert.
     shift_px
         Maximum sub-pixel shift along each axis, pixels (bilinear).
     int_shift_px
@@ -59,6 +67,7 @@ class AugmentConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     flips: bool = True
+    flip_set: Literal["xy", "rotate"] = "xy"
     shift_px: float = Field(default=0.0, ge=0, le=2)
     int_shift_px: int = Field(default=2, ge=0, le=8)
     flux_scale: tuple[float, float] = (0.8, 1.25)
@@ -144,11 +153,14 @@ def augment(x: Tensor, config: AugmentConfig, generator: torch.Generator) -> Ten
         return torch.rand(*shape, generator=generator, dtype=x.dtype)
 
     out = x
-    if config.flips:
+    if config.flips and config.flip_set == "xy":
         fx = (uniform(n) < 0.5).view(n, 1, 1, 1)
         fy = (uniform(n) < 0.5).view(n, 1, 1, 1)
         out = torch.where(fx, flip_x(out), out)
         out = torch.where(fy, flip_y(out), out)
+    elif config.flips:
+        turn = (uniform(n) < 0.5).view(n, 1, 1, 1)
+        out = torch.where(turn, rotate_180(out), out)
     if config.int_shift_px > 0:
         k = config.int_shift_px
         steps = torch.randint(-k, k + 1, (n, 2), generator=generator)

@@ -62,8 +62,10 @@ def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
     return int(seed) if isinstance(seed, int) else None
 
 
-# Noll index of the diversity the flip augmentation is valid for (Z6, cos 2 theta).
+# Noll index of the diversity the x/y flips are valid for (Z6, cos 2 theta).
 FLIP_DIVERSITY_MODE = 6
+# Noll index of the diversity only the 180 degree rotation keeps (Z5, sin 2 theta).
+ROTATE_DIVERSITY_MODE = 5
 
 
 def manifest_diversity_mode(directory: str | os.PathLike[str]) -> int | None:

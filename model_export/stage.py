@@ -21,6 +21,7 @@ import torch
 from model_export.augment import AugmentConfig
 from model_export.data import (
     FLIP_DIVERSITY_MODE,
+    ROTATE_DIVERSITY_MODE,
     DataError,
     Dataset,
     SplitConfig,
@@ -70,6 +71,12 @@ def run_stage(
     augment_config = augment_config or AugmentConfig()
     check_flips_allowed(data_dir, augment_config)
     diversity_mode = manifest_diversity_mode(data_dir)
+    if augment_config.flips and diversity_mode == ROTATE_DIVERSITY_MODE:
+        augment_config = augment_config.model_copy(update={"flip_set": "rotate"})
+        log(
+            f"[{scenario}] its diversity is Z{ROTATE_DIVERSITY_MODE}: the x/y flips would invert "
+            "the focus sign, so the flips are the 180-degree rotation only"
+        )
     if augment_config.flips and diversity_mode is None:
         log(
             f"[{scenario}] warning: {data_dir} has no manifest naming its diversity mode; the "
@@ -189,7 +196,11 @@ def inherited_splits(ds: Dataset, lineage: Sequence[dict[str, Any]]) -> dict[int
 
 
 def check_flips_allowed(data_dir: str | os.PathLike[str], augment_config: AugmentConfig) -> None:
-    """Refuse x/y flips for a data set whose manifest names a diversity other than Z6.
+    """Refuse flips for a data set whose manifest names a diversity other than Z5 or Z6.
+
+    Z6 keeps its sign under the x and y flips, Z5 under the 180 degree
+    rotation (which :func:`run_stage` then uses alone); for other modes no
+    flip is known to be safe.
 
     Raises
     ------
@@ -197,12 +208,15 @@ def check_flips_allowed(data_dir: str | os.PathLike[str], augment_config: Augmen
         The flips would teach the wrong focus sign (one line, naming the data set).
     """
     mode = manifest_diversity_mode(data_dir)
-    if augment_config.flips and mode is not None and mode != FLIP_DIVERSITY_MODE:
-        # x/y flips keep cos 2 theta but negate sin 2 theta (Z5) and most other
-        # astigmatism orientations: the flipped window would look like the opposite focus
+    safe = (FLIP_DIVERSITY_MODE, ROTATE_DIVERSITY_MODE)
+    if augment_config.flips and mode is not None and mode not in safe:
+        # for another mode (coma, trefoil, an astigmatism at another angle) a flip
+        # can turn the diversity into its opposite: the window would look like the
+        # opposite focus
         raise DataError(
-            f"{data_dir}: its phase diversity is Z{mode}; the x/y flips keep the focus sign "
-            f"of a Z{FLIP_DIVERSITY_MODE} diversity only (train with --no-flips)"
+            f"{data_dir}: its phase diversity is Z{mode}; the flips keep the focus sign of a "
+            f"Z{FLIP_DIVERSITY_MODE} (x/y flips) or Z{ROTATE_DIVERSITY_MODE} (180-degree "
+            "rotation) diversity only (train with --no-flips)"
         )
 
 

@@ -379,7 +379,7 @@ def resume_conflict(
         return f"train_config.{diff}"
     if augment_config is not None:
         want = augment_config.model_dump(mode="json")
-        diff = _first_difference(last.get("augment_config"), want, list(want))
+        diff = _first_difference(_with_defaults(last.get("augment_config")), want, list(want))
         if diff is not None:
             return _with_flag(f"augment_config.{diff}")
     if info is not None:
@@ -397,6 +397,16 @@ def resume_conflict(
                 hint = " (--scenario)" if key == "scenario" else ""
                 return f"another data set or batch split (info.data.{key} differs){hint}"
     return None
+
+
+def _with_defaults(augment: Any) -> Any:
+    """A checkpoint's augmentation with the defaults of fields added since it was written."""
+    if not isinstance(augment, dict):
+        return augment
+    try:
+        return AugmentConfig.model_validate(augment).model_dump(mode="json")
+    except ValueError:  # pydantic's ValidationError: compare what is there
+        return augment
 
 
 def _with_flag(difference: str) -> str:

@@ -119,3 +119,34 @@ def test_integer_shift_moves_by_whole_pixels_with_zero_fill() -> None:
     assert torch.equal(out[0, 0, 1:, :3], x[0, 0, :4, 2:])
     assert torch.all(out[0, 0, 0] == 0) and torch.all(out[0, 0, :, 3:] == 0)
     assert torch.equal(out[1], x[1])
+
+
+def _diagonal_star(n: int = 24) -> npt.NDArray[np.float64]:
+    """A star stretched along x = y, as a Z5 (sin 2 theta) diversity with focus makes it,
+    a little off centre so that a rotation shows."""
+    y, x = np.mgrid[:n, :n].astype(np.float64)
+    u, v = (x - 12.6 + y - 11.7) / np.sqrt(2), (x - 12.6 - (y - 11.7)) / np.sqrt(2)
+    return np.exp(-0.5 * ((u / 4.0) ** 2 + (v / 1.5) ** 2))
+
+
+def diagonal(img: npt.NDArray[np.float64]) -> float:
+    """Ixy / (Ixx + Iyy): > 0 means stretched along x = y."""
+    y, x = np.mgrid[: img.shape[0], : img.shape[1]]
+    w = img / img.sum()
+    cx, cy = (w * x).sum(), (w * y).sum()
+    ixy = (w * (x - cx) * (y - cy)).sum()
+    return float(ixy / (w * ((x - cx) ** 2 + (y - cy) ** 2)).sum())
+
+
+def test_a_z5_diversity_is_kept_by_the_rotation_and_inverted_by_the_xy_flips() -> None:
+    star = as_tensor(_diagonal_star() * 1e4).repeat(64, 1, 1, 1)
+    plain = dict(int_shift_px=0, flux_scale=(1.0, 1.0), faint_probability=0.0)
+    rotated = augment(
+        star, AugmentConfig(flip_set="rotate", **plain), torch.Generator().manual_seed(3)
+    )
+    assert all(diagonal(img) > 0.2 for img in rotated[:, 0].numpy().astype(np.float64))
+    turned = sum(not torch.equal(r, star[0]) for r in rotated)
+    assert 16 < turned < 48  # about half the windows turned by 180 degrees
+    flipped = augment(star, AugmentConfig(flip_set="xy", **plain), torch.Generator().manual_seed(3))
+    # one flip (x or y, not both) turns x = y into x = -y: the opposite focus for Z5
+    assert sum(diagonal(img) < -0.2 for img in flipped[:, 0].numpy().astype(np.float64)) > 16

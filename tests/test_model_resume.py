@@ -183,22 +183,41 @@ def _with_diversity_mode(directory: Path, mode: int) -> Path:
     return directory
 
 
-def test_flips_are_refused_for_a_diversity_they_would_invert(tmp_path: Path) -> None:
+def test_flips_follow_the_diversity_mode(tmp_path: Path) -> None:
     cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0)
+    one = CONFIG.model_copy(update={"epochs": 1})
+    # a coma (Z7) diversity: no flip is known to keep it, refused before training
+    z7 = _with_diversity_mode(
+        write_dataset(tmp_path / "z7", cfg, n_batches=3, per_batch=4, seed=5), 7
+    )
+    with pytest.raises(DataError, match="Z7"):
+        _stage(z7, tmp_path / "run", CONFIG, log=_quiet)
+    assert not (tmp_path / "run").exists()
+    # without flips it trains
+    _stage(z7, tmp_path / "run", one, log=_quiet, augment_config=AugmentConfig(flips=False))
+    # Z5: the x/y flips would invert it, so the 180-degree rotation alone, recorded
     z5 = _with_diversity_mode(
         write_dataset(tmp_path / "z5", cfg, n_batches=3, per_batch=4, seed=5), 5
     )
-    with pytest.raises(DataError, match="Z5"):
-        _stage(z5, tmp_path / "run", CONFIG, log=_quiet)
-    assert not (tmp_path / "run").exists()
-    # without flips it trains; with the Z6 diversity the flips are fine
-    no_flips = AugmentConfig(flips=False)
-    one = CONFIG.model_copy(update={"epochs": 1})
-    _stage(z5, tmp_path / "run", one, log=_quiet, augment_config=no_flips)
+    said: list[str] = []
+    _stage(z5, tmp_path / "run5", one, log=said.append)
+    assert any("180-degree rotation only" in line for line in said)
+    assert load_checkpoint(tmp_path / "run5" / "last.pt")["augment_config"]["flip_set"] == "rotate"
+    # Z6: the x/y flips
     z6 = _with_diversity_mode(
         write_dataset(tmp_path / "z6", cfg, n_batches=3, per_batch=4, seed=5), 6
     )
     _stage(z6, tmp_path / "run6", one, log=_quiet)
+    assert load_checkpoint(tmp_path / "run6" / "last.pt")["augment_config"]["flip_set"] == "xy"
+
+
+def test_a_checkpoint_from_before_flip_set_still_resumes(data: Path, tmp_path: Path) -> None:
+    _stage(data, tmp_path / "run", CONFIG.model_copy(update={"epochs": 1}), log=_quiet)
+    last = load_checkpoint(tmp_path / "run" / "last.pt")
+    del last["augment_config"]["flip_set"]  # as written before the field existed
+    torch.save(last, tmp_path / "run" / "last.pt")
+    _stage(data, tmp_path / "run", CONFIG.model_copy(update={"epochs": 2}), log=_quiet, resume=True)
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 2
 
 
 def test_a_curriculum_checks_every_stage_before_the_first_trains(tmp_path: Path) -> None:
@@ -206,12 +225,12 @@ def test_a_curriculum_checks_every_stage_before_the_first_trains(tmp_path: Path)
     z6 = _with_diversity_mode(
         write_dataset(tmp_path / "s1", cfg, n_batches=3, per_batch=4, seed=1), 6
     )
-    z5 = _with_diversity_mode(
-        write_dataset(tmp_path / "s2", cfg, n_batches=3, per_batch=4, seed=2), 5
+    z7 = _with_diversity_mode(
+        write_dataset(tmp_path / "s2", cfg, n_batches=3, per_batch=4, seed=2), 7
     )
-    with pytest.raises(DataError, match="Z5"):
+    with pytest.raises(DataError, match="Z7"):
         run_curriculum(
-            [("S1", z6), ("S2", z5)],
+            [("S1", z6), ("S2", z7)],
             run_dir=tmp_path / "run",
             train_config=CONFIG.model_copy(update={"epochs": 1}),
             split_config=SplitConfig(),

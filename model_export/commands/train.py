@@ -78,7 +78,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--int-shift-px", type=int, default=2,
         help="max whole-pixel window shift, px (default 2; faint stars are centred worse)",
     )  # fmt: skip
-    p.add_argument("--no-flips", action="store_true", help="disable the x/y flips")
+    p.add_argument(
+        "--no-flips",
+        action="store_true",
+        help="disable the flips (x/y flips; for a Z5 diversity the 180-degree rotation)",
+    )
     p.add_argument(
         "--extra-noise", type=float, default=0.5,
         help="max added Gaussian noise, as a fraction of the data's read noise (default 0.5)",
