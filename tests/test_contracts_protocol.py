@@ -115,9 +115,10 @@ def test_missing_key_is_rejected() -> None:
 
 
 def test_byte_count_must_match_shape_times_dtype() -> None:
-    with pytest.raises(P.ProtocolError) as exc:
-        P.decode_frame(_parts(_wire(), np.zeros(23, "<u2").tobytes()))
-    assert exc.value.reason == "size"
+    for n_pixels in (23, 25):  # one short of the header's 4 x 6, and one over
+        with pytest.raises(P.ProtocolError) as exc:
+            P.decode_frame(_parts(_wire(), np.zeros(n_pixels, "<u2").tobytes()))
+        assert exc.value.reason == "size"
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -191,21 +192,24 @@ def test_control_requests() -> None:
     req = P.decode_request(P.encode_request(P.ControlRequest(cmd=P.Command.SET, gain=0.5)))
     assert req.cmd is P.Command.SET and req.gain == 0.5 and req.frames_per_update is None
     assert P.decode_request(msgpack.packb({"cmd": "status", "x": 1})).cmd is P.Command.STATUS
+    # the gain's upper bound is inclusive (0 < gain <= 1)
+    assert P.decode_request(msgpack.packb({"cmd": "set", "gain": 1.0})).gain == 1.0
     bad = [
-        b"\xc1",
-        msgpack.packb({"nocmd": 1}),
-        msgpack.packb({"cmd": "explode"}),
-        msgpack.packb({"cmd": "set"}),
-        msgpack.packb({"cmd": "set", "gain": 0.0}),
-        msgpack.packb({"cmd": "set", "gain": 1.5}),
-        msgpack.packb({"cmd": "set", "frames_per_update": 0}),
-        msgpack.packb({"cmd": "set", "gain": None, "frames_per_update": 3}),
-        msgpack.packb({"cmd": "background"}),
-        msgpack.packb({"cmd": "background", "frames": 0}),
+        (b"\xc1", "header"),
+        (msgpack.packb({"nocmd": 1}), "missing"),
+        (msgpack.packb({"cmd": "explode"}), "cmd"),
+        (msgpack.packb({"cmd": "set"}), "value"),
+        (msgpack.packb({"cmd": "set", "gain": 0.0}), "value"),
+        (msgpack.packb({"cmd": "set", "gain": 1.5}), "value"),
+        (msgpack.packb({"cmd": "set", "frames_per_update": 0}), "value"),
+        (msgpack.packb({"cmd": "set", "gain": None, "frames_per_update": 3}), "type"),
+        (msgpack.packb({"cmd": "background"}), "missing"),
+        (msgpack.packb({"cmd": "background", "frames": 0}), "value"),
     ]
-    for raw in bad:
-        with pytest.raises(P.ProtocolError):
+    for raw, reason in bad:
+        with pytest.raises(P.ProtocolError) as exc:
             P.decode_request(raw)
+        assert exc.value.reason == reason, raw
 
 
 def test_reply_has_error_only_when_not_ok() -> None:

@@ -410,3 +410,41 @@ def test_an_error_in_the_shutdown_closes_the_sockets_too(rig: Rig) -> None:
         rig.d.run(lambda: True)  # stops at once: the error comes from shutdown()
     assert rig.d.source.socket.closed and rig.d.control.socket.closed
     assert rig.d.publisher.socket.closed
+
+
+def test_a_restored_offset_beyond_the_limit_is_clamped(
+    tiny_model: TinyModel, tmp_path: Path
+) -> None:
+    # a state file from a daemon with a looser offset_limit_nm (or edited by hand)
+    from service.protocol import LoopState
+    from service.state import PersistedState
+
+    session = ort.InferenceSession(str(tiny_model.path), providers=["CPUExecutionProvider"])
+    ctx = zmq.Context()
+    try:
+        for k, (offset, want) in enumerate(((1e4, 300.0), (-1e4, -300.0), (120.0, 120.0))):
+            # endpoints of their own: a closed socket's inproc name is freed asynchronously
+            cfg = DaemonConfig.model_validate(
+                {
+                    "endpoints": {
+                        "frames": f"inproc://framesR{k}",
+                        "publish": f"inproc://outR{k}",
+                        "control": f"inproc://ctlR{k}",
+                    },
+                    "model": {"path": str(tiny_model.path)},
+                    "loop": {"offset_limit_nm": 300.0},
+                }
+            )
+            restored = PersistedState(offset_nm=offset, state=LoopState.CLOSED, update_seq=3)
+            d = inproc_daemon(
+                cfg, session, tiny_model.meta, ctx, tiny_model.path, restored=restored
+            )
+            try:
+                st = d.status()
+                assert st["offset_nm"] == want and st["state"] == "closed"
+                assert d.loop.update_seq == 3
+            finally:
+                for sock in (d.source, d.control, d.publisher):
+                    sock.close()
+    finally:
+        ctx.destroy(linger=0)

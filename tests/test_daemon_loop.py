@@ -193,3 +193,52 @@ def test_reset_and_final_update() -> None:
     assert fin.delta_nm == 0.0 and fin.offset_nm == 20.0 and fin.frames_used == 1
     loop.reset()
     assert loop.offset_nm == 0.0
+
+
+def _normal_quantiles(n: int = 100) -> list[float]:
+    """n values spread as a unit normal (deterministic: its quantiles)."""
+    from statistics import NormalDist
+
+    return [NormalDist().inv_cdf((i + 0.5) / n) for i in range(n)]
+
+
+def test_sigma_clipping_is_three_sigma_about_the_median_until_nothing_changes() -> None:
+    base = _normal_quantiles()
+    # +6 survives the first pass (the +40 inflates the spread) and goes in the
+    # second: two passes, at 3 sigma (6 sigma would keep it)
+    v = [*base, 6.0, 40.0]
+    assert sigma_clipped_mean(v, sigma=3.0, iters=5)[2] == 100
+    assert sigma_clipped_mean(v, sigma=3.0, iters=1)[2] == 101
+    assert sigma_clipped_mean(v, sigma=6.0, iters=5)[2] == 101
+    # no iterations: no clipping
+    mean, _, n = sigma_clipped_mean([1.0, 2.0, 3.0, 100.0], sigma=3.0, iters=0)
+    assert (mean, n) == (26.5, 4)
+    # ten frames at +8 lie 3.15 sigma from the median but 2.9 sigma from the
+    # mean, which they pull: the centre must be the median
+    assert sigma_clipped_mean([*base, *([8.0] * 10)], sigma=3.0, iters=5)[2] == 100
+
+
+def test_a_stale_hold_drops_the_interrupted_window() -> None:
+    loop, clock = _loop()
+    _feed(loop, [1000.0] * 3)
+    clock.t += 2.0  # exactly stale_after_s: stale
+    u = loop.tick()
+    assert u is not None and u.guards == ("stale",)
+    (u,) = _feed(loop, [10.0] * 5, start=3)
+    assert (u.first_frame_seq, u.last_frame_seq) == (3, 7)
+    assert u.estimate_nm == pytest.approx(10.0)
+
+
+def test_the_hold_cause_is_the_majority_of_the_rejections() -> None:
+    for n_sat, cause in ((3, "low_flux"), (6, "saturated"), (5, "low_flux")):
+        loop, _ = _loop()
+        reasons = ["saturated"] * n_sat + ["low_flux"] * (10 - n_sat)
+        out = [loop.add(i, None, reason=r, clipped=False) for i, r in enumerate(reasons)]
+        (u,) = [x for x in out if x is not None]
+        assert u.guards == (cause,), (n_sat, u.guards)
+
+
+def test_a_step_exactly_at_the_limit_is_not_flagged() -> None:
+    loop, _ = _loop()
+    (u,) = _feed(loop, [200.0] * 5)  # gain 0.5: a step of exactly 100 nm
+    assert u.delta_nm == 100.0 and "step_limit" not in u.guards

@@ -305,7 +305,15 @@ class Bench:
         return 0.0
 
 
-def inproc_daemon(cfg: Any, session: Any, meta: Any, context: zmq.Context[Any], path: Path) -> Any:
+def inproc_daemon(
+    cfg: Any,
+    session: Any,
+    meta: Any,
+    context: zmq.Context[Any],
+    path: Path,
+    *,
+    restored: Any = None,
+) -> Any:
     """A :class:`service.daemon.Daemon` on ``cfg``'s endpoints with a fake ``session``.
 
     Fresh metrics, a log into a string buffer, no systemd, no background:
@@ -331,6 +339,6 @@ def inproc_daemon(cfg: Any, session: Any, meta: Any, context: zmq.Context[Any], 
         log=make_logger("info", io.StringIO()),
         notifier=SystemdNotifier({}, time.monotonic),
         background=BackgroundStore(),
-        restored=None,
+        restored=restored,
         clocks=Clocks(),
     )

@@ -42,9 +42,12 @@ class FakeClock:
 
 
 def test_range_guard() -> None:
-    est, clipped = range_guard(np.array([-900.0, -10.0, 0.0, 599.0, 700.0]), (-600.0, 600.0))
-    assert list(est) == [-600.0, -10.0, 0.0, 599.0, 600.0]
-    assert list(clipped) == [True, False, False, False, True]
+    est, clipped = range_guard(
+        np.array([-900.0, -600.0, -10.0, 0.0, 599.0, 600.0, 700.0]), (-600.0, 600.0)
+    )
+    assert list(est) == [-600.0, -600.0, -10.0, 0.0, 599.0, 600.0, 600.0]
+    # an estimate exactly at a limit is inside the range, not clipped
+    assert list(clipped) == [True, False, False, False, False, False, True]
 
 
 CRIT = F.FrameCriteria(
@@ -105,6 +108,10 @@ def test_sequence_tracker() -> None:
     ev = t.observe(0)
     assert ev.reset and ev.lost == 0
     assert t.observe(1).lost == 0
+    # the same seq again is a reset too, never a negative loss
+    ev = t.observe(1)
+    assert ev.reset and ev.lost == 0
+    assert t.observe(2).lost == 0
 
 
 # ------------------------------------------------------------------ state
@@ -194,6 +201,11 @@ def test_rejection_summary_rate_limited() -> None:
     assert len(lines) == 1
     assert lines[0]["event"] == "frames_rejected"
     assert lines[0]["counts"] == {"saturated": 1000, "band": 3} and lines[0]["total"] == 1003
+    # the next interval counts afresh
+    clock.t += 5.0
+    assert summ.maybe_log()
+    second = json.loads(buf.getvalue().splitlines()[-1])
+    assert second["counts"] == {"band": 1} and second["total"] == 1
     quiet = io.StringIO()
     make_logger("warning", quiet).info("hidden")
     assert quiet.getvalue() == ""
@@ -369,7 +381,8 @@ def test_background_collection_median_and_restart() -> None:
     assert store.background is not None and store.background.shape == (5, 5)
     assert np.all(store.background == 100.0)
     store.start(2, deadline_s=10.0)
-    assert not store.expire(9.0) and store.expire(11.0) and store.pending == 0
+    assert not store.expire(9.0) and not store.expire(10.0)  # at the deadline: not yet
+    assert store.expire(11.0) and store.pending == 0
 
 
 def test_background_and_mask_files(tmp_path: Path) -> None:
@@ -445,3 +458,23 @@ def test_batched_pixel_checks_agree_with_the_per_frame_ones() -> None:
     # each window's float64 sum, as a single window's
     assert totals.tolist() == [float(w.sum(dtype=np.float64)) for w in wins]
     assert [F.flux_reason(t, CRIT) for t in totals] == ["zero_flux", "low_flux", None]
+
+
+def test_state_save_fsyncs_the_file_and_then_its_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import stat
+
+    import service.atomic as atomic
+
+    kinds: list[str] = []
+    real = os.fsync
+
+    def spy(fd: int) -> None:
+        kinds.append("dir" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file")
+        real(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", spy)
+    save_state(tmp_path / "state.json", PersistedState(offset_nm=1.0, state=LoopState.OPEN))
+    # the file before the rename (its content), then the directory (the rename)
+    assert kinds == ["file", "dir"]

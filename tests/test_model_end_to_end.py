@@ -446,3 +446,25 @@ def test_export_without_data_says_the_model_has_no_test_metrics(
     assert len(err) == 1 and "no --data" in err[0] and "4 synthetic windows" in err[0]
     meta = read_metadata(ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]))
     assert meta.metrics == {}
+
+
+def test_export_refuses_an_onnx_graph_that_differs_from_torch(
+    run: dict[str, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import model_export.export as ex
+
+    real = ex.predict_onnx
+
+    def off_by_one_percent(sess: object, windows: np.ndarray) -> np.ndarray:
+        return real(sess, windows) * 1.01  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ex, "predict_onnx", off_by_one_percent)
+    out = tmp_path / "wrong.onnx"
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(out)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "differs from torch" in err[0], err
+    assert not out.exists() and not list(tmp_path.glob(".wrong.onnx*"))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -171,3 +173,28 @@ def test_a_rise_within_the_noise_ends_the_valid_range() -> None:
     assert monotonic_range(s, m, se) == (-300.0, 300.0)
     with pytest.raises(ValueError, match="one value per step"):
         monotonic_range(s, m, se[:-1])
+
+
+def test_mean_removal_on_truths_whose_mean_is_not_zero() -> None:
+    # the on-bench ramps are not centred on 0: the mean error goes, the truth's mean stays
+    t = np.linspace(0.0, 600.0, 61)
+    s = score(t, t + 40.0)
+    assert s.bias_nm == pytest.approx(40.0) and s.rmse_nm == pytest.approx(40.0)
+    assert s.rmse_mean_removed_nm == pytest.approx(0.0, abs=1e-9)
+    assert s.r2_mean_removed == pytest.approx(1.0)
+    np.testing.assert_allclose(remove_mean([0.0, 10.0, 20.0], [5.0, 15.0, 25.0]), [0.0, 10.0, 20.0])
+
+
+def test_constant_truth_has_no_r2_or_slope_and_steps_must_be_sorted() -> None:
+    assert math.isnan(r2([5.0, 5.0, 5.0], [1.0, 2.0, 3.0]))
+    assert math.isnan(slope([5.0, 5.0, 5.0], [1.0, 2.0, 3.0]))
+    with pytest.raises(ValueError, match="sorted"):
+        monotonic_range([100.0, -100.0, 0.0], [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="sorted"):
+        monotonic_range([-100.0, 0.0, 0.0, 100.0], [1.0, 2.0, 3.0, 4.0])
+
+
+def test_a_gross_error_is_more_than_250_nm() -> None:
+    t = np.zeros(4)
+    s = score(t, [250.0, -250.0, 250.001, 0.0])
+    assert s.gross_error_fraction == pytest.approx(0.25)

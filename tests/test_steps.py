@@ -47,6 +47,9 @@ def test_labels_a_rounding_apart_are_one_step_other_shapes_and_scopes_are_not() 
     assert [g.tolist() for g in scoped] == [[0, 1], [2], [3]]
     # a rounding boundary does not split two labels a float step apart
     assert _groups([12.3455, float(np.nextafter(12.3455, 0.0))], [0, 0]) == [[0, 1]]
+    # and labels two rounding units apart are two steps
+    step = 10.0**-STEP_DECIMALS
+    assert _groups([101.0, 101.0 + 2 * step], [0, 0]) == [[0], [1]]
 
 
 def test_a_revisited_focus_is_a_new_step() -> None:
