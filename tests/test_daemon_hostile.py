@@ -448,3 +448,15 @@ def test_a_restored_offset_beyond_the_limit_is_clamped(
                     sock.close()
     finally:
         ctx.destroy(linger=0)
+
+
+def test_a_batch_counts_every_message_and_the_gauge_shows_its_last_estimate(rig: Rig) -> None:
+    frames = [rig.frame(star_frame(flux)) for flux in (3000.0, 4000.0, 5000.0)]
+    rig.d.process(frames)
+    est = [m for m in rig.out() if isinstance(m, P.EstimateMsg)]
+    assert [m.accepted for m in est] == [True, True, True]
+    # three different estimates: the gauge is the last frame's, not the first's
+    assert est[0].estimate_nm != est[2].estimate_nm
+    assert rig.d.metrics.estimate_nm._value.get() == pytest.approx(est[2].estimate_nm)
+    assert rig.d.metrics.frames_received._value.get() == 3
+    assert rig.d.status()["frames_received"] == 3
