@@ -425,6 +425,13 @@ def split_batches(
     return Split(train=as_tuple(train), val=as_tuple(val), test=as_tuple(test))
 
 
+def keys_in(keys: npt.ArrayLike, table: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """Mask over the ``(n, 2)`` (seed, batch) ``keys``: which rows appear in ``table``."""
+    k = np.asarray(keys, dtype=np.int64).reshape(-1, 2)
+    t = np.asarray(table, dtype=np.int64).reshape(-1, 2)
+    return (k[:, None, :] == t[None, :, :]).all(axis=2).any(axis=1)
+
+
 def in_batches(ds: Dataset, batches: tuple[int, ...]) -> npt.NDArray[np.bool_]:
     """Mask of the exposures whose batch is in ``batches``."""
     return np.isin(ds.batch, np.asarray(batches, dtype=np.int64))

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from model_export.data import Dataset, load_dataset
+from model_export.data import Dataset, keys_in, load_dataset
 from model_export.export import predict_onnx
 from model_export.metrics import (
     Scores,
@@ -28,8 +28,7 @@ from model_export.metrics import (
     monotonic_range,
     score,
     spread_cuts,
-    step_means,
-    step_standard_errors,
+    step_stats,
 )
 from model_export.plots import plot_prediction, plot_residuals, plot_spread_cuts
 from model_export.report_json import write_json_report
@@ -72,8 +71,7 @@ def training_keys(meta: ModelMetadata, ds: Dataset) -> npt.NDArray[np.int64]:
     if not keys:
         return np.zeros((0, 2), dtype=np.int64)
     used = np.asarray(keys, dtype=np.int64).reshape(-1, 2)
-    have = np.unique(ds.keys(), axis=0)
-    return used[(used[:, None, :] == have[None, :, :]).all(axis=2).any(axis=1)]
+    return used[keys_in(used, np.unique(ds.keys(), axis=0))]
 
 
 def recorded_test_count(meta: ModelMetadata, ds: Dataset) -> int:
@@ -81,11 +79,7 @@ def recorded_test_count(meta: ModelMetadata, ds: Dataset) -> int:
     entries = meta.recipe.get("data", [])
     if not entries or len(ds) == 0:
         return 0
-    test = np.asarray(entries[-1].get("test_keys", []), dtype=np.int64).reshape(-1, 2)
-    if test.size == 0:
-        return 0
-    k = ds.keys()
-    return int((k[:, None, :] == test[None, :, :]).all(axis=2).any(axis=1).sum())
+    return int(keys_in(ds.keys(), entries[-1].get("test_keys", [])).sum())
 
 
 def exclude_training(ds: Dataset, meta: ModelMetadata) -> tuple[Dataset, int]:
@@ -93,8 +87,7 @@ def exclude_training(ds: Dataset, meta: ModelMetadata) -> tuple[Dataset, int]:
     keys = training_keys(meta, ds)
     if keys.size == 0:
         return ds, 0
-    k = ds.keys()
-    used = (k[:, None, :] == keys[None, :, :]).all(axis=2).any(axis=1)
+    used = keys_in(ds.keys(), keys)
     return ds.subset(~used), int(used.sum())
 
 
@@ -159,12 +152,12 @@ def evaluate(
         raise ValueError(f"{data_dir}: every exposure was used in training or validation")
     out = predict_onnx(sess, ds.windows) * ds.focus_scale
     pred = out[:, 0]
-    steps, means = step_means(ds.focus_nm, pred)
+    steps, means, sems = step_stats(ds.focus_nm, pred)
     mono: tuple[float, float] | None = None
     is_ramp = average_cubes or repeats_labels(ds.focus_nm)
     if is_ramp and steps.size >= 2 and steps[0] <= 0.0 <= steps[-1]:
         try:
-            mono = monotonic_range(steps, means, step_standard_errors(ds.focus_nm, pred))
+            mono = monotonic_range(steps, means, sems)
         except ValueError:
             mono = None  # not increasing across 0: no valid interval
     astig = None

@@ -140,11 +140,8 @@ def step_means(
     averaged steps) count as one step; export's valid range and evaluate's
     monotonic range group them the same way.
     """
-    t, p = _pair(true_nm, pred_nm)
-    steps, inverse = np.unique(np.round(t, STEP_DECIMALS), return_inverse=True)
-    sums = np.bincount(inverse, weights=p)
-    counts = np.bincount(inverse)
-    return steps, sums / counts
+    steps, means, _ = step_stats(true_nm, pred_nm)
+    return steps, means
 
 
 # A ramp step counts as a rise of the mean response only when it exceeds this many
@@ -153,16 +150,18 @@ def step_means(
 RISE_SIGMA: Final = 2.0
 
 
-def step_standard_errors(true_nm: Array, pred_nm: Array) -> npt.NDArray[np.float64]:
-    """Standard error of the mean prediction at each step of :func:`step_means` (0: one shot)."""
+def step_stats(
+    true_nm: Array, pred_nm: Array
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """:func:`step_means`' steps and means, and the standard error of each mean (0: one shot)."""
     t, p = _pair(true_nm, pred_nm)
-    _, inverse = np.unique(np.round(t, STEP_DECIMALS), return_inverse=True)
+    steps, inverse = np.unique(np.round(t, STEP_DECIMALS), return_inverse=True)
     counts = np.bincount(inverse).astype(np.float64)
-    mean = np.bincount(inverse, weights=p) / counts
-    ss = np.bincount(inverse, weights=(p - mean[inverse]) ** 2)
+    means = np.bincount(inverse, weights=p) / counts
+    ss = np.bincount(inverse, weights=(p - means[inverse]) ** 2)
     with np.errstate(invalid="ignore", divide="ignore"):
         var = np.where(counts > 1, ss / (counts - 1), 0.0)
-    return np.sqrt(var / counts)
+    return steps, means, np.sqrt(var / counts)
 
 
 def monotonic_range(
@@ -177,7 +176,7 @@ def monotonic_range(
     mean_pred_nm
         Mean prediction at each step, nm.
     sem_nm
-        Standard error of each step's mean, nm (:func:`step_standard_errors`).
+        Standard error of each step's mean, nm (:func:`step_stats`).
         With it, a step rises only where the difference of the means exceeds
         :data:`RISE_SIGMA` times its standard error; without it (or with
         zeros: one shot per step), any positive difference counts.

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data import DataError, Dataset, load_dataset
-from model_export.metrics import monotonic_range, step_means, step_standard_errors
+from model_export.data import DataError, Dataset, keys_in, load_dataset
+from model_export.metrics import monotonic_range, step_stats
 from model_export.resnet import FocusResNet
 from model_export.train import predict
 
@@ -76,8 +76,8 @@ def ramp_valid_range(
             "model-export valid-ramp with the --scenario and overrides of its data)"
         )
     pred = predict(model, ramp.windows)[:, 0]
-    steps, means = step_means(ramp.focus_nm, pred)
-    lo, hi = monotonic_range(steps, means, step_standard_errors(ramp.focus_nm, pred))
+    steps, means, sems = step_stats(ramp.focus_nm, pred)
+    lo, hi = monotonic_range(steps, means, sems)
     return ValidRange((lo, hi), (lo == float(steps[0]), hi == float(steps[-1])))
 
 
@@ -119,11 +119,10 @@ def test_split(ckpt: dict[str, Any], data_dir: str | os.PathLike[str]) -> Datase
         )
     keys = np.asarray(entry["test_keys"], dtype=np.int64).reshape(-1, 2)
     k = ds.keys()
-    found = (keys[:, None, :] == np.unique(k, axis=0)[None, :, :]).all(axis=2).any(axis=1)
+    found = keys_in(keys, np.unique(k, axis=0))
     if not found.all():
         raise DataError(
             f"{data_dir}: holds {int(found.sum())} of the checkpoint's {len(keys)} test "
             "batches; the test metrics need all of them"
         )
-    mask = (k[:, None, :] == keys[None, :, :]).all(axis=2).any(axis=1)
-    return ds.subset(mask)
+    return ds.subset(keys_in(k, keys))

@@ -36,18 +36,16 @@ import numpy.typing as npt
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.outgoing import wire_dtype
+from service.outgoing import OutgoingFrame
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
     TOPIC_OFFSET,
     Command,
-    FrameHeader,
     FrameKind,
     ProtocolError,
     decode_offset,
     decode_request,
-    encode_frame,
     encode_reply,
 )
 from sim_bench.drift import Drift, in_sodium_range
@@ -375,19 +373,17 @@ class LiveBench:
     def _publish(
         self, pixels: npt.NDArray[Any], kind: FrameKind, t: float, focus_nm: float | None
     ) -> None:
-        header = FrameHeader(
-            seq=self.seq,
-            t=t,
-            exptime_s=self._stream.exptime_s,
-            shape=(int(pixels.shape[0]), int(pixels.shape[1])),
-            dtype=wire_dtype(pixels.dtype),
+        frame = OutgoingFrame(
+            pixels=pixels,
             kind=kind,
             band=self._stream.band,
             pixscale_arcsec=self._stream.pixscale_arcsec,
+            exptime_s=self._stream.exptime_s,
             focus_nm=focus_nm,
-            source=self.config.source,
         )
-        self._sockets.frames.send_multipart(encode_frame(header, pixels))
+        self._sockets.frames.send_multipart(
+            frame.parts(seq=self.seq, t=t, source=self.config.source)
+        )
         self.seq += 1
 
     def step(self, drift_time_s: float) -> None:

@@ -15,7 +15,7 @@ from model_export.metrics import (
     score,
     slope,
     step_means,
-    step_standard_errors,
+    step_stats,
 )
 
 
@@ -155,11 +155,14 @@ def test_a_data_set_with_labels_within_the_step_rounding_is_not_a_ramp() -> None
     assert repeats_labels(np.repeat([-300.0, 0.0, 300.0], 30))
 
 
-def test_step_standard_errors_by_hand() -> None:
+def test_step_stats_standard_errors_by_hand() -> None:
     t = [0.0, 0.0, 0.0, 50.0, 50.0, 100.0]
     p = [1.0, 2.0, 6.0, 40.0, 60.0, 99.0]
     # step 0: sd of (1, 2, 6) = sqrt(7), / sqrt(3); step 50: sd sqrt(200) / sqrt(2); one shot: 0
-    np.testing.assert_allclose(step_standard_errors(t, p), [np.sqrt(7 / 3), 10.0, 0.0], rtol=1e-12)
+    steps, means, sems = step_stats(t, p)
+    np.testing.assert_allclose(sems, [np.sqrt(7 / 3), 10.0, 0.0], rtol=1e-12)
+    np.testing.assert_allclose(means, [3.0, 50.0, 99.0], rtol=1e-12)
+    np.testing.assert_array_equal(steps, [0.0, 50.0, 100.0])
 
 
 def test_a_rise_within_the_noise_ends_the_valid_range() -> None:
