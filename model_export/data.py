@@ -398,7 +398,8 @@ def split_batches(
     ids = np.unique(np.asarray(batch_ids, dtype=np.int64))
     if ids.size < 3:
         raise DataError(f"need at least 3 simulation batches to split, got {ids.size}")
-    fixed = {int(k): v for k, v in (fixed or {}).items() if int(k) in set(ids.tolist())}
+    known = set(ids.tolist())
+    fixed = {int(k): v for k, v in (fixed or {}).items() if int(k) in known}
     bad = sorted({v for v in fixed.values()} - {"train", "val", "test"})
     if bad:
         raise ValueError(f"fixed splits must be train, val or test, got {bad}")

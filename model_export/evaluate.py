@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +23,7 @@ import numpy.typing as npt
 from model_export.data import Dataset, keys_in, load_dataset
 from model_export.export import predict_onnx
 from model_export.metrics import (
+    RISE_SIGMA,
     Scores,
     SpreadCut,
     monotonic_range,
@@ -52,6 +53,17 @@ class Evaluation:
     spread_cuts: tuple[SpreadCut, ...] = ()
     # scored exposures in the model's recorded test split (the last stage's)
     n_recorded_test: int = 0
+    # how a step of monotonic_range_nm counted as a rise (MONOTONIC_RULES)
+    monotonic_rule: str | None = None
+
+
+# The rule behind ``monotonic_range_nm``. Several windows per step give the
+# valid range's rule; one window per step (an averaged ramp) has no standard
+# error, so any rise counts there, and the range is not comparable with the
+# model's recorded valid range.
+RULE_SE: Final = f"rise beyond {RISE_SIGMA:g} standard errors of the step means"
+RULE_ANY: Final = "any rise (one window per step: no standard error)"
+MONOTONIC_RULES: Final = (RULE_SE, RULE_ANY)
 
 
 def training_keys(meta: ModelMetadata, ds: Dataset) -> npt.NDArray[np.int64]:
@@ -154,12 +166,15 @@ def evaluate(
     pred = out[:, 0]
     steps, means, sems = step_stats(ds.focus_nm, pred)
     mono: tuple[float, float] | None = None
+    rule: str | None = None
     is_ramp = average_cubes or repeats_labels(ds.focus_nm)
     if is_ramp and steps.size >= 2 and steps[0] <= 0.0 <= steps[-1]:
         try:
             mono = monotonic_range(steps, means, sems)
         except ValueError:
             mono = None  # not increasing across 0: no valid interval
+        else:
+            rule = RULE_SE if len(ds) > steps.size and not average_cubes else RULE_ANY
     astig = None
     if meta.outputs[1:2] == ("astig_nm",) and np.isfinite(ds.astig_nm).all():
         astig = score(ds.astig_nm, out[:, 1])
@@ -179,6 +194,7 @@ def evaluate(
         spread,
         cuts,
         n_recorded_test=recorded_test_count(meta, ds),
+        monotonic_rule=rule,
     )
     return ev, meta, ds
 
@@ -233,6 +249,7 @@ def write_report(
         "astig_scores": ev.astig_scores.as_dict() if ev.astig_scores is not None else None,
         "spread_cuts": [c.as_dict() for c in ev.spread_cuts] or None,
         "monotonic_range_nm": list(ev.monotonic_range_nm) if ev.monotonic_range_nm else None,
+        "monotonic_rule": ev.monotonic_rule,
         "valid_range_nm": list(meta.valid_range_nm),
         **(extra or {}),
     }

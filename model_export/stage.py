@@ -176,6 +176,20 @@ def inherited_splits(ds: Dataset, lineage: Sequence[dict[str, Any]]) -> dict[int
     split afresh, the final test split could hold atmospheres trained on
     before. An earlier test key stays in the test split even where another
     stage trained on it (it cannot have: every stage inherits it).
+
+    Parameters
+    ----------
+    ds
+        This stage's data set.
+    lineage
+        The recipe's data entries of the earlier stages (their
+        ``train_keys``, ``val_keys`` and ``test_keys``).
+
+    Returns
+    -------
+    Batch index of ``ds`` to ``"train"``, ``"val"`` or ``"test"``, for
+    :func:`model_export.data.split_batches`' ``fixed``; empty when no
+    batch of ``ds`` was split before.
     """
     role_of: dict[tuple[int, int], str] = {}
     for entry in lineage:

@@ -411,8 +411,8 @@ def _with_defaults(augment: Any) -> Any:
 
 def _with_flag(difference: str) -> str:
     """``difference`` with the train flag that sets it, where one does."""
-    field = difference.split(" ", 1)[0]
-    flag = _RESUME_FLAGS.get(field)
+    name = difference.split(" ", 1)[0]
+    flag = _RESUME_FLAGS.get(name)
     return f"{difference} ({flag})" if flag else difference
 
 

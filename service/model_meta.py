@@ -50,8 +50,10 @@ class ModelMetadata(BaseModel):
     metrics: dict[str, float] = Field(default_factory=dict)
     valid_range_nm: tuple[float, float] = Field(
         description=(
-            "True-focus interval over which the mean response rises at every ramp step "
-            "by more than twice its standard error (model_export.metrics.RISE_SIGMA)"
+            "True-focus interval, nm RMS, that the range guard clips estimates to: where "
+            "measured on a ramp (recipe.valid_range_source), the interval over which the "
+            "mean response rises at every step by more than twice its standard error "
+            "(model_export.metrics.RISE_SIGMA); otherwise the interval given at export"
         )
     )
     created_utc: str = ""

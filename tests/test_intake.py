@@ -100,7 +100,12 @@ def test_background_frames_and_unreadable_messages_give_no_item(
     prep = intake.prepare([msg(2, frame, exptime=-1.0)])
     assert prep is not None and prep.stack is None
     assert [(it.seq, it.reason) for it in prep.items] == [(2, "value")]
-    assert metrics.frames_lost._value.get() == 0  # seq 1 then 2: nothing lost
+    # seq 2 was tracked though rejected: seq 3 follows it with nothing lost,
+    # and seq 5 then shows the one gap
+    assert intake.prepare([msg(3, frame)]) is not None
+    assert metrics.frames_lost._value.get() == 0
+    assert intake.prepare([msg(5, frame)]) is not None
+    assert metrics.frames_lost._value.get() == 1
 
 
 def test_a_sequence_gap_is_counted_as_lost_frames(

@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model_export.data import DataError, SplitConfig, in_batches, load_dataset, split_batches
+from model_export.data import (
+    DataError,
+    Split,
+    SplitConfig,
+    in_batches,
+    load_dataset,
+    split_batches,
+)
 from model_export.synthetic import SyntheticConfig, write_dataset
 
 
@@ -272,8 +279,13 @@ def test_split_keeps_the_batches_an_earlier_stage_split() -> None:
     # the free batches fill each split up to its fraction of all 20
     assert (len(s.test), len(s.val), len(s.train)) == (4, 2, 14)
     assert set(s.train) | set(s.val) | set(s.test) == set(range(20))
-    # without fixed batches, the split of before
-    assert split_batches(ids, cfg, {}) == split_batches(ids, cfg)
+    # without fixed batches, the split of before: pinned as the code before
+    # `fixed` existed (git e4d23d9) drew it; the shipped model's recipe and
+    # `make model`'s bit-for-bit reproduction rest on it
+    before = Split(
+        train=(0, 1, 2, 4, 5, 6, 7, 9, 10, 11, 14, 15, 17, 19), val=(3, 13), test=(8, 12, 16, 18)
+    )
+    assert split_batches(ids, cfg) == before and split_batches(ids, cfg, {}) == before
     # an earlier stage that took every batch for training leaves no test split
     with pytest.raises(DataError, match="no simulation batch left for the test split"):
         split_batches([0, 1, 2], cfg, {0: "train", 1: "train", 2: "train"})

@@ -337,6 +337,112 @@ def test_valid_range_is_measured_on_a_ramp_of_the_model_camera(
         vr.ramp_valid_range(model, run["ramp"], window_px=32, band="K", pixscale_arcsec=0.05)
 
 
+def noisy_response(focus_nm: np.ndarray) -> np.ndarray:
+    """Per-shot estimates whose mean rises by 200 nm a step up to +200 nm and by
+    5 nm from +200 to +400 nm, with a scatter of 30 nm over each step's shots:
+    the last rise is within the noise, so only -400 .. +200 nm is valid."""
+    response = np.where(focus_nm <= 200.0, focus_nm, 205.0)
+    for step in np.unique(focus_nm):
+        shots = np.flatnonzero(focus_nm == step)
+        response[shots] += np.linspace(-30.0, 30.0, shots.size)
+    return response
+
+
+def test_export_measures_the_valid_range_beyond_the_shots_noise(
+    run: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import model_export.valid_range as vr
+
+    ramp = load_dataset(run["ramp"], window_px=32)
+    response = noisy_response(ramp.focus_nm)
+    monkeypatch.setattr(vr, "predict", lambda _model, _windows: response[:, None])
+    out = tmp_path / "m.onnx"
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
+    assert main([*args, "--ramp", str(run["ramp"]), "--out", str(out)]) == 0
+    meta = read_metadata(ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]))
+    # any rise counted would give -400 .. +400
+    assert meta.valid_range_nm == (-400.0, 200.0)
+    assert meta.recipe["valid_range_at_ramp_end"] == [True, False]
+    assert meta.recipe["valid_range_source"] == f"ramp {run['ramp']}"
+
+
+def test_evaluate_on_a_ramp_says_which_rise_counted(
+    run: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import model_export.evaluate as ev
+
+    ramp = load_dataset(run["ramp"], window_px=32)
+    per_shot = noisy_response(ramp.focus_nm)
+    monkeypatch.setattr(ev, "predict_onnx", lambda _s, w: per_shot[: len(w), None])
+    out = run["root"] / "noisy_shots"
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(run["ramp"])]
+    assert main([*args, "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["scores"]["n"] == 15
+    assert report["monotonic_range_nm"] == [-400.0, 200.0]
+    assert report["monotonic_rule"] == ev.RULE_SE
+    # one averaged window per step has no standard error: any rise counts, and
+    # the report says so
+    per_step = np.array([-400.0, -200.0, 0.0, 200.0, 205.0])
+    monkeypatch.setattr(ev, "predict_onnx", lambda _s, w: per_step[: len(w), None])
+    out = run["root"] / "noisy_steps"
+    assert main([*args, "--ramp", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["monotonic_range_nm"] == [-400.0, 400.0]
+    assert report["monotonic_rule"] == ev.RULE_ANY
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A model trained on data whose files say SCENARIO = S4, and a copy of that
+    data (same seed, so the same atmospheres and labels) that says S8."""
+    from astropy.io import fits
+
+    root = tmp_path_factory.mktemp("labelled")
+    cfg = SyntheticConfig(frame_px=36, photons=3e4, read_noise_e=5.0)
+    data = write_dataset(root / "s4", cfg, n_batches=6, per_batch=8, seed=5)
+    for f in data.glob("*.fits"):
+        fits.setval(f, "SCENARIO", value="S4")
+    other = root / "s8"
+    shutil.copytree(data, other)
+    for f in other.glob("*.fits"):
+        fits.setval(f, "SCENARIO", value="S8")
+    rundir = root / "run"
+    args = ["train", "--scenario", "S4", "--data", str(data), "--out", str(rundir), "--epochs"]
+    assert main([*args, "1", "--batch-size", "8", "--width", "8", "--threads", "1"]) == 0
+    model = root / "model.onnx"
+    args = ["export", "--checkpoint", str(rundir / "best.pt"), "--data", str(data)]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(model)]) == 0
+    return {"root": root, "data": data, "other": other, "run": rundir, "model": model}
+
+
+def test_export_refuses_another_scenarios_data_of_the_same_atmospheres(
+    labelled: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # same camera, same seed, every test batch: only SCENARIO tells it apart
+    out = tmp_path / "m.onnx"
+    args = ["export", "--checkpoint", str(labelled["run"] / "best.pt")]
+    args += ["--data", str(labelled["other"]), "--valid-range", "-1000", "1000"]
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a S8 data set, but the checkpoint was trained on S4" in err[0]
+    assert not out.exists()
+
+
+def test_evaluate_excludes_the_training_atmospheres_from_another_scenarios_set(
+    labelled: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    split = load_checkpoint(labelled["run"] / "best.pt")["info"]["data"][-1]["split"]
+    n_test = 8 * len(split["test"])
+    out = labelled["root"] / "report_s8"
+    args = ["evaluate", "--model", str(labelled["model"]), "--data", str(labelled["other"])]
+    assert main([*args, "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["scores"]["n"] == n_test
+    assert report["n_excluded_training"] == 48 - n_test
+    assert report["n_recorded_test"] == n_test
+
+
 def test_export_refuses_a_ramp_of_another_camera(
     run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -400,9 +506,14 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
         fits.setval(f, "SCENARIO", value="S4")
     args = ["train", "--data", str(data), "--epochs", "1", "--batch-size", "8", "--width", "8"]
     assert main([*args, "--threads", "1", "--scenario", "S8", "--out", str(tmp_path / "r8")]) == 0
-    assert "the data's SCENARIO header says S4" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "the data's SCENARIO header says S4" in said
+    # a synthetic set has no manifest naming its diversity: the flips are a guess
+    assert "has no manifest naming its diversity mode" in said
+    args += ["--no-flips"]
     assert main([*args, "--threads", "1", "--scenario", "S4", "--out", str(tmp_path / "r4")]) == 0
-    assert "SCENARIO header" not in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "SCENARIO header" not in said and "no manifest" not in said
 
 
 def test_export_refuses_data_that_is_not_the_whole_test_split(

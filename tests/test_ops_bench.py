@@ -384,6 +384,27 @@ def test_fits_templates_take_object_frames_in_order(tmp_path: Path) -> None:
     assert header.focus_nm == 100.0 and np.array_equal(pixels, tpls[4].pixels)
 
 
+def test_fits_templates_send_each_file_dtype_as_the_replay_does(tmp_path: Path) -> None:
+    # 64-bit integers go as float64 (exact), 8-bit ones widen to uint16: the
+    # mapping of service.outgoing.wire_dtype, which the replay uses too
+    from astropy.io import fits
+
+    from service.fitsfiles import FileHeader, write_frame_file
+
+    header = FileHeader(imagetyp="OBJECT", exptime_s=0.02, band="K", pixscale_arcsec=0.05)
+    pixels = np.arange(2 * 16 * 16, dtype=np.int32).reshape(2, 16, 16) % 200
+    write_frame_file(tmp_path / "a.fits", pixels, header, {"FOCUSNM": np.full(2, 5.0)})
+    for name, dtype in (("b.fits", np.int64), ("c.fits", np.uint8)):
+        with fits.open(tmp_path / "a.fits") as hdul:
+            hdul[0].data = hdul[0].data.astype(dtype)  # BITPIX 64 and 8
+            hdul.writeto(tmp_path / name)
+    tpls = load.fits_templates(tmp_path)
+    assert [t.pixels.dtype.str for t in tpls] == ["<i4"] * 2 + ["<f8"] * 2 + ["<u2"] * 2
+    for i, t in enumerate(tpls):
+        _, sent = decode_frame(load.frame_parts(t, 1, 0.0))
+        assert np.array_equal(sent, pixels[i % 2])
+
+
 def test_bench_cli_replays_fits_frames(
     echo: tuple[str, EchoDaemon],
     model_path: Path,

@@ -135,6 +135,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"  spread < {cut.max_spread_nm:g} nm: {100 * cut.kept_fraction:.1f} % kept, {kept}")
     if ev.monotonic_range_nm is not None:
         lo, hi = ev.monotonic_range_nm
-        print(f"monotonic over {lo:.0f} .. {hi:.0f} nm")
+        print(f"monotonic over {lo:.0f} .. {hi:.0f} nm ({ev.monotonic_rule})")
     print(f"report: {path}")
     return 0
