@@ -44,3 +44,11 @@ groups:
           severity: critical
         annotations:
           summary: "focusloop's sodium-focus offset is at loop.offset_limit_nm"
+      - alert: FocusloopBackgroundRefused
+        # a background collection's master was refused (saturated or non-finite);
+        # the previous master stays: take the background again
+        expr: increase(focusloop_backgrounds_refused_total[10m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "focusloop on {{ $labels.instance }} refused a new master background"

@@ -2,10 +2,11 @@
 
 Every window comes from :func:`service.window.preprocess_batch` with the
 master background of the directory's background files of the same frame
-shape (one master per shape, as ``focusloop estimate`` builds them), exactly
-as the daemon does it. A ramp read with ``average_cubes`` gives one window
-per focus step (:func:`service.steps.focus_steps`: the frames with the same
-focus to 1e-3 nm, whichever files hold them), the paper's on-bench scoring.
+shape (one master per shape, built and checked as ``focusloop estimate``
+does, :func:`service.offline.checked_master`), exactly as the daemon does
+it. A ramp read with ``average_cubes`` gives one window per focus step
+(:func:`service.steps.focus_steps`: the frames with the same focus to
+1e-3 nm, whichever files hold them), the paper's on-bench scoring.
 Every object frame needs a finite true focus: a frame without one would
 poison training and scores, so it is a :class:`DataError`.
 
@@ -27,11 +28,18 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import MANIFEST_NAMES, FrameFile, split_directory, unfinished_manifest
+from service.fitsfiles import (
+    MANIFEST_NAMES,
+    FitsLayoutError,
+    FrameFile,
+    split_directory,
+    unfinished_manifest,
+)
 from service.model_meta import ModelMetadata
+from service.offline import checked_master
 from service.sampling import SamplingError, resampling_to_model
 from service.steps import focus_steps, step_parts
-from service.window import master_background, preprocess_batch
+from service.window import preprocess_batch
 
 # Windows: 1.5 arcsec at 1/3 Nyquist in H (32 px of 46.7 mas), as the daemon's
 # spec; at Nyquist (15.6 mas) 48 px = 0.75 arcsec holds the defocused core
@@ -190,21 +198,36 @@ def _column(f: FrameFile, name: str, default: float) -> npt.NDArray[np.float64]:
     return np.asarray(col, dtype=np.float64)
 
 
+def _integer_column(f: FrameFile, name: str, default: int) -> npt.NDArray[np.int64]:
+    """An integer column (``BATCH``, ``SEED``); NaN or a fraction is a :class:`DataError`."""
+    col = _column(f, name, default)
+    bad = np.flatnonzero(~(np.isfinite(col) & (col == np.round(col)) & (np.abs(col) < 2.0**63)))
+    if bad.size:
+        raise DataError(
+            f"{f.path.name}: frame {int(bad[0])} has {name} {col[bad[0]]}, not an integer"
+        )
+    return col.astype(np.int64)
+
+
 def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
-    """True focus of every frame of ``f``, nm RMS; :class:`DataError` where one is unknown."""
-    col = f.table.get("FOCUSNM")
-    if col is not None:
-        focus = np.asarray(col, dtype=np.float64)
-        bad = np.flatnonzero(~np.isfinite(focus))
-        if bad.size:
-            raise DataError(
-                f"{f.path.name}: frame {int(bad[0])} has FOCUSNM {focus[bad[0]]} "
-                "(no true focus): not labelled data"
-            )
-        return focus
-    if f.header.focus_nm is None:
+    """True focus of every frame of ``f``, nm RMS; :class:`DataError` where one is unknown.
+
+    Read by :meth:`~service.fitsfiles.FrameFile.focus_nm`, as every reader
+    does (an infinite value is refused there); here an unknown one (NaN, or
+    no ``FOCUSNM`` at all) is an error too.
+    """
+    if "FOCUSNM" not in f.table and f.header.focus_nm is None:
         raise DataError(f"{f.path.name}: no FOCUSNM (table column or header): not labelled data")
-    return np.full(f.n_frames, f.header.focus_nm, dtype=np.float64)
+    try:
+        focus = f.focus_column()
+    except FitsLayoutError as exc:
+        raise DataError(str(exc)) from None
+    bad = np.flatnonzero(np.isnan(focus))
+    if bad.size:
+        raise DataError(
+            f"{f.path.name}: frame {int(bad[0])} has FOCUSNM nan (no true focus): not labelled data"
+        )
+    return focus
 
 
 def _shape_text(shape: tuple[int, ...]) -> str:
@@ -221,21 +244,24 @@ def _masters(
     no background has, while there are backgrounds, is a :class:`DataError`
     naming the file and both shapes.
     """
-    cubes: dict[tuple[int, ...], list[npt.NDArray[Any]]] = {}
+    files: dict[tuple[int, ...], list[FrameFile]] = {}
     for b in backgrounds:
-        cubes.setdefault(tuple(b.data.shape[1:]), []).append(b.data)
+        files.setdefault(tuple(b.data.shape[1:]), []).append(b)
     masters: dict[tuple[int, ...], npt.NDArray[np.float32] | None] = {}
     for f in objects:
         shape = tuple(f.data.shape[1:])
         if shape in masters:
             continue
-        if cubes and shape not in cubes:
-            have = ", ".join(_shape_text(s) for s in cubes)
+        if files and shape not in files:
+            have = ", ".join(_shape_text(s) for s in files)
             raise DataError(
                 f"{f.path.name}: frames of {_shape_text(shape)} px, but the backgrounds of "
                 f"{directory} are {have} px"
             )
-        masters[shape] = master_background(np.concatenate(cubes[shape])) if cubes else None
+        try:
+            masters[shape] = checked_master(files[shape]) if files else None
+        except FitsLayoutError as exc:
+            raise DataError(f"{f.path.name}: {exc}") from None
     return masters
 
 
@@ -298,8 +324,8 @@ def load_dataset(
     masters = _masters(d, bgs, objs)
     focus = [_focus(f) for f in objs]
     astig = [_column(f, "ASTIGNM", np.nan) for f in objs]
-    batch = [_column(f, "BATCH", i).astype(np.int64) for i, f in enumerate(objs)]
-    seed = [_column(f, "SEED", -1).astype(np.int64) for f in objs]
+    batch = [_integer_column(f, "BATCH", i) for i, f in enumerate(objs)]
+    seed = [_integer_column(f, "SEED", -1) for f in objs]
     windows = []
     if average_cubes:
         # one sample per focus step, from whichever files hold its frames
@@ -332,7 +358,8 @@ def load_dataset(
                 preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
             )
     h = objs[0].header
-    rdn_adu = (h.rdnoise_e or 0.0) / (h.gain_e_per_adu or 1.0)
+    gain = 1.0 if h.gain_e_per_adu is None else h.gain_e_per_adu  # > 0: GAIN 0 is refused
+    rdn_adu = (h.rdnoise_e or 0.0) / gain
     scen = h.extra.get("SCENARIO")
     return Dataset(
         windows=np.concatenate(windows),
@@ -343,7 +370,7 @@ def load_dataset(
         band=band,
         pixscale_arcsec=float(pixscale),
         read_noise_adu=float(rdn_adu),
-        gain_e_per_adu=float(h.gain_e_per_adu or 1.0),
+        gain_e_per_adu=float(gain),
         scenario=str(scen).strip() if scen is not None else None,
         source=str(d.resolve()),
         focus_scale=resampling.focus_scale if resampling is not None else 1.0,

@@ -25,7 +25,7 @@ from typing import Any, Final
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from service.loop import MAX_FRAMES_PER_UPDATE
+from service.loop import MAX_FRAMES_PER_UPDATE, MAX_OFFSET_LIMIT_NM
 from service.model_meta import default_model_path
 from service.protocol import (
     BANDS,
@@ -197,6 +197,15 @@ class ChecksConfig(BaseModel):
     min_flux_adu: float = Field(
         default=100.0, ge=0, description="Least background-subtracted window sum, ADU"
     )
+    max_frame_px: int = Field(
+        default=1024,
+        ge=1,
+        le=16384,
+        description=(
+            "Largest frame side, pixels: a larger frame is rejected (shape) before any pixel "
+            "work, so that a batch of them cannot hold the daemon past its watchdog"
+        ),
+    )
 
 
 class LoopConfig(BaseModel):
@@ -212,7 +221,13 @@ class LoopConfig(BaseModel):
         default=100.0, gt=0, description="Largest offset change per update, nm RMS"
     )
     offset_limit_nm: float = Field(
-        default=1100.0, gt=0, description="Largest absolute accumulated offset, nm RMS"
+        default=1100.0,
+        gt=0,
+        le=MAX_OFFSET_LIMIT_NM,
+        description=(
+            "Largest absolute accumulated offset, nm RMS (at most 20000: a sodium layer "
+            "between 64 and 154 km)"
+        ),
     )
     min_valid_fraction: float = Field(
         default=0.5,

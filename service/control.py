@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import zmq
 
 from service.protocol import (
+    MAX_CONTROL_REQUEST_BYTES,
     Command,
     ControlRequest,
     LoopState,
@@ -88,6 +89,8 @@ class ControlServer:
     def __init__(self, context: zmq.Context, endpoint: str) -> None:
         self.socket: zmq.Socket = context.socket(zmq.REP)
         self.socket.setsockopt(zmq.LINGER, 0)
+        # read no request of any size in the main thread: a request is a small map
+        self.socket.setsockopt(zmq.MAXMSGSIZE, MAX_CONTROL_REQUEST_BYTES)
         self.socket.bind(endpoint)
 
     def serve_pending(

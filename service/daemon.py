@@ -124,6 +124,7 @@ class Daemon:
             saturation_adu=cfg.checks.saturation_adu,
             min_flux_adu=cfg.checks.min_flux_adu,
             resample=cfg.model.resample,
+            max_frame_px=cfg.checks.max_frame_px,
         )
         lc = cfg.loop
         params = LoopParams(
@@ -386,7 +387,8 @@ class Daemon:
 
     @property
     def frames_rejected(self) -> int:
-        """Object frames rejected since start, all reasons."""
+        """Frames rejected since start, all reasons: object frames, and background
+        frames that do not decode or that a collection cannot take."""
         return self.rejections.total
 
     # ------------------------------------------------------------------ output

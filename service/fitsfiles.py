@@ -13,16 +13,20 @@ Writes are atomic (a temporary file in the same directory, then a rename),
 so a killed writer never leaves a half-written ``.fits`` behind; with
 ``durable`` the file is also fsynced, so that it survives a power cut. The
 writer does not compress (a ``.gz`` destination is refused); the reader
-also reads whole-file gzip (``.fits.gz``).
+also reads whole-file gzip (``.fits.gz``). The reader refuses, in one line
+naming the file, what would mislead every reader after it: a truncated file,
+NaN or infinite pixels, 0 frames, ``BSCALE`` 0 (:func:`read_frame_file`).
 """
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import os
 import re
 import warnings
+import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,7 +123,9 @@ class FileHeader:
         if not self.exptime_s > 0:
             raise FitsLayoutError(f"EXPTIME must be > 0 s, got {self.exptime_s}")
         if not self.pixscale_arcsec > 0:
-            raise FitsLayoutError(f"PIXSCALE must be > 0 arcsec, got {self.pixscale_arcsec}")
+            raise FitsLayoutError(f"PIXSCALE must be > 0 arcsec, got {self.pixscale_arcsec:.4g}")
+        if self.gain_e_per_adu is not None and not self.gain_e_per_adu > 0:
+            raise FitsLayoutError(f"GAIN must be > 0 e-/ADU, got {self.gain_e_per_adu:.4g}")
         object.__setattr__(self, "imagetyp", t)
 
     @property
@@ -223,13 +229,28 @@ class FrameFile:
         """True focus of frame ``index``, nm RMS: the table's ``FOCUSNM``, else the header's.
 
         None where unknown: no ``FOCUSNM`` at all, or a NaN in the column (a
-        FITS float null), which does not fall back to the header.
+        FITS float null), which does not fall back to the header. An infinite
+        value is no focus and no null: :class:`FitsLayoutError` (one line),
+        for every reader alike (replay, offline estimates, training).
         """
         col = self.table.get("FOCUSNM")
         if col is not None:
             value = float(col[index])
+            if math.isinf(value):
+                raise FitsLayoutError(
+                    f"{self.path.name}: frame {index} has FOCUSNM {value} "
+                    "(not a focus; NaN marks an unknown one)"
+                )
             return None if math.isnan(value) else value
         return self.header.focus_nm
+
+    def focus_column(self) -> npt.NDArray[np.float64]:
+        """:meth:`focus_nm` of every frame, NaN where unknown."""
+        out = np.empty(self.n_frames, dtype=np.float64)
+        for i in range(self.n_frames):
+            value = self.focus_nm(i)
+            out[i] = math.nan if value is None else value
+        return out
 
     def column(self, name: str, index: int) -> Any | None:
         """Per-frame value of column ``name`` (None if the table lacks it)."""
@@ -339,7 +360,15 @@ def _column_format(col: npt.NDArray[Any], what: str) -> str:
 
 
 def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
-    """Read one file of the layout; raises :class:`FitsLayoutError` (one line)."""
+    """Read one file of the layout; raises :class:`FitsLayoutError` (one line).
+
+    Refused, besides a broken layout: a truncated or corrupt file (shorter
+    than its primary header says, checked before any pixel is read; an
+    extension header that cannot be read; a ``.fits.gz`` without its end), a
+    cube of 0 frames, ``BSCALE`` 0, and float pixels that are NaN or
+    infinite (the message names the first such frame). A file too large for
+    memory is one line too.
+    """
     p = Path(path)
     error: FitsLayoutError | None = None
     with warnings.catch_warnings(record=True) as caught:
@@ -354,13 +383,90 @@ def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
         raise FitsLayoutError(f"{p.name}: truncated (shorter than its header says)")
     if error is not None:
         raise error
+    # a file cut inside an extension's header (the FRAMES table): astropy reads the
+    # rest without it, with only this warning, which would silently lose every
+    # frame's focus
+    for w in caught:
+        bad_hdu = re.search(r"Error validating header for HDU #(\d+)", str(w.message))
+        if bad_hdu:
+            raise FitsLayoutError(
+                f"{p.name}: truncated or corrupt (the header of HDU #{bad_hdu.group(1)} "
+                "cannot be read)"
+            )
     for w in caught:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return frame
 
 
+def _is_gzip(p: Path) -> bool:
+    try:
+        with p.open("rb") as f:
+            return f.read(2) == b"\x1f\x8b"
+    except OSError:
+        return False  # fits.open says why
+
+
+def _gzip_size(p: Path) -> int:
+    """Uncompressed size of a whole-file gzip, bytes; a stream without its end is refused.
+
+    astropy reads a ``.fits.gz`` cut short without a word, as if it ended
+    after its last whole HDU (the ``FRAMES`` table lost): so the stream is
+    read through once, in chunks, first.
+    """
+    size = 0
+    try:
+        with gzip.open(p, "rb") as g:
+            while chunk := g.read(1 << 22):
+                size += len(chunk)
+    except EOFError:
+        raise FitsLayoutError(f"{p.name}: truncated (the gzip stream ends early)") from None
+    except (OSError, zlib.error) as exc:
+        raise FitsLayoutError(f"{p.name}: not a readable gzip file ({_one_line(exc)})") from None
+    return size
+
+
+def _data_bytes(h: fits.Header) -> int | None:
+    """Bytes of primary data ``h`` implies, ``|BITPIX|/8 * prod(NAXISn)``; None if it cannot say."""
+    try:
+        bitpix, naxis = int(h["BITPIX"]), int(h["NAXIS"])
+        axes = [int(h[f"NAXIS{i}"]) for i in range(1, naxis + 1)]
+    except (KeyError, TypeError, ValueError, fits.VerifyError):
+        return None  # astropy refuses such a header in its own words
+    return abs(bitpix) // 8 * math.prod(axes) if naxis > 0 else 0
+
+
+def _check_primary(p: Path, gzipped: bool) -> None:
+    """Refuse what the primary header alone shows is wrong, before astropy reads the file.
+
+    A header that claims more data than the file holds is refused from the
+    file size (``.fits.gz``: of the whole stream), so that a short file never
+    allocates what its header claims (astropy would first try, and only
+    then warn that the file is truncated). A header this cannot parse is
+    left to ``fits.open``, which says why in its own words.
+    """
+    size = _gzip_size(p) if gzipped else p.stat().st_size
+    try:
+        with gzip.open(p, "rb") if gzipped else p.open("rb") as f, warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            h = fits.Header.fromfile(f)  # reads up to END and its padding
+            start = f.tell()
+    except (OSError, EOFError, ValueError, TypeError, fits.VerifyError):
+        return
+    need = _data_bytes(h)
+    if need is not None and start + need > size:
+        raise FitsLayoutError(f"{p.name}: truncated (shorter than its header says)")
+    if "BSCALE" in h:
+        try:
+            bscale = _number("BSCALE", h["BSCALE"])
+        except (FitsLayoutError, fits.VerifyError):
+            return  # fits.open refuses it in its own words
+        if bscale == 0:
+            raise FitsLayoutError(f"{p.name}: BSCALE is 0, which makes every pixel BZERO")
+
+
 def _read_frame_file(p: Path) -> FrameFile:
     try:
+        _check_primary(p, _is_gzip(p))
         with fits.open(p, memmap=False, uint=True) as hdul:
             prim = hdul[0]
             if prim.data is None:
@@ -384,6 +490,8 @@ def _read_frame_file(p: Path) -> FrameFile:
                         table[name.upper()] = col.astype(col.dtype.newbyteorder("="))
     except FitsLayoutError:
         raise
+    except MemoryError as exc:  # a header that claims more than memory holds
+        raise FitsLayoutError(f"{p.name}: too large to read ({_one_line(exc)})") from None
     except fits.VerifyError as exc:  # a header card astropy cannot parse
         card = re.search(r"card \((.*?)\)", str(exc))
         what = f"header card {card.group(1)}" if card else "a header card"
@@ -394,6 +502,16 @@ def _read_frame_file(p: Path) -> FrameFile:
         data = data[np.newaxis]
     if data.ndim != 3:
         raise FitsLayoutError(f"{p.name}: image must be 2-D or 3-D, got {data.ndim}-D")
+    if data.shape[0] == 0:
+        raise FitsLayoutError(f"{p.name}: holds no frames (NAXIS3 = 0)")
+    if data.size == 0:
+        raise FitsLayoutError(
+            f"{p.name}: frames of {data.shape[1]} x {data.shape[2]} px hold no pixels"
+        )
+    # integers cannot be NaN or infinite: one pass over float data only
+    if data.dtype.kind == "f" and not np.isfinite(data).all():
+        bad = int(np.flatnonzero(~np.isfinite(data).reshape(data.shape[0], -1).all(axis=1))[0])
+        raise FitsLayoutError(f"{p.name}: frame {bad} has NaN or inf pixels")
     for name, col in table.items():
         if len(col) != data.shape[0]:
             raise FitsLayoutError(
@@ -405,7 +523,10 @@ def _read_frame_file(p: Path) -> FrameFile:
         raise FitsLayoutError(
             f"{p.name}: FRAMES column FOCUSNM is not one number per frame ({focus.dtype})"
         )
-    return FrameFile(path=p, data=data, header=header, table=table)
+    frame = FrameFile(path=p, data=data, header=header, table=table)
+    if focus is not None:
+        frame.focus_column()  # an infinite FOCUSNM: refused now, by the accessor's rule
+    return frame
 
 
 def is_fits_name(path: Path) -> bool:

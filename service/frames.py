@@ -65,6 +65,8 @@ class FrameCriteria(BaseModel):
         Frames of another pixel scale or band are rebinned to the model's
         sampling (:mod:`service.sampling`) instead of being held to
         ``pixscale_rtol``.
+    max_frame_px
+        Largest frame side, pixels (``shape``); None: no limit.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -76,12 +78,13 @@ class FrameCriteria(BaseModel):
     saturation_adu: float
     min_flux_adu: float = Field(ge=0)
     resample: bool = False
+    max_frame_px: int | None = Field(default=None, ge=1)
 
 
 def check_header(
     header: FrameHeader, crit: FrameCriteria, resampling: Resampling | None = None
 ) -> str | None:
-    """Reject a frame the model cannot take: too small, wrong band or pixel scale.
+    """Reject a frame the model cannot take: too small or too large, wrong band or pixel scale.
 
     With ``crit.resample``, ``resampling`` is the frame camera's
     :class:`~service.sampling.Resampling` (None: it cannot be brought to the
@@ -89,6 +92,8 @@ def check_header(
     span in its own pixels.
     """
     ny, nx = header.shape
+    if crit.max_frame_px is not None and max(ny, nx) > crit.max_frame_px:
+        return SHAPE
     if crit.resample:
         if header.band not in crit.accept_bands:
             return BAND

@@ -18,6 +18,7 @@ counted in one place.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -49,6 +50,8 @@ from service.source import Received, SequenceTracker
 MAX_LOGGED_FAILURES = 100
 # Cameras whose rebinning is memoised; a camera whose scale wanders clears it.
 MAX_RESAMPLINGS = 64
+# Least time between two source_reset log lines, s (each line counts the resets).
+RESET_LOG_INTERVAL_S = 10.0
 
 
 @dataclass
@@ -71,7 +74,11 @@ class Prepared:
 
 
 class Rejections:
-    """Rejected object frames, counted by reason (metrics, summary log, ``status``).
+    """Rejected frames, counted by reason (metrics, summary log, ``status``).
+
+    Object frames, and background frames that do not decode or that a
+    running collection cannot take (their header fails the object frames'
+    checks).
 
     Parameters
     ----------
@@ -92,11 +99,11 @@ class Rejections:
 
     @property
     def total(self) -> int:
-        """Object frames rejected since start, all reasons."""
+        """Frames rejected since start, all reasons (see the class)."""
         return sum(self.by_reason.values())
 
     def reject(self, reason: str) -> None:
-        """Count one rejected object frame (no logging: hot path)."""
+        """Count one rejected frame (no logging: hot path)."""
         self.by_reason[reason] += 1
         self._metrics.frames_rejected.labels(reason=reason).inc()
         self._summary.add(reason)
@@ -149,28 +156,61 @@ class FrameIntake:
         self._metrics = metrics
         self._log = log
         self.seq = SequenceTracker()
+        self._resets_unlogged = 0  # source resets since the last source_reset line
+        self._reset_logged_s = -math.inf
         # model.resample: each camera's rebinning, found once (None: refused)
         self._resamplings: dict[tuple[str, float], Resampling | None] = {}
 
     def prepare(self, batch: list[Received]) -> Prepared | None:
-        """Decode and check a micro-batch and cut its windows (None: no object frame)."""
+        """Decode and check a micro-batch and cut its windows (None: no object frame).
+
+        A background frame that a collection takes first has the frames
+        before it cut (:meth:`_flush`): should it complete a new master, that
+        master applies to the frames after it only, as if each frame had
+        been handled on arrival.
+        """
         items: list[Item] = []
         pending: list[tuple[Item, np.ndarray[Any, Any]]] = []
+        stacks: list[np.ndarray[Any, Any]] = []
         for rec in batch:
             try:
-                item = self._decode(rec, pending)
+                item = self._decode(rec, pending, stacks)
             except Exception as exc:
                 self._rejections.failed(exc)
                 item = failed_item(rec)
             if item is not None:
                 items.append(item)
-        stack = self._windows(pending)
+        self._flush(pending, stacks)
         if not items:
             return None
+        stack = None if not stacks else stacks[0] if len(stacks) == 1 else np.concatenate(stacks)
         return Prepared(items=items, stack=stack)
 
+    def _flush(
+        self, pending: list[tuple[Item, np.ndarray[Any, Any]]], stacks: list[np.ndarray[Any, Any]]
+    ) -> None:
+        """Cut the windows of ``pending`` now, with the current master; append them to ``stacks``.
+
+        Each accepted item's ``index`` becomes its row in the concatenation
+        of ``stacks``.
+        """
+        if not pending:
+            return
+        stack = self._windows(pending)
+        if stack is not None:
+            offset = sum(len(s) for s in stacks)
+            if offset:
+                for it, _ in pending:
+                    if it.index >= 0:
+                        it.index += offset
+            stacks.append(stack)
+        pending.clear()
+
     def _decode(
-        self, rec: Received, pending: list[tuple[Item, np.ndarray[Any, Any]]]
+        self,
+        rec: Received,
+        pending: list[tuple[Item, np.ndarray[Any, Any]]],
+        stacks: list[np.ndarray[Any, Any]],
     ) -> Item | None:
         """Decode and check one message; a frame that passes waits in ``pending``.
 
@@ -178,6 +218,10 @@ class FrameIntake:
         background frame or a message without a valid header. The pixel
         checks (saturation, then the window's flux) and the window come later,
         in :meth:`_windows`, with array operations over all frames of a shape.
+        A background frame goes to a running collection only if its header
+        passes the object frames' checks (shape, band, pixel scale): a master
+        of another camera would lock every object frame out
+        (``background_shape``). It is counted with its reason otherwise.
         """
         reject = self._rejections.reject
         try:
@@ -188,12 +232,9 @@ class FrameIntake:
             if ident is None:
                 return None
             seq, kind = ident
-            self._track(seq)
+            self._track(seq, rec.t_recv)
             return Item(seq, rec.t_recv, exc.reason, -1) if kind is FrameKind.OBJECT else None
-        self._track(header.seq)
-        if header.kind is FrameKind.BACKGROUND:
-            self._background_frame(pixels)
-            return None
+        self._track(header.seq, rec.t_recv)
         crit = self.criteria
         res = (
             self.resampling(header.band, header.pixscale_arcsec)
@@ -201,6 +242,14 @@ class FrameIntake:
             else None
         )
         reason = check_header(header, crit, res)
+        if header.kind is FrameKind.BACKGROUND:
+            if self._background.pending:
+                if reason is not None:
+                    reject(reason)
+                    return None
+                self._flush(pending, stacks)
+                self._background_frame(pixels)
+            return None
         if reason is None and not self._background.usable_for(header.shape):
             reason = BACKGROUND
         if reason is None:
@@ -313,19 +362,25 @@ class FrameIntake:
             return None
         return arr[keep][:, np.newaxis] if len(keep) < len(arr) else arr[:, np.newaxis]
 
-    def _track(self, seq: int) -> None:
+    def _track(self, seq: int, t_s: float) -> None:
         ev = self.seq.observe(seq)
         if ev.lost:
             self._metrics.frames_lost.inc(ev.lost)
         if ev.reset:
             self._metrics.source_resets.inc()
-            self._log.warning("source_reset", seq=seq)
+            # a source whose seq is stuck resets on every frame: never one line per frame
+            self._resets_unlogged += 1
+            if t_s - self._reset_logged_s >= RESET_LOG_INTERVAL_S:
+                self._log.warning("source_reset", seq=seq, resets=self._resets_unlogged)
+                self._resets_unlogged = 0
+                self._reset_logged_s = t_s
 
     def _background_frame(self, pixels: np.ndarray[Any, Any]) -> None:
         try:
             built = self._background.add(pixels)
         except BackgroundError as exc:
             # the previous master stays; the operator takes the background again
+            self._metrics.backgrounds_refused.inc()
             self._log.error("background_refused", error=str(exc))
             return
         master = self._background.background

@@ -39,6 +39,10 @@ STALE = "stale"
 
 # the window's values are held in memory; the config file and ``set`` share the bound
 MAX_FRAMES_PER_UPDATE = 100_000
+# An offset beyond this is no sodium layer's (20000 nm RMS is a layer at 64 km,
+# -20000 one at 154 km), and near -48065 nm the altitude itself diverges
+# (service.sodium): the bound keeps sodium_km finite and meaningful.
+MAX_OFFSET_LIMIT_NM = 20_000.0
 
 
 class LoopParams(BaseModel):
@@ -49,7 +53,7 @@ class LoopParams(BaseModel):
     gain: float = Field(gt=0.0, le=1.0)
     frames_per_update: int = Field(ge=1, le=MAX_FRAMES_PER_UPDATE)
     step_limit_nm: float = Field(gt=0)
-    offset_limit_nm: float = Field(gt=0)
+    offset_limit_nm: float = Field(gt=0, le=MAX_OFFSET_LIMIT_NM)
     min_valid_fraction: float = Field(gt=0.0, le=1.0)
     stale_after_s: float = Field(gt=0)
     clip_sigma: float = Field(gt=0)

@@ -107,6 +107,11 @@ class Metrics:
         self.updates = Counter(
             "focusloop_updates_total", "Loop updates published", registry=registry
         )
+        self.backgrounds_refused = Counter(
+            "focusloop_backgrounds_refused_total",
+            "Background collections whose master was refused (the previous master stays)",
+            registry=registry,
+        )
         # pre-create labelled series so dashboards see zeros instead of gaps,
         # and increase() counts a reason's first rejection
         for g in GUARDS:

@@ -17,9 +17,12 @@ file of its first frame, with ``index`` ``"mean"``. A NaN ``FOCUSNM`` is an
 unknown focus (:meth:`service.fitsfiles.FrameFile.focus_nm`), as in replay.
 
 Backgrounds: frames of a directory that has background files but none of
-their frame shape are an error (the daemon rejects such frames); a directory
+their frame shape are an error (the daemon rejects such frames), and so is a
+master the daemon would refuse (:func:`checked_master`); a directory
 without background files uses the border-median fallback of
-:func:`service.window.preprocess`.
+:func:`service.window.preprocess`. Files are read by
+:func:`service.fitsfiles.read_frame_file`, which refuses NaN or infinite
+pixels and an infinite ``FOCUSNM`` (one line naming the file).
 
 Scores: R^2 and RMSE against the true focus, raw and with the mean
 prediction error removed (mean prediction minus mean true focus: an
@@ -41,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.atomic import write_atomic
+from service.background import master_problem
 from service.fitsfiles import (
     FitsLayoutError,
     FrameFile,
@@ -182,20 +186,48 @@ class Masters:
 
         Raises :class:`~service.fitsfiles.FitsLayoutError` when the directory
         has backgrounds but none of ``shape`` (ny, nx): their frames cannot
-        be background-subtracted, and the daemon would reject them.
+        be background-subtracted, and the daemon would reject them; and
+        when their master is one the daemon refuses (:func:`checked_master`).
         """
         key = (directory.resolve(), shape)
         if key not in self._cache:
             bgs = self._backgrounds(directory)
-            cubes = [f.data for f in bgs if f.data.shape[1:] == shape]
-            if bgs and not cubes:
+            files = [f for f in bgs if f.data.shape[1:] == shape]
+            if bgs and not files:
                 have = sorted({_shape_text(f.data.shape[1:]) for f in bgs})
                 raise FitsLayoutError(
                     f"frames of {_shape_text(shape)} px, but the backgrounds of "
                     f"{directory} are {', '.join(have)} px"
                 )
-            self._cache[key] = master_background(np.concatenate(cubes)) if cubes else None
+            self._cache[key] = checked_master(files) if files else None
         return self._cache[key]
+
+
+def default_saturation_adu() -> float:
+    """The daemon's default ``checks.saturation_adu``, ADU (from its configuration model)."""
+    # service.config is slow to import (pydantic settings); only a background needs it
+    from service.config import ChecksConfig
+
+    return float(ChecksConfig.model_fields["saturation_adu"].default)
+
+
+def checked_master(backgrounds: Sequence[FrameFile]) -> npt.NDArray[np.float32]:
+    """The master background of background files of one frame shape, as the daemon takes one.
+
+    The per-pixel median of all their frames
+    (:func:`service.window.master_background`), refused as the daemon
+    refuses a master (:func:`service.background.master_problem`, at the
+    default saturation level): a :class:`~service.fitsfiles.FitsLayoutError`
+    naming the files, one line.
+    """
+    # frames near the float32 limit overflow in the medians: refused just below
+    with np.errstate(over="ignore", invalid="ignore"):
+        master = master_background(np.concatenate([f.data for f in backgrounds]))
+        problem = master_problem(master, default_saturation_adu())
+    if problem is not None:
+        names = ", ".join(f.path.name for f in backgrounds)
+        raise FitsLayoutError(f"the master background of {names} cannot be used: {problem}")
+    return master
 
 
 def _shape_text(shape: tuple[int, ...]) -> str:

@@ -98,14 +98,14 @@ class OutgoingFrame:
 def file_frames(f: FrameFile) -> Iterator[OutgoingFrame]:
     """The frames of one file, with their per-frame truth."""
     for i in range(f.n_frames):
-        focus = f.focus_nm(i)
         yield OutgoingFrame(
             pixels=f.data[i],
             kind=f.kind,
             band=f.header.band,
             pixscale_arcsec=f.header.pixscale_arcsec,
             exptime_s=f.header.exptime_s,
-            focus_nm=None if focus is None or not np.isfinite(focus) else float(focus),
+            # None where unknown; an infinite FOCUSNM raises (FrameFile.focus_nm)
+            focus_nm=f.focus_nm(i),
             origin=f"{f.path.name}[{i}]",
         )
 

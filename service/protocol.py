@@ -46,6 +46,12 @@ GUARDS: Final[tuple[str, ...]] = (
     "stale",
 )
 
+#: Characters of a client's string that an error reply repeats.
+MAX_ECHO_CHARS: Final = 40
+#: Largest control request the daemon reads, bytes (ZMQ_MAXMSGSIZE of its REP
+#: socket): a request is a small map; a larger message drops the connection.
+MAX_CONTROL_REQUEST_BYTES: Final = 64 * 1024
+
 # The reasons decode_frame gives a bad frame (ProtocolError.reason): with the
 # checks' (service.frames) the labels of focusloop_frames_rejected_total.
 DECODE_REASONS: Final[tuple[str, ...]] = (
@@ -617,7 +623,9 @@ def decode_request(raw: bytes) -> ControlRequest:
     try:
         cmd = Command(cmd_s)
     except ValueError:
-        raise ProtocolError("cmd", f"unknown cmd {cmd_s!r}") from None
+        # the client's string is echoed in part only: a reply must not grow with it
+        shown = cmd_s if len(cmd_s) <= MAX_ECHO_CHARS else cmd_s[:MAX_ECHO_CHARS] + "..."
+        raise ProtocolError("cmd", f"unknown cmd {shown!r}") from None
     if cmd is Command.SET:
         gain = _opt(m, "gain", _NUM)
         fpu = _opt(m, "frames_per_update", int)

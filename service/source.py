@@ -11,10 +11,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Final
 
 import zmq
 
 from service.protocol import TOPIC_FRAME
+
+# The largest forward jump of seq counted as lost frames: 10**7 frames are
+# almost 3 hours at 1 kHz. Beyond it the source has been renumbered.
+MAX_SEQ_GAP: Final = 10_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,7 +96,12 @@ class SeqEvent:
 
 
 class SequenceTracker:
-    """Detects lost frames (gaps in ``seq``) and source restarts (``seq`` going back)."""
+    """Detects lost frames (gaps in ``seq``) and source restarts (``seq`` going back).
+
+    A jump forward by more than :data:`MAX_SEQ_GAP` is a renumbered source
+    (a reset), not lost frames: one corrupt ``seq`` must not add 2**64 to
+    the lost-frame counter for good.
+    """
 
     def __init__(self) -> None:
         self.last_seq: int | None = None
@@ -101,7 +111,7 @@ class SequenceTracker:
         last, self.last_seq = self.last_seq, seq
         if last is None:
             return SeqEvent()
-        if seq <= last:
+        if seq <= last or seq - last - 1 > MAX_SEQ_GAP:
             # a restarted source counts from 0 again: not a loss
             return SeqEvent(reset=True)
         return SeqEvent(lost=seq - last - 1)

@@ -9,7 +9,9 @@ per message. Header fields come from the file keywords (``FILTER``,
 ``PIXSCALE``, ``EXPTIME``); ``focus_nm`` from the ``FRAMES`` table or the
 ``FOCUSNM`` keyword when the file knows it. ``t`` is the time of publication
 (not the recorded time): a replay is a new exposure sequence as far as the
-daemon's staleness guard is concerned.
+daemon's staleness guard is concerned. The reader refuses what the protocol
+forbids on the wire (NaN or infinite pixels, an infinite ``FOCUSNM``) with
+one line naming the file, before anything is sent.
 
 ZeroMQ PUB/SUB drops what is sent before a subscriber has connected (the
 "slow joiner"), so the publisher waits ``startup_delay_s`` after binding

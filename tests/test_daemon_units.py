@@ -81,6 +81,12 @@ def test_header_checks() -> None:
     assert F.check_header(_hdr(shape=(15, 64)), CRIT) == "shape"
     assert F.check_header(_hdr(band="H"), CRIT) == "band"
     assert F.check_header(_hdr(pixscale_arcsec=0.0444), CRIT) == "pixscale"
+    # checks.max_frame_px: the longer side counts, before any other check
+    capped = CRIT.model_copy(update={"max_frame_px": 64})
+    assert F.check_header(_hdr(shape=(64, 64)), capped) is None
+    assert F.check_header(_hdr(shape=(32, 65)), capped) == "shape"
+    assert F.check_header(_hdr(shape=(65, 32), band="H"), capped) == "shape"
+    assert F.check_header(_hdr(shape=(4096, 4096)), CRIT) is None  # None: no limit
 
 
 def test_pixel_and_flux_checks() -> None:
@@ -438,6 +444,38 @@ def test_control_server_survives_a_failing_command() -> None:
                 assert replies["ok"] is False and "boom" in replies["error"]
             else:
                 assert replies == {"ok": True, "state": "closed"}
+    finally:
+        ctx.destroy(linger=0)
+
+
+def test_control_server_reads_no_oversized_request_and_bounds_its_echo() -> None:
+    import zmq
+
+    from service.control import ControlServer
+    from service.protocol import MAX_CONTROL_REQUEST_BYTES, MAX_ECHO_CHARS
+
+    ctx = zmq.Context()
+    try:
+        # tcp: inproc passes messages whole, without the size check of a wire decoder
+        srv = ControlServer(ctx, "tcp://127.0.0.1:*")
+        endpoint = srv.socket.getsockopt(zmq.LAST_ENDPOINT).decode()
+        big = ctx.socket(zmq.REQ)
+        big.connect(endpoint)
+        big.send(msgpack.packb({"cmd": "x" * MAX_CONTROL_REQUEST_BYTES}))
+        small = ctx.socket(zmq.REQ)
+        small.connect(endpoint)
+        small.send(msgpack.packb({"cmd": "y" * 1000}))
+        handled = []
+        for _ in range(40):  # 2 s for both to arrive
+            handled += srv.serve_pending(FakeTarget())
+            if small.poll(50):
+                break
+        reply = decode_reply(small.recv())
+        # only the small request was read; its error repeats a bounded part of it
+        assert handled == [None] and reply["ok"] is False
+        assert f"unknown cmd '{'y' * MAX_ECHO_CHARS}...'" in reply["error"]
+        assert len(reply["error"]) < MAX_ECHO_CHARS + 40
+        assert not big.poll(100)
     finally:
         ctx.destroy(linger=0)
 

@@ -322,3 +322,58 @@ def test_a_camera_the_daemon_refuses_is_estimated_with_a_warning(
     assert _cli(str(small), "--model", str(tiny_model.path), "--out", str(out)) == 2
     assert "smaller than the model's window" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_hostile_files_are_refused_in_one_line_naming_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Fuzz F3a, F8, F10: NaN pixels, a refused master, an infinite focus; no CSV, no traceback."""
+    from astropy.io import fits
+
+    model = write_oracle_model(tmp_path / "oracle.onnx")
+    stream = OracleStream(np.random.default_rng(2), noise_adu=0.0)
+    hdr = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC)
+    good = np.stack([stream.next_exposure(f)[0] for f in (0.0, 100.0, 200.0)]).astype(np.float32)
+    background = np.stack([stream.background() for _ in range(3)]).astype(np.float32)
+    ny, nx = good.shape[1:]
+    nan_obj = good.copy()
+    nan_obj[2, 3, 3] = np.nan
+    nan_bg = background.copy()
+    nan_bg[1, 0, 0] = np.inf
+    bg_hdr = FileHeader(
+        imagetyp="BACKGROUND", exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC
+    )
+    cases = {
+        "nan_pixel": (nan_obj, background, None, "obj.fits: frame 2 has NaN or inf pixels"),
+        "nan_background": (good, nan_bg, None, "bg.fits: frame 1 has NaN or inf pixels"),
+        "saturated_background": (
+            good,
+            np.full((3, ny, nx), 70000.0, np.float32),
+            None,
+            "obj.fits: the master background of bg.fits cannot be used: its median 70000 ADU "
+            "is at or beyond saturation (60000 ADU)",
+        ),
+        "inf_focus": (
+            good,
+            background,
+            [0.0, np.inf, 200.0],
+            "obj.fits: frame 1 has FOCUSNM inf (not a focus; NaN marks an unknown one)",
+        ),
+    }
+    for name, (obj, bg, focus, want) in cases.items():
+        d = tmp_path / name
+        d.mkdir()
+        write_frame_file(d / "bg.fits", bg, bg_hdr)
+        # the writer refuses nothing of this: the FRAMES table goes in by astropy
+        hdus = [fits.PrimaryHDU(obj, hdr.to_fits())]
+        if focus is not None:
+            col = fits.Column(name="FOCUSNM", format="D", array=np.asarray(focus))
+            hdus.append(fits.BinTableHDU.from_columns([col], name="FRAMES"))
+        fits.HDUList(hdus).writeto(d / "obj.fits")
+        out = tmp_path / f"{name}.csv"
+        for extra in ([], ["--average-cubes"]):
+            rc = _cli(str(d), "--model", str(model), "--out", str(out), *extra)
+            err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
+            assert rc == 2, (name, err)
+            assert err == f"focusloop: error: PATH: {want}", name
+            assert not out.exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -289,3 +290,42 @@ def test_split_keeps_the_batches_an_earlier_stage_split() -> None:
     # an earlier stage that took every batch for training leaves no test split
     with pytest.raises(DataError, match="no simulation batch left for the test split"):
         split_batches([0, 1, 2], cfg, {0: "train", 1: "train", 2: "train"})
+
+
+def test_hostile_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> None:
+    """Fuzz F3a, F8, F10: NaN pixels, an unusable master, an infinite focus, a NaN batch."""
+    from service.fitsfiles import FitsLayoutError
+
+    def case(name: str) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        return d
+
+    d = case("nan_pixel")
+    frames = _star(3)
+    frames[1, 0, 5] = np.nan
+    _write(d / "a.fits", frames, FOCUSNM=[1.0, 2.0, 3.0])
+    with pytest.raises(FitsLayoutError, match=r"^a\.fits: frame 1 has NaN or inf pixels$"):
+        load_dataset(d, window_px=32)
+    for name, level, problem in (
+        ("saturated", 70000.0, "its median 70000 ADU is at or beyond saturation (60000 ADU)"),
+        ("huge", 3e38, "its median inf ADU is at or beyond saturation"),  # float32 overflow
+        ("beyond_range", -5e9, "its median -5e+09 ADU is at or beyond saturation"),
+    ):
+        d = case(name)
+        _write(d / "bg.fits", np.full((3, 36, 36), level, np.float32), "BACKGROUND")
+        _write(d / "a.fits", _star(2), FOCUSNM=[1.0, 2.0])
+        want = f"a.fits: the master background of bg.fits cannot be used: {problem}"
+        with pytest.raises(DataError, match="^" + re.escape(want)):
+            load_dataset(d, window_px=32)
+    d = case("inf_focus")
+    _write(d / "a.fits", _star(2), FOCUSNM=[1.0, -np.inf])
+    with pytest.raises(FitsLayoutError, match=r"^a\.fits: frame 1 has FOCUSNM -inf"):
+        load_dataset(d, window_px=32)
+    for column, bad in (("BATCH", np.nan), ("BATCH", 1.5), ("SEED", np.inf)):
+        d = case(f"{column}_{bad}")
+        _write(d / "a.fits", _star(2), FOCUSNM=[1.0, 2.0], **{column: [3.0, bad]})
+        with pytest.raises(
+            DataError, match=rf"^a\.fits: frame 1 has {column} {bad}, not an integer"
+        ):
+            load_dataset(d, window_px=32)

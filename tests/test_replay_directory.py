@@ -142,3 +142,28 @@ def test_cli_names_the_rate_flag_and_warns_about_an_interrupted_run(
     assert main([*argv, "--startup-delay-s", "0"]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(warnings) == 1 and "dataset.json" in warnings[0] and "interrupted" in warnings[0]
+
+
+def test_replay_never_sends_nan_pixels_or_an_infinite_focus(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Fuzz F2, F10: refused when the files are read, before the socket is bound."""
+    from sim_bench.cli import main
+
+    hdr = FileHeader(imagetyp="OBJECT", exptime_s=0.5, band="K", pixscale_arcsec=0.05)
+    frames = np.ones((4, 8, 10), np.float32)
+    frames[2, 1, 1] = np.nan
+    (tmp_path / "nan").mkdir()
+    write_frame_file(tmp_path / "nan" / "a.fits", frames, hdr)
+    (tmp_path / "inf").mkdir()
+    write_frame_file(
+        tmp_path / "inf" / "a.fits", np.ones((2, 8, 10), np.uint16), hdr, {"FOCUSNM": [0, np.inf]}
+    )
+    for name, want in (
+        ("nan", "a.fits: frame 2 has NaN or inf pixels"),
+        ("inf", "a.fits: frame 1 has FOCUSNM inf (not a focus; NaN marks an unknown one)"),
+    ):
+        argv = ["replay", str(tmp_path / name), "--startup-delay-s", "0"]
+        argv += ["--endpoint", "inproc://never-bound"]
+        assert main(argv) == 2
+        assert capsys.readouterr().err.strip() == f"sim-bench: error: {want}"

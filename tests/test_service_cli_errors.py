@@ -285,6 +285,19 @@ def _float_keys() -> list[str]:
     return keys
 
 
+def test_the_offset_limit_keeps_the_sodium_altitude_meaningful(tmp_path: Path) -> None:
+    from service.sodium import sodium_change_km
+
+    p = tmp_path / "c.toml"
+    p.write_text("[loop]\noffset_limit_nm = 20000.0\n")
+    limit = load_config(p).loop.offset_limit_nm
+    # at the largest limit the layer is still between 60 and 160 km up
+    assert 60.0 < 90.0 + sodium_change_km(limit) < 90.0 + sodium_change_km(-limit) < 160.0
+    p.write_text("[loop]\noffset_limit_nm = 48064.65\n")  # sodium_km diverges here
+    with pytest.raises(ConfigError, match=r"^loop\.offset_limit_nm: .*20000"):
+        load_config(p)
+
+
 def test_config_has_float_limits() -> None:
     assert {"loop.step_limit_nm", "loop.offset_limit_nm", "checks.saturation_adu"} <= set(
         _float_keys()

@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--data: {exc}") from None
     if ds.focus_scale != 1.0 or args.resample:
         print(
-            f"resampled: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px to the model's "
-            f"{meta.band} {meta.pixscale_arcsec:.4f} arcsec/px, focus x {ds.focus_scale:.4f}"
+            f"resampled: data {ds.band} {ds.pixscale_arcsec:.4g} arcsec/px to the model's "
+            f"{meta.band} {meta.pixscale_arcsec:.4g} arcsec/px, focus x {ds.focus_scale:.4f}"
         )
     else:
         # scored as they are (the paper's way with another camera), but said plainly
@@ -89,8 +89,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if verdict is not None:
             print(
-                f"model-export: warning: data {ds.band} {ds.pixscale_arcsec:.4f} arcsec/px, "
-                f"model {meta.band} {meta.pixscale_arcsec:.4f} arcsec/px: the daemon would "
+                f"model-export: warning: data {ds.band} {ds.pixscale_arcsec:.4g} arcsec/px, "
+                f"model {meta.band} {meta.pixscale_arcsec:.4g} arcsec/px: the daemon would "
                 f"reject these frames ({verdict}) unless model.resample; --resample scores "
                 "them as it would use them",
                 file=sys.stderr,

@@ -1,0 +1,248 @@
+"""Hostile FITS files (fuzz audit F2, F3, F7, F10, F13): refused at read, in one line.
+
+The reader (``service.fitsfiles.read_frame_file``) is the one place every
+offline path goes through: ``sim-bench replay``, ``focusloop estimate``,
+``focusloop bench --data``, ``model-export`` and the daemon's
+``background.file``.
+"""
+
+from __future__ import annotations
+
+import gzip
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+from astropy.io import fits
+from conftest import TinyModel
+
+import service.fitsfiles as F
+from service.outgoing import directory_frames, wire_dtype
+
+
+def _hdr(kind: str = "OBJECT", **kw: object) -> F.FileHeader:
+    base: dict[str, object] = dict(imagetyp=kind, exptime_s=0.01, band="K", pixscale_arcsec=0.05)
+    base.update(kw)
+    return F.FileHeader(**base)  # type: ignore[arg-type]
+
+
+def _error(path: Path) -> str:
+    """The one-line error of reading ``path``; it names the file."""
+    with pytest.raises(F.FitsLayoutError) as exc:
+        F.read_frame_file(path)
+    message = str(exc.value)
+    assert "\n" not in message and message.startswith(f"{path.name}: "), message
+    return message
+
+
+def _set_card(raw: bytes, key: bytes, card: bytes) -> bytes:
+    """``raw`` with the first header card of keyword ``key`` replaced by ``card``."""
+    b = bytearray(raw)
+    i = b.find(key.ljust(8) + b"=")
+    assert i >= 0 and i % 80 == 0
+    b[i : i + 80] = card.ljust(80)
+    return bytes(b)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_pixels_are_refused_naming_the_frame(
+    tmp_path: Path, dtype: type, bad: float
+) -> None:
+    cube = np.ones((5, 6, 7), dtype)
+    cube[3, 2, 4] = bad
+    F.write_frame_file(tmp_path / "x.fits", cube, _hdr())
+    assert _error(tmp_path / "x.fits") == "x.fits: frame 3 has NaN or inf pixels"
+    # a background file as well, and so replay sends neither
+    bg = np.ones((2, 6, 7), dtype)
+    bg[0, 0, 0] = bad
+    (tmp_path / "x.fits").unlink()
+    F.write_frame_file(tmp_path / "bg.fits", bg, _hdr("DARK"))
+    F.write_frame_file(tmp_path / "ok.fits", np.ones((2, 6, 7), dtype), _hdr())
+    with pytest.raises(F.FitsLayoutError, match=r"^bg\.fits: frame 0 has NaN or inf pixels$"):
+        directory_frames(tmp_path)
+
+
+def test_the_daemons_background_file_is_refused_in_its_own_words(tmp_path: Path) -> None:
+    from service.background import BackgroundError, load_background_file
+
+    bg = np.ones((2, 6, 7), np.float32)
+    bg[1, 0, 0] = np.nan
+    path = F.write_frame_file(tmp_path / "sky.fits", bg, _hdr("SKY"))
+    with pytest.raises(BackgroundError, match=r"^background\.file: sky\.fits: frame 1 has NaN"):
+        load_background_file(path, None)
+
+
+def test_integer_and_finite_float_pixels_read_as_they_are(tmp_path: Path) -> None:
+    for dtype in (np.uint16, np.int32, np.float32):
+        cube = (np.arange(2 * 3 * 4).reshape(2, 3, 4) * 1000).astype(dtype)
+        F.write_frame_file(tmp_path / "f.fits", cube, _hdr(), overwrite=True)
+        np.testing.assert_array_equal(F.read_frame_file(tmp_path / "f.fits").data, cube)
+
+
+def test_a_cube_of_no_frames_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "empty.fits"
+    fits.PrimaryHDU(np.zeros((0, 6, 7), np.float32), _hdr().to_fits()).writeto(path)
+    assert _error(path) == "empty.fits: holds no frames (NAXIS3 = 0)"
+    fits.PrimaryHDU(np.zeros((2, 0, 7), np.float32), _hdr().to_fits()).writeto(tmp_path / "z.fits")
+    assert _error(tmp_path / "z.fits") == "z.fits: frames of 0 x 7 px hold no pixels"
+
+
+def _claiming(tmp_path: Path, name: str, nx: int, ny: int, nz: int) -> Path:
+    """A 2-block file whose int16 header claims ``nz`` frames of ``ny`` x ``nx`` px."""
+    good = F.write_frame_file(
+        tmp_path / "good.fits", np.ones((2, 6, 7), np.int16), _hdr(), overwrite=True
+    )
+    raw = good.read_bytes()[: 2 * 2880]
+    raw = _set_card(raw, b"NAXIS1", b"NAXIS1  = %20d" % nx)
+    raw = _set_card(raw, b"NAXIS2", b"NAXIS2  = %20d" % ny)
+    raw = _set_card(raw, b"NAXIS3", b"NAXIS3  = %20d" % nz)
+    (tmp_path / name).write_bytes(raw)
+    return tmp_path / name
+
+
+def test_a_header_claiming_more_than_the_file_is_refused_before_reading(tmp_path: Path) -> None:
+    # 64 MiB claimed by a 5760-byte file: refused from the file size, nothing allocated
+    path = _claiming(tmp_path, "short.fits", 4096, 4096, 2)
+    tracemalloc.start()
+    try:
+        assert _error(path) == "short.fits: truncated (shorter than its header says)"
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 << 20, f"{peak / 2**20:.0f} MiB allocated"
+    # 80 TB claimed (fuzz case huge_naxis_truncated): the same line, no MemoryError
+    path = _claiming(tmp_path, "huge.fits", 200_000, 200_000, 1000)
+    assert _error(path) == "huge.fits: truncated (shorter than its header says)"
+    # the same in a .fits.gz: its size is that of the stream
+    gz = tmp_path / "huge.fits.gz"
+    gz.write_bytes(gzip.compress(path.read_bytes()))
+    assert _error(gz) == "huge.fits.gz: truncated (shorter than its header says)"
+
+
+def test_a_memory_error_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = F.write_frame_file(tmp_path / "big.fits", np.ones((2, 6, 7), np.float32), _hdr())
+
+    def no_memory(*args: object) -> None:
+        raise MemoryError("Unable to allocate 1.46 TiB for an array with shape (8e11,)")
+
+    monkeypatch.setattr(F, "_check_primary", no_memory)
+    message = _error(path)
+    assert message == (
+        "big.fits: too large to read (Unable to allocate 1.46 TiB for an array with shape (8e11,))"
+    )
+
+
+def test_a_file_cut_inside_its_frames_table_is_refused(tmp_path: Path) -> None:
+    """Fuzz F7: astropy drops an extension it cannot read, and with it every true focus."""
+    good = F.write_frame_file(
+        tmp_path / "good.fits", np.ones((4, 6, 7), np.uint16), _hdr(), {"FOCUSNM": np.arange(4.0)}
+    )
+    raw = good.read_bytes()
+    primary = 2880 + 2880  # header block + the 336 bytes of data, padded
+    assert len(raw) > primary + 2880
+    for cut in (primary + 10, primary + 2870):  # inside the FRAMES header
+        (tmp_path / "cut.fits").write_bytes(raw[:cut])
+        message = _error(tmp_path / "cut.fits")
+        assert message == "cut.fits: truncated or corrupt (the header of HDU #1 cannot be read)"
+    # whole-file gzip cut anywhere, even within its last bytes
+    packed = gzip.compress(raw)
+    for cut in (len(packed) // 3, len(packed) - 200, len(packed) - 4):
+        (tmp_path / "cut.fits.gz").write_bytes(packed[:cut])
+        assert _error(tmp_path / "cut.fits.gz") == (
+            "cut.fits.gz: truncated (the gzip stream ends early)"
+        )
+    (tmp_path / "whole.fits.gz").write_bytes(packed)
+    whole = F.read_frame_file(tmp_path / "whole.fits.gz")
+    assert whole.focus_nm(3) == 3.0
+
+
+def test_bscale_zero_is_refused(tmp_path: Path) -> None:
+    good = F.write_frame_file(tmp_path / "good.fits", np.ones((2, 6, 7), np.uint16), _hdr())
+    raw = _set_card(good.read_bytes(), b"BSCALE", b"BSCALE  =                  0.0")
+    (tmp_path / "b.fits").write_bytes(raw)
+    assert _error(tmp_path / "b.fits") == "b.fits: BSCALE is 0, which makes every pixel BZERO"
+
+
+@pytest.mark.parametrize("gain", [0.0, -2.0])
+def test_a_gain_of_zero_or_less_is_refused(tmp_path: Path, gain: float) -> None:
+    h = _hdr().to_fits()
+    h["GAIN"] = gain
+    fits.PrimaryHDU(np.ones((2, 6, 7), np.float32), h).writeto(tmp_path / "g.fits")
+    assert _error(tmp_path / "g.fits") == f"g.fits: GAIN must be > 0 e-/ADU, got {gain:.4g}"
+    with pytest.raises(F.FitsLayoutError, match="GAIN must be > 0"):
+        _hdr(gain_e_per_adu=gain)
+    assert _hdr(gain_e_per_adu=2.5).gain_e_per_adu == 2.5
+
+
+def test_bitpix_8_and_64_are_read_leniently(tmp_path: Path) -> None:
+    """Outside fits-frames.md, but read (docs/fits-layout.md); int64 goes out as <f8."""
+    for dtype in (np.uint8, np.int64):
+        cube = np.arange(2 * 6 * 7).reshape(2, 6, 7).astype(dtype)
+        path = tmp_path / f"{np.dtype(dtype).name}.fits"
+        fits.PrimaryHDU(cube, _hdr().to_fits()).writeto(path)
+        f = F.read_frame_file(path)
+        assert f.data.dtype == dtype and fits.getheader(path)["BITPIX"] in (8, 64)
+        np.testing.assert_array_equal(f.data, cube)
+    assert wire_dtype(np.int64) == "<f8" and wire_dtype(np.uint8) == "<u2"
+
+
+def test_an_infinite_focus_is_refused_and_a_nan_one_is_unknown(tmp_path: Path) -> None:
+    """Fuzz F10: one rule, in FrameFile.focus_nm, for every reader."""
+    cube = np.ones((3, 6, 7), np.uint16)
+    F.write_frame_file(tmp_path / "n.fits", cube, _hdr(focus_nm=5.0), {"FOCUSNM": [1, np.nan, 2]})
+    f = F.read_frame_file(tmp_path / "n.fits")
+    assert [f.focus_nm(i) for i in range(3)] == [1.0, None, 2.0]
+    np.testing.assert_array_equal(f.focus_column(), [1.0, np.nan, 2.0])
+    for bad in (np.inf, -np.inf):
+        table = {"FOCUSNM": [1.0, 2.0, bad]}
+        F.write_frame_file(tmp_path / "i.fits", cube, _hdr(), table, overwrite=True)
+        assert _error(tmp_path / "i.fits") == (
+            f"i.fits: frame 2 has FOCUSNM {bad} (not a focus; NaN marks an unknown one)"
+        )
+    # a FrameFile built by hand: the accessor itself refuses it
+    hand = F.FrameFile(
+        path=tmp_path / "h.fits",
+        data=cube,
+        header=_hdr(),
+        table={"FOCUSNM": np.array([0, np.inf, 0])},
+    )
+    assert hand.focus_nm(0) == 0.0
+    with pytest.raises(F.FitsLayoutError, match=r"^h\.fits: frame 1 has FOCUSNM inf"):
+        hand.focus_nm(1)
+
+
+def test_the_daemons_benchmark_refuses_an_infinite_focus_as_it_reads(tmp_path: Path) -> None:
+    """``focusloop bench --data``: refused with the files, not as a traceback while sending."""
+    from service.bench_load import BenchError, fits_templates
+
+    table = {"FOCUSNM": [0.0, np.inf]}
+    F.write_frame_file(tmp_path / "a.fits", np.ones((2, 6, 7), np.uint16), _hdr(), table)
+    with pytest.raises(BenchError, match=r"a\.fits: frame 1 has FOCUSNM inf") as exc:
+        fits_templates(tmp_path)
+    assert "\n" not in str(exc.value)
+
+
+def test_evaluate_prints_an_absurd_pixel_scale_in_a_few_digits(
+    tiny_model: TinyModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Fuzz F10: PIXSCALE = 1e300 is read (> 0), and said as 1e+300, not in 300 digits."""
+    from model_export.cli import main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    yy, xx = np.mgrid[:24, :24]
+    star = 100.0 + 3000.0 * np.exp(-((yy - 12) ** 2 + (xx - 12) ** 2) / 6.0)
+    for b in range(3):
+        F.write_frame_file(
+            data / f"o{b}.fits",
+            np.stack([star, star]).astype(np.float32),
+            _hdr(pixscale_arcsec=1e300),
+            {"FOCUSNM": [10.0, 20.0], "BATCH": [b, b]},
+        )
+    argv = ["evaluate", "--model", str(tiny_model.path), "--data", str(data)]
+    assert main([*argv, "--out", str(tmp_path / "ev")]) == 0
+    err = capsys.readouterr().err
+    warning = next(line for line in err.splitlines() if "arcsec/px" in line)
+    assert "data K 1e+300 arcsec/px, model K 0.05 arcsec/px" in warning and len(warning) < 300
