@@ -18,7 +18,7 @@ import signal
 import sys
 import threading
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Final, NoReturn
 
 if TYPE_CHECKING:
     from pydantic import ValidationError
@@ -64,9 +64,22 @@ def validation_message(
     return f"{flags.get(field, default)}: {msg}"
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, exit code 2.
+
+    argparse prints the whole usage block before a bad value, a missing
+    option or an unknown command; the project's own checks give one line
+    naming the parameter, and argparse's errors now read the same way.
+    Subparsers inherit the class (``add_subparsers`` uses the parser's type).
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(prog: str, description: str, modules: Sequence[str]) -> argparse.ArgumentParser:
     """The top-level parser, with one subcommand per module in ``modules``."""
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = OneLineParser(prog=prog, description=description)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in modules:
         importlib.import_module(name).register(sub)

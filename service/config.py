@@ -323,6 +323,45 @@ class DaemonConfig(BaseSettings):
         return (env_settings, init_settings)
 
 
+_LOOPBACK_HOSTS: Final = frozenset({"localhost", "::1", "[::1]", "lo"})
+
+
+def _is_loopback(host: str) -> bool:
+    return host in _LOOPBACK_HOSTS or host.startswith("127.")
+
+
+def config_warnings(cfg: DaemonConfig, *, model_band: str) -> list[str]:
+    """What a valid configuration does that an operator may not have meant, one line each.
+
+    ``model.accept_bands`` replaces the model's band rather than adding to it,
+    so a list without it rejects the model's own frames (``band``); and a
+    bind beyond loopback exposes the unauthenticated control channel (which
+    moves the telescope's focus), the estimates or the metrics to the network.
+    ``check-config`` prints these and ``serve`` logs them (``config_warning``).
+    """
+    out: list[str] = []
+    bands = cfg.model.accept_bands
+    if bands and model_band not in bands:
+        out.append(
+            f"model.accept_bands {list(bands)} leaves out the model's own band {model_band}: "
+            "its frames will be rejected (band); the list replaces the model's band"
+        )
+    for key, endpoint, who in (
+        ("endpoints.control", cfg.endpoints.control, "command the loop"),
+        ("endpoints.publish", cfg.endpoints.publish, "read the estimates and offsets"),
+    ):
+        if endpoint.startswith("tcp://"):
+            host = endpoint.removeprefix("tcp://").rpartition(":")[0]
+            if not _is_loopback(host):
+                out.append(f"{key} {endpoint} is not loopback: anyone who reaches it can {who}")
+    if cfg.metrics.enabled and not _is_loopback(cfg.metrics.host):
+        out.append(
+            f"metrics.host {cfg.metrics.host} is not loopback: anyone who reaches it can read "
+            "the metrics"
+        )
+    return out
+
+
 def _resolve_paths(values: dict[str, Any], base: Path) -> dict[str, Any]:
     """Make relative file paths in the TOML relative to the file's directory."""
     out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in values.items()}
@@ -379,14 +418,22 @@ def check_environment(environ: Mapping[str, str]) -> None:
         raise ConfigError(f"environment variable {name}: names no config key ({hint})")
 
 
-def _one_line(exc: ValidationError) -> str:
+def _one_line(exc: ValidationError, environ: Mapping[str, str]) -> str:
     first = exc.errors()[0]
     loc = ".".join(str(p) for p in first["loc"]) or "config"
-    msg = str(first["msg"]).replace("\n", " ")
+    msg = str(first["msg"]).replace("\n", " ").removeprefix("Value error, ")
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
+    # a value set by the environment (a systemd drop-in, say) is not in the file:
+    # name the variable, where the operator must look
+    parts = [str(p) for p in first["loc"][:2]]
+    var = ENV_PREFIX + ENV_NESTED_DELIMITER.join(p.upper() for p in parts)
+    from_env = len(parts) == 2 and var in environ
+    source = f" (set by the environment variable {var})" if from_env else ""
+    if source and first["type"] in ("tuple_type", "list_type"):
+        source += ', a JSON list such as \'["H", "K"]\''
     more = len(exc.errors()) - 1
-    return f"{loc}: {msg}" + (f" (and {more} more error(s))" if more else "")
+    return f"{loc}: {msg}{source}" + (f" (and {more} more error(s))" if more else "")
 
 
 def load_config(path: str | os.PathLike[str] | None) -> DaemonConfig:
@@ -424,7 +471,7 @@ def load_config(path: str | os.PathLike[str] | None) -> DaemonConfig:
     try:
         return DaemonConfig(**values)
     except ValidationError as exc:
-        raise ConfigError(_one_line(exc)) from None
+        raise ConfigError(_one_line(exc, os.environ)) from None
 
 
 def _toml_value(v: Any) -> str:

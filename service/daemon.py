@@ -467,6 +467,7 @@ class Daemon:
     def status(self) -> dict[str, Any]:
         """Reply fields of ``status`` (protocol section 3)."""
         meta = self.model.meta
+        master = self.background.background
         return {
             "state": str(self.loop.state),
             "offset_nm": self.loop.offset_nm,
@@ -479,6 +480,10 @@ class Daemon:
             # are rejected, and what holds the loop
             "rejected_by_reason": dict(self.rejections.by_reason.most_common()),
             "hold_cause": self.loop.auto_hold,
+            # and the master background: its shape (None: the border median is
+            # subtracted) and the frames a running collection still wants (0: none)
+            "background_shape": None if master is None else list(master.shape),
+            "background_pending": self.background.pending,
             "model": {
                 "id": self.model.id,
                 "band": meta.band,
@@ -489,11 +494,19 @@ class Daemon:
         }
 
     def set_state(self, state: LoopState) -> dict[str, Any]:
-        """``open``, ``close``, ``hold``."""
+        """``open``, ``close``, ``hold``.
+
+        The command clears any automatic hold; without frames the stale guard
+        holds again at once, before the reply, so that the reply gives the
+        state the loop is in (and ``hold_cause``), not only the one asked for.
+        """
         self.loop.command(state)
         self._after_change(f"command {state}")
+        upd = self.loop.tick()
+        if upd is not None:
+            self._publish_update(upd)
         self._persist()
-        return {"state": str(self.loop.state), "offset_nm": self.loop.offset_nm}
+        return self._state_reply()
 
     def reset(self) -> dict[str, Any]:
         """``reset``: offset back to 0."""
@@ -501,7 +514,15 @@ class Daemon:
         self.metrics.offset_nm.set(0.0)
         self.log.info("offset_reset")
         self._persist()
-        return {"state": str(self.loop.state), "offset_nm": self.loop.offset_nm}
+        return self._state_reply()
+
+    def _state_reply(self) -> dict[str, Any]:
+        # hold_cause: beyond the spec's keys, as in status
+        return {
+            "state": str(self.loop.state),
+            "offset_nm": self.loop.offset_nm,
+            "hold_cause": self.loop.auto_hold,
+        }
 
     def set_params(self, gain: float | None, frames_per_update: int | None) -> dict[str, Any]:
         """``set``: refused as a whole if any value is out of range."""

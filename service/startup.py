@@ -19,7 +19,7 @@ from typing import Any, TextIO
 import zmq
 
 from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
-from service.config import DaemonConfig
+from service.config import DaemonConfig, config_warnings
 from service.daemon import Clocks, Daemon, DaemonStartError
 from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
 from service.logs import make_logger
@@ -118,6 +118,8 @@ def start(
     log = make_logger(str(cfg.logging.level), stdout)
     check_state_path(cfg.state.path)  # before the model's load and warm-up, the slow part
     model, _ = load_checked_model(cfg)
+    for warning in config_warnings(cfg, model_band=model.meta.band):
+        log.warning("config_warning", message=warning)
     background = load_background(cfg)
     restored = restore_state(cfg.state.path, log, wall=clocks.wall)
     registry = CollectorRegistry()

@@ -22,7 +22,6 @@ this orchestrator, which then stops the children in order.
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import time
@@ -34,12 +33,12 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from service.clitools import validation_message
+from service.clitools import OneLineParser, validation_message
 from service.config import render_toml
 from service.loopback import free_endpoints
 from sim_bench.arguments import add_scenario_overrides, scenario_from_args
 from sim_bench.children import Child, Children, wait_for
-from sim_bench.demo_scores import FINAL_WINDOW_S, LoopScores, closed_loop_figure, loop_scores
+from sim_bench.demo_scores import LoopScores, closed_loop_figure, loop_scores
 from sim_bench.live import read_truth_log
 from sim_bench.planning import DatasetError
 
@@ -366,7 +365,7 @@ def _report(cfg: DemoConfig, truth_path: Path, progress: _Progress) -> LoopScore
             f"true residual focus after settling: {scores.closed_loop_rms_nm:.1f} nm RMS "
             f"closed loop vs {scores.open_loop_rms_nm:.1f} nm RMS open loop "
             f"(ratio {scores.ratio:.3f}; {scores.n_closed} frames; largest offset "
-            f"{scores.largest_offset_nm:+.1f} nm); over the last {FINAL_WINDOW_S:g} s: "
+            f"{scores.largest_offset_nm:+.1f} nm); over the last {scores.final_window_s:.0f} s: "
             f"{scores.final_rms_nm:.1f} nm RMS"
         )
     fig = cfg.figure_path
@@ -429,7 +428,7 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m sim_bench.demo``."""
-    p = argparse.ArgumentParser(prog="python -m sim_bench.demo", description=__doc__.split("\n")[0])
+    p = OneLineParser(prog="python -m sim_bench.demo", description=__doc__.split("\n")[0])
     p.add_argument("--duration-s", type=float, default=90.0, help="run time, s (default 90)")
     p.add_argument(
         "--open-s", type=float, default=20.0,

@@ -18,6 +18,9 @@ import numpy as np
 from service.figures import save_figure_atomic
 from sim_bench.live import TruthRows
 
+# The last part of a run scored on its own, s (wall clock of the truth log).
+FINAL_WINDOW_S: Final = 30.0
+
 
 @dataclass(frozen=True)
 class LoopScores:
@@ -32,6 +35,8 @@ class LoopScores:
     # (the S8 bench starts ~1000 nm out) the settled loop, which the slew hides
     final_rms_nm: float = math.nan
     largest_offset_nm: float = 0.0  # the offset of largest magnitude, signed
+    # what final_rms_nm covers, s: FINAL_WINDOW_S, or less in a run scored for less
+    final_window_s: float = FINAL_WINDOW_S
 
     @property
     def ratio(self) -> float:
@@ -39,10 +44,6 @@ class LoopScores:
         return (
             self.closed_loop_rms_nm / self.open_loop_rms_nm if self.open_loop_rms_nm else math.nan
         )
-
-
-# The last part of a run scored on its own, s (wall clock of the truth log).
-FINAL_WINDOW_S: Final = 30.0
 
 
 def _rms(x: np.ndarray[Any, Any]) -> float:
@@ -56,7 +57,9 @@ def loop_scores(rows: TruthRows, *, t_close: float, settle_s: float) -> LoopScor
     i.e. the residual the bench would have shown with no correction.
     """
     scored = rows.t >= t_close + settle_s
-    final = scored & (rows.t >= (rows.t[-1] if rows.t.size else 0.0) - FINAL_WINDOW_S)
+    t_end = rows.t[-1] if rows.t.size else 0.0
+    final = scored & (rows.t >= t_end - FINAL_WINDOW_S)
+    covered = float(t_end - rows.t[final][0]) if final.any() else 0.0
     k = int(np.argmax(np.abs(rows.offset_nm))) if rows.t.size else -1
     return LoopScores(
         open_loop_rms_nm=_rms(rows.sodium_focus_nm[scored]),
@@ -66,6 +69,7 @@ def loop_scores(rows: TruthRows, *, t_close: float, settle_s: float) -> LoopScor
         max_abs_offset_nm=float(abs(rows.offset_nm[k])) if k >= 0 else 0.0,
         final_rms_nm=_rms(rows.residual_focus_nm[final]),
         largest_offset_nm=float(rows.offset_nm[k]) if k >= 0 else 0.0,
+        final_window_s=min(FINAL_WINDOW_S, covered),
     )
 
 

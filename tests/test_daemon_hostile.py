@@ -399,6 +399,25 @@ def test_an_automatic_hold_says_which_rejections_caused_it(rig: Rig) -> None:
 
     text = format_status({"ok": True, **st})
     assert "hold (automatic: low_flux)" in text and "(pixscale 20)" in text
+    assert st["background_shape"] is None and st["background_pending"] == 0
+    assert "background         none (each frame's border median)" in text
+
+
+def test_status_shows_the_master_background_and_a_running_collection(rig: Rig) -> None:
+    from service.commands.control import format_status
+
+    rig.d.start_background(2)
+    flat = np.full((32, 32), 200.0, np.float32)
+    rig.d.process([rig.frame(flat, kind="background")])
+    st = rig.d.status()
+    assert st["background_shape"] is None and st["background_pending"] == 1
+    assert "none (each frame's border median), collecting: 1 background frames still wanted" in (
+        format_status({"ok": True, **st})
+    )
+    rig.d.process([rig.frame(flat, kind="background")])
+    st = rig.d.status()
+    assert st["background_shape"] == [32, 32] and st["background_pending"] == 0
+    assert "background         master 32x32 px\n" in format_status({"ok": True, **st})
 
 
 def test_an_error_in_the_shutdown_closes_the_sockets_too(rig: Rig) -> None:
@@ -460,3 +479,35 @@ def test_a_batch_counts_every_message_and_the_gauge_shows_its_last_estimate(rig:
     assert rig.d.metrics.estimate_nm._value.get() == pytest.approx(est[2].estimate_nm)
     assert rig.d.metrics.frames_received._value.get() == 3
     assert rig.d.status()["frames_received"] == 3
+
+
+def test_a_command_replies_with_the_state_the_loop_takes(tiny_model: TinyModel) -> None:
+    from service.commands.control import format_ack
+    from service.protocol import Command, ControlRequest
+
+    now = [100.0]
+    ctx = zmq.Context()
+    try:
+        cfg = DaemonConfig.model_validate(
+            {
+                "endpoints": {
+                    "frames": "inproc://f-stale",
+                    "publish": "inproc://o-stale",
+                    "control": "inproc://c-stale",
+                },
+                "model": {"path": str(tiny_model.path)},
+            }
+        )
+        session = ort.InferenceSession(str(tiny_model.path), providers=["CPUExecutionProvider"])
+        d = inproc_daemon(cfg, session, tiny_model.meta, ctx, tiny_model.path, mono=lambda: now[0])
+        assert d.set_state(LoopState.CLOSED)["state"] == "closed"  # frames are not late yet
+        now[0] += cfg.loop.stale_after_s + 1.0
+        # no frame for longer than stale_after_s: the loop holds again at once,
+        # and the reply says so rather than the state asked for
+        reply = d.set_state(LoopState.CLOSED)
+        assert reply["state"] == "hold" and reply["hold_cause"] == "stale"
+        assert d.reset()["hold_cause"] == "stale"
+        line = format_ack(ControlRequest(cmd=Command.CLOSE), {"ok": True, **reply})
+        assert line == "ok: close  offset_nm=+0.0  state=hold (automatic: stale)"
+    finally:
+        ctx.destroy(linger=0)

@@ -344,8 +344,10 @@ def test_status_reply_keys(live: tuple[Bench, DaemonProcess], tiny_model: TinyMo
         "uptime_s",
         "model",
     }
-    # every key protocol.md names, plus two that say why (receivers ignore unknown keys)
-    assert set(st) == spec | {"rejected_by_reason", "hold_cause"}
+    # every key protocol.md names, plus four that say why and what the master
+    # background is (receivers ignore unknown keys)
+    beyond = {"rejected_by_reason", "hold_cause", "background_shape", "background_pending"}
+    assert set(st) == spec | beyond
     assert sum(st["rejected_by_reason"].values()) == st["frames_rejected"]
     assert st["hold_cause"] in (None, "low_flux", "saturated", "stale")
     assert set(st["model"]) == {"id", "band", "pixscale", "input_shape", "valid_range_nm"}

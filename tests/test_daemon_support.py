@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -313,6 +314,7 @@ def inproc_daemon(
     path: Path,
     *,
     restored: Any = None,
+    mono: Callable[[], float] = time.monotonic,
 ) -> Any:
     """A :class:`service.daemon.Daemon` on ``cfg``'s endpoints with a fake ``session``.
 
@@ -340,5 +342,5 @@ def inproc_daemon(
         notifier=SystemdNotifier({}, time.monotonic),
         background=BackgroundStore(),
         restored=restored,
-        clocks=Clocks(),
+        clocks=Clocks(mono=mono),
     )

@@ -137,6 +137,11 @@ def test_loop_scores_give_the_settled_loop_and_the_signed_largest_offset() -> No
     assert s.final_rms_nm == pytest.approx(np.sqrt(np.mean((sodium - offset)[last] ** 2)))
     assert s.final_rms_nm < 0.2 * s.closed_loop_rms_nm
     assert s.largest_offset_nm == pytest.approx(offset.min()) and s.largest_offset_nm < 0
+    assert s.final_window_s == pytest.approx(30.0, abs=0.2)
+    # a run scored for 15 s: its "last 30 s" are those 15 s, and it says so
+    short = loop_scores(rows, t_close=60.0, settle_s=15.0)
+    assert short.final_window_s == pytest.approx(t[-1] - 75.0)
+    assert short.final_rms_nm == pytest.approx(np.sqrt(np.mean((sodium - offset)[t >= 75.0] ** 2)))
 
 
 @pytest.mark.slow

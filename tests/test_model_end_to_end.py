@@ -130,10 +130,30 @@ def test_evaluate_first_exposures_only(
     report = json.loads((out / "report.json").read_text())
     assert report["scores"]["n"] == 8
     assert report["n_excluded_training"] == n_first - 8
-    capsys.readouterr()
+    assert "warning" not in capsys.readouterr().err
     assert main([*args, "--exposures", "0", "--out", str(run["root"] / "first0")]) == 2
     assert "--exposures must be at least 1" in capsys.readouterr().err
     assert not (run["root"] / "first0").exists()
+    # more than the directory holds: all are scored, and it says so
+    assert main([*args, "--exposures", "1000", "--out", str(run["root"] / "first1000")]) == 0
+    err = capsys.readouterr().err
+    assert f"--exposures 1000, but {run['data']} holds 48: all of them were scored" in err
+
+
+def test_evaluate_warns_that_a_data_set_is_no_ramp(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "set"
+    shutil.copytree(run["data"], data)
+    (data / "dataset.json").write_text(json.dumps({"kind": "dataset", "seed": 5}))
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(data), "--ramp"]
+    assert main([*args, "--out", str(tmp_path / "r")]) == 0
+    err = capsys.readouterr().err
+    assert "is a data set (dataset.json), not a ramp" in err
+    # a ramp: no such warning
+    args = ["evaluate", "--model", str(run["model"]), "--data", str(run["ramp"]), "--ramp"]
+    assert main([*args, "--out", str(tmp_path / "r2")]) == 0
+    assert "not a ramp" not in capsys.readouterr().err
 
 
 def test_compare_pairs_evaluate_reports_of_the_same_exposures(

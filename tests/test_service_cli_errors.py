@@ -412,3 +412,69 @@ def test_check_config_warns_about_an_unusable_state_file(
     assert "set aside at start" in out
     assert state.read_bytes() == content  # check-config itself changes nothing
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.toml", "state.json"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["set", "--gain", "abc"], "focusloop set: error: argument --gain: invalid float value"),
+        (["background"], "focusloop background: error: the following arguments are required"),
+        (["bogus"], "focusloop: error: argument COMMAND: invalid choice: 'bogus'"),
+    ],
+)
+def test_argparse_errors_are_one_line_too(
+    argv: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # argparse would print its usage block first; the project's errors are one line
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(says) and "--help)" in lines[0], lines
+
+
+def test_check_config_warns_of_settings_an_operator_may_not_mean(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from service.config import config_warnings
+
+    # the defaults: loopback only, the model's own band
+    assert config_warnings(load_config(None), model_band="H") == []
+    p = tmp_path / "c.toml"
+    p.write_text(
+        '[model]\naccept_bands = ["K", "Ks"]\n'
+        '[endpoints]\ncontrol = "tcp://*:5557"\npublish = "tcp://[::1]:5556"\n'
+        '[metrics]\nhost = "0.0.0.0"\n'
+    )
+    said = config_warnings(load_config(p), model_band="H")
+    assert len(said) == 3
+    assert "leaves out the model's own band H" in said[0]
+    assert said[1].startswith("endpoints.control tcp://*:5557 is not loopback")
+    assert said[2].startswith("metrics.host 0.0.0.0 is not loopback")
+    rc, err = _main(capsys, "check-config", str(p))
+    assert rc == 0
+    assert [line.split(": ", 2)[1] for line in err.strip().splitlines()] == ["warning"] * 3
+
+
+def test_an_invalid_environment_value_names_its_variable(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text("[loop]\nstep_limit_nm = -1\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(p)  # from the file: no variable to name
+    assert "environment" not in str(info.value)
+    p.write_text("")
+    monkeypatch.setenv("FOCUSLOOP_LOOP__GAIN", "2")
+    with pytest.raises(ConfigError, match=r"^loop\.gain: .*\(set by the environment variable "
+                       r"FOCUSLOOP_LOOP__GAIN\)$"):  # fmt: skip
+        load_config(p)
+    monkeypatch.delenv("FOCUSLOOP_LOOP__GAIN")
+    monkeypatch.setenv("FOCUSLOOP_MODEL__ACCEPT_BANDS", "K")
+    with pytest.raises(ConfigError, match=r"FOCUSLOOP_MODEL__ACCEPT_BANDS\), a JSON list"):
+        load_config(p)
+    # pydantic's "Value error, " prefix is not the operator's business
+    p.write_text('[endpoints]\nframes = "garbage"\n')
+    monkeypatch.delenv("FOCUSLOOP_MODEL__ACCEPT_BANDS")
+    with pytest.raises(ConfigError, match=r"^endpoints\.frames: endpoint 'garbage' must start"):
+        load_config(p)

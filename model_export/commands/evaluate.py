@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from model_export.data import DataError
     from model_export.evaluate import evaluate, write_report
     from service.clitools import UserError
-    from service.fitsfiles import FitsLayoutError
+    from service.fitsfiles import DATASET_MANIFEST, FitsLayoutError
     from service.model_meta import ModelMetadataError, model_id, sha256_file
     from service.offline import daemon_verdict
 
@@ -65,6 +65,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--exposures must be at least 1, got {args.exposures}")
     check_out_dir(args.out)
     average = bool(args.ramp or args.average_cubes)
+    if average and (args.data / DATASET_MANIFEST).is_file():
+        print(
+            f"model-export: warning: --data {args.data} is a data set ({DATASET_MANIFEST}), not a "
+            "ramp: its exposures have focus values of their own, so each is its own step, "
+            "and a monotonic range over them means nothing",
+            file=sys.stderr,
+        )
     try:
         ev, meta, ds = evaluate(
             args.model,
@@ -95,6 +102,13 @@ def run(args: argparse.Namespace) -> int:
                 "them as it would use them",
                 file=sys.stderr,
             )
+    held = ev.scores.n + ev.n_excluded  # what was read, before the training batches went
+    if args.exposures is not None and args.exposures > held:
+        print(
+            f"model-export: warning: --exposures {args.exposures}, but {args.data} holds "
+            f"{held}: all of them were scored",
+            file=sys.stderr,
+        )
     label = args.label or args.data.resolve().name
     extra = {
         "data": str(args.data),

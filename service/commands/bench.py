@@ -29,18 +29,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--rate", type=float, default=1000.0, help="target frames/s (0: closed-loop, max rate)"
+        "--rate",
+        type=float,
+        default=1000.0,
+        help="target frames/s (0: closed-loop, max rate; default %(default)g)",
     )
-    p.add_argument("--duration-s", type=float, default=60.0, help="measured run length, s")
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=60.0,
+        help="measured run length, s (default %(default)g)",
+    )
     p.add_argument(
         "--frames-endpoint",
         default=DEFAULT_FRAME_ENDPOINT,
-        help="endpoint to bind the frame PUB on (the daemon connects)",
+        help="endpoint to bind the frame PUB on (the daemon connects; default %(default)s)",
     )
     p.add_argument(
         "--results-endpoint",
         default=DEFAULT_PUB_ENDPOINT,
-        help="the daemon's estimates PUB endpoint",
+        help="the daemon's estimates PUB endpoint (default %(default)s)",
     )
     p.add_argument("--model", type=Path, help="ONNX model (default: the shipped default model)")
     p.add_argument("--data", type=Path, help="directory of FITS frames to send instead")
@@ -50,17 +58,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="start 'focusloop serve' on free loopback ports for the run",
     )
     p.add_argument(
-        "--inflight", type=int, default=256, help="closed-loop mode: most frames outstanding"
+        "--inflight",
+        type=int,
+        default=256,
+        help="closed-loop mode: most frames outstanding (default %(default)d)",
     )
-    p.add_argument("--ort-batch", type=int, default=32, help="batch of the raw onnxruntime timing")
+    p.add_argument(
+        "--ort-batch",
+        type=int,
+        default=32,
+        help="batch of the raw onnxruntime timing (default %(default)d)",
+    )
     p.add_argument(
         "--ort-threads",
         type=int,
         default=1,
-        help="onnxruntime intra-op threads (match the daemon's model.intra_op_threads)",
+        help=(
+            "onnxruntime intra-op threads (match the daemon's model.intra_op_threads; "
+            "default %(default)d)"
+        ),
     )
-    p.add_argument("--ort-time-s", type=float, default=2.0, help="seconds per raw timing")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic frames (>= 0)")
+    p.add_argument(
+        "--ort-time-s", type=float, default=2.0, help="seconds per raw timing (default %(default)g)"
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the synthetic frames (>= 0; default %(default)d)",
+    )
     p.add_argument(
         "--nice",
         type=int,
@@ -68,7 +94,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=(
             "closed-loop mode: lower this process's CPU priority by this much once the "
             "daemon runs, so the load generator yields the cores to the daemon "
-            "(0: off; a real camera is another machine)"
+            "(0: off; a real camera is another machine; default %(default)d)"
         ),
     )
     p.add_argument(
@@ -77,7 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=1,
         help=(
             "measured runs, each bracketed by raw onnxruntime timings; the ratio is "
-            "the median over rounds (a shared machine's speed drifts)"
+            "the median over rounds (a shared machine's speed drifts; default %(default)d)"
         ),
     )
     p.set_defaults(func=_run)

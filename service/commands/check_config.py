@@ -5,7 +5,9 @@ can be written, that the model loads, runs, has valid metadata and matches its
 sha256 pin, and that the background and mask files (if any) are usable;
 prints a summary. Exit 0 if all is well, 2 with one line on stderr otherwise.
 A state file that exists but cannot be restored is a warning on stderr (exit
-0): ``serve`` sets it aside and starts from offset 0.
+0): ``serve`` sets it aside and starts from offset 0. So are the settings of
+:func:`service.config.config_warnings` (an ``accept_bands`` without the
+model's band, a bind beyond loopback), which ``serve`` logs.
 """
 
 from __future__ import annotations
@@ -29,9 +31,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     import json
+    import sys
 
     from service.clitools import UserError
-    from service.config import ConfigError, load_config
+    from service.config import ConfigError, config_warnings, load_config
     from service.daemon import DaemonStartError
     from service.startup import check_state_path, load_background, load_checked_model
 
@@ -43,6 +46,8 @@ def _run(args: argparse.Namespace) -> int:
     except (ConfigError, DaemonStartError) as exc:
         raise UserError(str(exc)) from None
     state_note = _state_file_warning(cfg.state.path)
+    for warning in config_warnings(cfg, model_band=model.meta.band):
+        print(f"focusloop: warning: {warning}", file=sys.stderr)
     if args.json:
         out = cfg.model_dump(mode="json")
         out["model"]["id"] = model.id

@@ -158,6 +158,7 @@ def format_status(reply: dict[str, Any]) -> str:
         f"frames per update  {_num(reply, 'frames_per_update', 'd')}",
         f"frames received    {_num(reply, 'frames_received', 'd')}",
         f"frames rejected    {_num(reply, 'frames_rejected', 'd')}{_reasons(reply)}",
+        f"background         {_background(reply)}",
         "uptime             "
         + (_fmt_duration(float(uptime)) if isinstance(uptime, int | float) else "?"),
         f"model              {model.get('id', '?')}  band {model.get('band', '?')}  "
@@ -167,8 +168,36 @@ def format_status(reply: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _background(reply: dict[str, Any]) -> str:
+    """The master background's shape and a running collection, as ``status`` gives them."""
+    shape, pending = reply.get("background_shape"), reply.get("background_pending")
+    if not isinstance(shape, list | tuple) and pending is None:
+        return "?"  # a daemon that does not report it
+    text = (
+        f"master {'x'.join(str(s) for s in shape)} px"
+        if isinstance(shape, list | tuple)
+        else "none (each frame's border median)"
+    )
+    if isinstance(pending, int) and pending > 0:
+        text += f", collecting: {pending} background frames still wanted"
+    return text
+
+
 def format_ack(req: Any, reply: dict[str, Any]) -> str:
-    """One line confirming a non-status command, with any state the daemon returned."""
-    extra = {k: v for k, v in reply.items() if k != "ok"}
-    tail = "  " + "  ".join(f"{k}={v}" for k, v in sorted(extra.items())) if extra else ""
-    return f"ok: {req.cmd}{tail}"
+    """One line confirming a non-status command, with any state the daemon returned.
+
+    Offsets are shown to 0.1 nm, as ``status`` shows them; an automatic hold
+    is shown beside the state (``state=hold (automatic: stale)``).
+    """
+    extra = {k: v for k, v in reply.items() if k not in ("ok", "hold_cause")}
+    hold = reply.get("hold_cause")
+
+    def shown(key: str, value: Any) -> str:
+        if key == "offset_nm" and isinstance(value, int | float):
+            return f"{value:+.1f}"
+        if key == "state" and isinstance(hold, str):
+            return f"{value} (automatic: {hold})"
+        return str(value)
+
+    tail = "  ".join(f"{k}={shown(k, v)}" for k, v in sorted(extra.items()))
+    return f"ok: {req.cmd}" + (f"  {tail}" if tail else "")

@@ -104,7 +104,7 @@ def _run(args: argparse.Namespace) -> int:
     except OSError as exc:  # e.g. the disk filled up or the directory went away meanwhile
         raise UserError(f"--out: cannot write {out} ({exc.strerror or exc})") from None
     print(
-        f"model {meta.name} ({meta.band}, {meta.pixscale_arcsec} arcsec/px, "
+        f"model {meta.name} ({meta.band}, {meta.pixscale_arcsec:.4g} arcsec/px, "
         f"valid {meta.valid_range_nm[0]:.0f}..{meta.valid_range_nm[1]:.0f} nm)"
     )
     print(f"wrote {len(rows)} estimates to {out}")

@@ -36,16 +36,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="S4", help="scenario S1-S8 (default S4)")
     add_scenario_overrides(p, sodium=False)
     p.add_argument("--rate", type=float, default=10.0, help="frames per second (default 10)")
-    p.add_argument("--frames-endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB bind")
+    p.add_argument(
+        "--frames-endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB bind (default %(default)s)"
+    )
     p.add_argument(
         "--offsets-endpoint",
         default=DEFAULT_PUB_ENDPOINT,
-        help="daemon PUB endpoint to take focus.offset from ('none': no feedback)",
+        help="daemon PUB endpoint to take focus.offset from ('none': no feedback; "
+        "default %(default)s)",
     )
     p.add_argument(
         "--control-endpoint",
         default=DEFAULT_CONTROL,
-        help="bench control REP bind ('none': no control socket)",
+        help="bench control REP bind ('none': no control socket; default %(default)s)",
     )
     p.add_argument(
         "--drift",
@@ -53,7 +56,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="ramp",
         help="sodium drift model (default ramp)",
     )
-    p.add_argument("--drift-start-km", type=float, default=90.0, help="altitude at start, km")
+    p.add_argument(
+        "--drift-start-km", type=float, default=90.0, help="altitude at start, km (default 90)"
+    )
     p.add_argument(
         "--drift-rate-km-per-hour", type=float, default=0.5, help="ramp rate, km/h (default 0.5)"
     )
@@ -74,7 +79,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--time-compression",
         type=float,
         default=1.0,
-        help="drift clock / wall clock, e.g. 60 shows an hour of drift in a minute",
+        help="drift clock / wall clock, e.g. 60 shows an hour of drift in a minute (default 1)",
     )
     p.add_argument(
         "--background-every-s",
@@ -82,7 +87,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="publish a burst of background frames this often, s (default: only on request)",
     )
-    p.add_argument("--background-frames", type=int, default=20, help="frames per background burst")
+    p.add_argument(
+        "--background-frames", type=int, default=20, help="frames per background burst (default 20)"
+    )
     p.add_argument(
         "--truth-log",
         default=None,
