@@ -13,6 +13,7 @@ next request works once the daemon is back.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from types import TracebackType
 from typing import Any
 
@@ -192,3 +193,22 @@ class ControlClient:
     def background(self, frames: int) -> dict[str, Any]:
         """Build a new master background from the next ``frames`` background frames."""
         return self.request(ControlRequest(cmd=Command.BACKGROUND, frames=frames))
+
+
+def background_summary(reply: Mapping[str, Any]) -> str:
+    """The master background and a running collection, in words, from a ``status`` reply.
+
+    ``background_shape`` and ``background_pending`` are this daemon's keys
+    beyond the spec; another daemon's reply without them gives ``"?"``.
+    """
+    shape, pending = reply.get("background_shape"), reply.get("background_pending")
+    if not isinstance(shape, list | tuple) and pending is None:
+        return "?"  # a daemon that does not report it
+    text = (
+        f"master {'x'.join(str(s) for s in shape)} px"
+        if isinstance(shape, list | tuple)
+        else "none (each frame's border median)"
+    )
+    if isinstance(pending, int) and pending > 0:
+        text += f", collecting: {pending} background frames still wanted"
+    return text

@@ -23,6 +23,7 @@ from rich.console import Group, RenderableType
 from rich.panel import Panel
 from rich.table import Table
 
+from service.client import background_summary
 from service.figures import save_figure_atomic
 from service.protocol import EstimateMsg, OffsetMsg
 
@@ -134,6 +135,7 @@ def render(state: WatchState, now: float | None = None) -> RenderableType:
             f"gain {s.get('gain', '?')}, {s.get('frames_per_update', '?')} frames/update, "
             f"{s.get('frames_received', '?')} received, up {float(s.get('uptime_s', 0)):.0f} s",
         )
+        loop.add_row("background", background_summary(s))
     elif state.status_error is not None:
         loop.add_row("daemon", f"[red]{state.status_error}[/red]")
     counts = Table(title="guards and rejections", expand=False)

@@ -82,6 +82,8 @@ def test_state_counts_rates_and_render() -> None:
         "frames_per_update": 10,
         "frames_received": 50,
         "uptime_s": 12.0,
+        "background_shape": [32, 32],
+        "background_pending": 5,
     }
     console = Console(record=True, width=140)
     console.print(render(state, now=t0 + 5.0))
@@ -90,6 +92,7 @@ def test_state_counts_rates_and_render() -> None:
     assert f"{state.upd_offset_nm[-1]:+.1f} nm" in text
     assert "guard step_limit" in text and "rejected: low_flux" in text
     assert "4.5 accepted/s" in text and "gain 0.5" in text and "0123456789ab" in text
+    assert "master 32x32 px, collecting: 5 background frames still wanted" in text
 
 
 def test_render_before_any_message() -> None:

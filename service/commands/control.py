@@ -140,6 +140,8 @@ def _reasons(reply: dict[str, Any]) -> str:
 
 def format_status(reply: dict[str, Any]) -> str:
     """Readable multi-line rendering of a ``status`` reply."""
+    from service.client import background_summary
+
     model = reply.get("model") if isinstance(reply.get("model"), dict) else {}
     assert isinstance(model, dict)
     vr = model.get("valid_range_nm")
@@ -158,7 +160,7 @@ def format_status(reply: dict[str, Any]) -> str:
         f"frames per update  {_num(reply, 'frames_per_update', 'd')}",
         f"frames received    {_num(reply, 'frames_received', 'd')}",
         f"frames rejected    {_num(reply, 'frames_rejected', 'd')}{_reasons(reply)}",
-        f"background         {_background(reply)}",
+        f"background         {background_summary(reply)}",
         "uptime             "
         + (_fmt_duration(float(uptime)) if isinstance(uptime, int | float) else "?"),
         f"model              {model.get('id', '?')}  band {model.get('band', '?')}  "
@@ -166,21 +168,6 @@ def format_status(reply: dict[str, Any]) -> str:
         f"valid range        {valid}",
     ]
     return "\n".join(lines)
-
-
-def _background(reply: dict[str, Any]) -> str:
-    """The master background's shape and a running collection, as ``status`` gives them."""
-    shape, pending = reply.get("background_shape"), reply.get("background_pending")
-    if not isinstance(shape, list | tuple) and pending is None:
-        return "?"  # a daemon that does not report it
-    text = (
-        f"master {'x'.join(str(s) for s in shape)} px"
-        if isinstance(shape, list | tuple)
-        else "none (each frame's border median)"
-    )
-    if isinstance(pending, int) and pending > 0:
-        text += f", collecting: {pending} background frames still wanted"
-    return text
 
 
 def format_ack(req: Any, reply: dict[str, Any]) -> str:
