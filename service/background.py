@@ -58,6 +58,24 @@ def master_problem(master: npt.NDArray[Any], saturation_adu: float) -> str | Non
     return None
 
 
+def judged_master(
+    frames: npt.NDArray[Any],
+    *,
+    saturation_adu: float,
+    bad_pixel_mask: npt.NDArray[np.bool_] | None = None,
+) -> tuple[npt.NDArray[np.float32], str | None]:
+    """The master of ``(n, ny, nx)`` background frames, and :func:`master_problem`'s verdict.
+
+    The one way a master is made and judged: from a collection, from the
+    daemon's ``background.file``, and offline (``focusloop estimate``,
+    training). Each caller words the refusal for its own source.
+    """
+    # frames near the float32 limit overflow in the median: refused by the verdict
+    with np.errstate(over="ignore", invalid="ignore"):
+        master = master_background(frames, bad_pixel_mask=bad_pixel_mask)
+        return master, master_problem(master, saturation_adu)
+
+
 def load_background_file(
     path: Path, mask: npt.NDArray[np.bool_] | None, *, saturation_adu: float = math.inf
 ) -> npt.NDArray[np.float32]:
@@ -80,8 +98,7 @@ def load_background_file(
             f"background.bad_pixel_mask: shape {mask.shape} does not match the background "
             f"{ff.data.shape[1:]}"
         )
-    master = master_background(ff.data, bad_pixel_mask=mask)
-    problem = master_problem(master, saturation_adu)
+    master, problem = judged_master(ff.data, saturation_adu=saturation_adu, bad_pixel_mask=mask)
     if problem is not None:
         raise BackgroundError(f"background.file: {path.name}: {problem}")
     return master
@@ -181,11 +198,10 @@ class BackgroundStore:
         if len(p.frames) < p.wanted:
             return False
         mask = self.mask if self.mask is not None and self.mask.shape == pixels.shape else None
-        # frames near the float32 limit overflow in the median: refused just below
-        with np.errstate(over="ignore", invalid="ignore"):
-            master = master_background(np.stack(p.frames), bad_pixel_mask=mask)
+        master, problem = judged_master(
+            np.stack(p.frames), saturation_adu=self.saturation_adu, bad_pixel_mask=mask
+        )
         self._pending = None
-        problem = master_problem(master, self.saturation_adu)
         if problem is not None:
             raise BackgroundError(f"the {len(p.frames)} background frames were refused: {problem}")
         self.background = master

@@ -25,6 +25,7 @@ from typing import Any, Final
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from service.frames import DEFAULT_SATURATION_ADU
 from service.loop import MAX_FRAMES_PER_UPDATE, MAX_OFFSET_LIMIT_NM
 from service.model_meta import default_model_path
 from service.protocol import (
@@ -192,7 +193,9 @@ class ChecksConfig(BaseModel):
     model_config = _SECTION
 
     saturation_adu: float = Field(
-        default=60_000.0, gt=0, description="A raw pixel at or above this level: saturated, ADU"
+        default=DEFAULT_SATURATION_ADU,
+        gt=0,
+        description="A raw pixel at or above this level: saturated, ADU",
     )
     min_flux_adu: float = Field(
         default=100.0, ge=0, description="Least background-subtracted window sum, ADU"

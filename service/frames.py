@@ -41,6 +41,9 @@ CHECK_REASONS: Final = (
 # detector's, and near the float32 limit the subtraction and the model's sums
 # overflow to inf and NaN.
 MAX_PIXEL_ADU: Final = float(2**32)
+# checks.saturation_adu's default, ADU (below a 16-bit camera's 65535); the
+# offline paths judge master backgrounds by it too
+DEFAULT_SATURATION_ADU: Final = 60_000.0
 DAEMON_REASONS: Final = (INFERENCE, NONFINITE_ESTIMATE, INTERNAL)
 
 

@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.atomic import write_atomic
-from service.background import master_problem
+from service.background import judged_master
 from service.fitsfiles import (
     FitsLayoutError,
     FrameFile,
@@ -52,11 +52,12 @@ from service.fitsfiles import (
     list_frame_files,
     read_frame_file,
 )
+from service.frames import DEFAULT_SATURATION_ADU
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
 from service.sampling import SamplingError, resampling_to_model
 from service.steps import focus_steps, step_parts
-from service.window import master_background, preprocess_batch
+from service.window import preprocess_batch
 
 CSV_COLUMNS = ("file", "index", "estimate_nm", "raw_estimate_nm", "focus_nm")
 #: ``index`` value of a row estimated from a focus step's average frame.
@@ -203,27 +204,16 @@ class Masters:
         return self._cache[key]
 
 
-def default_saturation_adu() -> float:
-    """The daemon's default ``checks.saturation_adu``, ADU (from its configuration model)."""
-    # service.config is slow to import (pydantic settings); only a background needs it
-    from service.config import ChecksConfig
-
-    return float(ChecksConfig.model_fields["saturation_adu"].default)
-
-
 def checked_master(backgrounds: Sequence[FrameFile]) -> npt.NDArray[np.float32]:
     """The master background of background files of one frame shape, as the daemon takes one.
 
-    The per-pixel median of all their frames
-    (:func:`service.window.master_background`), refused as the daemon
-    refuses a master (:func:`service.background.master_problem`, at the
-    default saturation level): a :class:`~service.fitsfiles.FitsLayoutError`
-    naming the files, one line.
+    Made and judged as the daemon makes and judges one
+    (:func:`service.background.judged_master`, at the default saturation
+    level, :data:`~service.frames.DEFAULT_SATURATION_ADU`); a refusal is a
+    :class:`~service.fitsfiles.FitsLayoutError` naming the files, one line.
     """
-    # frames near the float32 limit overflow in the medians: refused just below
-    with np.errstate(over="ignore", invalid="ignore"):
-        master = master_background(np.concatenate([f.data for f in backgrounds]))
-        problem = master_problem(master, default_saturation_adu())
+    frames = np.concatenate([f.data for f in backgrounds])
+    master, problem = judged_master(frames, saturation_adu=DEFAULT_SATURATION_ADU)
     if problem is not None:
         names = ", ".join(f.path.name for f in backgrounds)
         raise FitsLayoutError(f"the master background of {names} cannot be used: {problem}")
