@@ -49,13 +49,18 @@ def master_problem(master: npt.NDArray[Any], saturation_adu: float) -> str | Non
     """
     if not np.isfinite(master).all():
         return "it has NaN or infinite pixels"
+    peak = float(np.abs(master).max())
+    # judged before the median, which could overflow float32 beyond it
+    if peak > MAX_PIXEL_ADU:
+        return _beyond_range(peak)
     level = float(np.median(master))
     if abs(level) >= saturation_adu:
         return f"its median {level:.6g} ADU is at or beyond saturation ({saturation_adu:g} ADU)"
-    peak = float(np.abs(master).max())
-    if peak > MAX_PIXEL_ADU:
-        return f"a pixel of {peak:.6g} ADU is beyond any detector's range"
     return None
+
+
+def _beyond_range(peak_adu: float) -> str:
+    return f"a pixel of {peak_adu:.6g} ADU is beyond any detector's range"
 
 
 def judged_master(
@@ -73,7 +78,14 @@ def judged_master(
     # frames near the float32 limit overflow in the median: refused by the verdict
     with np.errstate(over="ignore", invalid="ignore"):
         master = master_background(frames, bad_pixel_mask=bad_pixel_mask)
-        return master, master_problem(master, saturation_adu)
+        problem = master_problem(master, saturation_adu)
+    if problem is not None and not np.isfinite(master).all():
+        # finite frames whose median overflowed: name their pixel, not an inf they lack
+        cube = np.asarray(frames)
+        peak = max(abs(float(cube.max())), abs(float(cube.min())))
+        if math.isfinite(peak) and peak > MAX_PIXEL_ADU:
+            problem = _beyond_range(peak)
+    return master, problem
 
 
 def load_background_file(

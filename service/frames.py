@@ -131,12 +131,13 @@ def saturated_rows(stack: npt.NDArray[Any], crit: FrameCriteria) -> npt.NDArray[
 def out_of_range_rows(stack: npt.NDArray[Any], *, above: bool = True) -> npt.NDArray[np.bool_]:
     """Per frame of an ``(n, ny, nx)`` raw stack: a pixel beyond +-:data:`MAX_PIXEL_ADU`?
 
-    Only float frames can hold one (the wire's integer dtypes are 32-bit at
-    most). ``above=False`` looks below only: where the saturation level is
+    Only float and 64-bit integer frames can hold one (the wire's integer
+    dtypes are 32-bit at most; a FITS file read offline may be 64-bit).
+    ``above=False`` looks below only: where the saturation level is
     under the limit, :func:`saturated_rows` has already caught every frame
     with a pixel above it, and one pass over the pixels is saved.
     """
-    if stack.dtype.kind != "f":
+    if stack.dtype.kind not in "iuf" or (stack.dtype.kind != "f" and stack.dtype.itemsize < 8):
         return np.zeros(stack.shape[0], dtype=bool)
     flat = stack.reshape(stack.shape[0], -1)
     low = flat.min(axis=1) < -MAX_PIXEL_ADU

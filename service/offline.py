@@ -52,7 +52,7 @@ from service.fitsfiles import (
     list_frame_files,
     read_frame_file,
 )
-from service.frames import DEFAULT_SATURATION_ADU
+from service.frames import DEFAULT_SATURATION_ADU, out_of_range_rows
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
 from service.sampling import SamplingError, resampling_to_model
@@ -338,6 +338,7 @@ def estimate_files(
             if camera not in warned:
                 warned.add(camera)
                 _check_camera(path, f, meta, resample, warn)
+            _check_pixel_range(path, f.data)
             try:
                 masters.get(path.parent, shape)  # a background of the wrong shape: found now
             except FitsLayoutError as exc:
@@ -378,6 +379,22 @@ def _check_camera(
             f"{path.name}: {h.band} frames at {h.pixscale_arcsec:.4g} arcsec/px, the model is "
             f"{meta.band} at {meta.pixscale_arcsec:.4g}: the daemon would reject them "
             f"({verdict})" + ("" if resample else "; --resample rebins them as model.resample does")
+        )
+
+
+def _check_pixel_range(path: Path, frames: npt.NDArray[Any]) -> None:
+    """Refuse object frames the daemon rejects as ``pixel_range`` (one line naming the frame).
+
+    A pixel beyond +-:data:`~service.frames.MAX_PIXEL_ADU` is no detector's,
+    and a score over such a frame would cover one the loop never uses. The
+    reader keeps them, as the writer widens such values: replayed, the daemon
+    rejects them itself.
+    """
+    wild = out_of_range_rows(frames)
+    if wild.any():
+        raise FitsLayoutError(
+            f"{path.name}: frame {int(np.flatnonzero(wild)[0])} has pixels beyond +-2^32 ADU, "
+            "which the daemon rejects (pixel_range)"
         )
 
 

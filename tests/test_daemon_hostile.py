@@ -30,6 +30,7 @@ from service.background import (
     BackgroundError,
     BackgroundStore,
     collection_peak_bytes,
+    judged_master,
 )
 from service.config import DaemonConfig
 from service.estimator import load_model
@@ -262,6 +263,11 @@ def test_float_pixels_beyond_any_detector_are_flagged() -> None:
     assert out_of_range_rows(stack, above=False).tolist() == [False, True, False]
     ints = np.full((2, 4, 4), np.iinfo(np.int32).min, dtype="<i4")
     assert out_of_range_rows(ints).tolist() == [False, False]  # 32 bits: never beyond
+    # 64-bit integers (a FITS file read offline) can be, either way
+    wide = np.zeros((3, 4, 4), dtype=np.int64)
+    wide[1, 0, 0], wide[2, 3, 3] = 2**32 + 1, -(2**32) - 1
+    assert out_of_range_rows(wide).tolist() == [False, True, True]
+    assert out_of_range_rows(np.abs(wide[:2]).astype(np.uint64)).tolist() == [False, True]
 
 
 def test_a_bad_master_background_is_refused_and_the_old_one_kept() -> None:
@@ -277,6 +283,17 @@ def test_a_bad_master_background_is_refused_and_the_old_one_kept() -> None:
     hot[0, 0] = 65535.0  # a hot pixel does not move the median
     store.start(1, deadline_s=1e9)
     assert store.add(hot) and store.background is not old
+
+
+@pytest.mark.parametrize("n_frames", [2, 3, 4])
+def test_a_master_that_overflows_float32_names_the_pixel_not_an_inf(n_frames: int) -> None:
+    """Fuzz: finite frames near the float32 limit overflow in the mean or median."""
+    frames = np.full((n_frames, 4, 4), 3e38, dtype=np.float32)
+    _, problem = judged_master(frames, saturation_adu=60000.0)
+    assert problem == "a pixel of 3e+38 ADU is beyond any detector's range"
+    # a median at saturation, with the pixels in range, is still named as such
+    _, problem = judged_master(np.full((3, 4, 4), 7e4, np.float32), saturation_adu=6e4)
+    assert problem == "its median 70000 ADU is at or beyond saturation (60000 ADU)"
 
 
 def test_a_background_collection_is_bounded_in_memory() -> None:

@@ -307,6 +307,16 @@ def test_a_camera_the_daemon_refuses_is_estimated_with_a_warning(
     assert len(rows) == 6  # still estimated, as the paper scores another camera
     assert len(said) == 2  # once per camera, not per frame
     assert "(band)" in said[0] and "(pixscale)" in said[1] and "--resample" in said[0]
+    # stderr captured (not a terminal): no bar, so each warning is a whole line of its own
+    capsys.readouterr()
+    csv = str(tmp_path / "e.csv")
+    assert _cli(str(tmp_path), "--model", str(tiny_model.path), "--out", csv) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err and "file/s" not in err
+    assert [ln[:30] for ln in err.splitlines()] == [
+        "focusloop: warning: coarse.fit",
+        "focusloop: warning: h.fits: H ",
+    ]
     # the daemon's verdict itself: its band and its 10 % pixel-scale tolerance
     same = dict(band="K", shape=(24, 24), resample=False)
     assert daemon_verdict(meta, pixscale_arcsec=0.054, **same) is None  # type: ignore[arg-type]
@@ -340,12 +350,30 @@ def test_hostile_files_are_refused_in_one_line_naming_the_file(
     nan_obj[2, 3, 3] = np.nan
     nan_bg = background.copy()
     nan_bg[1, 0, 0] = np.inf
+    wild_obj = good.copy()
+    wild_obj[1, 4, 4] = -5e9  # the daemon rejects it (pixel_range): estimate must not score it
+    wide_obj = np.rint(good).astype(np.int64)  # a 64-bit integer file can hold one too
+    wide_obj[2, 0, 0] = 2**33
     bg_hdr = FileHeader(
         imagetyp="BACKGROUND", exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC
     )
     cases = {
         "nan_pixel": (nan_obj, background, None, "obj.fits: frame 2 has NaN or inf pixels"),
         "nan_background": (good, nan_bg, None, "bg.fits: frame 1 has NaN or inf pixels"),
+        "pixel_range": (
+            wild_obj,
+            background,
+            None,
+            "obj.fits: frame 1 has pixels beyond +-2^32 ADU, which the daemon rejects "
+            "(pixel_range)",
+        ),
+        "pixel_range_int64": (
+            wide_obj,
+            background,
+            None,
+            "obj.fits: frame 2 has pixels beyond +-2^32 ADU, which the daemon rejects "
+            "(pixel_range)",
+        ),
         "saturated_background": (
             good,
             np.full((3, ny, nx), 70000.0, np.float32),

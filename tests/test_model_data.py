@@ -309,8 +309,8 @@ def test_hostile_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> No
         load_dataset(d, window_px=32)
     for name, level, problem in (
         ("saturated", 70000.0, "its median 70000 ADU is at or beyond saturation (60000 ADU)"),
-        ("huge", 3e38, "its median inf ADU is at or beyond saturation"),  # float32 overflow
-        ("beyond_range", -5e9, "its median -5e+09 ADU is at or beyond saturation"),
+        ("huge", 3e38, "a pixel of 3e+38 ADU is beyond any detector's range"),
+        ("beyond_range", -5e9, "a pixel of 5e+09 ADU is beyond any detector's range"),
     ):
         d = case(name)
         _write(d / "bg.fits", np.full((3, 36, 36), level, np.float32), "BACKGROUND")

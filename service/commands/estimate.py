@@ -85,7 +85,8 @@ def _run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     estimator = OnnxEstimator(model.session, meta)
-    with tqdm(total=len(files), unit="file", desc="estimate", file=sys.stderr) as bar:
+    # no bar where stderr is a log file: its carriage-return updates would bury the warnings
+    with tqdm(total=len(files), unit="file", desc="estimate", file=sys.stderr, disable=None) as bar:
         try:
             rows = estimate_files(
                 files,
