@@ -1,0 +1,155 @@
+"""Output directories holding frame files of unknown provenance (no manifest) are refused.
+
+Tests added after the mutation audit weak_tests_sim.md (finding 9, id O5): a directory with
+``batch_*.fits`` but no ``dataset.json``, or ramp step files but no ``ramp.json``, must not be
+resumed. Its files would count as complete and be mixed into the new run; only ``--overwrite``
+may replace them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from pydantic import BaseModel, ConfigDict
+
+from service.fitsfiles import FileHeader, read_frame_file, write_frame_file
+from sim_bench.dataset import DATASET_MANIFEST, DatasetPlan, generate_dataset
+from sim_bench.execution import ExecutionConfig
+from sim_bench.planning import DatasetError
+from sim_bench.ramp_writer import RAMP_BACKGROUND, RAMP_MANIFEST, RampPlan, generate_ramp
+
+IN_PROCESS = ExecutionConfig(workers=1, in_process=True)
+HEADER = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band="K", pixscale_arcsec=0.05)
+
+
+class FakeScenario(BaseModel):
+    """Stands in for ScenarioConfig: the writer only dumps and forwards it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = "FAKE"
+    exposures_per_batch: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeBatch:
+    frames: npt.NDArray[Any]
+    backgrounds: npt.NDArray[Any]
+    table: Mapping[str, npt.NDArray[Any]]
+    header: FileHeader
+
+
+def fake_batch(config: FakeScenario, *, batch_index: int, seed: int) -> FakeBatch:
+    """Deterministic in ``seed``, like simulate_batch."""
+    rng = np.random.default_rng(seed)
+    n = config.exposures_per_batch
+    table = {
+        "FOCUSNM": rng.uniform(-1000, 1000, n),
+        "ASTIGNM": np.full(n, 200.0),
+        "BATCH": np.full(n, batch_index),
+    }
+    frames = rng.poisson(100.0, size=(n, 6, 6)).astype(np.uint16)
+    backgrounds = rng.poisson(5.0, size=(2, 6, 6)).astype(np.uint16)
+    return FakeBatch(frames, backgrounds, table, HEADER)
+
+
+class FakeRamp(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = "FAKE-RAMP"
+
+
+def fake_step(config: FakeRamp, *, step_index: int, seed: int) -> tuple[npt.NDArray[Any], float]:
+    rng = np.random.default_rng(seed)
+    return rng.poisson(50.0, size=(2, 6, 6)).astype(np.uint16), -10.0 + 10.0 * step_index
+
+
+def fake_background(config: FakeRamp, *, seed: int) -> npt.NDArray[Any]:
+    return np.random.default_rng(seed).poisson(5.0, size=(2, 6, 6)).astype(np.uint16)
+
+
+def dataset_plan(seed: int = 7) -> DatasetPlan:
+    return DatasetPlan(scenario=FakeScenario(), seed=seed, n_exposures=8, exposures_per_batch=4)
+
+
+def ramp_plan(seed: int = 3) -> RampPlan:
+    focus = (-10.0, 0.0, 10.0)
+    return RampPlan(ramp=FakeRamp(), seed=seed, focus_nm=focus, shots_per_step=2, header=HEADER)
+
+
+def write_dataset(out: Path, plan: DatasetPlan, **kw: Any) -> None:
+    generate_dataset(plan, out, execution=IN_PROCESS, batch_fn=fake_batch, progress=False, **kw)
+
+
+def write_ramp(out: Path, plan: RampPlan, **kw: Any) -> None:
+    generate_ramp(
+        plan,
+        out,
+        execution=IN_PROCESS,
+        step_fn=fake_step,
+        background_fn=fake_background,
+        progress=False,
+        **kw,
+    )
+
+
+def snapshot(directory: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())}
+
+
+def test_dataset_dir_with_batches_but_no_manifest_is_refused(tmp_path: Path) -> None:
+    """Batch files left without dataset.json (an older run, another seed) are never resumed.
+
+    They are complete files, so a resume would keep them and mix them into the new
+    data set with labels of unknown provenance.
+    """
+    write_dataset(tmp_path, dataset_plan(seed=1))
+    (tmp_path / DATASET_MANIFEST).unlink()
+    before = snapshot(tmp_path)
+    assert "batch_00000.fits" in before
+    with pytest.raises(DatasetError, match=r"frame files but no dataset\.json.*--overwrite"):
+        write_dataset(tmp_path, dataset_plan(seed=2))
+    assert snapshot(tmp_path) == before  # nothing written, nothing deleted
+    # --overwrite replaces them with the new data set
+    write_dataset(tmp_path, dataset_plan(seed=2), overwrite=True)
+    assert (tmp_path / DATASET_MANIFEST).is_file()
+    assert snapshot(tmp_path)["batch_00000.fits"] != before["batch_00000.fits"]
+
+
+def test_dataset_dir_with_one_stray_batch_file_is_refused(tmp_path: Path) -> None:
+    """A single batch_00000.fits (any valid frame file) with no manifest is refused too."""
+    data = np.zeros((4, 6, 6), dtype=np.uint16)
+    write_frame_file(tmp_path / "batch_00000.fits", data, HEADER, {"FOCUSNM": np.zeros(4)})
+    with pytest.raises(DatasetError, match=r"no dataset\.json"):
+        write_dataset(tmp_path, dataset_plan())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["batch_00000.fits"]
+
+
+def test_ramp_dir_with_step_files_but_no_manifest_is_refused(tmp_path: Path) -> None:
+    """Ramp step files left without ramp.json are refused: they would join the new ramp."""
+    write_ramp(tmp_path, ramp_plan(seed=1))
+    (tmp_path / RAMP_MANIFEST).unlink()
+    before = snapshot(tmp_path)
+    assert "step_000_m10nm.fits" in before and RAMP_BACKGROUND in before
+    with pytest.raises(DatasetError, match=r"frame files but no ramp\.json.*--overwrite"):
+        write_ramp(tmp_path, ramp_plan(seed=2))
+    assert snapshot(tmp_path) == before
+    write_ramp(tmp_path, ramp_plan(seed=2), overwrite=True)
+    assert (tmp_path / RAMP_MANIFEST).is_file()
+    new = read_frame_file(tmp_path / "step_000_m10nm.fits")
+    assert new.header.extra["SEED"] == ramp_plan(seed=2).step_seed(0)
+
+
+def test_ramp_dir_with_one_stray_step_file_is_refused(tmp_path: Path) -> None:
+    """A lone ``step_000_p0nm.fits`` with no ramp.json is refused."""
+    data = np.zeros((2, 6, 6), dtype=np.uint16)
+    write_frame_file(tmp_path / "step_000_p0nm.fits", data, HEADER, {"FOCUSNM": np.zeros(2)})
+    with pytest.raises(DatasetError, match=r"no ramp\.json"):
+        write_ramp(tmp_path, ramp_plan())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step_000_p0nm.fits"]
