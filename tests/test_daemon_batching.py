@@ -88,8 +88,8 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
             raise RuntimeError("unexpected in the batch")
 
         # the batched call fails, so the daemon redoes the group frame by frame
-        d.background.windows = broken_batch  # type: ignore[method-assign]
-        d.background.window = flaky  # type: ignore[method-assign]
+        d.background.windows = broken_batch
+        d.background.window = flaky
         d.process(rest)
         assert session.batches[-1] == 7
         assert d.metrics.frames_rejected.labels(reason="internal")._value.get() == 1
@@ -124,14 +124,14 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
 
         D.check_header = flaky_check  # type: ignore[assignment]
         try:
-            d.background.windows = real_batch  # type: ignore[method-assign]
-            d.background.window = real  # type: ignore[method-assign]
+            d.background.windows = real_batch
+            d.background.window = real
             for seq in (41, 42, 43, 44):
                 pub.send_multipart([P.TOPIC_FRAME, P._pack(header(seq)), frame.tobytes()])
             time.sleep(0.05)
             d.process(d.source.drain(cfg.model.max_batch))
         finally:
-            D.check_header = real_check  # type: ignore[assignment]
+            D.check_header = real_check
         est = []
         while sub.poll(100):
             m = P.decode_published(sub.recv_multipart())

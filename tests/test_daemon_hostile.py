@@ -318,10 +318,10 @@ def test_the_daemon_logs_a_refused_background_and_goes_on(rig: Rig) -> None:
 
 def test_a_state_that_cannot_be_saved_never_stops_the_loop(rig: Rig) -> None:
     errors: list[tuple[str, dict[str, Any]]] = []
-    rig.d.log.error = lambda event, **kw: errors.append((event, kw))  # type: ignore[method-assign]
+    rig.d.log.error = lambda event, **kw: errors.append((event, kw))
     submitted: list[Any] = []
     assert rig.d.state_writer is not None
-    rig.d.state_writer.submit = submitted.append  # type: ignore[method-assign]
+    rig.d.state_writer.submit = submitted.append
     rig.d.loop.offset_nm = float("nan")  # what the guards above keep out
     rig.d._persist()  # logged, not raised, and nothing handed to the writer
     assert [e for e, _ in errors] == ["state_save_failed"] and submitted == []
@@ -335,7 +335,7 @@ def test_an_error_escaping_the_loop_closes_the_sockets(rig: Rig) -> None:
     def broken() -> None:
         raise RuntimeError("housekeeping exploded")
 
-    rig.d.housekeeping = broken  # type: ignore[method-assign]
+    rig.d.housekeeping = broken
     with pytest.raises(RuntimeError, match="exploded"):
         rig.d.run(lambda: False)
     assert rig.d.source.socket.closed and rig.d.control.socket.closed
@@ -344,7 +344,12 @@ def test_an_error_escaping_the_loop_closes_the_sockets(rig: Rig) -> None:
     rig.sub.close(linger=0)
     rig.pub.close(linger=0)
     done = threading.Event()
-    threading.Thread(target=lambda: (rig.ctx.term(), done.set()), daemon=True).start()
+
+    def term() -> None:
+        rig.ctx.term()
+        done.set()
+
+    threading.Thread(target=term, daemon=True).start()
     assert done.wait(5.0)
 
 
@@ -383,7 +388,12 @@ def test_the_systemd_status_line_follows_the_offset(rig: Rig) -> None:
     t = [100.0]
     shown: list[str] = []
     rig.d.clocks = Clocks(mono=lambda: t[0])
-    rig.d.notifier.status = lambda text: shown.append(text) or True  # type: ignore[method-assign]
+
+    def status(text: str) -> bool:
+        shown.append(text)
+        return True
+
+    rig.d.notifier.status = status
     rig.d.housekeeping()
     assert shown == ["state closed, offset 0.0 nm"]
     rig.d.loop.offset_nm = -12.34
@@ -405,7 +415,7 @@ def test_an_automatic_hold_says_which_rejections_caused_it(rig: Rig) -> None:
         events.append((event, kw))
         return real_info(event, **kw)
 
-    rig.d.log.info = info  # type: ignore[method-assign]
+    rig.d.log.info = info
     rig.d.process([rig.frame(star_frame(5000.0), pixscale=0.07) for _ in range(20)])
     st = rig.d.status()
     assert st["state"] == "hold" and st["hold_cause"] == "low_flux"
@@ -441,7 +451,7 @@ def test_an_error_in_the_shutdown_closes_the_sockets_too(rig: Rig) -> None:
     def broken() -> None:
         raise RuntimeError("stopping exploded")
 
-    rig.d.notifier.stopping = broken  # type: ignore[method-assign]
+    rig.d.notifier.stopping = broken
     with pytest.raises(RuntimeError, match="stopping exploded"):
         rig.d.run(lambda: True)  # stops at once: the error comes from shutdown()
     assert rig.d.source.socket.closed and rig.d.control.socket.closed

@@ -81,7 +81,7 @@ class Rig:
             self.prepared.append((t0, time.monotonic()))
             return out
 
-        self.d._prepare_batch = timed  # type: ignore[method-assign]
+        self.d._prepare_batch = timed
         self.frame = star_frame(5000.0).astype("<f4")
         # the SUB's subscription reaches the PUB asynchronously: wait for a probe
         for _ in range(200):
@@ -161,7 +161,9 @@ def test_every_frame_gets_its_estimate_in_order(rigs: Any, pipeline: bool) -> No
     est = [m for m in msgs if isinstance(m, P.EstimateMsg)]
     assert [m.frame_seq for m in est] == list(range(1, 81))
     want = _expected_nm(rig.frame)
-    assert all(m.accepted and abs(m.estimate_nm - want) < 1e-3 for m in est)
+    assert all(
+        m.accepted and m.estimate_nm is not None and abs(m.estimate_nm - want) < 1e-3 for m in est
+    )
     offsets = [m for m in msgs if isinstance(m, P.OffsetMsg)]
     assert [o.last_frame_seq for o in offsets[:8]] == list(range(10, 81, 10))
     assert sum(session.sizes) == 80 and max(session.sizes) <= 32
@@ -220,7 +222,7 @@ def test_worker_runs_in_submission_order_and_propagates_errors() -> None:
 
     w = InferenceWorker(estimate)
     futs = [w.submit(np.full((3, 1, 2, 2), i, np.float32)) for i in range(5)]
-    outs = []
+    outs: list[float | str] = []
     for f in futs:
         try:
             r = f.result(5.0)

@@ -33,7 +33,9 @@ def _config(tiny: TinyModel, **model: Any) -> DaemonConfig:
     )
 
 
-def _run(tiny: TinyModel, cfg: DaemonConfig, tmp: Path, frames: list[tuple[Any, dict[str, Any]]]):
+def _run(
+    tiny: TinyModel, cfg: DaemonConfig, tmp: Path, frames: list[tuple[Any, dict[str, Any]]]
+) -> tuple[dict[int, P.EstimateMsg], Any]:
     """Send ``frames`` (pixels, header overrides) through one batch; the estimates by seq."""
 
     class Session:
@@ -65,7 +67,7 @@ def _run(tiny: TinyModel, cfg: DaemonConfig, tmp: Path, frames: list[tuple[Any, 
             if len(batch) >= len(frames):
                 break
         d.process(batch)
-        out = {}
+        out: dict[int, P.EstimateMsg] = {}
         while sub.poll(100):
             m = P.decode_published(sub.recv_multipart())
             if isinstance(m, P.EstimateMsg):

@@ -458,7 +458,9 @@ def test_control_server_reads_no_oversized_request_and_bounds_its_echo() -> None
     try:
         # tcp: inproc passes messages whole, without the size check of a wire decoder
         srv = ControlServer(ctx, "tcp://127.0.0.1:*")
-        endpoint = srv.socket.getsockopt(zmq.LAST_ENDPOINT).decode()
+        last = srv.socket.getsockopt(zmq.LAST_ENDPOINT)
+        assert isinstance(last, bytes)
+        endpoint = last.decode()
         big = ctx.socket(zmq.REQ)
         big.connect(endpoint)
         big.send(msgpack.packb({"cmd": "x" * MAX_CONTROL_REQUEST_BYTES}))

@@ -50,12 +50,12 @@ def _set_card(raw: bytes, key: bytes, card: bytes) -> bytes:
 def test_non_finite_pixels_are_refused_naming_the_frame(
     tmp_path: Path, dtype: type, bad: float
 ) -> None:
-    cube = np.ones((5, 6, 7), dtype)
+    cube: np.ndarray = np.ones((5, 6, 7), dtype)
     cube[3, 2, 4] = bad
     F.write_frame_file(tmp_path / "x.fits", cube, _hdr())
     assert _error(tmp_path / "x.fits") == "x.fits: frame 3 has NaN or inf pixels"
     # a background file as well, and so replay sends neither
-    bg = np.ones((2, 6, 7), dtype)
+    bg: np.ndarray = np.ones((2, 6, 7), dtype)
     bg[0, 0, 0] = bad
     (tmp_path / "x.fits").unlink()
     F.write_frame_file(tmp_path / "bg.fits", bg, _hdr("DARK"))

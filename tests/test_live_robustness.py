@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
 
@@ -81,7 +81,7 @@ class _Inbox:
 class _Outbox:
     """The frames PUB socket: decodes what is sent, and after frame N queues ``script[N]``."""
 
-    def __init__(self, inbox: _Inbox, script: dict[int, Sequence[list[bytes]]]) -> None:
+    def __init__(self, inbox: _Inbox, script: Mapping[int, Sequence[list[bytes]]]) -> None:
         self.frames: list[FrameHeader] = []
         self._inbox = inbox
         self._script = script
@@ -136,7 +136,7 @@ class _Clock:
 
 def _run_bench(
     tmp_path: Path,
-    script: dict[int, Sequence[list[bytes]]],
+    script: Mapping[int, Sequence[list[bytes]]],
     *,
     stream: Any = None,
     n_frames: int = 30,
@@ -500,7 +500,9 @@ def test_serve_replaces_the_truth_log_once_it_runs(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     rows = read_truth_log(old)
-    assert rows.seq.size >= 5 and np.all(np.diff(rows.seq) == 1)
+    # how many frames 0.3 s gives depends on the machine's load: two show a contiguous log
+    assert "old,content" not in old.read_text()
+    assert rows.seq.size >= 2 and rows.seq[0] == 0 and np.all(np.diff(rows.seq) == 1)
 
 
 def test_focusloop_bench_refuses_a_negative_seed(capsys: pytest.CaptureFixture[str]) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 import pytest
@@ -140,7 +142,7 @@ def diagonal(img: npt.NDArray[np.float64]) -> float:
 
 def test_a_z5_diversity_is_kept_by_the_rotation_and_inverted_by_the_xy_flips() -> None:
     star = as_tensor(_diagonal_star() * 1e4).repeat(64, 1, 1, 1)
-    plain = dict(int_shift_px=0, flux_scale=(1.0, 1.0), faint_probability=0.0)
+    plain: dict[str, Any] = dict(int_shift_px=0, flux_scale=(1.0, 1.0), faint_probability=0.0)
     rotated = augment(
         star, AugmentConfig(flip_set="rotate", **plain), torch.Generator().manual_seed(3)
     )

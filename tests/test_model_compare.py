@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -110,8 +111,10 @@ def test_rmse_by_focus_on_known_values() -> None:
 
 
 def _write(path: Path, **arrays: np.ndarray) -> Path:
+    # savez's stub has an allow_pickle: bool keyword that **arrays could fill (as in evaluate)
+    kw: dict[str, Any] = arrays
     with open(path, "wb") as f:
-        np.savez(f, **arrays)
+        np.savez(f, **kw)
     return path
 
 

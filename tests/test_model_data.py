@@ -101,7 +101,7 @@ def _star(n: int, shape: tuple[int, int] = (36, 36), seed: int = 0) -> np.ndarra
     return (img + noise).astype(np.float32)
 
 
-def _write(path: Path, frames: np.ndarray, kind: str = "OBJECT", **table: object) -> None:
+def _write(path: Path, frames: np.ndarray, kind: str = "OBJECT", /, **table: object) -> None:
     from service.fitsfiles import FileHeader, write_frame_file
 
     header = FileHeader(imagetyp=kind, exptime_s=0.01, band="H", pixscale_arcsec=0.05)

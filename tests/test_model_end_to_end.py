@@ -590,7 +590,7 @@ def test_export_refuses_an_onnx_graph_that_differs_from_torch(
     real = ex.predict_onnx
 
     def off_by_one_percent(sess: object, windows: np.ndarray) -> np.ndarray:
-        return real(sess, windows) * 1.01  # type: ignore[arg-type]
+        return real(sess, windows) * 1.01
 
     monkeypatch.setattr(ex, "predict_onnx", off_by_one_percent)
     out = tmp_path / "wrong.onnx"

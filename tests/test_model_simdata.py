@@ -127,8 +127,9 @@ def test_valid_ramp_of_generates_overrides_is_accepted_for_the_model_of_that_dat
     # an untrained network's response need not increase: the test is of the camera check
     monkeypatch.setattr(vr, "predict", lambda _m, w: np.arange(len(w), dtype=float)[:, None])
     model = FocusResNet(ResNetConfig(width=4))
-    camera = {"band": ds.band, "pixscale_arcsec": ds.pixscale_arcsec}
-    got = vr.ramp_valid_range(model, ramp, window_px=32, **camera)
+    got = vr.ramp_valid_range(
+        model, ramp, window_px=32, band=ds.band, pixscale_arcsec=ds.pixscale_arcsec
+    )
     assert got.interval_nm == (-1500.0, 1500.0) and got.at_ramp_end == (True, True)
     # the S4 camera's model (46.7 mas) is still refused this ramp
     with pytest.raises(DataError, match="use a ramp of its camera"):

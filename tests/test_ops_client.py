@@ -197,7 +197,7 @@ def test_cli_bad_input_is_one_line_exit_2(
 
 def test_cli_no_daemon_is_one_line_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     # a port with nothing behind it: bind, note the port, release it
-    s = zmq.Context.instance().socket(zmq.REP)
+    s: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.REP)
     port = s.bind_to_random_port("tcp://127.0.0.1")
     s.close(linger=0)
     assert cli("status", "--endpoint", f"tcp://127.0.0.1:{port}", "--timeout-s", "0.2") == 2

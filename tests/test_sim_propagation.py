@@ -75,7 +75,7 @@ def _grey_disk(n_px: int = 160, supersample: int = 16) -> Pupil:
     return Pupil(amplitude=amp.astype(np.float32), pixel_m=pix, diameter_m=D_M)
 
 
-def _airy(u: np.ndarray) -> np.ndarray:  # type: ignore[type-arg]
+def _airy(u: np.ndarray) -> np.ndarray:
     """(2 J1(pi u) / (pi u))^2, u in lambda/D."""
     from scipy.special import j1
 

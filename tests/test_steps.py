@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -11,7 +12,9 @@ import pytest
 from service.steps import STEP_DECIMALS, focus_steps, step_parts
 
 
-def _groups(focus: list[float | None], files: list[int], shape: tuple[int, int] = (8, 8)) -> list:
+def _groups(
+    focus: Sequence[float | None], files: list[int], shape: tuple[int, int] = (8, 8)
+) -> list:
     return [g.tolist() for g in focus_steps(focus, files, [shape] * len(focus))]
 
 
