@@ -47,6 +47,7 @@ from service.bench_load import (
     publish_paced,
 )
 from service.bench_stats import summarise
+from service.endpoints import bind
 from service.loopback import free_endpoints
 from service.outgoing import OutgoingFrame
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT, TOPIC_ESTIMATE
@@ -283,7 +284,7 @@ def run_bench(
         sub.setsockopt(zmq.RCVHWM, 200_000)
         sub.setsockopt(zmq.SUBSCRIBE, TOPIC_ESTIMATE)
         try:
-            pub.bind(cfg.frames_endpoint)
+            bind(pub, cfg.frames_endpoint)
         except zmq.ZMQError as exc:
             raise BenchError(
                 f"--frames-endpoint {cfg.frames_endpoint}: cannot bind ({exc})"

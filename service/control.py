@@ -13,6 +13,7 @@ from typing import Any, Protocol
 
 import zmq
 
+from service.endpoints import bind
 from service.protocol import (
     MAX_CONTROL_REQUEST_BYTES,
     Command,
@@ -91,7 +92,7 @@ class ControlServer:
         self.socket.setsockopt(zmq.LINGER, 0)
         # read no request of any size in the main thread: a request is a small map
         self.socket.setsockopt(zmq.MAXMSGSIZE, MAX_CONTROL_REQUEST_BYTES)
-        self.socket.bind(endpoint)
+        bind(self.socket, endpoint)
 
     def serve_pending(
         self, target: ControlTarget, max_requests: int = 16

@@ -10,6 +10,7 @@ import contextlib
 
 import zmq
 
+from service.endpoints import bind
 from service.protocol import EstimateMsg, OffsetMsg, encode_estimate, encode_offset
 
 
@@ -30,7 +31,7 @@ class Publisher:
         self.socket: zmq.Socket = context.socket(zmq.PUB)
         self.socket.setsockopt(zmq.SNDHWM, sndhwm)
         self.socket.setsockopt(zmq.LINGER, 200)  # let the final offset leave at shutdown
-        self.socket.bind(endpoint)
+        bind(self.socket, endpoint)
 
     def estimate(self, msg: EstimateMsg) -> None:
         """Publish one ``focus.estimate``."""

@@ -36,6 +36,7 @@ import numpy.typing as npt
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.endpoints import bind as bind_endpoint
 from service.outgoing import OutgoingFrame
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
@@ -152,7 +153,7 @@ class EndpointError(zmq.ZMQError):
 def _attach(sock: zmq.Socket[Any], field: str, endpoint: str, *, bind: bool) -> None:
     try:
         if bind:
-            sock.bind(endpoint)
+            bind_endpoint(sock, endpoint)
         else:
             sock.connect(endpoint)
     except zmq.ZMQError as exc:

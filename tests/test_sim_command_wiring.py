@@ -170,23 +170,31 @@ def test_replay_loop_flag_reaches_the_replay_config(
     assert looped.endpoint == once.endpoint == endpoint
 
 
+@pytest.mark.parametrize("scheme", ["tcp", "ipc"])
 def test_replay_onto_a_bound_endpoint_is_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], scheme: str
 ) -> None:
     """An endpoint in use is the user's error: one ``--endpoint`` line, exit 2, no traceback.
 
-    TCP, since libzmq rebinds an ipc path silently (it unlinks the old socket file).
+    On ipc libzmq would rebind silently (it unlinks the old socket file) and
+    take the socket over from the process that holds it: ``service.endpoints``
+    refuses that as a TCP port in use is refused.
     """
     _write_frames(tmp_path)
     ctx = zmq.Context()
     taken = ctx.socket(zmq.PUB)
     try:
-        port = taken.bind_to_random_port("tcp://127.0.0.1")
-        endpoint = f"tcp://127.0.0.1:{port}"
+        if scheme == "tcp":
+            port = taken.bind_to_random_port("tcp://127.0.0.1")
+            endpoint = f"tcp://127.0.0.1:{port}"
+        else:
+            endpoint = f"ipc://{tmp_path / 'frames.sock'}"
+            taken.bind(endpoint)
         argv = ["replay", str(tmp_path), "--endpoint", endpoint, "--startup-delay-s", "0"]
         assert main(argv) == 2
         line = one_line_error(capsys)
         assert line.startswith("sim-bench: error: --endpoint:") and endpoint in line
+        assert "Address already in use" in line
     finally:
         taken.close(0)
         ctx.term()

@@ -42,6 +42,7 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from service.clitools import UserError, stop_on_signals, validation_message
+    from service.endpoints import bind
     from service.fitsfiles import FitsLayoutError, unfinished_manifest
     from service.outgoing import directory_frames
     from sim_bench.replay import ReplayConfig, replay
@@ -79,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
     sock.setsockopt(zmq.LINGER, 1000)
     sock.setsockopt(zmq.SNDHWM, 100_000)
     try:
-        sock.bind(config.endpoint)
+        bind(sock, config.endpoint)
     except zmq.ZMQError as exc:
         sock.close(0)
         ctx.term()
