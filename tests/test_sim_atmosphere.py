@@ -74,6 +74,30 @@ def test_config_validation() -> None:
         AtmosphereConfig(r0=0.2)  # type: ignore[call-arg]
 
 
+def test_the_layers_add_up_to_the_configured_r0(monkeypatch: pytest.MonkeyPatch) -> None:
+    """conventions.md's fractions sum to 0.97: the layers use them normalised.
+
+    Turbulence adds as r0^(-5/3), so the layers' r0 must combine to the
+    configured 0.165 m; the raw fractions would give an r0 1.8 % too large
+    (mutation audit weak_tests_sim2.md, AT2).
+    """
+    import sim_bench.atmosphere as atm
+
+    seen_r0_m: list[float] = []
+    real = atm.fft_phase_screen
+
+    def recording(rng: np.random.Generator, **kw: float) -> npt.NDArray[np.float64]:
+        seen_r0_m.append(float(kw["r0_m"]))
+        return real(rng, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(atm, "fft_phase_screen", recording)
+    cfg = AtmosphereConfig()
+    LayeredAtmosphere(cfg, pupil_px=16, pixel_m=0.7, rng=np.random.default_rng(0))
+    assert len(seen_r0_m) == sum(1 for f in cfg.fractions if f > 0)
+    combined_r0_m = sum(r0 ** (-5.0 / 3.0) for r0 in seen_r0_m) ** (-3.0 / 5.0)
+    assert combined_r0_m == pytest.approx(cfg.r0_m, rel=1e-9)
+
+
 def test_psd_and_covariance_agree_with_kolmogorov_limit() -> None:
     # The PSD integrates to the covariance at 0 (the two constants are independent code).
     total = scipy.integrate.quad(

@@ -44,6 +44,7 @@ BAD_GENERATE = [
 BAD_RAMP = [
     (["--preset", "T9"], "--preset"),
     (["--preset", "T1", "--step-nm", "-5"], "--step-nm"),
+    (["--preset", "T1", "--step-nm", "0"], "--step-nm"),  # not a ZeroDivisionError
     (["--preset", "T1", "--magnitude", "-2"], "--magnitude"),
     (["--preset", "T1", "--step-nm", "1e-9"], "--step-nm"),
     (["--preset", "T1", "--step-nm", "0.06"], "--step-nm"),
