@@ -1,6 +1,7 @@
 """The live bench's control socket counts, and its out-of-range sodium warning.
 
-Added for the mutation audit weak_tests_sim.md, finding 5 (L7 and L8 in ``sim_bench/live.py``)
+Added for the 2026-12-15 mutation audit of sim_bench (round 1), finding 5 (L7 and L8
+in ``sim_bench/live.py``)
 and the low finding L12. Two ``background`` requests must add up (5 then 4 is 9 background
 frames, not 4); ``status`` must count ignored offsets as messages, not as kinds of problem;
 and a sodium layer outside the training range is reported once, not in every frame.

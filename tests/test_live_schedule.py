@@ -1,6 +1,7 @@
 """The live bench and the replay when the simulator falls behind its schedule.
 
-Added for the mutation audit weak_tests_sim.md, finding 4 (L11 in ``sim_bench/live.py``,
+Added for the 2026-12-15 mutation audit of sim_bench (round 1), finding 4 (L11 in
+``sim_bench/live.py``,
 R2 and R3 in ``sim_bench/replay.py``). A fake clock whose monotonic time advances by three
 frame periods for each slow frame stands in for a simulator that cannot keep up for a while
 (a hiccup). Once behind by more than a frame, both publishers must restart their schedule

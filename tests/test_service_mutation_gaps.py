@@ -1,4 +1,4 @@
-"""Tests for gaps found by the second mutation audit of service/ (/work/audit/weak_tests_svc2.md).
+"""Tests for gaps found by the second mutation audit of service/ (2026-12-15).
 
 That audit mutated the code changed after the first audit (fuzz-audit and
 operator fixes, 2026-12-15 from 18:40 UTC). Each test here failed with one

@@ -79,7 +79,7 @@ def test_the_layers_add_up_to_the_configured_r0(monkeypatch: pytest.MonkeyPatch)
 
     Turbulence adds as r0^(-5/3), so the layers' r0 must combine to the
     configured 0.165 m; the raw fractions would give an r0 1.8 % too large
-    (mutation audit weak_tests_sim2.md, AT2).
+    (2026-12-15 mutation audit of sim_bench (round 2), AT2).
     """
     import sim_bench.atmosphere as atm
 

@@ -1,6 +1,6 @@
 """The figures ``sim-bench bench`` prints, computed from known timings.
 
-Gaps found by the mutation audit weak_tests_sim2.md, finding 4 (B1-B5): the cost of
+Gaps found by the 2026-12-15 mutation audit of sim_bench (round 2), finding 4 (B1-B5): the cost of
 a loop step relative to the 160 px default, closed-loop steps per second (not
 seconds per step), the all-cores rate (``workers`` batches per wall time), the
 parallel speedup (all cores over one core) and the per-step time of an exposure

@@ -1,6 +1,6 @@
 """Waiting on children and stopping one that ignores SIGTERM (sim_bench.children).
 
-Gaps found by the mutation audit weak_tests_sim2.md: finding 10 (CH1, CH2,
+Gaps found by the 2026-12-15 mutation audit of sim_bench (round 2): finding 10 (CH1, CH2,
 ``wait_for`` gives up at once on a child that exited, and retries a probe whose
 connection is refused while the daemon starts) and finding 11 (CH5, ``Child.stop``
 falls back to SIGKILL for a child that ignores SIGTERM). The stop order of

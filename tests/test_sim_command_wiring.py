@@ -1,4 +1,6 @@
-"""Flags of the sim-bench commands that reach their code (mutation audit weak_tests_sim2.md).
+"""Flags of the sim-bench commands that reach their code.
+
+From the 2026-12-15 mutation audit of sim_bench (round 2):
 
 - B6: ``bench``'s config override keeps ``discard_steps`` in ``steps_per_batch``.
 - CB3: ``bound --residual-unknown`` reaches the observer (the report's ``kind``).

@@ -1,6 +1,6 @@
 """A demo rerun starts clean, and the bound report keeps the data set's exposure order.
 
-Gaps found by the mutation audit weak_tests_sim.md: finding 12 (DM2, a fresh demo
+Gaps found by the 2026-12-15 mutation audit of sim_bench (round 1): finding 12 (DM2, a fresh demo
 run directory must drop the previous run's daemon state and truth log) and finding
 13 (B1, ``observe_plan`` must put the exposures in batch order whatever order the
 batches complete in).

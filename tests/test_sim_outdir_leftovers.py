@@ -1,6 +1,7 @@
 """Output directories holding frame files of unknown provenance (no manifest) are refused.
 
-Tests added after the mutation audit weak_tests_sim.md (finding 9, id O5): a directory with
+Tests added after the 2026-12-15 mutation audit of sim_bench (round 1; finding 9, id O5):
+a directory with
 ``batch_*.fits`` but no ``dataset.json``, or ramp step files but no ``ramp.json``, must not be
 resumed. Its files would count as complete and be mixed into the new run; only ``--overwrite``
 may replace them.

@@ -1,6 +1,6 @@
 """Process control of long sim-bench runs: pool shutdown, SIGTERM handler, child stop order.
 
-Gaps found by the mutation audit weak_tests_sim.md: finding 10 (E3, an interrupted
+Gaps found by the 2026-12-15 mutation audit of sim_bench (round 1): finding 10 (E3, an interrupted
 ``Executor`` must terminate its running task, not wait for it), finding 11 (I1, I3,
 ``sigterm_as_interrupt`` puts back a custom handler and is a no-op off the main
 thread) and the low finding C1 (``Children`` stops the last-started child first).

@@ -1,6 +1,7 @@
 """On-bench focus ramps: the light each step sees, its step count and its file names.
 
-Tests added after the mutation audit weak_tests_sim.md (findings 1, 2 and 3; ids RA1, RA3,
+Tests added after the 2026-12-15 mutation audit of sim_bench (round 1; findings 1, 2 and 3;
+ids RA1, RA3,
 RA4, RA5 and RW1): the bench's focus offset reaches the light but not the label, each step draws
 its own diversity and records it, the weak residual has the RMS it is configured with, the last
 step of a ramp is not lost to float rounding, and step files sort in ramp order past 1000 steps.

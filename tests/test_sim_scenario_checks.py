@@ -1,4 +1,6 @@
-"""Scenario checks the mutation audit weak_tests_sim2.md found untested (A8, SC4, P1).
+"""Scenario checks the 2026-12-15 mutation audit of sim_bench (round 2) found untested.
+
+Findings A8, SC4 and P1:
 
 - A8: ``--sodium-range-km`` refuses a HI above 110 km in ``generate`` and ``bound``.
 - SC4: the window side is odd for any ``--sampling``, so the star sits on the central pixel.

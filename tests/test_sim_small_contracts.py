@@ -1,6 +1,6 @@
 """Small contracts of sim_bench: the sodium training range, ExposureStream's seed, replay progress.
 
-Low findings of the mutation audit weak_tests_sim.md: D9 (``in_sodium_range`` has an
+Low findings of the 2026-12-15 mutation audit of sim_bench (round 1): D9 (``in_sodium_range`` has an
 upper altitude limit), S1 (``ExposureStream`` refuses both ``rng`` and ``seed``) and
 R5 (replay's ``progress`` callback gets the number of frames sent, 1..n).
 """

@@ -1,6 +1,7 @@
 """Truth-log reading, the exposure stream's discard steps and the random-walk drift.
 
-Added for the mutation audit weak_tests_sim.md, findings 6 (L14: ``read_truth_log`` skips a
+Added for the 2026-12-15 mutation audit of sim_bench (round 1), findings 6 (L14:
+``read_truth_log`` skips a
 partial last line), 7 (S3: ``ExposureStream`` runs its ``discard_steps`` at construction)
 and 8 (D2 and D4: the random-walk drift reflects at its altitude bounds and is interpolated
 between its steps).
