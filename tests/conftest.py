@@ -8,9 +8,10 @@ its output: ``focus_nm = scale_nm_per_adu * sum(window) + bias_nm``.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -109,3 +110,25 @@ def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> TinyModel:
 def port_factory() -> Callable[[], str]:
     """Call it for a fresh ``tcp://127.0.0.1:PORT`` endpoint."""
     return free_endpoint
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    """The one line a command wrote to stderr (asserting it wrote exactly one)."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+@pytest.fixture()
+def in_process(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """sim-bench commands run their tasks in this process: no worker start-up, same results."""
+    import sim_bench.execution as execution_mod
+
+    real = execution_mod.execution_config
+
+    def config(**kw: Any) -> execution_mod.ExecutionConfig:
+        real(**kw)  # keep the --workers check
+        return execution_mod.ExecutionConfig(workers=1, in_process=True)
+
+    monkeypatch.setattr(execution_mod, "execution_config", config)
+    yield

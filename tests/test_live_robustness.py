@@ -22,6 +22,7 @@ from typing import Any, cast
 import numpy as np
 import pytest
 import zmq
+from conftest import one_line_error
 from pydantic import ValidationError
 from test_e2e_support import OracleStream, loopback
 from test_live_bench import _offset
@@ -386,12 +387,6 @@ def test_a_profile_with_only_a_header_is_refused(tmp_path: Path) -> None:
 # ------------------------------------------------------------------- sim-bench serve flags
 
 
-def _one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    return err[0]
-
-
 def test_serve_refuses_a_profile_with_a_nan_altitude_before_starting(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -399,7 +394,7 @@ def test_serve_refuses_a_profile_with_a_nan_altitude_before_starting(
     profile.write_text("time_s,altitude_km\n0,90\n60,nan\n")
     argv = ["serve", "--drift", "profile", "--profile", str(profile)]
     assert sim_bench_main([*argv, "--frames-endpoint", loopback()]) == 2
-    line = _one_line_error(capsys)
+    line = one_line_error(capsys)
     assert line.startswith("sim-bench: error: --profile")
     assert str(profile) in line and "row 2" in line and "nan" in line
 
@@ -424,7 +419,7 @@ def test_serve_refuses_a_bad_seed_or_truth_log_at_once(
     # refused before the simulator is built: building it fails the test
     monkeypatch.setattr("sim_bench.stream.ExposureStream", _long_work)
     assert sim_bench_main(["serve", "--frames-endpoint", loopback(), *argv]) == 2
-    assert flag.replace("{tmp}", str(tmp_path)) in _one_line_error(capsys)
+    assert flag.replace("{tmp}", str(tmp_path)) in one_line_error(capsys)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -444,7 +439,7 @@ def test_serve_refuses_a_truth_log_it_cannot_write(
     except PermissionError:
         pass
     assert sim_bench_main(["serve", "--truth-log", str(old)]) == 2
-    assert f"--truth-log {old}: cannot write" in _one_line_error(capsys)
+    assert f"--truth-log {old}: cannot write" in one_line_error(capsys)
     assert old.read_text() == "old,content\n"
 
 
@@ -483,7 +478,7 @@ def test_a_failed_start_names_the_endpoint_flag_and_keeps_the_old_truth_log(
     finally:
         squatter.close(0)
         ctx.term()
-    line = _one_line_error(capsys)
+    line = one_line_error(capsys)
     assert line.startswith(f"sim-bench: error: {flag} {bad}: cannot "), line
     assert old.read_bytes() == before
 
@@ -509,7 +504,7 @@ def test_focusloop_bench_refuses_a_negative_seed(capsys: pytest.CaptureFixture[s
     from service.cli import main as focusloop_main
 
     assert focusloop_main(["bench", "--seed", "-1"]) == 2
-    assert "focusloop: error: --seed: must be >= 0, got -1" in _one_line_error(capsys)
+    assert "focusloop: error: --seed: must be >= 0, got -1" in one_line_error(capsys)
 
 
 # ------------------------------------------------------------------- ramp size
@@ -524,7 +519,7 @@ def test_a_tiny_ramp_step_is_refused_at_once(
     monkeypatch.setattr("sim_bench.ramp_writer.generate_ramp", _long_work)
     monkeypatch.setattr("sim_bench.ramp.ramp_focus_values_nm", _long_work)
     assert sim_bench_main(["ramp", "--preset", "T1", "--step-nm", "1e-9", "--out", str(out)]) == 2
-    line = _one_line_error(capsys)
+    line = one_line_error(capsys)
     assert "--step-nm 1e-09" in line and f"at most {MAX_RAMP_STEPS}" in line
     assert "600000000001 steps" in line
     assert not out.exists()

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import one_line_error
 
 from service.fitsfiles import read_frame_file, split_directory
 from sim_bench.arguments import resolve_scenario, sampling_factor
@@ -52,12 +53,6 @@ BAD_RAMP = [
     (["--preset", "T1", "--step-nm", "inf"], "--step-nm"),
     (["--preset", "T1", "--magnitude", "nan"], "--magnitude"),
 ]
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    return err[0]
 
 
 @pytest.mark.parametrize(("argv", "flag"), BAD_GENERATE)

@@ -13,41 +13,20 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import zmq
+from conftest import one_line_error
 
 import service.clitools as clitools_mod
-import sim_bench.execution as execution_mod
 import sim_bench.replay as replay_mod
 from service.fitsfiles import FileHeader, write_frame_file
 from sim_bench.cli import main
 from sim_bench.commands.bench import override
 from sim_bench.scenarios import scenario
-
-
-@pytest.fixture()
-def in_process(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """Commands run their tasks in this process: no worker start-up (fast, same results)."""
-    real = execution_mod.execution_config
-
-    def config(**kw: Any) -> execution_mod.ExecutionConfig:
-        real(**kw)  # keep the --workers check
-        return execution_mod.ExecutionConfig(workers=1, in_process=True)
-
-    monkeypatch.setattr(execution_mod, "execution_config", config)
-    yield
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    return err[0]
-
 
 # --- B6: bench's override ---------------------------------------------------------------------
 

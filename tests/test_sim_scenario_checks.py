@@ -9,39 +9,17 @@ Findings A8, SC4 and P1:
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
+from conftest import one_line_error
 
-import sim_bench.execution as execution_mod
 from sim_bench.arguments import resolve_ramp, resolve_scenario
 from sim_bench.cli import main
 from sim_bench.exposure import simulate_batch
 from sim_bench.planning import DatasetError, derive_seed
 from sim_bench.ramp_writer import ramp_plan
-
-
-@pytest.fixture()
-def in_process(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """Commands run their tasks in this process: no worker start-up (fast, same results)."""
-    real = execution_mod.execution_config
-
-    def config(**kw: Any) -> execution_mod.ExecutionConfig:
-        real(**kw)  # keep the --workers check
-        return execution_mod.ExecutionConfig(workers=1, in_process=True)
-
-    monkeypatch.setattr(execution_mod, "execution_config", config)
-    yield
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1, err
-    return err[0]
-
 
 # --- A8: the sodium layer lies between 70 and 110 km -------------------------------------------
 
