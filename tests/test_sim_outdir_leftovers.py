@@ -9,70 +9,26 @@ may replace them.
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import pytest
-from pydantic import BaseModel, ConfigDict
+from test_sim_dataset import (
+    IN_PROCESS,
+    FakeRamp,
+    FakeScenario,
+    fake_background,
+    fake_batch,
+    fake_step,
+)
 
 from service.fitsfiles import FileHeader, read_frame_file, write_frame_file
 from sim_bench.dataset import DATASET_MANIFEST, DatasetPlan, generate_dataset
-from sim_bench.execution import ExecutionConfig
 from sim_bench.planning import DatasetError
 from sim_bench.ramp_writer import RAMP_BACKGROUND, RAMP_MANIFEST, RampPlan, generate_ramp
 
-IN_PROCESS = ExecutionConfig(workers=1, in_process=True)
 HEADER = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band="K", pixscale_arcsec=0.05)
-
-
-class FakeScenario(BaseModel):
-    """Stands in for ScenarioConfig: the writer only dumps and forwards it."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    name: str = "FAKE"
-    exposures_per_batch: int = 4
-
-
-@dataclasses.dataclass(frozen=True)
-class FakeBatch:
-    frames: npt.NDArray[Any]
-    backgrounds: npt.NDArray[Any]
-    table: Mapping[str, npt.NDArray[Any]]
-    header: FileHeader
-
-
-def fake_batch(config: FakeScenario, *, batch_index: int, seed: int) -> FakeBatch:
-    """Deterministic in ``seed``, like simulate_batch."""
-    rng = np.random.default_rng(seed)
-    n = config.exposures_per_batch
-    table = {
-        "FOCUSNM": rng.uniform(-1000, 1000, n),
-        "ASTIGNM": np.full(n, 200.0),
-        "BATCH": np.full(n, batch_index),
-    }
-    frames = rng.poisson(100.0, size=(n, 6, 6)).astype(np.uint16)
-    backgrounds = rng.poisson(5.0, size=(2, 6, 6)).astype(np.uint16)
-    return FakeBatch(frames, backgrounds, table, HEADER)
-
-
-class FakeRamp(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    name: str = "FAKE-RAMP"
-
-
-def fake_step(config: FakeRamp, *, step_index: int, seed: int) -> tuple[npt.NDArray[Any], float]:
-    rng = np.random.default_rng(seed)
-    return rng.poisson(50.0, size=(2, 6, 6)).astype(np.uint16), -10.0 + 10.0 * step_index
-
-
-def fake_background(config: FakeRamp, *, seed: int) -> npt.NDArray[Any]:
-    return np.random.default_rng(seed).poisson(5.0, size=(2, 6, 6)).astype(np.uint16)
 
 
 def dataset_plan(seed: int = 7) -> DatasetPlan:
