@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from service.sodium import (
     SODIUM_MAX_M,
@@ -79,13 +79,17 @@ class DriftConfig(BaseModel):
         description="Random walk: time constant pulling back to start_km (None: free walk)",
     )
     step_s: float = Field(default=1.0, gt=0.0, description="Random-walk time step, s")
-    profile: Path | None = Field(default=None, description="CSV profile for kind 'profile'")
+    profile: Path | None = Field(
+        default=None, validate_default=True, description="CSV profile for kind 'profile'"
+    )
 
-    @model_validator(mode="after")
-    def _check(self) -> DriftConfig:
-        if self.kind is DriftKind.PROFILE and self.profile is None:
+    # a field's check, not the model's: the error names ``profile``, the value missing
+    @field_validator("profile")
+    @classmethod
+    def _profile_for_its_kind(cls, value: Path | None, info: ValidationInfo) -> Path | None:
+        if value is None and info.data.get("kind") is DriftKind.PROFILE:
             raise ValueError("drift kind 'profile' needs a profile CSV file")
-        return self
+        return value
 
 
 class Drift(Protocol):

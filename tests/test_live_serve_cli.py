@@ -29,7 +29,7 @@ def _sim_bench(*args: str) -> subprocess.CompletedProcess[str]:
     [
         (["serve", "--rate", "0"], "--rate"),
         (["serve", "--time-compression", "-2"], "--time-compression"),
-        (["serve", "--drift", "profile"], "--profile: --drift profile needs a CSV"),
+        (["serve", "--drift", "profile"], "--profile: drift kind 'profile' needs a profile CSV"),
         (["serve", "--drift", "profile", "--profile", "/nonexistent.csv"], "--profile"),
         (["serve", "--truth-log", "/nonexistent/dir/t.csv", "--duration-s", "1"], "--truth-log"),
         (["serve", "--scenario", "S9"], "--scenario"),

@@ -187,9 +187,6 @@ def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
             profile=None if args.profile is None else Path(args.profile),
         )
     except ValidationError as exc:
-        if args.drift == "profile" and args.profile is None:
-            # the flag missing, not the kind given: DriftConfig cannot know its name
-            raise UserError("--profile: --drift profile needs a CSV profile file") from None
         raise UserError(validation_message(exc, flags, default="--drift")) from None
     return config, drift_config
 
