@@ -527,12 +527,23 @@ def test_a_command_replies_with_the_state_the_loop_takes(tiny_model: TinyModel) 
         )
         session = ort.InferenceSession(str(tiny_model.path), providers=["CPUExecutionProvider"])
         d = inproc_daemon(cfg, session, tiny_model.meta, ctx, tiny_model.path, mono=lambda: now[0])
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect("inproc://o-stale")
+        time.sleep(0.05)  # the subscription reaches the publisher
         assert d.set_state(LoopState.CLOSED)["state"] == "closed"  # frames are not late yet
         now[0] += cfg.loop.stale_after_s + 1.0
         # no frame for longer than stale_after_s: the loop holds again at once,
         # and the reply says so rather than the state asked for
         reply = d.set_state(LoopState.CLOSED)
         assert reply["state"] == "hold" and reply["hold_cause"] == "stale"
+        # the AO side follows the offsets stream, not the replies: the hold is published
+        msgs = []
+        while sub.poll(200):
+            msgs.append(P.decode_published(sub.recv_multipart()))
+        offsets = [m for m in msgs if isinstance(m, P.OffsetMsg)]
+        assert len(offsets) == 1
+        assert offsets[0].state == "hold" and "stale" in offsets[0].guards
         assert d.reset()["hold_cause"] == "stale"
         line = format_ack(ControlRequest(cmd=Command.CLOSE), {"ok": True, **reply})
         assert line == "ok: close  offset_nm=+0.0  state=hold (automatic: stale)"

@@ -89,10 +89,10 @@ def test_a_cube_of_no_frames_is_refused(tmp_path: Path) -> None:
     assert _error(tmp_path / "z.fits") == "z.fits: frames of 0 x 7 px hold no pixels"
 
 
-def _claiming(tmp_path: Path, name: str, nx: int, ny: int, nz: int) -> Path:
-    """A 2-block file whose int16 header claims ``nz`` frames of ``ny`` x ``nx`` px."""
+def _claiming(tmp_path: Path, name: str, nx: int, ny: int, nz: int, dtype: type = np.int16) -> Path:
+    """A 2-block file whose header (of ``dtype``) claims ``nz`` frames of ``ny`` x ``nx`` px."""
     good = F.write_frame_file(
-        tmp_path / "good.fits", np.ones((2, 6, 7), np.int16), _hdr(), overwrite=True
+        tmp_path / "good.fits", np.ones((2, 6, 7), dtype), _hdr(), overwrite=True
     )
     raw = good.read_bytes()[: 2 * 2880]
     raw = _set_card(raw, b"NAXIS1", b"NAXIS1  = %20d" % nx)
@@ -102,9 +102,13 @@ def _claiming(tmp_path: Path, name: str, nx: int, ny: int, nz: int) -> Path:
     return tmp_path / name
 
 
-def test_a_header_claiming_more_than_the_file_is_refused_before_reading(tmp_path: Path) -> None:
-    # 64 MiB claimed by a 5760-byte file: refused from the file size, nothing allocated
-    path = _claiming(tmp_path, "short.fits", 4096, 4096, 2)
+# float32 too: its BITPIX is negative (-32), and must count by its size all the same
+@pytest.mark.parametrize("dtype", [np.int16, np.float32])
+def test_a_header_claiming_more_than_the_file_is_refused_before_reading(
+    tmp_path: Path, dtype: type
+) -> None:
+    # 64 MiB (int16) claimed by a 5760-byte file: refused from the file size, nothing allocated
+    path = _claiming(tmp_path, "short.fits", 4096, 4096, 2, dtype)
     tracemalloc.start()
     try:
         assert _error(path) == "short.fits: truncated (shorter than its header says)"
@@ -113,7 +117,7 @@ def test_a_header_claiming_more_than_the_file_is_refused_before_reading(tmp_path
         tracemalloc.stop()
     assert peak < 8 << 20, f"{peak / 2**20:.0f} MiB allocated"
     # 80 TB claimed (fuzz case huge_naxis_truncated): the same line, no MemoryError
-    path = _claiming(tmp_path, "huge.fits", 200_000, 200_000, 1000)
+    path = _claiming(tmp_path, "huge.fits", 200_000, 200_000, 1000, dtype)
     assert _error(path) == "huge.fits: truncated (shorter than its header says)"
     # the same in a .fits.gz: its size is that of the stream
     gz = tmp_path / "huge.fits.gz"

@@ -21,6 +21,7 @@ import pytest
 import zmq
 from test_e2e_support import OracleStream
 from test_live_bench import _offset
+from test_live_robustness import _Inbox
 
 from service.protocol import (
     Command,
@@ -37,22 +38,6 @@ from sim_bench.live import BenchSockets, LiveBench, LiveConfig
 IN_RANGE_M = 89_500.0
 OUT_OF_RANGE_M = 95_000.0  # inside the 80-100 km layer, outside the 88-92 km training range
 UNDECODABLE = [b"focus.offset", b"\x81\xa1v\x01"]  # a map without the required keys
-
-
-class _Inbox:
-    """The offsets SUB socket: messages queued by the test."""
-
-    def __init__(self, messages: Sequence[list[bytes]]) -> None:
-        self.queue: deque[list[bytes]] = deque(messages)
-
-    def poll(self, timeout: int = 0) -> int:
-        return zmq.POLLIN if self.queue else 0
-
-    def recv_multipart(self) -> list[bytes]:
-        return self.queue.popleft()
-
-    def close(self, linger: int | None = None) -> None:
-        pass
 
 
 class _Rep:

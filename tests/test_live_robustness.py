@@ -66,8 +66,8 @@ GOOD_NM = 250.0
 class _Inbox:
     """The offsets SUB socket: messages queued by the test, read by the bench."""
 
-    def __init__(self) -> None:
-        self.queue: deque[list[bytes]] = deque()
+    def __init__(self, messages: Sequence[list[bytes]] = ()) -> None:
+        self.queue: deque[list[bytes]] = deque(messages)
 
     def poll(self, timeout: int = 0) -> int:
         return zmq.POLLIN if self.queue else 0

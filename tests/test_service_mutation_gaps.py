@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
-import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -21,17 +19,14 @@ import zmq
 from conftest import TinyModel
 from pydantic import ValidationError
 from test_daemon_support import Endpoints, inproc_daemon, star_frame, write_config
-from test_fits_hostile import _error, _hdr, _set_card
 from test_intake import msg
 
 import service.endpoints as endpoints
-import service.fitsfiles as F
 from service import protocol as P
 from service.background import judged_master, master_problem
 from service.config import ConfigError, DaemonConfig, config_warnings, load_config
 from service.frames import MAX_PIXEL_ADU
 from service.loop import MAX_OFFSET_LIMIT_NM, LoopParams
-from service.protocol import LoopState
 from service.source import MAX_SEQ_GAP, SequenceTracker
 from service.startup import start
 
@@ -212,33 +207,6 @@ def test_a_master_whose_median_overflows_below_names_the_pixel() -> None:
     assert problem is not None and problem.startswith("a pixel of 3e+38 ADU is beyond")
 
 
-def test_a_float_file_claiming_more_than_it_holds_is_refused_before_reading(
-    tmp_path: Path,
-) -> None:
-    """A float32 file (BITPIX -32) whose header claims 128 MiB is refused without allocating it.
-
-    The existing check covers an int16 file only; a negative BITPIX must
-    count by its size too, or a short file makes the reader allocate what
-    its header claims (80 TB: a MemoryError or the OOM killer). Kills
-    ``abs(bitpix) // 8`` -> ``bitpix // 8`` in fitsfiles._data_bytes.
-    """
-    good = F.write_frame_file(
-        tmp_path / "good.fits", np.ones((2, 6, 7), np.float32), _hdr(), overwrite=True
-    )
-    raw = good.read_bytes()[: 2 * 2880]
-    for key, value in ((b"NAXIS1", 4096), (b"NAXIS2", 4096), (b"NAXIS3", 2)):
-        raw = _set_card(raw, key, key.ljust(8) + b"= %20d" % value)
-    path = tmp_path / "short.fits"
-    path.write_bytes(raw)
-    tracemalloc.start()
-    try:
-        assert _error(path) == "short.fits: truncated (shorter than its header says)"
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert peak < 8 << 20, f"{peak / 2**20:.0f} MiB allocated"
-
-
 def test_localhost_is_loopback_and_a_public_publish_endpoint_is_warned_of(
     tmp_path: Path,
 ) -> None:
@@ -258,47 +226,6 @@ def test_localhost_is_loopback_and_a_public_publish_endpoint_is_warned_of(
     said = config_warnings(load_config(loud), model_band="K")
     assert len(said) == 1
     assert said[0].startswith("endpoints.publish tcp://0.0.0.0:5556 is not loopback")
-
-
-def test_the_stale_hold_a_command_runs_into_is_published(
-    tiny_model: TinyModel, tmp_path: Path
-) -> None:
-    """A command that the stale guard overrides at once publishes that hold as an offset message.
-
-    The AO side follows the offsets stream, not the control replies: it must
-    see the loop go to hold (guard ``stale``) when the command is answered.
-    Kills dropping ``self._publish_update(upd)`` after set_state's tick.
-    """
-    now = [100.0]
-    ctx = zmq.Context()
-    try:
-        cfg = DaemonConfig.model_validate(
-            {
-                "endpoints": {
-                    "frames": "inproc://f-gapstale",
-                    "publish": "inproc://o-gapstale",
-                    "control": "inproc://c-gapstale",
-                },
-                "model": {"path": str(tiny_model.path)},
-                "state": {"path": str(tmp_path / "state.json")},
-            }
-        )
-        d = inproc_daemon(cfg, object(), tiny_model.meta, ctx, tiny_model.path, mono=lambda: now[0])
-        sub = ctx.socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.connect("inproc://o-gapstale")
-        time.sleep(0.05)  # the subscription reaches the publisher
-        assert d.set_state(LoopState.CLOSED)["state"] == "closed"
-        now[0] += cfg.loop.stale_after_s + 1.0
-        assert d.set_state(LoopState.CLOSED)["state"] == "hold"
-        msgs = []
-        while sub.poll(200):
-            msgs.append(P.decode_published(sub.recv_multipart()))
-        offsets = [m for m in msgs if isinstance(m, P.OffsetMsg)]
-        assert len(offsets) == 1
-        assert offsets[0].state == "hold" and "stale" in offsets[0].guards
-    finally:
-        ctx.destroy(linger=0)
 
 
 def test_an_unknown_command_is_echoed_in_40_characters_at_most() -> None:
