@@ -51,9 +51,13 @@ def test_energy_over_alias_period_is_what_the_grid_can_hold(pupil) -> None:  # t
     rng = np.random.default_rng(0)
     opd = rng.normal(0.0, 150e-9, size=(2, pupil.n_px, pupil.n_px))
     np.testing.assert_allclose(prop.psf(opd).sum(axis=(1, 2)), held, atol=1e-4)
-    # The exposure sum is the sum of the steps' PSFs; one map gives one PSF.
-    np.testing.assert_allclose(prop.psf_sum(opd), prop.psf(opd).sum(axis=0), atol=1e-9)
-    np.testing.assert_allclose(prop.psf(opd[1]), prop.psf(opd)[1], atol=1e-9)
+    # The exposure sum is the sum of the steps' PSFs; one map gives one PSF. The
+    # propagator works in float32 and BLAS blocks a batch of one differently from
+    # a batch of two (by CPU), so the two agree to float32 rounding, not exactly.
+    batch = prop.psf(opd)
+    atol = 1e-5 * float(batch.max())
+    np.testing.assert_allclose(prop.psf_sum(opd), batch.sum(axis=0), rtol=1e-5, atol=atol)
+    np.testing.assert_allclose(prop.psf(opd[1]), batch[1], rtol=1e-5, atol=atol)
 
 
 def test_window_fraction_of_small_window(pupil) -> None:  # type: ignore[no-untyped-def]
