@@ -15,7 +15,7 @@ from conftest import one_line_error
 
 from service.fitsfiles import read_frame_file, split_directory
 from sim_bench.arguments import resolve_scenario, sampling_factor
-from sim_bench.benchmark import BenchConfig, run_benchmark
+from sim_bench.benchmark import QUICK, BenchConfig, run_benchmark
 from sim_bench.cli import main
 from sim_bench.dataset import DatasetPlan, generate_dataset
 from sim_bench.execution import ExecutionConfig
@@ -98,6 +98,17 @@ def test_unusable_out(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
 def test_bench_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--steps", "1"]) == 2
     assert "--steps" in one_line_error(capsys)
+
+
+def test_bench_help_gives_the_configs_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    # --help writes the defaults out rather than import the simulator to read them
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for flag in ("steps", "repeats"):
+        default = BenchConfig.model_fields[flag].default
+        option_help = text.split(f"--{flag} {flag.upper()} ")[-1][:80]
+        assert f"(default {default}; --quick: {QUICK[flag]})" in option_help
 
 
 def test_exit_code_in_a_real_process(tmp_path: Path) -> None:

@@ -18,8 +18,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "px. Medians of --repeats runs. Progress goes to stderr, JSON to stdout."
         ),
     )
-    p.add_argument("--steps", type=int, default=None, help="kept loop steps of a timed batch")
-    p.add_argument("--repeats", type=int, default=None, help="runs per figure (median)")
+    # the defaults are BenchConfig's and QUICK's, written out so that --help does not
+    # import the simulator (a test checks they agree)
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="kept loop steps of a timed batch (default 1000; --quick: 20)",
+    )
+    p.add_argument(
+        "--repeats", type=int, default=None, help="runs per figure, median (default 3; --quick: 1)"
+    )
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--quick", action="store_true", help="short batches, one run: seconds")
     p.set_defaults(func=_run)
