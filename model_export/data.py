@@ -102,7 +102,7 @@ def _check_frames_hold_window(objs: Sequence[FrameFile], span_px: int) -> None:
         ny, nx = int(f.data.shape[1]), int(f.data.shape[2])
         if min(ny, nx) < span_px:
             raise DataError(
-                f"{f.path.name}: frames of {ny} x {nx} px are smaller than the model's "
+                f"{f.path}: frames of {ny} x {nx} px are smaller than the model's "
                 f"{span_px} px window, so the daemon would reject them (shape): a model "
                 f"window of {min(ny, nx)} px or less (train --window), or larger frames"
             )
@@ -194,7 +194,7 @@ def _column(f: FrameFile, name: str, default: float) -> npt.NDArray[np.float64]:
     if col is None:
         return np.full(f.n_frames, default, dtype=np.float64)
     if col.ndim != 1 or col.dtype.kind not in "iuf":
-        raise DataError(f"{f.path.name}: FRAMES column {name} is not one number per frame")
+        raise DataError(f"{f.path}: FRAMES column {name} is not one number per frame")
     return np.asarray(col, dtype=np.float64)
 
 
@@ -203,9 +203,7 @@ def _integer_column(f: FrameFile, name: str, default: int) -> npt.NDArray[np.int
     col = _column(f, name, default)
     bad = np.flatnonzero(~(np.isfinite(col) & (col == np.round(col)) & (np.abs(col) < 2.0**63)))
     if bad.size:
-        raise DataError(
-            f"{f.path.name}: frame {int(bad[0])} has {name} {col[bad[0]]}, not an integer"
-        )
+        raise DataError(f"{f.path}: frame {int(bad[0])} has {name} {col[bad[0]]}, not an integer")
     return col.astype(np.int64)
 
 
@@ -217,7 +215,7 @@ def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
     no ``FOCUSNM`` at all) is an error too.
     """
     if "FOCUSNM" not in f.table and f.header.focus_nm is None:
-        raise DataError(f"{f.path.name}: no FOCUSNM (table column or header): not labelled data")
+        raise DataError(f"{f.path}: no FOCUSNM (table column or header): not labelled data")
     try:
         focus = f.focus_column()
     except FitsLayoutError as exc:
@@ -225,7 +223,7 @@ def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
     bad = np.flatnonzero(np.isnan(focus))
     if bad.size:
         raise DataError(
-            f"{f.path.name}: frame {int(bad[0])} has FOCUSNM nan (no true focus): not labelled data"
+            f"{f.path}: frame {int(bad[0])} has FOCUSNM nan (no true focus): not labelled data"
         )
     return focus
 
@@ -255,13 +253,13 @@ def _masters(
         if files and shape not in files:
             have = ", ".join(_shape_text(s) for s in files)
             raise DataError(
-                f"{f.path.name}: frames of {_shape_text(shape)} px, but the backgrounds of "
+                f"{f.path}: frames of {_shape_text(shape)} px, but the backgrounds of "
                 f"{directory} are {have} px"
             )
         try:
             masters[shape] = checked_master(files[shape]) if files else None
-        except FitsLayoutError as exc:
-            raise DataError(f"{f.path.name}: {exc}") from None
+        except FitsLayoutError as exc:  # names the background files: they are the problem
+            raise DataError(str(exc)) from None
     return masters
 
 
@@ -305,11 +303,13 @@ def load_dataset(
         )
     bgs, objs = split_directory(d)
     if not objs:
-        raise DataError(f"{d}: no OBJECT frames")
+        raise DataError(
+            f"{d}: no OBJECT frames" + (" (only backgrounds)" if bgs else " (no FITS files)")
+        )
     band, pixscale = objs[0].header.band, objs[0].header.pixscale_arcsec
     for f in objs[1:]:
         if f.header.band != band or not np.isclose(f.header.pixscale_arcsec, pixscale):
-            raise DataError(f"{f.path.name}: band/pixel scale differ from {objs[0].path.name}")
+            raise DataError(f"{f.path}: band/pixel scale differ from {objs[0].path}")
     w = window_px or default_window_px(pixscale)
     resampling = None
     if resample_to is not None:

@@ -104,7 +104,7 @@ def load_background_file(
     except FitsLayoutError as exc:
         raise BackgroundError(f"background.file: {exc}") from None
     if str(ff.kind) != "background":
-        raise BackgroundError(f"background.file: {path.name} has IMAGETYP OBJECT, not a background")
+        raise BackgroundError(f"background.file: {path} has IMAGETYP OBJECT, not a background")
     if mask is not None and mask.shape != ff.data.shape[1:]:
         raise BackgroundError(
             f"background.bad_pixel_mask: shape {mask.shape} does not match the background "
@@ -112,7 +112,7 @@ def load_background_file(
         )
     master, problem = judged_master(ff.data, saturation_adu=saturation_adu, bad_pixel_mask=mask)
     if problem is not None:
-        raise BackgroundError(f"background.file: {path.name}: {problem}")
+        raise BackgroundError(f"background.file: {path}: {problem}")
     return master
 
 
@@ -126,7 +126,7 @@ def load_mask(path: Path) -> npt.NDArray[np.bool_]:
     except (OSError, ValueError, TypeError) as exc:
         raise BackgroundError(f"background.bad_pixel_mask: {path}: not readable ({exc})") from None
     if data is None or np.ndim(data) != 2:
-        raise BackgroundError(f"background.bad_pixel_mask: {path.name} must hold a 2-D image")
+        raise BackgroundError(f"background.bad_pixel_mask: {path} must hold a 2-D image")
     return np.asarray(data) != 0
 
 

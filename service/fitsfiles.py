@@ -20,6 +20,7 @@ NaN or infinite pixels, 0 frames, ``BSCALE`` 0 (:func:`read_frame_file`).
 
 from __future__ import annotations
 
+import datetime as dt
 import gzip
 import json
 import math
@@ -47,6 +48,18 @@ TABLE_NAME: Final = "FRAMES"
 COMPRESSED_SUFFIXES: Final = (".gz", ".bz2", ".zip")
 # FRAMES column formats for the numpy kinds the writer stores (strings: ``A``).
 _COLUMN_FORMATS: Final = {"f": "D", "i": "K", "u": "K", "b": "L"}
+# The TUNIT the writer gives the FRAMES columns it knows (docs/fits-layout.md);
+# STEP has none, being loop steps in data sets and an index in ramps; TIME is in s
+# in both (from the batch's start in data sets, since the epoch in recordings).
+COLUMN_UNITS: Final = {
+    "FOCUSNM": "nm",
+    "ASTIGNM": "nm",
+    "DIVERSNM": "nm",
+    "SODIUMKM": "km",
+    "TIME": "s",
+}
+# FOCUSNM units a reader takes as the layout's nm RMS (TUNIT, case-folded, "RMS" dropped)
+_NM_UNITS: Final = frozenset({"", "nm", "nanometer", "nanometers", "nanometre", "nanometres"})
 
 
 class FitsLayoutError(ValueError):
@@ -56,6 +69,25 @@ class FitsLayoutError(ValueError):
 def _one_line(text: object) -> str:
     """``text`` with its line breaks and runs of blanks collapsed (messages are one line)."""
     return " ".join(str(text).split())
+
+
+_BANDS_FOLDED: Final = {b.casefold(): b for b in BANDS}
+
+
+def _is_iso_time(text: str) -> bool:
+    """Whether ``text`` is an ISO 8601 date, or date and time (``2026-12-25T11:49:00.5``)."""
+    try:
+        dt.datetime.fromisoformat(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _fits_problem(exc: BaseException) -> str:
+    """astropy's reason a file is not FITS, without its advice to programmers."""
+    # "..., try with ignore_missing_simple=True" is an argument of fits.open, not
+    # something the user of a command can give
+    return re.sub(r"\.?\s*If this is really a FITS file.*$", "", _one_line(exc))
 
 
 def _number(key: str, value: Any) -> float:
@@ -73,6 +105,13 @@ def _number(key: str, value: Any) -> float:
     if not math.isfinite(number):
         raise FitsLayoutError(f"keyword {key} is {number}, not a finite number")
     return number
+
+
+def _text(key: str, value: Any) -> str:
+    """The value of string keyword ``key`` (a number or a logical is refused)."""
+    if not isinstance(value, str):
+        raise FitsLayoutError(f"keyword {key} is not a string ({_one_line(repr(value))})")
+    return value.strip()
 
 
 @dataclass(frozen=True)
@@ -118,7 +157,9 @@ class FileHeader:
         t = self.imagetyp.upper()
         if t != OBJECT_TYPE and t not in BACKGROUND_TYPES:
             raise FitsLayoutError(f"IMAGETYP {self.imagetyp!r} is not OBJECT/BACKGROUND/DARK/SKY")
-        if self.band not in BANDS:
+        # case-folded as IMAGETYP is ('ks' is Ks); the wire takes only the spec's spelling
+        band = _BANDS_FOLDED.get(self.band.casefold())
+        if band is None:
             raise FitsLayoutError(f"FILTER {self.band!r} is not H, K or Ks")
         if not self.exptime_s > 0:
             raise FitsLayoutError(f"EXPTIME must be > 0 s, got {self.exptime_s}")
@@ -126,7 +167,13 @@ class FileHeader:
             raise FitsLayoutError(f"PIXSCALE must be > 0 arcsec, got {self.pixscale_arcsec:.4g}")
         if self.gain_e_per_adu is not None and not self.gain_e_per_adu > 0:
             raise FitsLayoutError(f"GAIN must be > 0 e-/ADU, got {self.gain_e_per_adu:.4g}")
+        # training draws the extra read noise of its augmentation from RDNOISE
+        if self.rdnoise_e is not None and not self.rdnoise_e >= 0:
+            raise FitsLayoutError(f"RDNOISE must be >= 0 e-, got {self.rdnoise_e:.4g}")
+        if self.date_obs is not None and not _is_iso_time(self.date_obs):
+            raise FitsLayoutError(f"DATE-OBS {self.date_obs!r} is not an ISO 8601 time")
         object.__setattr__(self, "imagetyp", t)
+        object.__setattr__(self, "band", band)
 
     @property
     def kind(self) -> FrameKind:
@@ -187,7 +234,7 @@ class FileHeader:
                 mag=num("MAG"),
                 gain_e_per_adu=num("GAIN"),
                 rdnoise_e=num("RDNOISE"),
-                date_obs=str(h["DATE-OBS"]) if "DATE-OBS" in h else None,
+                date_obs=_text("DATE-OBS", h["DATE-OBS"]) if "DATE-OBS" in h else None,
                 extra=extra,
             )
         except FitsLayoutError as exc:
@@ -238,7 +285,7 @@ class FrameFile:
             value = float(col[index])
             if math.isinf(value):
                 raise FitsLayoutError(
-                    f"{self.path.name}: frame {index} has FOCUSNM {value} "
+                    f"{self.path}: frame {index} has FOCUSNM {value} "
                     "(not a focus; NaN marks an unknown one)"
                 )
             return None if math.isnan(value) else value
@@ -336,7 +383,8 @@ def write_frame_file(
             if col.shape != (n,):
                 raise FitsLayoutError(f"{dest.name}: FRAMES column {name} has shape {col.shape}")
             fmt = _column_format(col, f"{dest.name}: FRAMES column {name}")
-            cols.append(fits.Column(name=name.upper(), format=fmt, array=col))
+            unit = COLUMN_UNITS.get(name.upper())
+            cols.append(fits.Column(name=name.upper(), format=fmt, unit=unit, array=col))
         hdus.append(fits.BinTableHDU.from_columns(cols, name=TABLE_NAME))
     # No CHECKSUM cards: their comments carry the write time, and the same
     # seed must give byte-identical files.
@@ -380,7 +428,7 @@ def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
     # astropy only warns about a short file (and may pad it): a truncated file is an
     # error of this layout, reported in the one line, not on a line of its own
     if any("truncated" in str(w.message) for w in caught):
-        raise FitsLayoutError(f"{p.name}: truncated (shorter than its header says)")
+        raise FitsLayoutError(f"{p}: truncated (shorter than its header says)")
     if error is not None:
         raise error
     # a file cut inside an extension's header (the FRAMES table): astropy reads the
@@ -390,8 +438,7 @@ def read_frame_file(path: str | os.PathLike[str]) -> FrameFile:
         bad_hdu = re.search(r"Error validating header for HDU #(\d+)", str(w.message))
         if bad_hdu:
             raise FitsLayoutError(
-                f"{p.name}: truncated or corrupt (the header of HDU #{bad_hdu.group(1)} "
-                "cannot be read)"
+                f"{p}: truncated or corrupt (the header of HDU #{bad_hdu.group(1)} cannot be read)"
             )
     for w in caught:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
@@ -419,9 +466,9 @@ def _gzip_size(p: Path) -> int:
             while chunk := g.read(1 << 22):
                 size += len(chunk)
     except EOFError:
-        raise FitsLayoutError(f"{p.name}: truncated (the gzip stream ends early)") from None
+        raise FitsLayoutError(f"{p}: truncated (the gzip stream ends early)") from None
     except (OSError, zlib.error) as exc:
-        raise FitsLayoutError(f"{p.name}: not a readable gzip file ({_one_line(exc)})") from None
+        raise FitsLayoutError(f"{p}: not a readable gzip file ({_one_line(exc)})") from None
     return size
 
 
@@ -454,14 +501,14 @@ def _check_primary(p: Path, gzipped: bool) -> None:
         return
     need = _data_bytes(h)
     if need is not None and start + need > size:
-        raise FitsLayoutError(f"{p.name}: truncated (shorter than its header says)")
+        raise FitsLayoutError(f"{p}: truncated (shorter than its header says)")
     if "BSCALE" in h:
         try:
             bscale = _number("BSCALE", h["BSCALE"])
         except (FitsLayoutError, fits.VerifyError):
             return  # fits.open refuses it in its own words
         if bscale == 0:
-            raise FitsLayoutError(f"{p.name}: BSCALE is 0, which makes every pixel BZERO")
+            raise FitsLayoutError(f"{p}: BSCALE is 0, which makes every pixel BZERO")
 
 
 def _read_frame_file(p: Path) -> FrameFile:
@@ -470,19 +517,25 @@ def _read_frame_file(p: Path) -> FrameFile:
         with fits.open(p, memmap=False, uint=True) as hdul:
             prim = hdul[0]
             if prim.data is None:
-                raise FitsLayoutError(f"{p.name}: primary HDU holds no image")
+                raise FitsLayoutError(f"{p}: primary HDU holds no image")
             data = np.asarray(prim.data)
             # FITS is big-endian; hand out native arrays (as for the table)
             data = data.astype(data.dtype.newbyteorder("="), copy=False)
-            header = FileHeader.from_fits(prim.header, p.name)
+            header = FileHeader.from_fits(prim.header, str(p))
             table: dict[str, npt.NDArray[Any]] = {}
             if TABLE_NAME in hdul:
                 hdu = hdul[TABLE_NAME]
                 if not isinstance(hdu, fits.BinTableHDU | fits.TableHDU):
                     raise FitsLayoutError(
-                        f"{p.name}: the {TABLE_NAME} extension is {type(hdu).__name__}, not a table"
+                        f"{p}: the {TABLE_NAME} extension is {type(hdu).__name__}, not a table"
                     )
                 rec = hdu.data
+                focus_unit = _focus_unit(hdu)
+                if focus_unit is not None:
+                    raise FitsLayoutError(
+                        f"{p}: FRAMES column FOCUSNM is in {focus_unit!r} (TUNIT); "
+                        "the layout's focus is in nm RMS"
+                    )
                 if rec is not None:
                     for name in rec.columns.names:
                         col = np.asarray(rec[name])
@@ -491,42 +544,70 @@ def _read_frame_file(p: Path) -> FrameFile:
     except FitsLayoutError:
         raise
     except MemoryError as exc:  # a header that claims more than memory holds
-        raise FitsLayoutError(f"{p.name}: too large to read ({_one_line(exc)})") from None
+        raise FitsLayoutError(f"{p}: too large to read ({_one_line(exc)})") from None
     except fits.VerifyError as exc:  # a header card astropy cannot parse
         card = re.search(r"card \((.*?)\)", str(exc))
         what = f"header card {card.group(1)}" if card else "a header card"
-        raise FitsLayoutError(f"{p.name}: {what} cannot be parsed") from None
+        raise FitsLayoutError(f"{p}: {what} cannot be parsed") from None
     except (OSError, ValueError, TypeError) as exc:
-        raise FitsLayoutError(f"{p.name}: not a readable FITS file ({_one_line(exc)})") from None
+        raise FitsLayoutError(f"{p}: not a readable FITS file ({_fits_problem(exc)})") from None
     if data.ndim == 2:
         data = data[np.newaxis]
     if data.ndim != 3:
-        raise FitsLayoutError(f"{p.name}: image must be 2-D or 3-D, got {data.ndim}-D")
+        raise FitsLayoutError(f"{p}: image must be 2-D or 3-D, got {data.ndim}-D")
     if data.shape[0] == 0:
-        raise FitsLayoutError(f"{p.name}: holds no frames (NAXIS3 = 0)")
+        raise FitsLayoutError(f"{p}: holds no frames (NAXIS3 = 0)")
     if data.size == 0:
-        raise FitsLayoutError(
-            f"{p.name}: frames of {data.shape[1]} x {data.shape[2]} px hold no pixels"
-        )
+        raise FitsLayoutError(f"{p}: frames of {data.shape[1]} x {data.shape[2]} px hold no pixels")
     # integers cannot be NaN or infinite: one pass over float data only
     if data.dtype.kind == "f" and not np.isfinite(data).all():
         bad = int(np.flatnonzero(~np.isfinite(data).reshape(data.shape[0], -1).all(axis=1))[0])
-        raise FitsLayoutError(f"{p.name}: frame {bad} has NaN or inf pixels")
+        raise FitsLayoutError(f"{p}: frame {bad} has NaN or inf pixels")
     for name, col in table.items():
         if len(col) != data.shape[0]:
             raise FitsLayoutError(
-                f"{p.name}: FRAMES column {name} has {len(col)} rows for {data.shape[0]} frames"
+                f"{p}: FRAMES column {name} has {len(col)} rows for {data.shape[0]} frames"
             )
     focus = table.get("FOCUSNM")
     if focus is not None and (focus.ndim != 1 or focus.dtype.kind not in "iuf"):
         # found now, not as a bare ValueError when some reader asks for a frame's focus
         raise FitsLayoutError(
-            f"{p.name}: FRAMES column FOCUSNM is not one number per frame ({focus.dtype})"
+            f"{p}: FRAMES column FOCUSNM is not one number per frame ({focus.dtype})"
         )
     frame = FrameFile(path=p, data=data, header=header, table=table)
     if focus is not None:
         frame.focus_column()  # an infinite FOCUSNM: refused now, by the accessor's rule
     return frame
+
+
+def _focus_unit(hdu: fits.BinTableHDU | fits.TableHDU) -> str | None:
+    """The TUNIT of the table's FOCUSNM column when it is not nm (None: nm, or none given)."""
+    for col in hdu.columns:
+        if col.name.upper() == "FOCUSNM" and col.unit is not None:
+            folded = " ".join(str(col.unit).casefold().replace("rms", " ").split())
+            return None if folded in _NM_UNITS else str(col.unit).strip()
+    return None
+
+
+def read_file_header(path: str | os.PathLike[str]) -> FileHeader:
+    """The layout's keywords of one file, from its primary header alone (no pixel is read).
+
+    For a reader that only needs to know what a file is (an object or a
+    background, which camera): the file's pixels and table are checked
+    when it is read with :func:`read_frame_file`. Raises
+    :class:`FitsLayoutError` (one line naming the file) for a file whose
+    primary header cannot be read or breaks the layout.
+    """
+    p = Path(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            h = fits.getheader(p, 0)
+    except fits.VerifyError:
+        raise FitsLayoutError(f"{p}: a header card cannot be parsed") from None
+    except (OSError, ValueError, TypeError, EOFError) as exc:
+        raise FitsLayoutError(f"{p}: not a readable FITS file ({_fits_problem(exc)})") from None
+    return FileHeader.from_fits(h, str(p))
 
 
 def is_fits_name(path: Path) -> bool:

@@ -46,10 +46,11 @@ import numpy.typing as npt
 from service.atomic import write_atomic
 from service.background import judged_master
 from service.fitsfiles import (
+    FileHeader,
     FitsLayoutError,
     FrameFile,
-    is_fits_name,
     list_frame_files,
+    read_file_header,
     read_frame_file,
 )
 from service.frames import DEFAULT_SATURATION_ADU, out_of_range_rows
@@ -164,6 +165,10 @@ def expand_paths(paths: Iterable[Path]) -> list[Path]:
     return files
 
 
+class BackgroundShapeError(FitsLayoutError):
+    """A directory has backgrounds, but none of its object frames' shape (one line)."""
+
+
 class Masters:
     """Master backgrounds per (directory, frame shape), built once from its background files."""
 
@@ -173,13 +178,13 @@ class Masters:
 
     def _backgrounds(self, directory: Path) -> list[FrameFile]:
         if directory not in self._frames:
-            bgs = []
-            for p in sorted(directory.iterdir()):
-                if p.is_file() and is_fits_name(p):
-                    f = read_frame_file(p)
-                    if f.kind is FrameKind.BACKGROUND:
-                        bgs.append(f)
-            self._frames[directory] = bgs
+            # the headers say which files are backgrounds: the object files are read
+            # once, by the caller, whose errors then name the right file
+            self._frames[directory] = [
+                read_frame_file(p)
+                for p in list_frame_files(directory)
+                if read_file_header(p).kind is FrameKind.BACKGROUND
+            ]
         return self._frames[directory]
 
     def get(self, directory: Path, shape: tuple[int, int]) -> npt.NDArray[np.float32] | None:
@@ -196,12 +201,35 @@ class Masters:
             files = [f for f in bgs if f.data.shape[1:] == shape]
             if bgs and not files:
                 have = sorted({_shape_text(f.data.shape[1:]) for f in bgs})
-                raise FitsLayoutError(
+                raise BackgroundShapeError(
                     f"frames of {_shape_text(shape)} px, but the backgrounds of "
                     f"{directory} are {', '.join(have)} px"
                 )
             self._cache[key] = checked_master(files) if files else None
         return self._cache[key]
+
+    def mismatch(self, directory: Path, shape: tuple[int, int], header: FileHeader) -> str | None:
+        """How the backgrounds of ``shape`` in ``directory`` differ from frames of ``header``.
+
+        fits-frames.md applies a directory's backgrounds to its object files
+        whatever their settings, and so does this reader; but a background of
+        another filter, plate scale or exposure time is seldom what was meant,
+        so the caller warns. None when they agree (or there are none).
+        """
+        differ = set()
+        for b in self._backgrounds(directory):
+            if b.data.shape[1:] != shape:
+                continue
+            bh = b.header
+            if bh.band != header.band:
+                differ.add(f"FILTER {bh.band} (the frames: {header.band})")
+            if not math.isclose(bh.pixscale_arcsec, header.pixscale_arcsec, rel_tol=1e-3):
+                differ.add(
+                    f"PIXSCALE {bh.pixscale_arcsec:.4g} (the frames: {header.pixscale_arcsec:.4g})"
+                )
+            if not math.isclose(bh.exptime_s, header.exptime_s, rel_tol=1e-3):
+                differ.add(f"EXPTIME {bh.exptime_s:.4g} s (the frames: {header.exptime_s:.4g} s)")
+        return ", ".join(sorted(differ)) or None
 
 
 def checked_master(backgrounds: Sequence[FrameFile]) -> npt.NDArray[np.float32]:
@@ -215,7 +243,7 @@ def checked_master(backgrounds: Sequence[FrameFile]) -> npt.NDArray[np.float32]:
     frames = np.concatenate([f.data for f in backgrounds])
     master, problem = judged_master(frames, saturation_adu=DEFAULT_SATURATION_ADU)
     if problem is not None:
-        names = ", ".join(f.path.name for f in backgrounds)
+        names = ", ".join(str(f.path) for f in backgrounds)
         raise FitsLayoutError(f"the master background of {names} cannot be used: {problem}")
     return master
 
@@ -318,7 +346,10 @@ def estimate_files(
     progress
         Called with 1 after each file is read.
     warn
-        Called with a one-line message for each camera the daemon would reject.
+        Called with a one-line message for each camera the daemon would reject,
+        and for each directory whose backgrounds were taken with another
+        filter, plate scale or exposure time than its object frames (they are
+        subtracted all the same, as fits-frames.md says).
 
     Returns
     -------
@@ -329,6 +360,7 @@ def estimate_files(
     rows: list[EstimateRow] = []
     objects: list[FrameFile] = []
     warned: set[tuple[str, float, tuple[int, int]]] = set()
+    warned_backgrounds: set[tuple[Path, tuple[str, float, tuple[int, int]], float]] = set()
     meta = estimator.metadata
     for path in files:
         f = read_frame_file(path)
@@ -341,8 +373,17 @@ def estimate_files(
             _check_pixel_range(path, f.data)
             try:
                 masters.get(path.parent, shape)  # a background of the wrong shape: found now
-            except FitsLayoutError as exc:
-                raise FitsLayoutError(f"{path.name}: {exc}") from None
+            except BackgroundShapeError as exc:
+                raise BackgroundShapeError(f"{path}: {exc}") from None
+            setting = (path.parent.resolve(), camera, f.header.exptime_s)
+            if setting not in warned_backgrounds:
+                warned_backgrounds.add(setting)
+                differ = masters.mismatch(path.parent, shape, f.header)
+                if differ is not None and warn is not None:
+                    warn(
+                        f"{path}: the backgrounds of {path.parent} have {differ}; "
+                        "they are subtracted all the same"
+                    )
             if average_cubes:
                 objects.append(f)
             else:
@@ -371,12 +412,12 @@ def _check_camera(
     )
     if verdict == "shape":
         raise CameraMismatchError(
-            f"{path.name}: frames of {shape[0]} x {shape[1]} px are smaller than the model's "
+            f"{path}: frames of {shape[0]} x {shape[1]} px are smaller than the model's "
             f"window{' span' if resample else ''}, so the daemon would reject them (shape)"
         )
     if verdict is not None and warn is not None:
         warn(
-            f"{path.name}: {h.band} frames at {h.pixscale_arcsec:.4g} arcsec/px, the model is "
+            f"{path}: {h.band} frames at {h.pixscale_arcsec:.4g} arcsec/px, the model is "
             f"{meta.band} at {meta.pixscale_arcsec:.4g}: the daemon would reject them "
             f"({verdict})" + ("" if resample else "; --resample rebins them as model.resample does")
         )
@@ -393,7 +434,7 @@ def _check_pixel_range(path: Path, frames: npt.NDArray[Any]) -> None:
     wild = out_of_range_rows(frames)
     if wild.any():
         raise FitsLayoutError(
-            f"{path.name}: frame {int(np.flatnonzero(wild)[0])} has pixels beyond +-2^32 ADU, "
+            f"{path}: frame {int(np.flatnonzero(wild)[0])} has pixels beyond +-2^32 ADU, "
             "which the daemon rejects (pixel_range)"
         )
 
@@ -447,7 +488,7 @@ def _estimate(
                 meta, frame_band=f.header.band, frame_pixscale_arcsec=f.header.pixscale_arcsec
             )
         except SamplingError as exc:
-            raise SamplingError(f"{f.path.name}: {exc}") from None
+            raise SamplingError(f"{f.path}: {exc}") from None
     wins = preprocess_batch(images, window_px=meta.window_px, background=bg, resampling=res)
     raw = estimator.raw(wins)
     est = estimator.clip(raw)  # the guard acts in the model's units

@@ -238,8 +238,8 @@ def _one_line_error(path: Path) -> str:
     with pytest.raises(F.FitsLayoutError) as exc:
         F.read_frame_file(path)
     message = str(exc.value)
-    assert "\n" not in message and message.startswith(f"{path.name}: ")
-    return message
+    assert "\n" not in message and message.startswith(f"{path}: ")
+    return path.name + message.removeprefix(str(path))
 
 
 def test_malformed_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> None:

@@ -201,7 +201,8 @@ def test_resample_reads_another_camera_as_the_daemon_does(
     argv = [str(tmp_path / "far"), "--model", str(tiny_model.path), "--resample", "--out", str(out)]
     rc = _cli(*argv)
     err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
-    assert rc == 2 and err.startswith("focusloop: error: PATH: x.fits: frame (H, 0.5")
+    far = tmp_path / "far" / "x.fits"
+    assert rc == 2 and err.startswith(f"focusloop: error: PATH: {far}: frame (H, 0.5")
     assert "zoom of 0.0759" in err
     assert not out.exists()
 
@@ -313,9 +314,11 @@ def test_a_camera_the_daemon_refuses_is_estimated_with_a_warning(
     assert _cli(str(tmp_path), "--model", str(tiny_model.path), "--out", csv) == 0
     err = capsys.readouterr().err
     assert "\r" not in err and "file/s" not in err
-    assert [ln[:30] for ln in err.splitlines()] == [
-        "focusloop: warning: coarse.fit",
-        "focusloop: warning: h.fits: H ",
+    assert [
+        ln.removeprefix(f"focusloop: warning: {tmp_path}/")[:10] for ln in err.splitlines()
+    ] == [
+        "coarse.fit",
+        "h.fits: H ",
     ]
     # the daemon's verdict itself: its band and its 10 % pixel-scale tolerance
     same = dict(band="K", shape=(24, 24), resample=False)
@@ -358,34 +361,34 @@ def test_hostile_files_are_refused_in_one_line_naming_the_file(
         imagetyp="BACKGROUND", exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC
     )
     cases = {
-        "nan_pixel": (nan_obj, background, None, "obj.fits: frame 2 has NaN or inf pixels"),
-        "nan_background": (good, nan_bg, None, "bg.fits: frame 1 has NaN or inf pixels"),
+        "nan_pixel": (nan_obj, background, None, "{d}/obj.fits: frame 2 has NaN or inf pixels"),
+        "nan_background": (good, nan_bg, None, "{d}/bg.fits: frame 1 has NaN or inf pixels"),
         "pixel_range": (
             wild_obj,
             background,
             None,
-            "obj.fits: frame 1 has pixels beyond +-2^32 ADU, which the daemon rejects "
+            "{d}/obj.fits: frame 1 has pixels beyond +-2^32 ADU, which the daemon rejects "
             "(pixel_range)",
         ),
         "pixel_range_int64": (
             wide_obj,
             background,
             None,
-            "obj.fits: frame 2 has pixels beyond +-2^32 ADU, which the daemon rejects "
+            "{d}/obj.fits: frame 2 has pixels beyond +-2^32 ADU, which the daemon rejects "
             "(pixel_range)",
         ),
         "saturated_background": (
             good,
             np.full((3, ny, nx), 70000.0, np.float32),
             None,
-            "obj.fits: the master background of bg.fits cannot be used: its median 70000 ADU "
+            "the master background of {d}/bg.fits cannot be used: its median 70000 ADU "
             "is at or beyond saturation (60000 ADU)",
         ),
         "inf_focus": (
             good,
             background,
             [0.0, np.inf, 200.0],
-            "obj.fits: frame 1 has FOCUSNM inf (not a focus; NaN marks an unknown one)",
+            "{d}/obj.fits: frame 1 has FOCUSNM inf (not a focus; NaN marks an unknown one)",
         ),
     }
     for name, (obj, bg, focus, want) in cases.items():
@@ -403,5 +406,71 @@ def test_hostile_files_are_refused_in_one_line_naming_the_file(
             rc = _cli(str(d), "--model", str(model), "--out", str(out), *extra)
             err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
             assert rc == 2, (name, err)
-            assert err == f"focusloop: error: PATH: {want}", name
+            assert err == f"focusloop: error: PATH: {want.format(d=d)}", name
             assert not out.exists()
+
+
+def test_a_bad_later_file_is_named_and_each_object_file_read_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Black-box FITS audit 2026-12-25, F1, F2: the error named the first object file.
+
+    Building the first file's master background read the whole directory, and
+    that file's name went in front of whatever broke later; the backgrounds
+    are now found from the headers, and errors name files by their path.
+    """
+    from astropy.io import fits
+
+    import service.offline as offline
+
+    estimator = _oracle_estimator(tmp_path)
+    d = tmp_path / "ramp"
+    d.mkdir()
+    _ramp(d, [-100.0, 0.0, 100.0], shots=2)
+    reads: list[str] = []
+    real_read = offline.read_frame_file
+
+    def counting_read(path: Path) -> object:
+        reads.append(Path(path).name)
+        return real_read(path)
+
+    monkeypatch.setattr(offline, "read_frame_file", counting_read)
+    rows = estimate_files(offline.expand_paths([d]), estimator)
+    assert len(rows) == 6
+    steps = sorted(name for name in reads if name.startswith("step_"))
+    assert steps == ["step_000.fits", "step_001.fits", "step_002.fits"]  # once each
+    monkeypatch.undo()
+    # the last step's pixels broken: its own path is named, not step_000's
+    with fits.open(d / "step_002.fits") as hdul:
+        data = hdul[0].data.astype(np.float32)
+        data[1, 2, 2] = np.nan
+        fits.PrimaryHDU(data, hdul[0].header).writeto(d / "step_002.fits", overwrite=True)
+    out = tmp_path / "e.csv"
+    model = tmp_path / "oracle.onnx"
+    assert _cli(str(d), "--model", str(model), "--out", str(out)) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"focusloop: error: PATH: {d / 'step_002.fits'}: frame 1 has NaN or inf pixels"
+    assert not out.exists()
+
+
+def test_backgrounds_of_another_setting_are_subtracted_with_a_warning(tmp_path: Path) -> None:
+    """F8: a background of another filter or exposure time was applied without a word."""
+    from astropy.io import fits
+
+    estimator = _oracle_estimator(tmp_path)
+    d = tmp_path / "ramp"
+    d.mkdir()
+    _ramp(d, [0.0, 50.0], shots=2)
+    said: list[str] = []
+    estimate_files(sorted(d.iterdir()), estimator, warn=said.append)
+    assert said == []  # the ramp's own background matches its frames
+    with fits.open(d / "bg.fits") as hdul:
+        header = hdul[0].header.copy()
+        header["EXPTIME"] = 1.0
+        fits.PrimaryHDU(hdul[0].data, header).writeto(d / "bg.fits", overwrite=True)
+    rows = estimate_files(sorted(d.iterdir()), estimator, warn=said.append)
+    assert len(rows) == 4  # subtracted all the same, as fits-frames.md says
+    assert said == [
+        f"{d / 'step_000.fits'}: the backgrounds of {d} have EXPTIME 1 s (the frames: 0.01 s); "
+        "they are subtracted all the same"
+    ]  # once per directory and camera, not per file

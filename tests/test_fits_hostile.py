@@ -9,6 +9,7 @@ offline path goes through: ``sim-bench replay``, ``focusloop estimate``,
 from __future__ import annotations
 
 import gzip
+import re
 import tracemalloc
 from pathlib import Path
 
@@ -28,12 +29,15 @@ def _hdr(kind: str = "OBJECT", **kw: object) -> F.FileHeader:
 
 
 def _error(path: Path) -> str:
-    """The one-line error of reading ``path``; it names the file."""
+    """The one-line error of reading ``path``, which names the file by the path it was given.
+
+    Returned with the file's name in place of that path.
+    """
     with pytest.raises(F.FitsLayoutError) as exc:
         F.read_frame_file(path)
     message = str(exc.value)
-    assert "\n" not in message and message.startswith(f"{path.name}: "), message
-    return message
+    assert "\n" not in message and message.startswith(f"{path}: "), message
+    return path.name + message.removeprefix(str(path))  # the asserts below read shorter
 
 
 def _set_card(raw: bytes, key: bytes, card: bytes) -> bytes:
@@ -60,7 +64,8 @@ def test_non_finite_pixels_are_refused_naming_the_frame(
     (tmp_path / "x.fits").unlink()
     F.write_frame_file(tmp_path / "bg.fits", bg, _hdr("DARK"))
     F.write_frame_file(tmp_path / "ok.fits", np.ones((2, 6, 7), dtype), _hdr())
-    with pytest.raises(F.FitsLayoutError, match=r"^bg\.fits: frame 0 has NaN or inf pixels$"):
+    bg_path = re.escape(str(tmp_path / "bg.fits"))
+    with pytest.raises(F.FitsLayoutError, match=rf"^{bg_path}: frame 0 has NaN or inf pixels$"):
         directory_frames(tmp_path)
 
 
@@ -70,7 +75,8 @@ def test_the_daemons_background_file_is_refused_in_its_own_words(tmp_path: Path)
     bg = np.ones((2, 6, 7), np.float32)
     bg[1, 0, 0] = np.nan
     path = F.write_frame_file(tmp_path / "sky.fits", bg, _hdr("SKY"))
-    with pytest.raises(BackgroundError, match=r"^background\.file: sky\.fits: frame 1 has NaN"):
+    where = re.escape(str(path))
+    with pytest.raises(BackgroundError, match=rf"^background\.file: {where}: frame 1 has NaN"):
         load_background_file(path, None)
 
 
@@ -213,7 +219,9 @@ def test_an_infinite_focus_is_refused_and_a_nan_one_is_unknown(tmp_path: Path) -
         table={"FOCUSNM": np.array([0, np.inf, 0])},
     )
     assert hand.focus_nm(0) == 0.0
-    with pytest.raises(F.FitsLayoutError, match=r"^h\.fits: frame 1 has FOCUSNM inf"):
+    with pytest.raises(
+        F.FitsLayoutError, match=rf"^{re.escape(str(hand.path))}: frame 1 has FOCUSNM"
+    ):
         hand.focus_nm(1)
 
 
@@ -250,3 +258,85 @@ def test_evaluate_prints_an_absurd_pixel_scale_in_a_few_digits(
     err = capsys.readouterr().err
     warning = next(line for line in err.splitlines() if "arcsec/px" in line)
     assert "data K 1e+300 arcsec/px, model K 0.05 arcsec/px" in warning and len(warning) < 300
+
+
+def test_optional_keywords_are_checked_as_the_layout_types_them(tmp_path: Path) -> None:
+    """Black-box FITS audit 2026-12-25, F5: RDNOISE and DATE-OBS were taken unchecked."""
+    cube = np.ones((2, 6, 7), np.float32)
+    for name, key, value, want in (
+        ("r.fits", "RDNOISE", -5.0, "r.fits: RDNOISE must be >= 0 e-, got -5"),
+        ("d.fits", "DATE-OBS", "yesterday", "d.fits: DATE-OBS 'yesterday' is not an ISO 8601 time"),
+        ("n.fits", "DATE-OBS", 12.5, "n.fits: keyword DATE-OBS is not a string (12.5)"),
+    ):
+        h = _hdr().to_fits()
+        h[key] = value
+        fits.PrimaryHDU(cube, h).writeto(tmp_path / name)
+        assert _error(tmp_path / name) == want
+    # what the layout allows reads as it is: a date and time, a date alone, no read noise
+    for i, date in enumerate(("2026-12-25T11:49:00.125", "2026-12-25")):
+        path = F.write_frame_file(tmp_path / f"ok{i}.fits", cube, _hdr(date_obs=date, rdnoise_e=0))
+        header = F.read_frame_file(path).header
+        assert header.date_obs == date and header.rdnoise_e == 0.0
+
+
+def test_filter_is_case_folded_to_the_wire_spelling(tmp_path: Path) -> None:
+    """F4: IMAGETYP was case-folded and FILTER refused ('k'); both are now, FILTER to H, K, Ks."""
+    for written, band in (("k", "K"), ("ks", "Ks"), ("KS", "Ks"), ("h", "H")):
+        h = _hdr().to_fits()
+        h["FILTER"] = written
+        path = tmp_path / f"{written}.fits"
+        fits.PrimaryHDU(np.ones((2, 6, 7), np.float32), h).writeto(path, overwrite=True)
+        assert F.read_frame_file(path).header.band == band
+        assert F.read_file_header(path).band == band
+    h = _hdr().to_fits()
+    h["FILTER"] = "J"
+    fits.PrimaryHDU(np.ones((2, 6, 7), np.float32), h).writeto(tmp_path / "j.fits")
+    assert _error(tmp_path / "j.fits") == "j.fits: FILTER 'J' is not H, K or Ks"
+
+
+def test_a_focus_column_in_another_unit_is_refused(tmp_path: Path) -> None:
+    """F3: a FOCUSNM column with TUNIT 'um' was read as nm (R^2 of -7e5, no word said)."""
+    prim = fits.PrimaryHDU(np.ones((3, 6, 7), np.float32), _hdr().to_fits())
+    for unit, ok in (("um", False), ("mm", False), ("nm", True), ("nm RMS", True), ("NM", True)):
+        col = fits.Column(name="FOCUSNM", format="D", unit=unit, array=np.array([-0.3, 0, 0.3]))
+        path = tmp_path / "u.fits"
+        fits.HDUList([prim, fits.BinTableHDU.from_columns([col], name="FRAMES")]).writeto(
+            path, overwrite=True
+        )
+        if ok:
+            assert F.read_frame_file(path).focus_nm(2) == 0.3
+        else:
+            assert _error(path) == (
+                f"u.fits: FRAMES column FOCUSNM is in {unit!r} (TUNIT); "
+                "the layout's focus is in nm RMS"
+            )
+
+
+def test_the_writer_gives_known_columns_their_units(tmp_path: Path) -> None:
+    """F9: the columns fits-layout.md gives a unit carry it as TUNIT; the others carry none."""
+    table: dict[str, list[float] | list[int]] = {
+        "FOCUSNM": [1.0],
+        "ASTIGNM": [200.0],
+        "SODIUMKM": [90.0],
+        "TIME": [0.5],
+        "BATCH": [3],
+    }
+    path = F.write_frame_file(tmp_path / "t.fits", np.ones((6, 7), np.float32), _hdr(), table)
+    with fits.open(path) as hdul:
+        units = dict(zip(hdul["FRAMES"].columns.names, hdul["FRAMES"].columns.units, strict=True))
+    assert units == {"FOCUSNM": "nm", "ASTIGNM": "nm", "SODIUMKM": "km", "TIME": "s", "BATCH": ""}
+    assert F.read_frame_file(path).focus_nm(0) == 1.0  # and reads back as nm
+
+
+def test_a_file_that_is_not_fits_gets_no_advice_for_programmers(tmp_path: Path) -> None:
+    """F6: astropy's 'try with ignore_missing_simple=True' is an argument no command has."""
+    path = tmp_path / "g.fits"
+    path.write_bytes(b"not a FITS file " * 300)
+    want = (
+        "g.fits: not a readable FITS file (No SIMPLE card found, this file does not appear "
+        "to be a valid FITS file)"
+    )
+    assert _error(path) == want
+    with pytest.raises(F.FitsLayoutError) as exc:
+        F.read_file_header(path)
+    assert str(exc.value) == f"{path}: " + want.removeprefix("g.fits: ")

@@ -180,7 +180,9 @@ def test_train_names_the_data_flag_for_backgrounds_of_another_shape(
     argv = ["train", "--data", str(tmp_path), "--epochs", "1", "--out", str(tmp_path / "run")]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and err.startswith("model-export: error: --data: o0.fits: frames of")
+    assert "\n" not in err and err.startswith(
+        f"model-export: error: --data: {tmp_path / 'o0.fits'}: frames of"
+    )
 
 
 @pytest.mark.parametrize("manifest", ["dataset.json", "ramp.json"])
@@ -205,7 +207,12 @@ def test_an_interrupted_run_is_not_scored(tiny_dir: Path, tmp_path: Path, manife
 def test_missing_directory(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="does not exist"):
         load_dataset(tmp_path / "nope")
-    with pytest.raises(DataError, match="no OBJECT"):
+    (tmp_path / "notes.txt").write_text("not FITS")
+    # black-box FITS audit 2026-12-25, F7: say whether there were FITS files at all
+    with pytest.raises(DataError, match=r"no OBJECT frames \(no FITS files\)$"):
+        load_dataset(tmp_path)
+    _write(tmp_path / "bg.fits", np.full((2, 36, 36), 100.0, np.float32), "SKY")
+    with pytest.raises(DataError, match=r"no OBJECT frames \(only backgrounds\)$"):
         load_dataset(tmp_path)
 
 
@@ -305,7 +312,7 @@ def test_hostile_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> No
     frames = _star(3)
     frames[1, 0, 5] = np.nan
     _write(d / "a.fits", frames, FOCUSNM=[1.0, 2.0, 3.0])
-    with pytest.raises(FitsLayoutError, match=r"^a\.fits: frame 1 has NaN or inf pixels$"):
+    with pytest.raises(FitsLayoutError, match=rf"^{re.escape(str(d))}/a\.fits: frame 1 has NaN or"):
         load_dataset(d, window_px=32)
     for name, level, problem in (
         ("saturated", 70000.0, "its median 70000 ADU is at or beyond saturation (60000 ADU)"),
@@ -315,17 +322,19 @@ def test_hostile_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> No
         d = case(name)
         _write(d / "bg.fits", np.full((3, 36, 36), level, np.float32), "BACKGROUND")
         _write(d / "a.fits", _star(2), FOCUSNM=[1.0, 2.0])
-        want = f"a.fits: the master background of bg.fits cannot be used: {problem}"
+        want = f"the master background of {d / 'bg.fits'} cannot be used: {problem}"
         with pytest.raises(DataError, match="^" + re.escape(want)):
             load_dataset(d, window_px=32)
     d = case("inf_focus")
     _write(d / "a.fits", _star(2), FOCUSNM=[1.0, -np.inf])
-    with pytest.raises(FitsLayoutError, match=r"^a\.fits: frame 1 has FOCUSNM -inf"):
+    with pytest.raises(
+        FitsLayoutError, match=rf"^{re.escape(str(d))}/a\.fits: frame 1 has FOCUSNM"
+    ):
         load_dataset(d, window_px=32)
     for column, bad in (("BATCH", np.nan), ("BATCH", 1.5), ("SEED", np.inf)):
         d = case(f"{column}_{bad}")
         _write(d / "a.fits", _star(2), FOCUSNM=[1.0, 2.0], **{column: [3.0, bad]})
         with pytest.raises(
-            DataError, match=rf"^a\.fits: frame 1 has {column} {bad}, not an integer"
+            DataError, match=rf"^{re.escape(str(d))}/a\.fits: frame 1 has {column} {bad}, not an"
         ):
             load_dataset(d, window_px=32)

@@ -166,4 +166,5 @@ def test_replay_never_sends_nan_pixels_or_an_infinite_focus(
         argv = ["replay", str(tmp_path / name), "--startup-delay-s", "0"]
         argv += ["--endpoint", "inproc://never-bound"]
         assert main(argv) == 2
-        assert capsys.readouterr().err.strip() == f"sim-bench: error: {want}"
+        where = tmp_path / name
+        assert capsys.readouterr().err.strip() == f"sim-bench: error: {where}/{want}"
