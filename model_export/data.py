@@ -3,7 +3,7 @@
 Every window comes from :func:`service.window.preprocess_batch` with the
 master background of the directory's background files of the same frame
 shape (one master per shape, built and checked as ``focusloop estimate``
-does, :func:`service.offline.checked_master`), exactly as the daemon does
+does, :func:`service.offline.master_for_shape`), exactly as the daemon does
 it. A ramp read with ``average_cubes`` gives one window per focus step
 (:func:`service.steps.focus_steps`: the frames with the same focus to
 1e-3 nm, whichever files hold them), the paper's on-bench scoring.
@@ -36,7 +36,7 @@ from service.fitsfiles import (
     unfinished_manifest,
 )
 from service.model_meta import ModelMetadata
-from service.offline import checked_master
+from service.offline import BackgroundShapeError, master_for_shape
 from service.sampling import SamplingError, resampling_to_model
 from service.steps import focus_steps, step_parts
 from service.window import preprocess_batch
@@ -228,36 +228,25 @@ def _focus(f: FrameFile) -> npt.NDArray[np.float64]:
     return focus
 
 
-def _shape_text(shape: tuple[int, ...]) -> str:
-    return " x ".join(str(int(n)) for n in shape)
-
-
 def _masters(
     directory: Path, backgrounds: list[FrameFile], objects: list[FrameFile]
 ) -> dict[tuple[int, ...], npt.NDArray[np.float32] | None]:
     """The master background of each object frame shape (None: the directory has no backgrounds).
 
-    One master per shape, from the background files of that shape
-    (``service.offline.Masters`` builds the same). An object file whose shape
-    no background has, while there are backgrounds, is a :class:`DataError`
-    naming the file and both shapes.
+    One master per shape, by ``service.offline.master_for_shape``, the rule
+    ``focusloop estimate`` applies. An object file whose shape no background
+    has, while there are backgrounds, is a :class:`DataError` naming the file
+    and both shapes; an unusable master, one naming the background files.
     """
-    files: dict[tuple[int, ...], list[FrameFile]] = {}
-    for b in backgrounds:
-        files.setdefault(tuple(b.data.shape[1:]), []).append(b)
     masters: dict[tuple[int, ...], npt.NDArray[np.float32] | None] = {}
     for f in objects:
         shape = tuple(f.data.shape[1:])
         if shape in masters:
             continue
-        if files and shape not in files:
-            have = ", ".join(_shape_text(s) for s in files)
-            raise DataError(
-                f"{f.path}: frames of {_shape_text(shape)} px, but the backgrounds of "
-                f"{directory} are {have} px"
-            )
         try:
-            masters[shape] = checked_master(files[shape]) if files else None
+            masters[shape] = master_for_shape(backgrounds, shape, directory)
+        except BackgroundShapeError as exc:
+            raise DataError(f"{f.path}: {exc}") from None
         except FitsLayoutError as exc:  # names the background files: they are the problem
             raise DataError(str(exc)) from None
     return masters

@@ -197,15 +197,7 @@ class Masters:
         """
         key = (directory.resolve(), shape)
         if key not in self._cache:
-            bgs = self._backgrounds(directory)
-            files = [f for f in bgs if f.data.shape[1:] == shape]
-            if bgs and not files:
-                have = sorted({_shape_text(f.data.shape[1:]) for f in bgs})
-                raise BackgroundShapeError(
-                    f"frames of {_shape_text(shape)} px, but the backgrounds of "
-                    f"{directory} are {', '.join(have)} px"
-                )
-            self._cache[key] = checked_master(files) if files else None
+            self._cache[key] = master_for_shape(self._backgrounds(directory), shape, directory)
         return self._cache[key]
 
     def mismatch(self, directory: Path, shape: tuple[int, int], header: FileHeader) -> str | None:
@@ -230,6 +222,28 @@ class Masters:
             if not math.isclose(bh.exptime_s, header.exptime_s, rel_tol=1e-3):
                 differ.add(f"EXPTIME {bh.exptime_s:.4g} s (the frames: {header.exptime_s:.4g} s)")
         return ", ".join(sorted(differ)) or None
+
+
+def master_for_shape(
+    backgrounds: Sequence[FrameFile], shape: tuple[int, ...], directory: Path
+) -> npt.NDArray[np.float32] | None:
+    """The master background for object frames of ``shape`` from a directory's backgrounds.
+
+    None when the directory has no backgrounds (each frame's border median
+    is subtracted instead). Raises :class:`BackgroundShapeError` when it has
+    backgrounds but none of ``shape`` (ny, nx): such frames cannot be
+    background-subtracted, and the daemon would reject them; and
+    :class:`~service.fitsfiles.FitsLayoutError` for a master the daemon
+    refuses (:func:`checked_master`).
+    """
+    files = [f for f in backgrounds if f.data.shape[1:] == tuple(shape)]
+    if backgrounds and not files:
+        have = sorted({_shape_text(f.data.shape[1:]) for f in backgrounds})
+        raise BackgroundShapeError(
+            f"frames of {_shape_text(shape)} px, but the backgrounds of "
+            f"{directory} are {', '.join(have)} px"
+        )
+    return checked_master(files) if files else None
 
 
 def checked_master(backgrounds: Sequence[FrameFile]) -> npt.NDArray[np.float32]:
