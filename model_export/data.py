@@ -3,7 +3,7 @@
 Every window comes from :func:`service.window.preprocess_batch` with the
 master background of the directory's background files of the same frame
 shape (one master per shape, built and checked as ``focusloop estimate``
-does, :func:`service.offline.master_for_shape`), exactly as the daemon does
+does, :func:`service.masters.master_for_shape`), exactly as the daemon does
 it. A ramp read with ``average_cubes`` gives one window per focus step
 (:func:`service.steps.focus_steps`: the frames with the same focus to
 1e-3 nm, whichever files hold them), the paper's on-bench scoring.
@@ -35,8 +35,8 @@ from service.fitsfiles import (
     split_directory,
     unfinished_manifest,
 )
+from service.masters import BackgroundShapeError, background_mismatch, master_for_shape
 from service.model_meta import ModelMetadata
-from service.offline import BackgroundShapeError, master_for_shape
 from service.sampling import SamplingError, resampling_to_model
 from service.steps import focus_steps, step_parts
 from service.window import preprocess_batch
@@ -145,6 +145,11 @@ class Dataset:
         Factor from the model's focus to nm at this data set's band, when the
         windows were rebinned to another model's sampling
         (:func:`service.sampling.resampling_for`); 1 otherwise.
+    background_mismatch
+        What differs between the directory's backgrounds and its object
+        frames (filter, plate scale, exposure time:
+        :func:`service.masters.background_mismatch`), for the commands to
+        warn of; None when they agree. They are subtracted all the same.
     """
 
     windows: npt.NDArray[np.float32]
@@ -159,6 +164,7 @@ class Dataset:
     scenario: str | None = None
     source: str = ""
     focus_scale: float = 1.0
+    background_mismatch: str | None = None
 
     def __len__(self) -> int:
         return int(self.focus_nm.shape[0])
@@ -233,7 +239,7 @@ def _masters(
 ) -> dict[tuple[int, ...], npt.NDArray[np.float32] | None]:
     """The master background of each object frame shape (None: the directory has no backgrounds).
 
-    One master per shape, by ``service.offline.master_for_shape``, the rule
+    One master per shape, by ``service.masters.master_for_shape``, the rule
     ``focusloop estimate`` applies. An object file whose shape no background
     has, while there are backgrounds, is a :class:`DataError` naming the file
     and both shapes; an unusable master, one naming the background files.
@@ -346,6 +352,8 @@ def load_dataset(
             windows.append(
                 preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
             )
+    settings = {(f.data.shape[1:], f.header.exptime_s): f.header for f in objs}
+    mismatch = {background_mismatch(bgs, shape, fh) for (shape, _), fh in settings.items()}
     h = objs[0].header
     gain = 1.0 if h.gain_e_per_adu is None else h.gain_e_per_adu  # > 0: GAIN 0 is refused
     rdn_adu = (h.rdnoise_e or 0.0) / gain
@@ -363,6 +371,7 @@ def load_dataset(
         scenario=str(scen).strip() if scen is not None else None,
         source=str(d.resolve()),
         focus_scale=resampling.focus_scale if resampling is not None else 1.0,
+        background_mismatch="; ".join(sorted(m for m in mismatch if m)) or None,
     )
 
 

@@ -85,6 +85,11 @@ def run_stage(
         )
     log(f"[{scenario}] loading {data_dir}")
     ds = load_dataset(data_dir, window_px=window_px)
+    if ds.background_mismatch is not None:
+        log(
+            f"[{scenario}] warning: the backgrounds of {data_dir} have "
+            f"{ds.background_mismatch}; they are subtracted all the same"
+        )
     if ds.scenario and ds.scenario != scenario:
         # the label names the model (focus-<scenario>-resnet18) and its recipe
         log(

@@ -340,3 +340,35 @@ def test_a_file_that_is_not_fits_gets_no_advice_for_programmers(tmp_path: Path) 
     with pytest.raises(F.FitsLayoutError) as exc:
         F.read_file_header(path)
     assert str(exc.value) == f"{path}: " + want.removeprefix("g.fits: ")
+
+
+def test_model_export_warns_of_backgrounds_of_another_setting(
+    tiny_model: TinyModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """F8, in model-export: backgrounds of another exposure time are said, and subtracted."""
+    from model_export.cli import main
+    from model_export.data import load_dataset
+
+    data = tmp_path / "data"
+    data.mkdir()
+    yy, xx = np.mgrid[:24, :24]
+    star = 100.0 + 3000.0 * np.exp(-((yy - 12) ** 2 + (xx - 12) ** 2) / 6.0)
+    for b in range(3):
+        F.write_frame_file(
+            data / f"o{b}.fits",
+            np.stack([star, star]).astype(np.float32),
+            _hdr(),
+            {"FOCUSNM": [10.0, 20.0], "BATCH": [b, b]},
+        )
+    sky = np.full((2, 24, 24), 100.0, np.float32)
+    F.write_frame_file(data / "bg.fits", sky, _hdr("SKY"))
+    assert load_dataset(data, window_px=16).background_mismatch is None  # nothing to say
+    F.write_frame_file(data / "bg.fits", sky, _hdr("SKY", exptime_s=1.0), overwrite=True)
+    mismatch = load_dataset(data, window_px=16).background_mismatch
+    assert mismatch == "EXPTIME 1 s (the frames: 0.01 s)"
+    argv = ["evaluate", "--model", str(tiny_model.path), "--data", str(data)]
+    assert main([*argv, "--out", str(tmp_path / "ev")]) == 0
+    assert (
+        f"model-export: warning: the backgrounds of {data} have EXPTIME 1 s (the frames: 0.01 s); "
+        "they are subtracted all the same"
+    ) in capsys.readouterr().err.splitlines()

@@ -102,6 +102,12 @@ def run(args: argparse.Namespace) -> int:
                 "them as it would use them",
                 file=sys.stderr,
             )
+    if ds.background_mismatch is not None:
+        print(
+            f"model-export: warning: the backgrounds of {args.data} have "
+            f"{ds.background_mismatch}; they are subtracted all the same",
+            file=sys.stderr,
+        )
     held = ev.scores.n + ev.n_excluded  # what was read, before the training batches went
     if args.exposures is not None and args.exposures > held:
         print(
