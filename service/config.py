@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from service.frames import DEFAULT_SATURATION_ADU
+from service.guard import narrow_range_warning
 from service.loop import MAX_FRAMES_PER_UPDATE, MAX_OFFSET_LIMIT_NM
 from service.model_meta import default_model_path
 from service.protocol import (
@@ -333,16 +334,23 @@ def _is_loopback(host: str) -> bool:
     return host in _LOOPBACK_HOSTS or host.startswith("127.")
 
 
-def config_warnings(cfg: DaemonConfig, *, model_band: str) -> list[str]:
+def config_warnings(
+    cfg: DaemonConfig, *, model_band: str, valid_range_nm: tuple[float, float] | None = None
+) -> list[str]:
     """What a valid configuration does that an operator may not have meant, one line each.
 
     ``model.accept_bands`` replaces the model's band rather than adding to it,
-    so a list without it rejects the model's own frames (``band``); and a
-    bind beyond loopback exposes the unauthenticated control channel (which
-    moves the telescope's focus), the estimates or the metrics to the network.
+    so a list without it rejects the model's own frames (``band``); a bind
+    beyond loopback exposes the unauthenticated control channel (which moves
+    the telescope's focus), the estimates or the metrics to the network; and
+    a model whose ``valid_range_nm`` does not cover the sodium range has its
+    estimates clipped short of it (:func:`service.guard.narrow_range_warning`).
     ``check-config`` prints these and ``serve`` logs them (``config_warning``).
     """
     out: list[str] = []
+    narrow = None if valid_range_nm is None else narrow_range_warning(valid_range_nm)
+    if narrow is not None:
+        out.append(f"model.path: {narrow}")
     bands = cfg.model.accept_bands
     if bands and model_band not in bands:
         out.append(

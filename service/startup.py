@@ -118,7 +118,9 @@ def start(
     log = make_logger(str(cfg.logging.level), stdout)
     check_state_path(cfg.state.path)  # before the model's load and warm-up, the slow part
     model, _ = load_checked_model(cfg)
-    for warning in config_warnings(cfg, model_band=model.meta.band):
+    for warning in config_warnings(
+        cfg, model_band=model.meta.band, valid_range_nm=model.meta.valid_range_nm
+    ):
         log.warning("config_warning", message=warning)
     background = load_background(cfg)
     restored = restore_state(cfg.state.path, log, wall=clocks.wall)

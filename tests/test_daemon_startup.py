@@ -111,6 +111,8 @@ def test_check_config_summary_and_env_override(
     assert "gain 0.125" in out
     assert sha256_file(tiny_model.path)[:12] in out
     assert "pixscale +-10%, saturation" in out
+    # the tiny model's -600..600 nm: its estimates would be clipped short of the sodium range
+    assert "focusloop: warning: model.path: the model's valid range -600..600 nm does not " in err
     monkeypatch.setenv("FOCUSLOOP_MODEL__RESAMPLE", "true")
     rc, out, err = _main(capsys, "check-config", str(cfg))
     assert rc == 0, err

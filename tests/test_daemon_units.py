@@ -20,12 +20,13 @@ from service.background import BackgroundError, BackgroundStore, load_background
 from service.config import ConfigError, load_config
 from service.control import CommandRefusedError, handle_request
 from service.estimator import Estimator, ModelLoadError, load_model
-from service.guard import range_guard
+from service.guard import narrow_range_warning, range_guard
 from service.logs import RejectionSummary, make_logger
 from service.metrics import Metrics
 from service.model_meta import sha256_file
 from service.notify import SystemdNotifier
 from service.protocol import FrameHeader, FrameKind, LoopState, decode_reply
+from service.sodium import focus_range_nm
 from service.source import SequenceTracker
 from service.state import PersistedState, StateFileError, load_state, save_state
 
@@ -48,6 +49,24 @@ def test_range_guard() -> None:
     assert list(est) == [-600.0, -600.0, -10.0, 0.0, 599.0, 600.0, 600.0]
     # an estimate exactly at a limit is inside the range, not clipped
     assert list(clipped) == [True, False, False, False, False, False, True]
+
+
+def test_a_valid_range_short_of_the_sodium_range_is_warned_of() -> None:
+    """Retraining audit 2026-12-25: a 0..100 nm range exported and loaded without a word.
+
+    The guard would clip every estimate to it, far inside the 88-92 km
+    layer's -1045..+1092 nm.
+    """
+    lo, hi = focus_range_nm((88e3, 92e3))
+    assert narrow_range_warning((lo, hi)) is None  # exactly the sodium range: covered
+    assert narrow_range_warning((-1250.0, 1500.0)) is None  # the shipped default's
+    for short in ((lo + 1.0, hi), (lo, hi - 1.0), (0.0, 100.0)):
+        said = narrow_range_warning(short)
+        assert said is not None and "does not cover the sodium range's focus" in said
+    assert narrow_range_warning((0.0, 100.0)) == (
+        "the model's valid range 0..100 nm does not cover the sodium range's focus "
+        "(-1045..+1092 nm, 92..88 km): the range guard clips every estimate to it"
+    )
 
 
 CRIT = F.FrameCriteria(

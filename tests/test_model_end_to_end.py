@@ -35,6 +35,16 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"root": root, "data": data, "ramp": ramp, "run": rundir, "model": model}
 
 
+def test_export_warns_of_a_valid_range_short_of_the_sodium_range(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The daemon would load such a model and clip the drift it exists to report."""
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
+    assert main([*args, "--valid-range", "-1000", "1000", "--out", str(tmp_path / "m.onnx")]) == 0
+    warning = "model-export: warning: the model's valid range -1000..1000 nm does not cover"
+    assert any(line.startswith(warning) for line in capsys.readouterr().err.splitlines())
+
+
 def test_checkpoint_records_the_batch_split(run: dict[str, Path]) -> None:
     ckpt = load_checkpoint(run["run"] / "best.pt")
     split = ckpt["info"]["data"][-1]["split"]
@@ -300,7 +310,7 @@ def test_export_time_warns_of_a_model_over_the_daemons_budget(
     ]
     monkeypatch.setattr(timing, "time_onnx", lambda *_a, **_k: slow)
     args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--data", str(run["data"])]
-    args += ["--valid-range", "-1000", "1000", "--out", str(run["root"] / "slow.onnx"), "--time"]
+    args += ["--valid-range", "-1100", "1100", "--out", str(run["root"] / "slow.onnx"), "--time"]
     assert main(args) == 0
     out = capsys.readouterr()
     assert "threads=1 batch=32: median 15.000 ms" in out.out
@@ -572,7 +582,7 @@ def test_export_without_data_says_the_model_has_no_test_metrics(
 ) -> None:
     out = tmp_path / "draft.onnx"
     args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--out", str(out)]
-    assert main([*args, "--valid-range", "-1000", "1000"]) == 0
+    assert main([*args, "--valid-range", "-1100", "1100"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no --data" in err[0] and "4 synthetic windows" in err[0]
     meta = read_metadata(ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]))

@@ -267,7 +267,10 @@ def _write_checked(
 
 def run(args: argparse.Namespace) -> int:
     """Export; the output file appears only once the check has passed."""
+    import sys
+
     from model_export.export import git_revision
+    from service.guard import narrow_range_warning
 
     _check_args(args)
     rev = git_revision()
@@ -285,6 +288,9 @@ def run(args: argparse.Namespace) -> int:
         f"{window_px}); onnxruntime vs torch max relative difference {rel:.1e} "
         f"on {len(check_windows)} windows"
     )
+    narrow = narrow_range_warning(meta.valid_range_nm)
+    if narrow is not None:  # the daemon would load it, and clip the drift it should report
+        print(f"model-export: warning: {narrow}", file=sys.stderr)
     if args.time:
         _report_timing(args.out)
     return 0

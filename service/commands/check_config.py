@@ -46,7 +46,9 @@ def _run(args: argparse.Namespace) -> int:
     except (ConfigError, DaemonStartError) as exc:
         raise UserError(str(exc)) from None
     state_note = _state_file_warning(cfg.state.path)
-    for warning in config_warnings(cfg, model_band=model.meta.band):
+    for warning in config_warnings(
+        cfg, model_band=model.meta.band, valid_range_nm=model.meta.valid_range_nm
+    ):
         print(f"focusloop: warning: {warning}", file=sys.stderr)
     if args.json:
         out = cfg.model_dump(mode="json")
