@@ -30,8 +30,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.fitsfiles import (
     MANIFEST_NAMES,
+    RAMP_MANIFEST,
     FitsLayoutError,
     FrameFile,
+    is_our_manifest,
     split_directory,
     unfinished_manifest,
 )
@@ -68,6 +70,23 @@ def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
     """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
     seed = (_manifest(directory) or {}).get("seed")
     return int(seed) if isinstance(seed, int) else None
+
+
+def is_ramp(directory: str | os.PathLike[str]) -> bool:
+    """Whether ``directory`` is a focus ramp of our writers (its ``ramp.json``).
+
+    A ramp is one focus per step: ``sim-bench ramp`` for scoring, and the
+    validity ramp whose range export records. Trained on, each step would
+    pass for a batch, and the valid range would be measured on training data.
+    """
+    import json
+
+    path = Path(directory) / RAMP_MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return is_our_manifest(manifest, RAMP_MANIFEST)
 
 
 # Noll index of the diversity the x/y flips are valid for (Z6, cos 2 theta).

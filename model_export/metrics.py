@@ -164,6 +164,10 @@ def step_stats(
     return steps, means, np.sqrt(var / counts)
 
 
+class NotMonotonicError(ValueError):
+    """The response does not rise beyond its noise at 0 itself: the model has no valid range."""
+
+
 def monotonic_range(
     steps_nm: Array, mean_pred_nm: Array, sem_nm: Array | None = None
 ) -> tuple[float, float]:
@@ -186,6 +190,13 @@ def monotonic_range(
     ``(lo, hi)``: the first and last steps of the interval, nm. An end that is
     the ramp's own first or last step says only that the response still
     rose there.
+
+    Raises
+    ------
+    NotMonotonicError
+        Where the response does not rise across 0 (a model, not a ramp, at fault).
+    ValueError
+        For steps that are not a ramp bracketing 0.
     """
     s = np.asarray(steps_nm, dtype=np.float64)
     m = np.asarray(mean_pred_nm, dtype=np.float64)
@@ -207,7 +218,7 @@ def monotonic_range(
         # 0 is a step: the segment that ends there contains 0 as well
         i0 -= 1
     if not rises[i0]:
-        raise ValueError(
+        raise NotMonotonicError(
             f"the mean response does not increase between {s[i0]:.0f} and {s[i0 + 1]:.0f} nm"
         )
     lo, hi = i0, i0 + 1

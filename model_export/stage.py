@@ -26,6 +26,7 @@ from model_export.data import (
     Dataset,
     SplitConfig,
     in_batches,
+    is_ramp,
     load_dataset,
     manifest_diversity_mode,
     manifest_seed,
@@ -41,6 +42,7 @@ from model_export.train import (
     model_from_checkpoint,
     train,
 )
+from service.fitsfiles import RAMP_MANIFEST
 
 # Default added read noise for augmentation, as a fraction of the scenario's
 # read noise: keeps noisy-scenario windows statistically close to the simulated ones.
@@ -68,6 +70,12 @@ def run_stage(
 ) -> Path:
     """Train one scenario; returns the path of the stage's ``best.pt``."""
     t0 = time.perf_counter()
+    if is_ramp(data_dir):
+        raise DataError(
+            f"{data_dir} is a focus ramp ({RAMP_MANIFEST}), not a data set: its steps would pass "
+            "for simulation batches, and a validity ramp trained on no longer tests the model; "
+            "train on a sim-bench generate data set"
+        )
     augment_config = augment_config or AugmentConfig()
     check_flips_allowed(data_dir, augment_config)
     diversity_mode = manifest_diversity_mode(data_dir)

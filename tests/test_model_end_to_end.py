@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from model_export.cli import main
-from model_export.data import load_dataset
+from model_export.data import is_ramp, load_dataset
 from model_export.synthetic import SyntheticConfig, write_dataset, write_ramp
 from model_export.train import load_checkpoint, model_from_checkpoint
 from service.model_meta import read_metadata
@@ -43,6 +43,52 @@ def test_export_warns_of_a_valid_range_short_of_the_sodium_range(
     assert main([*args, "--valid-range", "-1000", "1000", "--out", str(tmp_path / "m.onnx")]) == 0
     warning = "model-export: warning: the model's valid range -1000..1000 nm does not cover"
     assert any(line.startswith(warning) for line in capsys.readouterr().err.splitlines())
+
+
+def test_a_model_flat_on_the_ramp_is_the_checkpoints_fault_not_the_ramps(
+    run: dict[str, Path],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Retraining audit 2026-12-25: a model with no valid range was blamed on --ramp."""
+    import model_export.metrics as metrics
+
+    def flat(*_: object, **__: object) -> tuple[float, float]:
+        raise metrics.NotMonotonicError("the mean response does not increase between 0 and 200 nm")
+
+    monkeypatch.setattr("model_export.valid_range.monotonic_range", flat)
+    args = ["export", "--checkpoint", str(run["run"] / "best.pt"), "--ramp", str(run["ramp"])]
+    assert main([*args, "--out", str(tmp_path / "m.onnx")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(
+        f"model-export: error: --checkpoint: on the ramp {run['ramp']}, the mean response does "
+        "not increase between 0 and 200 nm: the model has no valid range"
+    )
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_train_refuses_a_ramp_as_its_data(
+    run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Retraining audit 2026-12-25: a validity ramp's 31 steps were trained on as 31 batches."""
+    import json
+    import shutil
+
+    from service.fitsfiles import MANIFEST_FORMAT, RAMP_KIND, RAMP_MANIFEST
+
+    ramp = tmp_path / "ramp"
+    shutil.copytree(run["ramp"], ramp)
+    manifest = {"format": MANIFEST_FORMAT, "kind": RAMP_KIND, "complete": True}
+    (ramp / RAMP_MANIFEST).write_text(json.dumps(manifest))
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(ramp), "--epochs", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"model-export: error: --data: {ramp} is a focus ramp (ramp.json)")
+    assert "\n" not in err and not out.exists()
+    # a ramp.json of another tool is one of the files the layout ignores: no refusal for it
+    (ramp / RAMP_MANIFEST).write_text(json.dumps({"kind": "ramp"}))
+    assert not is_ramp(ramp) and is_ramp(tmp_path / "nothing") is False
 
 
 def test_checkpoint_records_the_batch_split(run: dict[str, Path]) -> None:

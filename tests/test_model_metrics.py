@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from model_export.metrics import (
+    NotMonotonicError,
     monotonic_range,
     r2,
     remove_mean,
@@ -86,9 +87,10 @@ def test_monotonic_range_flat_step_ends_interval() -> None:
 
 
 def test_monotonic_range_needs_zero_and_increase() -> None:
-    with pytest.raises(ValueError, match="contain 0"):
+    with pytest.raises(ValueError, match="contain 0") as exc:
         monotonic_range([100.0, 200.0], [1.0, 2.0])
-    with pytest.raises(ValueError, match="does not increase"):
+    assert not isinstance(exc.value, NotMonotonicError)  # the ramp's fault, not the model's
+    with pytest.raises(NotMonotonicError, match="does not increase"):
         monotonic_range([-100.0, 100.0], [2.0, 1.0])
 
 

@@ -397,6 +397,9 @@ def test_state_path_that_can_never_be_written(
     _one_line(rc, err, "state.path: ", needle)
 
 
+MODEL_RANGE_WARNING = "focusloop: warning: model.path: the model's valid range"
+
+
 @pytest.mark.parametrize("content", [b"hello\n", b'{"offset_nm": 12.5, "sta'])
 def test_check_config_warns_about_an_unusable_state_file(
     tmp_path: Path, tiny_model: TinyModel, content: bytes, capsys: pytest.CaptureFixture[str]
@@ -406,7 +409,8 @@ def test_check_config_warns_about_an_unusable_state_file(
     rc = main(["check-config", str(_state_config(tmp_path, tiny_model, state))])
     out, err = capsys.readouterr()
     assert rc == 0, err
-    (warning,) = err.strip().splitlines()
+    # the other line: the tiny model's valid range falls short of the sodium range
+    (warning,) = [w for w in err.strip().splitlines() if not w.startswith(MODEL_RANGE_WARNING)]
     assert warning.startswith("focusloop: warning: state.path: ")
     assert "set it aside as state.json.bad-" in warning
     assert "set aside at start" in out

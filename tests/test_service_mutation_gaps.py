@@ -128,9 +128,10 @@ def test_serve_logs_each_config_warning(tmp_path: Path, tiny_model: TinyModel) -
     finally:
         cleanup()
     events = [json.loads(line) for line in out.getvalue().splitlines()]
-    warned = [e for e in events if e["event"] == "config_warning"]
-    assert len(warned) == 1
-    assert "leaves out the model's own band K" in warned[0]["message"]
+    warned = sorted(e["message"] for e in events if e["event"] == "config_warning")
+    assert len(warned) == 2  # and the tiny model's -600..600 nm falls short of the sodium range
+    assert "leaves out the model's own band K" in warned[0]
+    assert warned[1].startswith("model.path: the model's valid range -600..600 nm does not cover")
 
 
 def test_a_master_with_one_pixel_beyond_2_32_adu_is_refused() -> None:

@@ -145,7 +145,7 @@ def _trained(
     from model_export.commands.checks import read_checkpoint
     from model_export.data import DataError
     from model_export.metadata import metadata_from_checkpoint
-    from model_export.metrics import score
+    from model_export.metrics import NotMonotonicError, score
     from model_export.train import predict
     from model_export.valid_range import ramp_valid_range, test_split
     from service.clitools import UserError, validation_message
@@ -181,6 +181,11 @@ def _trained(
                 band=str(ckpt["info"]["band"]),
                 pixscale_arcsec=float(ckpt["info"]["pixscale_arcsec"]),
             )
+        except NotMonotonicError as exc:  # the ramp is fine: the model is what fails
+            raise UserError(
+                f"--checkpoint: on the ramp {args.ramp}, {exc}: the model has no valid range "
+                "(train it longer, or check that the ramp's star and diversity are its data's)"
+            ) from None
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--ramp: {exc}") from None
         valid, source = measured.interval_nm, f"ramp {args.ramp}"
