@@ -487,6 +487,42 @@ def test_k_data_refuses_a_bad_magnitude_like_sim_bench(
     assert ">= 0" in refused(argv, "--magnitude", tmp_path, capsys)
 
 
+@pytest.mark.parametrize(
+    ("flags", "flag"),
+    [
+        (["--sampling", "0"], "--sampling"),
+        (["--sodium-range-km", "92", "88"], "--sodium-range-km"),
+        (["--diversity-range-nm", "230", "130"], "--diversity-range-nm"),
+    ],
+)
+def test_k_data_refuses_generates_bad_overrides(
+    flags: list[str],
+    flag: str,
+    tmp_path: Path,
+    no_long_work: None,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Retraining audit 2026-12-25: a K bench at another pixel scale could not be simulated."""
+    refused(["k-data", *flags, "--out", str(tmp_path / "kd")], flag, tmp_path, capsys)
+
+
+def test_k_data_writes_generates_overrides_on_the_k_camera(tmp_path: Path) -> None:
+    out = tmp_path / "kd"
+    argv = ["k-data", "--out", str(out), "--exposures", "4", "--workers", "1", "--quiet"]
+    argv += ["--sampling", "1/2", "--magnitude", "12.5", "--diversity-range-nm", "150", "250"]
+    assert main(argv) == 0
+    camera = json.loads((out / "dataset.json").read_text())["scenario"]["camera"]
+    assert camera["band"] == "K" and camera["sampling_nyquist"] == 0.5
+    assert camera["magnitude"] == 12.5
+    from service.fitsfiles import read_frame_file
+
+    first = read_frame_file(sorted(out.glob("batch_*.fits"))[0])
+    # half Nyquist in K: 2 * lambda / (2 D), 41 mas; the 41 px frame holds 1.5 arcsec
+    assert first.header.pixscale_arcsec == pytest.approx(2 * 2.179e-6 / (2 * 10.949) * 206265, 1e-3)
+    assert first.header.band == "K" and first.header.mag == 12.5
+    assert 150.0 <= float(first.table["DIVERSNM"][0]) <= 250.0
+
+
 # --------------------------------------------------------- interrupted writes
 
 

@@ -7,6 +7,8 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``k-data`` subcommand (of ``python -m model_export.simdata``)."""
+    from sim_bench.arguments import add_scenario_overrides
+
     p = subparsers.add_parser(
         "k-data",
         help="simulate S4 with TRICK in K at 50 mas (for a model scored on T1/T2)",
@@ -20,8 +22,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--exposures", type=int, default=13_500, help="exposures to write (default 13500)"
     )
-    p.add_argument("--magnitude", type=float, default=11.7, help="K magnitude (default 11.7)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data set (default 0)")
+    # generate's overrides, so that a K bench of another star, camera or diversity can be
+    # simulated too (--magnitude: the K magnitude, 11.7 unless given)
+    add_scenario_overrides(p)
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--overwrite", action="store_true", help="replace a different data set")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -36,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
     from model_export.simdata import k_band_scenario
     from service.clitools import UserError, validation_message
-    from sim_bench.arguments import resolve_camera
+    from sim_bench.arguments import scenario_from_args
     from sim_bench.dataset import DatasetPlan, generate_dataset
     from sim_bench.execution import execution_config
     from sim_bench.interrupts import sigterm_as_interrupt
@@ -47,14 +51,15 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     try:
-        # sim-bench generate's rule for --magnitude (finite, >= 0, the camera's range)
-        resolve_camera(k_band_scenario().camera, magnitude=args.magnitude, sampling=None)
-        config = k_band_scenario(magnitude=args.magnitude, n_exposures=args.exposures)
+        # sim-bench generate's rules for its overrides, on the K scenario
+        k4 = k_band_scenario(n_exposures=args.exposures)
+        config = scenario_from_args(
+            argparse.Namespace(**{**vars(args), "scenario": k4.name}), extra={k4.name: k4}
+        )
     except DatasetError as exc:
         raise UserError(str(exc)) from None
     except ValidationError as exc:
-        flags = {"n_exposures": "--exposures", "camera": "--magnitude"}
-        raise UserError(validation_message(exc, flags, "--exposures")) from None
+        raise UserError(validation_message(exc, {"n_exposures": "--exposures"})) from None
     plan = DatasetPlan(
         scenario=config,
         seed=args.seed,
