@@ -106,12 +106,17 @@ def _leaf_differences(old: Any, new: Any, path: str) -> list[tuple[str, Any, Any
     return out
 
 
+# The longest JSON value a difference message quotes.
+MAX_VALUE_CHARS = 40
+
+
 def difference_message(old: Mapping[str, Any], new: Mapping[str, Any], manifest_name: str) -> str:
     """What differs between an existing manifest ``old`` and the run's ``new``, in words.
 
     The fields inside the first differing entry, dotted (``ramp.step_nm``,
     ``scenario.camera.magnitude``): that entry holds the arguments, those
-    after it only derive from them. One scalar field also gets both values,
+    after it only derive from them. One field also gets both values when
+    they are short (a number, a string, a range such as ``[130.0, 230.0]``),
     e.g. ``ramp.step_nm differs from ramp.json: 250.0 there, 500.0 now``.
     """
     key = _first_difference(old, new)
@@ -120,9 +125,10 @@ def difference_message(old: Mapping[str, Any], new: Mapping[str, Any], manifest_
         return f"{', '.join(path for path, _, _ in diffs)} differ from {manifest_name}"
     path, there, now = diffs[0]
     message = f"{path} differs from {manifest_name}"
-    scalars = all(v is None or isinstance(v, str | int | float | bool) for v in (there, now))
-    if scalars and there != now:
-        message += f": {json.dumps(there)} there, {json.dumps(now)} now"
+    texts = [json.dumps(v) for v in (there, now)]
+    # a whole section (a camera, a plan) would make the line unreadable: named only
+    if there != now and all(len(t) <= MAX_VALUE_CHARS for t in texts):
+        message += f": {texts[0]} there, {texts[1]} now"
     return message
 
 

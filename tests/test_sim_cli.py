@@ -280,3 +280,8 @@ def test_generate_fixed_diversity_and_the_refusal_names_the_differing_fields(
     line = one_line_error(capsys)
     fields = "scenario.camera.magnitude, scenario.camera.sampling_nyquist, "
     assert fields + "scenario.diversity_range_nm differ from dataset.json" in line, line
+    # one range alone gets both values (the retraining audit saw neither), as a number does
+    assert main([*argv, "--diversity-range-nm", "150", "250", "--out", str(out)]) == 2
+    line = one_line_error(capsys)
+    want = "scenario.diversity_range_nm differs from dataset.json: [150.0, 150.0] there, "
+    assert want + "[150.0, 250.0] now" in line, line

@@ -128,3 +128,20 @@ def test_replay_progress_keeps_counting_across_loops() -> None:
     )
     assert counts == list(range(1, 8))
     assert n == 7
+
+
+def test_a_difference_message_quotes_short_values_only() -> None:
+    """A range is quoted as a number is; a long list (a plan's batches) is only named."""
+    from sim_bench.outdir import MAX_VALUE_CHARS, difference_message
+
+    old = {"scenario": {"diversity_range_nm": [150.0, 150.0], "batches": list(range(40))}}
+    new = {"scenario": {"diversity_range_nm": [150.0, 250.0], "batches": list(range(40))}}
+    assert difference_message(old, new, "dataset.json") == (
+        "scenario.diversity_range_nm differs from dataset.json: [150.0, 150.0] there, "
+        "[150.0, 250.0] now"
+    )
+    long_new = {"scenario": {**old["scenario"], "batches": list(range(41))}}
+    assert len(str(list(range(40)))) > MAX_VALUE_CHARS
+    assert difference_message(old, long_new, "dataset.json") == (
+        "scenario.batches differs from dataset.json"
+    )
