@@ -12,6 +12,7 @@ the report counts apart (``n_recorded_test``).
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -219,21 +220,30 @@ def write_report(
     label: str,
     extra: dict[str, Any] | None = None,
 ) -> Path:
-    """``report.json`` plus ``eval_<label>_prediction.png`` and ``eval_<label>_residuals.png``."""
+    """``report.json`` plus ``eval_<label>_prediction.png`` and ``eval_<label>_residuals.png``.
+
+    A report already in ``out_dir`` is replaced whole: the plots of its label
+    that this one does not write are removed once the new ``report.json`` is
+    in place, so that a directory never holds plots of two reports.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    before = _report_plots(out)
     s = ev.scores
     title = (
         f"{label}: model {meta.name}\n"
         f"R$^2$ {s.r2:.3f}, RMSE {s.rmse_nm:.1f} nm (mean removed: {s.rmse_mean_removed_nm:.1f} nm)"
     )
+    plots = _plot_names(label)
     plot_prediction(
-        ev.true_nm, ev.pred_nm, out / f"eval_{label}_prediction.png",
+        ev.true_nm, ev.pred_nm, out / plots["prediction"],
         title=title, valid_range_nm=meta.valid_range_nm,
     )  # fmt: skip
-    plot_residuals(ev.true_nm, ev.pred_nm, out / f"eval_{label}_residuals.png", title=title)
+    plot_residuals(ev.true_nm, ev.pred_nm, out / plots["residuals"], title=title)
+    written = [plots["prediction"], plots["residuals"]]
     if ev.spread_cuts:
-        plot_spread_cuts(ev.spread_cuts, out / f"eval_{label}_spread.png", title=title)
+        plot_spread_cuts(ev.spread_cuts, out / plots["spread"], title=title)
+        written.append(plots["spread"])
     report = {
         "label": label,
         "model": meta.name,
@@ -251,13 +261,35 @@ def write_report(
         "monotonic_range_nm": list(ev.monotonic_range_nm) if ev.monotonic_range_nm else None,
         "monotonic_rule": ev.monotonic_rule,
         "valid_range_nm": list(meta.valid_range_nm),
+        "plots": written,
         **(extra or {}),
     }
     path = out / "report.json"
     write_atomic(out / "predictions.npz", lambda tmp: _savez(tmp, ev, ds))
     # last and atomic: a report.json means the whole report is there
     write_json_report(path, report)
+    for stale in sorted(before - set(written)):
+        (out / stale).unlink(missing_ok=True)
     return path
+
+
+def _plot_names(label: str) -> dict[str, str]:
+    """The file names of a report's plots, by kind."""
+    return {kind: f"eval_{label}_{kind}.png" for kind in ("prediction", "residuals", "spread")}
+
+
+def _report_plots(out: Path) -> set[str]:
+    """The plots of the report already in ``out`` (none: no report of ours there)."""
+    try:
+        old = json.loads((out / "report.json").read_text())
+    except (OSError, ValueError):
+        return set()
+    label = old.get("label") if isinstance(old, dict) else None
+    if not isinstance(label, str) or not label:
+        return set()
+    # a report.json edited by hand must not name files outside ``out`` for removal
+    names = [n for n in _plot_names(label).values() if Path(n).name == n and "/" not in n]
+    return {name for name in names if (out / name).is_file()}
 
 
 def _savez(path: Path, ev: Evaluation, ds: Dataset) -> None:

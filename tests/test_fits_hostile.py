@@ -9,6 +9,7 @@ offline path goes through: ``sim-bench replay``, ``focusloop estimate``,
 from __future__ import annotations
 
 import gzip
+import json
 import re
 import tracemalloc
 from pathlib import Path
@@ -258,6 +259,9 @@ def test_evaluate_prints_an_absurd_pixel_scale_in_a_few_digits(
     err = capsys.readouterr().err
     warning = next(line for line in err.splitlines() if "arcsec/px" in line)
     assert "data K 1e+300 arcsec/px, model K 0.05 arcsec/px" in warning and len(warning) < 300
+    # and the report says it too: a compare against it is seen to be of another camera
+    report = json.loads((tmp_path / "ev" / "report.json").read_text())
+    assert report["daemon_verdict"] == "pixscale" and report["resampled"] is False
 
 
 def test_optional_keywords_are_checked_as_the_layout_types_them(tmp_path: Path) -> None:

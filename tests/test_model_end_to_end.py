@@ -171,6 +171,27 @@ def test_evaluate_ramp_one_estimate_per_step(run: dict[str, Path]) -> None:
     assert again["focus_scale"] == 1.0 and again["scores"] == report["scores"]
 
 
+def test_a_report_replaced_in_its_directory_leaves_no_plot_of_the_old_one(
+    run: dict[str, Path], tmp_path: Path
+) -> None:
+    """Retraining audit 2026-12-25: a second report into one --out kept the first's plots."""
+    out = tmp_path / "report"
+    args = ["evaluate", "--model", str(run["model"]), "--out", str(out)]
+    assert main([*args, "--data", str(run["data"]), "--label", "first"]) == 0
+    assert sorted(p.name for p in out.glob("*.png")) == [
+        "eval_first_prediction.png",
+        "eval_first_residuals.png",
+    ]
+    (out / "notes.png").write_bytes(b"the user's own")  # not a plot of a report: kept
+    assert main([*args, "--data", str(run["ramp"]), "--ramp", "--label", "second"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["label"] == "second"
+    assert report["plots"] == ["eval_second_prediction.png", "eval_second_residuals.png"]
+    assert sorted(p.name for p in out.glob("*.png")) == [*report["plots"], "notes.png"]
+    # the model's own camera: not resampled, and nothing the daemon would reject
+    assert report["resampled"] is False and report["daemon_verdict"] is None
+
+
 def test_evaluate_first_exposures_only(
     run: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -84,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--model: {exc}") from None
     except (DataError, FitsLayoutError, ValueError) as exc:
         raise UserError(f"--data: {exc}") from None
-    if ds.focus_scale != 1.0 or args.resample:
+    verdict: str | None = None
+    resampled = ds.focus_scale != 1.0 or bool(args.resample)
+    if resampled:
         print(
             f"resampled: data {ds.band} {ds.pixscale_arcsec:.4g} arcsec/px to the model's "
             f"{meta.band} {meta.pixscale_arcsec:.4g} arcsec/px, focus x {ds.focus_scale:.4f}"
@@ -121,6 +123,10 @@ def run(args: argparse.Namespace) -> int:
         # which file was scored: two retrained models often share a name
         "model_path": str(args.model.resolve()),
         "model_id": model_id(sha256_file(args.model)),
+        # a score of frames the daemon would reject says so in the report too, so
+        # that a compare against it is seen to be of another camera
+        "resampled": resampled,
+        "daemon_verdict": verdict,
     }
     path = write_report(args.out, ev, meta, ds, label=label, extra=extra)
     s = ev.scores
