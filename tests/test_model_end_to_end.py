@@ -611,6 +611,12 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     assert main([*args, "--threads", "1", "--scenario", "S4", "--out", str(tmp_path / "r4")]) == 0
     said = capsys.readouterr().out
     assert "SCENARIO header" not in said and "no manifest" not in said
+    # without --scenario the files' own SCENARIO labels the model (a K4 set was called S4)
+    for f in sorted(data.glob("*.fits")):
+        fits.setval(f, "SCENARIO", value="K4")
+    assert main([*args, "--threads", "1", "--out", str(tmp_path / "rk")]) == 0
+    assert "SCENARIO header" not in capsys.readouterr().out
+    assert load_checkpoint(tmp_path / "rk" / "best.pt")["info"]["curriculum"] == ["K4"]
 
 
 def test_export_refuses_data_that_is_not_the_whole_test_split(

@@ -17,7 +17,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train the ResNet18 focus estimator",
         description="Train on a sim-bench data set (or a curriculum of them), split by batch.",
     )
-    p.add_argument("--scenario", default="S4", help="scenario of --data (default S4)")
+    p.add_argument(
+        "--scenario",
+        default=None,
+        help="scenario of --data (default: the SCENARIO its files' headers record, else S4)",
+    )
     p.add_argument("--data", type=Path, help="data set directory (sim-bench generate --out)")
     p.add_argument(
         "--curriculum",
@@ -142,12 +146,31 @@ def _stages(args: argparse.Namespace) -> list[tuple[str, Path]]:
     else:
         if args.data is None:
             raise UserError("--data is required (or --curriculum with --data-root)")
-        stages = [(args.scenario, args.data)]
+        stages = [(args.scenario or _recorded_scenario(args.data) or "S4", args.data)]
         flag = "--data"
     for name, d in stages:
         if not d.is_dir():
             raise UserError(f"{flag}: {d} ({name}) is not a directory")
     return stages
+
+
+def _recorded_scenario(data: Path) -> str | None:
+    """The ``SCENARIO`` of the first FITS file of ``data`` (None: none, or no readable file).
+
+    A K4 data set trained without ``--scenario`` was labelled S4, the default,
+    and its model named for S4; the files know better. A file that cannot be
+    read is left to the data loader, which names it.
+    """
+    from service.fitsfiles import FitsLayoutError, list_frame_files, read_file_header
+
+    try:
+        files = list_frame_files(data)
+        name = read_file_header(files[0]).extra.get("SCENARIO") if files else None
+    except FitsLayoutError:
+        return None
+    if name is None:
+        return None
+    return str(name).strip() or None
 
 
 def _check_numbers(args: argparse.Namespace) -> None:
