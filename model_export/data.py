@@ -66,6 +66,47 @@ def _manifest(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
     return None
 
 
+# The fields of a manifest that say which bench a data set or ramp was simulated for.
+_BENCH_CAMERA_FIELDS: tuple[str, ...] = (
+    "band",
+    "magnitude",
+    "sampling_nyquist",
+    "pixscale_arcsec",
+    "diversity_nm",
+    "diversity_mode",
+)
+_BENCH_FIELDS: tuple[str, ...] = (
+    "name",
+    "diversity_range_nm",
+    "sodium_range_m",
+    "start_nm",
+    "stop_nm",
+    "step_nm",
+    "shots_per_step",
+)
+
+
+def manifest_bench(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The bench a ``sim-bench`` directory was simulated for, from its manifest (None: none).
+
+    The scenario's (or ramp's) name and seed, its camera as overridden
+    (band, star magnitude, sampling or pixel scale, diversity), the drawn
+    diversity and sodium ranges, and a ramp's steps: what the model's
+    metadata records of its data and of its validity ramp, so that a model
+    retrained for another bench says which.
+    """
+    manifest = _manifest(directory) or {}
+    section = manifest.get("scenario", manifest.get("ramp"))
+    if not isinstance(section, dict):
+        return None
+    camera = section.get("camera")
+    camera = camera if isinstance(camera, dict) else {}
+    bench: dict[str, Any] = {k: camera[k] for k in _BENCH_CAMERA_FIELDS if k in camera}
+    bench |= {k: section[k] for k in _BENCH_FIELDS if k in section}
+    bench["seed"] = manifest.get("seed")
+    return bench
+
+
 def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
     """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
     seed = (_manifest(directory) or {}).get("seed")

@@ -28,6 +28,7 @@ from model_export.data import (
     in_batches,
     is_ramp,
     load_dataset,
+    manifest_bench,
     manifest_diversity_mode,
     manifest_seed,
     split_batches,
@@ -146,6 +147,7 @@ def run_stage(
         "source": ds.source,
         "seeds": sorted({int(s) for s in ds.seed}),
         "dataset_seed": manifest_seed(data_dir),
+        "bench": manifest_bench(data_dir),  # the camera overrides it was simulated with
         "diversity_mode": diversity_mode,  # Noll index from the manifest; None: unknown
         "split": {"train": list(split.train), "val": list(split.val), "test": list(split.test)},
         "train_keys": _keys(train_ds),

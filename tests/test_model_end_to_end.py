@@ -461,6 +461,8 @@ def test_export_measures_the_valid_range_beyond_the_shots_noise(
     assert meta.valid_range_nm == (-400.0, 200.0)
     assert meta.recipe["valid_range_at_ramp_end"] == [True, False]
     assert meta.recipe["valid_range_source"] == f"ramp {run['ramp']}"
+    # which ramp, wherever export ran from (a synthetic ramp has no manifest: no bench)
+    assert meta.recipe["valid_range_ramp"] == {"path": str(run["ramp"].resolve()), "bench": None}
 
 
 def test_evaluate_on_a_ramp_says_which_rise_counted(
@@ -614,9 +616,14 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     # without --scenario the files' own SCENARIO labels the model (a K4 set was called S4)
     for f in sorted(data.glob("*.fits")):
         fits.setval(f, "SCENARIO", value="K4")
+    # a manifest's camera overrides go into the checkpoint, and so into the metadata
+    manifest = {"seed": 4, "scenario": {"name": "K4", "camera": {"band": "K", "magnitude": 12.5}}}
+    (data / "dataset.json").write_text(json.dumps(manifest))
     assert main([*args, "--threads", "1", "--out", str(tmp_path / "rk")]) == 0
     assert "SCENARIO header" not in capsys.readouterr().out
-    assert load_checkpoint(tmp_path / "rk" / "best.pt")["info"]["curriculum"] == ["K4"]
+    info = load_checkpoint(tmp_path / "rk" / "best.pt")["info"]
+    assert info["curriculum"] == ["K4"]
+    assert info["data"][-1]["bench"] == {"band": "K", "magnitude": 12.5, "name": "K4", "seed": 4}
 
 
 def test_export_refuses_data_that_is_not_the_whole_test_split(

@@ -143,7 +143,7 @@ def _trained(
     from pydantic import ValidationError
 
     from model_export.commands.checks import read_checkpoint
-    from model_export.data import DataError
+    from model_export.data import DataError, manifest_bench
     from model_export.metadata import metadata_from_checkpoint
     from model_export.metrics import NotMonotonicError, score
     from model_export.train import predict
@@ -189,6 +189,11 @@ def _trained(
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--ramp: {exc}") from None
         valid, source = measured.interval_nm, f"ramp {args.ramp}"
+        # which ramp: its star, camera and steps, as the data's bench is recorded
+        extra_recipe["valid_range_ramp"] = {
+            "path": str(args.ramp.resolve()),
+            "bench": manifest_bench(args.ramp),
+        }
         # an end at the ramp's own end is where the ramp stopped, not the response
         extra_recipe["valid_range_at_ramp_end"] = list(measured.at_ramp_end)
         ends = [f"{v:+.0f}" for v, e in zip(valid, measured.at_ramp_end, strict=True) if e]
