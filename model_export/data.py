@@ -107,6 +107,35 @@ def manifest_bench(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
     return bench
 
 
+def bench_differences(data: Mapping[str, Any] | None, ramp: Mapping[str, Any] | None) -> list[str]:
+    """How a ramp's bench differs from the training data's (:func:`manifest_bench`), in words.
+
+    The star's magnitude and the phase diversity (its mode, and its value or
+    drawn range) set the frames a valid range is measured on; band and plate
+    scale are refused elsewhere. Empty where they agree or either is unknown.
+    """
+    if not data or not ramp:
+        return []
+
+    def diversity(bench: Mapping[str, Any]) -> list[float] | None:
+        drawn = bench.get("diversity_range_nm")
+        fixed = bench.get("diversity_nm")
+        if drawn is not None:
+            return [float(v) for v in drawn]
+        return None if fixed is None else [float(fixed), float(fixed)]
+
+    out = []
+    for key, say in (("magnitude", "magnitude {}"), ("diversity_mode", "diversity mode Z{}")):
+        if key in data and key in ramp and data[key] != ramp[key]:
+            out.append(f"{say.format(ramp[key])} (data: {say.format(data[key])})")
+    d_data, d_ramp = diversity(data), diversity(ramp)
+    if d_data is not None and d_ramp is not None and d_data != d_ramp:
+        out.append(
+            f"diversity {d_ramp[0]:g}..{d_ramp[1]:g} nm (data: {d_data[0]:g}..{d_data[1]:g} nm)"
+        )
+    return out
+
+
 def manifest_seed(directory: str | os.PathLike[str]) -> int | None:
     """The data-set seed of a ``sim-bench`` directory (``dataset.json`` or ``ramp.json``)."""
     seed = (_manifest(directory) or {}).get("seed")

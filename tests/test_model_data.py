@@ -338,3 +338,19 @@ def test_hostile_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> No
             DataError, match=rf"^{re.escape(str(d))}/a\.fits: frame 1 has {column} {bad}, not an"
         ):
             load_dataset(d, window_px=32)
+
+
+def test_bench_differences_name_what_shifts_a_valid_range() -> None:
+    """Retraining audit 2026-12-25: a ramp of the default star measured an H = 14 model's range."""
+    from model_export.data import bench_differences
+
+    data = {"band": "H", "magnitude": 14.0, "diversity_nm": 200.0, "diversity_mode": 6}
+    data_drawn = {**data, "diversity_range_nm": [150.0, 250.0]}
+    assert bench_differences(data_drawn, dict(data_drawn)) == []
+    assert bench_differences(data, None) == [] and bench_differences(None, data) == []
+    ramp = {**data, "magnitude": 13.0, "diversity_mode": 5}
+    assert bench_differences(data_drawn, ramp) == [
+        "magnitude 13.0 (data: magnitude 14.0)",
+        "diversity mode Z5 (data: diversity mode Z6)",
+        "diversity 200..200 nm (data: 150..250 nm)",
+    ]

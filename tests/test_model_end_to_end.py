@@ -624,6 +624,16 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     info = load_checkpoint(tmp_path / "rk" / "best.pt")["info"]
     assert info["curriculum"] == ["K4"]
     assert info["data"][-1]["bench"] == {"band": "K", "magnitude": 12.5, "name": "K4", "seed": 4}
+    # a validity ramp of another star is said to be one, before its range is measured
+    ramp = write_ramp(tmp_path / "ramp", SyntheticConfig(frame_px=36), steps_nm=[-200, 0, 200],
+                      shots=2, seed=6)  # fmt: skip
+    (ramp / "ramp.json").write_text(json.dumps({"ramp": {"camera": {"magnitude": 13.0}}}))
+    argv = ["export", "--checkpoint", str(tmp_path / "rk" / "best.pt"), "--ramp", str(ramp)]
+    main([*argv, "--out", str(tmp_path / "rk.onnx")])  # the 1-epoch model may have no range
+    assert (
+        f"model-export: warning: --ramp {ramp} has magnitude 13.0 (data: magnitude 12.5): the "
+        "valid range is measured on frames unlike the model's"
+    ) in capsys.readouterr().err
 
 
 def test_export_refuses_data_that_is_not_the_whole_test_split(

@@ -143,7 +143,7 @@ def _trained(
     from pydantic import ValidationError
 
     from model_export.commands.checks import read_checkpoint
-    from model_export.data import DataError, manifest_bench
+    from model_export.data import DataError, bench_differences, manifest_bench
     from model_export.metadata import metadata_from_checkpoint
     from model_export.metrics import NotMonotonicError, score
     from model_export.train import predict
@@ -173,6 +173,17 @@ def _trained(
     open_ends = ""
     extra_recipe: dict[str, Any] = {}
     if args.ramp is not None:
+        # which ramp: its star, camera and steps, as the data's bench is recorded
+        ramp_bench = manifest_bench(args.ramp)
+        extra_recipe["valid_range_ramp"] = {"path": str(args.ramp.resolve()), "bench": ramp_bench}
+        differ = bench_differences(ckpt["info"]["data"][-1].get("bench"), ramp_bench)
+        if differ:  # band and plate scale are refused below; these only shift the range
+            print(
+                f"model-export: warning: --ramp {args.ramp} has {', '.join(differ)}: the valid "
+                "range is measured on frames unlike the model's (valid-ramp takes the data's "
+                "--magnitude and --diversity-range-nm)",
+                file=sys.stderr,
+            )
         try:
             measured = ramp_valid_range(
                 model,
@@ -189,11 +200,6 @@ def _trained(
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--ramp: {exc}") from None
         valid, source = measured.interval_nm, f"ramp {args.ramp}"
-        # which ramp: its star, camera and steps, as the data's bench is recorded
-        extra_recipe["valid_range_ramp"] = {
-            "path": str(args.ramp.resolve()),
-            "bench": manifest_bench(args.ramp),
-        }
         # an end at the ramp's own end is where the ramp stopped, not the response
         extra_recipe["valid_range_at_ramp_end"] = list(measured.at_ramp_end)
         ends = [f"{v:+.0f}" for v, e in zip(valid, measured.at_ramp_end, strict=True) if e]
@@ -277,8 +283,6 @@ def _write_checked(
 
 def run(args: argparse.Namespace) -> int:
     """Export; the output file appears only once the check has passed."""
-    import sys
-
     from model_export.export import git_revision
     from service.guard import narrow_range_warning
 
