@@ -13,6 +13,7 @@ COMMANDS = (
     "model_export.commands.export",
     "model_export.commands.valid_ramp",
     "model_export.commands.kdata",
+    "model_export.commands.info",
 )
 
 
