@@ -17,7 +17,7 @@ def test_info_says_what_the_model_is_and_was_trained_on(
 ) -> None:
     """The retraining audit had no command to read a model's metadata."""
     bench = {"name": "K4", "band": "K", "magnitude": 12.5, "sampling_nyquist": 0.5, "seed": 4}
-    recipe = {
+    recipe: dict[str, object] = {
         "valid_range_source": "ramp r",
         "data": [{"scenario": "K4", "source": "/data/K4", "bench": bench}],
         "valid_range_ramp": {"path": "/data/K4-validity", "bench": None},
