@@ -289,7 +289,15 @@ def _report_plots(out: Path) -> set[str]:
         return set()
     # a report.json edited by hand must not name files outside ``out`` for removal
     names = [n for n in _plot_names(label).values() if Path(n).name == n and "/" not in n]
-    return {name for name in names if (out / name).is_file()}
+    return {name for name in names if _is_file(out / name)}
+
+
+def _is_file(path: Path) -> bool:
+    """``path.is_file()``, False where the name itself is unusable (too long, a NUL)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def _savez(path: Path, ev: Evaluation, ds: Dataset) -> None:

@@ -20,7 +20,6 @@ NaN or infinite pixels, 0 frames, ``BSCALE`` 0 (:func:`read_frame_file`).
 
 from __future__ import annotations
 
-import datetime as dt
 import gzip
 import json
 import math
@@ -58,8 +57,9 @@ COLUMN_UNITS: Final = {
     "SODIUMKM": "km",
     "TIME": "s",
 }
-# FOCUSNM units a reader takes as the layout's nm RMS (TUNIT, case-folded, "RMS" dropped)
-_NM_UNITS: Final = frozenset({"", "nm", "nanometer", "nanometers", "nanometre", "nanometres"})
+# The first word of a FOCUSNM TUNIT that a reader takes as the layout's nm RMS: the
+# words after it say what of ("nm RMS", "nm (RMS) OPD"), and are not judged.
+_NM_UNITS: Final = frozenset({"nm", "nanometer", "nanometers", "nanometre", "nanometres"})
 
 
 class FitsLayoutError(ValueError):
@@ -74,13 +74,17 @@ def _one_line(text: object) -> str:
 _BANDS_FOLDED: Final = {b.casefold(): b for b in BANDS}
 
 
+# ISO 8601 as FITS writes DATE-OBS: a date, or a date and time (to the second or a
+# fraction, an offset or Z allowed; RFC 3339's space for the T too). By the grammar,
+# not datetime: UTC has leap seconds (23:59:60), and ISO 8601 allows 24:00:00.
+_ISO_TIME: Final = re.compile(
+    r"\d{4}-\d{2}-\d{2}([T ]\d{2}:\d{2}(:\d{2}(\.\d+)?)?)?(Z|[+-]\d{2}(:?\d{2})?)?"
+)
+
+
 def _is_iso_time(text: str) -> bool:
     """Whether ``text`` is an ISO 8601 date, or date and time (``2026-12-25T11:49:00.5``)."""
-    try:
-        dt.datetime.fromisoformat(text)
-    except ValueError:
-        return False
-    return True
+    return _ISO_TIME.fullmatch(text) is not None
 
 
 def _fits_problem(exc: BaseException) -> str:
@@ -234,7 +238,8 @@ class FileHeader:
                 mag=num("MAG"),
                 gain_e_per_adu=num("GAIN"),
                 rdnoise_e=num("RDNOISE"),
-                date_obs=_text("DATE-OBS", h["DATE-OBS"]) if "DATE-OBS" in h else None,
+                # an empty DATE-OBS, which cameras write for "unknown", is an absent one
+                date_obs=(_text("DATE-OBS", h["DATE-OBS"]) or None) if "DATE-OBS" in h else None,
                 extra=extra,
             )
         except FitsLayoutError as exc:
@@ -584,8 +589,8 @@ def _focus_unit(hdu: fits.BinTableHDU | fits.TableHDU) -> str | None:
     """The TUNIT of the table's FOCUSNM column when it is not nm (None: nm, or none given)."""
     for col in hdu.columns:
         if col.name.upper() == "FOCUSNM" and col.unit is not None:
-            folded = " ".join(str(col.unit).casefold().replace("rms", " ").split())
-            return None if folded in _NM_UNITS else str(col.unit).strip()
+            words = re.findall(r"[a-z]+", str(col.unit).casefold())
+            return None if not words or words[0] in _NM_UNITS else str(col.unit).strip()
     return None
 
 
@@ -605,7 +610,7 @@ def read_file_header(path: str | os.PathLike[str]) -> FileHeader:
             h = fits.getheader(p, 0)
     except fits.VerifyError:
         raise FitsLayoutError(f"{p}: a header card cannot be parsed") from None
-    except (OSError, ValueError, TypeError, EOFError) as exc:
+    except (OSError, ValueError, TypeError, EOFError, zlib.error) as exc:  # zlib: a bad .gz
         raise FitsLayoutError(f"{p}: not a readable FITS file ({_fits_problem(exc)})") from None
     return FileHeader.from_fits(h, str(p))
 

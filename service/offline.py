@@ -287,8 +287,9 @@ def estimate_files(
                 warned_backgrounds.add(setting)
                 differ = masters.mismatch(path.parent, shape, f.header)
                 if differ is not None and warn is not None:
+                    where = path.parent if path.parent != Path() else Path.cwd()  # not "."
                     warn(
-                        f"{path}: the backgrounds of {path.parent} have {differ}; "
+                        f"{path}: the backgrounds of {where} have {differ}; "
                         "they are subtracted all the same"
                     )
             if average_cubes:

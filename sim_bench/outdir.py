@@ -106,7 +106,7 @@ def _leaf_differences(old: Any, new: Any, path: str) -> list[tuple[str, Any, Any
     return out
 
 
-# The longest JSON value a difference message quotes.
+# The longest JSON list a difference message quotes (numbers and strings always are).
 MAX_VALUE_CHARS = 40
 
 
@@ -115,9 +115,10 @@ def difference_message(old: Mapping[str, Any], new: Mapping[str, Any], manifest_
 
     The fields inside the first differing entry, dotted (``ramp.step_nm``,
     ``scenario.camera.magnitude``): that entry holds the arguments, those
-    after it only derive from them. One field also gets both values when
-    they are short (a number, a string, a range such as ``[130.0, 230.0]``),
-    e.g. ``ramp.step_nm differs from ramp.json: 250.0 there, 500.0 now``.
+    after it only derive from them. One field also gets both values when it
+    is a number or a string, or a short list (a range such as
+    ``[130.0, 230.0]``), e.g. ``ramp.step_nm differs from ramp.json: 250.0
+    there, 500.0 now``.
     """
     key = _first_difference(old, new)
     diffs = _leaf_differences(old.get(key), new.get(key), key) or [(key, None, None)]
@@ -126,8 +127,9 @@ def difference_message(old: Mapping[str, Any], new: Mapping[str, Any], manifest_
     path, there, now = diffs[0]
     message = f"{path} differs from {manifest_name}"
     texts = [json.dumps(v) for v in (there, now)]
-    # a whole section (a camera, a plan) would make the line unreadable: named only
-    if there != now and all(len(t) <= MAX_VALUE_CHARS for t in texts):
+    scalars = all(v is None or isinstance(v, str | int | float | bool) for v in (there, now))
+    # a list quoted only when short: a plan's batches would make the line unreadable
+    if there != now and (scalars or all(len(t) <= MAX_VALUE_CHARS for t in texts)):
         message += f": {texts[0]} there, {texts[1]} now"
     return message
 

@@ -421,6 +421,7 @@ def test_a_bad_later_file_is_named_and_each_object_file_read_once(
     """
     from astropy.io import fits
 
+    import service.masters as masters
     import service.offline as offline
 
     estimator = _oracle_estimator(tmp_path)
@@ -434,7 +435,9 @@ def test_a_bad_later_file_is_named_and_each_object_file_read_once(
         reads.append(Path(path).name)
         return real_read(path)
 
+    # both readers of pixels: the estimates' and the master backgrounds'
     monkeypatch.setattr(offline, "read_frame_file", counting_read)
+    monkeypatch.setattr(masters, "read_frame_file", counting_read)
     rows = estimate_files(offline.expand_paths([d]), estimator)
     assert len(rows) == 6
     steps = sorted(name for name in reads if name.startswith("step_"))

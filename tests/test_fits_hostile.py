@@ -276,11 +276,19 @@ def test_optional_keywords_are_checked_as_the_layout_types_them(tmp_path: Path) 
         h[key] = value
         fits.PrimaryHDU(cube, h).writeto(tmp_path / name)
         assert _error(tmp_path / name) == want
-    # what the layout allows reads as it is: a date and time, a date alone, no read noise
-    for i, date in enumerate(("2026-12-25T11:49:00.125", "2026-12-25")):
+    # what the layout allows reads as it is: a date and time (a leap second, the end of a
+    # day, an offset, RFC 3339's space), a date alone, no read noise
+    dates = ["2026-12-25T11:49:00.125", "2016-12-31T23:59:60.250", "2026-12-25T24:00:00"]
+    dates += ["2026-12-25T11:49:00+05:30", "2026-12-25 11:49:00Z", "2026-12-25"]
+    for i, date in enumerate(dates):
         path = F.write_frame_file(tmp_path / f"ok{i}.fits", cube, _hdr(date_obs=date, rdnoise_e=0))
         header = F.read_frame_file(path).header
         assert header.date_obs == date and header.rdnoise_e == 0.0
+    # an empty DATE-OBS, which cameras write for "unknown", is an absent one
+    h = _hdr().to_fits()
+    h["DATE-OBS"] = ""
+    fits.PrimaryHDU(cube, h).writeto(tmp_path / "empty.fits")
+    assert F.read_frame_file(tmp_path / "empty.fits").header.date_obs is None
 
 
 def test_filter_is_case_folded_to_the_wire_spelling(tmp_path: Path) -> None:
@@ -301,7 +309,9 @@ def test_filter_is_case_folded_to_the_wire_spelling(tmp_path: Path) -> None:
 def test_a_focus_column_in_another_unit_is_refused(tmp_path: Path) -> None:
     """F3: a FOCUSNM column with TUNIT 'um' was read as nm (R^2 of -7e5, no word said)."""
     prim = fits.PrimaryHDU(np.ones((3, 6, 7), np.float32), _hdr().to_fits())
-    for unit, ok in (("um", False), ("mm", False), ("nm", True), ("nm RMS", True), ("NM", True)):
+    units = [("um", False), ("mm", False), ("micron", False), ("nm", True), ("nm RMS", True)]
+    units += [("NM", True), ("nm (RMS)", True), ("nm RMS OPD", True), ("nanometres", True)]
+    for unit, ok in units:
         col = fits.Column(name="FOCUSNM", format="D", unit=unit, array=np.array([-0.3, 0, 0.3]))
         path = tmp_path / "u.fits"
         fits.HDUList([prim, fits.BinTableHDU.from_columns([col], name="FRAMES")]).writeto(
@@ -330,6 +340,20 @@ def test_the_writer_gives_known_columns_their_units(tmp_path: Path) -> None:
         units = dict(zip(hdul["FRAMES"].columns.names, hdul["FRAMES"].columns.units, strict=True))
     assert units == {"FOCUSNM": "nm", "ASTIGNM": "nm", "SODIUMKM": "km", "TIME": "s", "BATCH": ""}
     assert F.read_frame_file(path).focus_nm(0) == 1.0  # and reads back as nm
+
+
+def test_a_corrupt_gzip_is_one_line_for_the_header_reader_too(tmp_path: Path) -> None:
+    """Review 2026-12-25: read_file_header let zlib.error out of a bad deflate stream."""
+    path = F.write_frame_file(tmp_path / "a.fits", np.ones((2, 6, 7), np.float32), _hdr())
+    packed = bytearray(gzip.compress(path.read_bytes()))
+    packed[20:60] = bytes(40)  # the deflate stream's start overwritten
+    bad = tmp_path / "a.fits.gz"
+    bad.write_bytes(bytes(packed))
+    for read in (F.read_frame_file, F.read_file_header):
+        with pytest.raises(F.FitsLayoutError) as exc:
+            read(bad)
+        message = str(exc.value)
+        assert message.startswith(f"{bad}: ") and "\n" not in message
 
 
 def test_a_file_that_is_not_fits_gets_no_advice_for_programmers(tmp_path: Path) -> None:

@@ -190,6 +190,15 @@ def test_a_report_replaced_in_its_directory_leaves_no_plot_of_the_old_one(
     assert sorted(p.name for p in out.glob("*.png")) == [*report["plots"], "notes.png"]
     # the model's own camera: not resampled, and nothing the daemon would reject
     assert report["resampled"] is False and report["daemon_verdict"] is None
+    # a report.json edited by hand names no file outside --out, nor an unusable name
+    decoy = tmp_path / "decoy_prediction.png"
+    decoy.write_bytes(b"keep")
+    (out / "eval_x").mkdir()  # so that eval_x/../../decoy_prediction.png is the decoy
+    assert (out / "eval_x/../../decoy_prediction.png").is_file()
+    for label in ("x/../../decoy", "x" * 300, "a\x00b"):
+        (out / "report.json").write_text(json.dumps({"label": label}))
+        assert main([*args, "--data", str(run["ramp"]), "--ramp", "--label", "second"]) == 0
+    assert decoy.read_bytes() == b"keep" and (out / "notes.png").is_file()
 
 
 def test_evaluate_first_exposures_only(
@@ -624,6 +633,12 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     info = load_checkpoint(tmp_path / "rk" / "best.pt")["info"]
     assert info["curriculum"] == ["K4"]
     assert info["data"][-1]["bench"] == {"band": "K", "magnitude": 12.5, "name": "K4", "seed": 4}
+    # a run labelled S4 (the old default) resumes without --scenario, still S4
+    assert main([*args, "--threads", "1", "--scenario", "S4", "--out", str(tmp_path / "rs")]) == 0
+    resumed = [*args, "--threads", "1", "--out", str(tmp_path / "rs"), "--resume"]
+    assert main([*resumed[:4], "2", *resumed[5:]]) == 0  # --epochs 2
+    assert load_checkpoint(tmp_path / "rs" / "last.pt")["info"]["curriculum"] == ["S4"]
+    capsys.readouterr()
     # a validity ramp of another star is said to be one, before its range is measured
     ramp = write_ramp(tmp_path / "ramp", SyntheticConfig(frame_px=36), steps_nm=[-200, 0, 200],
                       shots=2, seed=6)  # fmt: skip

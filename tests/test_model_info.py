@@ -50,3 +50,13 @@ def test_info_warns_of_a_narrow_range_and_refuses_what_is_no_model(
     bad.write_bytes(b"not a model")
     assert main(["info", str(bad)]) == 2
     assert one_line_error(capsys).startswith("model-export: error: MODEL: x.onnx is not a loadable")
+
+
+def test_info_says_what_a_free_form_recipe_holds_without_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Review 2026-12-25: a recipe of another shape (the daemon loads it) crashed info."""
+    for i, data in enumerate((["x"], 5, [{"bench": {"sampling_nyquist": "1/3", "seed": "a"}}])):
+        model = write_tiny_model(tmp_path / f"r{i}.onnx", recipe={"data": data})
+        assert main(["info", str(model.path)]) == 0, data
+    assert "data        ?: ? (sampling 1/3 Nyquist, seed a)" in capsys.readouterr().out

@@ -145,3 +145,8 @@ def test_a_difference_message_quotes_short_values_only() -> None:
     assert difference_message(old, long_new, "dataset.json") == (
         "scenario.batches differs from dataset.json"
     )
+    # a string is quoted whatever its length, as before lists were quoted at all
+    name_old, name_new = {"scenario": {"name": "a" * 50}}, {"scenario": {"name": "b" * 50}}
+    assert difference_message(name_old, name_new, "dataset.json").endswith(
+        f'"{"a" * 50}" there, "{"b" * 50}" now'
+    )

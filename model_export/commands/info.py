@@ -25,22 +25,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _bench_text(bench: dict[str, Any] | None) -> str:
-    """A bench of :func:`model_export.data.manifest_bench` in a few words."""
-    if not bench:
+def _text(value: Any) -> str:
+    """A metadata value in words: numbers as ``%g``, anything else as it is."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return f"{value:g}"
+    if isinstance(value, list | tuple) and len(value) == 2:
+        return f"{_text(value[0])}..{_text(value[1])}"
+    return str(value)
+
+
+def _bench_text(bench: object) -> str:
+    """A bench of :func:`model_export.data.manifest_bench` in a few words.
+
+    The recipe is free-form (another tool's export is loaded all the same),
+    so whatever it holds is said, never trusted to be of one type.
+    """
+    if not isinstance(bench, dict) or not bench:
         return "bench not recorded"
-    parts = [f"{k} {bench[k]}" for k in ("name", "band", "magnitude") if bench.get(k) is not None]
+    parts = [f"{k} {_text(bench[k])}" for k in ("name", "band", "magnitude") if k in bench]
     if bench.get("sampling_nyquist") is not None:
-        parts.append(f"sampling {bench['sampling_nyquist']:g} Nyquist")
+        parts.append(f"sampling {_text(bench['sampling_nyquist'])} Nyquist")
     elif bench.get("pixscale_arcsec") is not None:
-        parts.append(f"{bench['pixscale_arcsec']:g} arcsec/px")
+        parts.append(f"{_text(bench['pixscale_arcsec'])} arcsec/px")
     drawn = bench.get("diversity_range_nm")
     if drawn is not None:
-        parts.append(f"diversity {drawn[0]:g}..{drawn[1]:g} nm")
+        parts.append(f"diversity {_text(drawn)} nm")
     elif bench.get("diversity_nm") is not None:
-        parts.append(f"diversity {bench['diversity_nm']:g} nm")
+        parts.append(f"diversity {_text(bench['diversity_nm'])} nm")
     if bench.get("seed") is not None:
-        parts.append(f"seed {bench['seed']}")
+        parts.append(f"seed {_text(bench['seed'])}")
     return ", ".join(parts)
 
 
@@ -76,11 +89,13 @@ def run(args: argparse.Namespace) -> int:
     if meta.metrics:
         shown = ", ".join(f"{k} {v:.4g}" for k, v in sorted(meta.metrics.items()))
         lines.append(f"metrics     {shown}")
-    for entry in recipe.get("data", []):
-        lines.append(
-            f"data        {entry.get('scenario', '?')}: {entry.get('source', '?')} "
-            f"({_bench_text(entry.get('bench'))})"
-        )
+    data = recipe.get("data")
+    for entry in data if isinstance(data, list) else []:
+        if isinstance(entry, dict):
+            lines.append(
+                f"data        {entry.get('scenario', '?')}: {entry.get('source', '?')} "
+                f"({_bench_text(entry.get('bench'))})"
+            )
     ramp = recipe.get("valid_range_ramp")
     if isinstance(ramp, dict):
         lines.append(f"ramp        {ramp.get('path')} ({_bench_text(ramp.get('bench'))})")

@@ -13,7 +13,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "k-data",
         help="simulate S4 with TRICK in K at 50 mas (for a model scored on T1/T2)",
         description=(
-            "Write a data set like sim-bench generate, for the K-band scenario 'K4'. A killed "
+            "Write a data set like sim-bench generate, for the K-band scenario 'K4': S4's "
+            "bench with TRICK in K at 50 mas, a K = 11.7 star and 41 px frames, which "
+            "generate's overrides below change. A killed "
             "run restarted with the same arguments resumes; different arguments are refused "
             "unless --overwrite."
         ),

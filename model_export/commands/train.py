@@ -146,7 +146,9 @@ def _stages(args: argparse.Namespace) -> list[tuple[str, Path]]:
     else:
         if args.data is None:
             raise UserError("--data is required (or --curriculum with --data-root)")
-        stages = [(args.scenario or _recorded_scenario(args.data) or "S4", args.data)]
+        # a resumed run keeps its own label, whichever default labelled it
+        label = args.scenario or (_resumed_scenario(args.out) if args.resume else None)
+        stages = [(label or _recorded_scenario(args.data) or "S4", args.data)]
         flag = "--data"
     for name, d in stages:
         if not d.is_dir():
@@ -154,23 +156,44 @@ def _stages(args: argparse.Namespace) -> list[tuple[str, Path]]:
     return stages
 
 
+def _resumed_scenario(out: Path) -> str | None:
+    """The label of the run whose ``last.pt`` is in ``out`` (None: none, or not readable).
+
+    Runs started before the label came from the data's header were labelled
+    S4 by default: resumed without ``--scenario`` they keep it. A checkpoint
+    that cannot be read is left to the resume checks, which name it.
+    """
+    from model_export.train import LAST, CheckpointError, load_checkpoint
+
+    if not (out / LAST).is_file():
+        return None
+    try:
+        label = load_checkpoint(out / LAST)["info"]["scenario"]
+    except (CheckpointError, KeyError, TypeError):
+        return None
+    return label if isinstance(label, str) and label else None
+
+
 def _recorded_scenario(data: Path) -> str | None:
-    """The ``SCENARIO`` of the first FITS file of ``data`` (None: none, or no readable file).
+    """The ``SCENARIO`` of the first OBJECT file of ``data`` that has one (None: none found).
 
     A K4 data set trained without ``--scenario`` was labelled S4, the default,
-    and its model named for S4; the files know better. A file that cannot be
-    read is left to the data loader, which names it.
+    and its model named for S4; the files know better. Read as the data
+    loader reads its ``SCENARIO`` (its object files'), so that the two agree;
+    a file that cannot be read is left to the loader, which names it.
     """
     from service.fitsfiles import FitsLayoutError, list_frame_files, read_file_header
+    from service.protocol import FrameKind
 
     try:
-        files = list_frame_files(data)
-        name = read_file_header(files[0]).extra.get("SCENARIO") if files else None
+        for path in list_frame_files(data):
+            header = read_file_header(path)
+            if header.kind is FrameKind.OBJECT:
+                name = str(header.extra.get("SCENARIO", "")).strip()
+                return name or None
     except FitsLayoutError:
         return None
-    if name is None:
-        return None
-    return str(name).strip() or None
+    return None
 
 
 def _check_numbers(args: argparse.Namespace) -> None:
