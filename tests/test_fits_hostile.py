@@ -237,13 +237,8 @@ def test_the_daemons_benchmark_refuses_an_infinite_focus_as_it_reads(tmp_path: P
     assert "\n" not in str(exc.value)
 
 
-def test_evaluate_prints_an_absurd_pixel_scale_in_a_few_digits(
-    tiny_model: TinyModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """Fuzz F10: PIXSCALE = 1e300 is read (> 0), and said as 1e+300, not in 300 digits."""
-    from model_export.cli import main
-
-    data = tmp_path / "data"
+def _star_data(data: Path, header: F.FileHeader) -> Path:
+    """A labelled data set of 3 batches of 2 frames of a 24 px star, with ``header``."""
     data.mkdir()
     yy, xx = np.mgrid[:24, :24]
     star = 100.0 + 3000.0 * np.exp(-((yy - 12) ** 2 + (xx - 12) ** 2) / 6.0)
@@ -251,9 +246,19 @@ def test_evaluate_prints_an_absurd_pixel_scale_in_a_few_digits(
         F.write_frame_file(
             data / f"o{b}.fits",
             np.stack([star, star]).astype(np.float32),
-            _hdr(pixscale_arcsec=1e300),
+            header,
             {"FOCUSNM": [10.0, 20.0], "BATCH": [b, b]},
         )
+    return data
+
+
+def test_evaluate_prints_an_absurd_pixel_scale_in_a_few_digits(
+    tiny_model: TinyModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Fuzz F10: PIXSCALE = 1e300 is read (> 0), and said as 1e+300, not in 300 digits."""
+    from model_export.cli import main
+
+    data = _star_data(tmp_path / "data", _hdr(pixscale_arcsec=1e300))
     argv = ["evaluate", "--model", str(tiny_model.path), "--data", str(data)]
     assert main([*argv, "--out", str(tmp_path / "ev")]) == 0
     err = capsys.readouterr().err
@@ -377,17 +382,7 @@ def test_model_export_warns_of_backgrounds_of_another_setting(
     from model_export.cli import main
     from model_export.data import load_dataset
 
-    data = tmp_path / "data"
-    data.mkdir()
-    yy, xx = np.mgrid[:24, :24]
-    star = 100.0 + 3000.0 * np.exp(-((yy - 12) ** 2 + (xx - 12) ** 2) / 6.0)
-    for b in range(3):
-        F.write_frame_file(
-            data / f"o{b}.fits",
-            np.stack([star, star]).astype(np.float32),
-            _hdr(),
-            {"FOCUSNM": [10.0, 20.0], "BATCH": [b, b]},
-        )
+    data = _star_data(tmp_path / "data", _hdr())
     sky = np.full((2, 24, 24), 100.0, np.float32)
     F.write_frame_file(data / "bg.fits", sky, _hdr("SKY"))
     assert load_dataset(data, window_px=16).background_mismatch is None  # nothing to say
