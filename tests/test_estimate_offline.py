@@ -477,3 +477,46 @@ def test_backgrounds_of_another_setting_are_subtracted_with_a_warning(tmp_path: 
         f"{d / 'step_000.fits'}: the backgrounds of {d} have EXPTIME 1 s (the frames: 0.01 s); "
         "they are subtracted all the same"
     ]  # once per directory and camera, not per file
+
+
+def test_background_mismatch_names_filter_pixscale_and_exposure_of_that_shape() -> None:
+    """Mutation round 2026-12-25: only the EXPTIME branch was tested."""
+    from service.fitsfiles import FrameFile
+    from service.masters import background_mismatch
+
+    def frames(shape: tuple[int, int], **kw: object) -> FrameFile:
+        base: dict[str, object] = {"imagetyp": "SKY", "exptime_s": 0.01, "band": "H"}
+        header = FileHeader(**{"pixscale_arcsec": 0.05, **base, **kw})  # type: ignore[arg-type]
+        return FrameFile(path=Path("bg.fits"), data=np.zeros((1, *shape)), header=header)
+
+    obj = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band="H", pixscale_arcsec=0.05)
+    same = frames((8, 8), pixscale_arcsec=0.05 * (1 + 5e-4))  # within the 1e-3 tolerance
+    assert background_mismatch([same], (8, 8), obj) is None
+    assert background_mismatch([frames((8, 8), band="K")], (8, 8), obj) == (
+        "FILTER K (the frames: H)"
+    )
+    assert background_mismatch([frames((8, 8), pixscale_arcsec=0.051)], (8, 8), obj) == (
+        "PIXSCALE 0.051 (the frames: 0.05)"
+    )
+    # a background of another shape serves other frames: it is not judged for these
+    assert background_mismatch([same, frames((6, 6), band="K")], (8, 8), obj) is None
+
+
+def test_the_background_warning_of_a_bare_file_name_names_its_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A file named without a directory: the warning names the working directory, not '.'."""
+    from astropy.io import fits
+
+    estimator = _oracle_estimator(tmp_path)
+    d = tmp_path / "ramp"
+    d.mkdir()
+    _ramp(d, [0.0], shots=2)
+    fits.setval(d / "bg.fits", "EXPTIME", value=1.0)
+    monkeypatch.chdir(d)
+    said: list[str] = []
+    estimate_files([Path("bg.fits"), Path("step_000.fits")], estimator, warn=said.append)
+    assert said == [
+        f"step_000.fits: the backgrounds of {d} have EXPTIME 1 s (the frames: 0.01 s); "
+        "they are subtracted all the same"
+    ]

@@ -276,6 +276,12 @@ def test_optional_keywords_are_checked_as_the_layout_types_them(tmp_path: Path) 
         ("r.fits", "RDNOISE", -5.0, "r.fits: RDNOISE must be >= 0 e-, got -5"),
         ("d.fits", "DATE-OBS", "yesterday", "d.fits: DATE-OBS 'yesterday' is not an ISO 8601 time"),
         ("n.fits", "DATE-OBS", 12.5, "n.fits: keyword DATE-OBS is not a string (12.5)"),
+        (
+            "t.fits",
+            "DATE-OBS",
+            "2026-12-25Tx",
+            "t.fits: DATE-OBS '2026-12-25Tx' is not an ISO 8601 time",
+        ),
     ):
         h = _hdr().to_fits()
         h[key] = value
@@ -309,6 +315,9 @@ def test_filter_is_case_folded_to_the_wire_spelling(tmp_path: Path) -> None:
     h["FILTER"] = "J"
     fits.PrimaryHDU(np.ones((2, 6, 7), np.float32), h).writeto(tmp_path / "j.fits")
     assert _error(tmp_path / "j.fits") == "j.fits: FILTER 'J' is not H, K or Ks"
+    with pytest.raises(F.FitsLayoutError) as exc:  # the header reader names the path too
+        F.read_file_header(tmp_path / "j.fits")
+    assert str(exc.value) == f"{tmp_path / 'j.fits'}: FILTER 'J' is not H, K or Ks"
 
 
 def test_a_focus_column_in_another_unit_is_refused(tmp_path: Path) -> None:
@@ -316,6 +325,7 @@ def test_a_focus_column_in_another_unit_is_refused(tmp_path: Path) -> None:
     prim = fits.PrimaryHDU(np.ones((3, 6, 7), np.float32), _hdr().to_fits())
     units = [("um", False), ("mm", False), ("micron", False), ("nm", True), ("nm RMS", True)]
     units += [("NM", True), ("nm (RMS)", True), ("nm RMS OPD", True), ("nanometres", True)]
+    units += [("UM", False)]  # case-folded before it is judged
     for unit, ok in units:
         col = fits.Column(name="FOCUSNM", format="D", unit=unit, array=np.array([-0.3, 0, 0.3]))
         path = tmp_path / "u.fits"
@@ -354,11 +364,14 @@ def test_a_corrupt_gzip_is_one_line_for_the_header_reader_too(tmp_path: Path) ->
     packed[20:60] = bytes(40)  # the deflate stream's start overwritten
     bad = tmp_path / "a.fits.gz"
     bad.write_bytes(bytes(packed))
+    cut = tmp_path / "cut.fits.gz"  # a stream that ends inside the primary header
+    cut.write_bytes(gzip.compress(path.read_bytes())[:40])
     for read in (F.read_frame_file, F.read_file_header):
-        with pytest.raises(F.FitsLayoutError) as exc:
-            read(bad)
-        message = str(exc.value)
-        assert message.startswith(f"{bad}: ") and "\n" not in message
+        for broken in (bad, cut):
+            with pytest.raises(F.FitsLayoutError) as exc:
+                read(broken)
+            message = str(exc.value)
+            assert message.startswith(f"{broken}: ") and "\n" not in message
 
 
 def test_a_file_that_is_not_fits_gets_no_advice_for_programmers(tmp_path: Path) -> None:
@@ -395,3 +408,10 @@ def test_model_export_warns_of_backgrounds_of_another_setting(
         f"model-export: warning: the backgrounds of {data} have EXPTIME 1 s (the frames: 0.01 s); "
         "they are subtracted all the same"
     ) in capsys.readouterr().err.splitlines()
+    # and training says it too, in its log
+    train = ["train", "--data", str(data), "--epochs", "1", "--window", "16", "--width", "8"]
+    assert main([*train, "--threads", "1", "--out", str(tmp_path / "run")]) == 0
+    assert (
+        f"[S4] warning: the backgrounds of {data} have EXPTIME 1 s (the frames: 0.01 s); "
+        "they are subtracted all the same"
+    ) in capsys.readouterr().out.splitlines()

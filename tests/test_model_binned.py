@@ -162,6 +162,10 @@ def test_evaluate_scores_the_frames_a_spread_limit_keeps(
             rmse = float(np.sqrt(np.mean((p[keep] - t[keep]) ** 2)))
             assert cut["kept_scores"]["rmse_nm"] == pytest.approx(rmse)
     assert (out / "eval_data_spread.png").stat().st_size > 0
+    # the report lists its spread plot, so a rerun into the same --out keeps all three
+    assert report["plots"] == [f"eval_data_{k}.png" for k in ("prediction", "residuals", "spread")]
+    assert main(argv) == 0
+    assert all((out / name).is_file() for name in report["plots"])
 
 
 def test_spread_cuts_on_known_values() -> None:

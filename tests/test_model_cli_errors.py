@@ -578,3 +578,24 @@ def test_an_interrupted_history_write_keeps_the_previous_history(
     monkeypatch.undo()
     assert sorted(p.name for p in out.iterdir()) == ["best.pt", "history.json", "last.pt"]
     assert len(json.loads((out / "history.json").read_text())) == 1
+
+
+def test_the_label_without_scenario_is_the_object_files(tmp_path: Path) -> None:
+    """Mutation round 2026-12-25: a background's SCENARIO, sorted first, must not label it."""
+    import numpy as np
+
+    from model_export.commands.train import _recorded_scenario
+    from service.fitsfiles import FileHeader, write_frame_file
+
+    def header(kind: str, scenario: str | None) -> FileHeader:
+        extra = {} if scenario is None else {"SCENARIO": scenario}
+        return FileHeader(
+            imagetyp=kind, exptime_s=0.01, band="K", pixscale_arcsec=0.05, extra=extra
+        )
+
+    frames = np.ones((1, 8, 8), np.float32)
+    assert _recorded_scenario(tmp_path) is None  # no files
+    write_frame_file(tmp_path / "00_bg.fits", frames, header("SKY", "BG"))
+    assert _recorded_scenario(tmp_path) is None  # backgrounds only
+    write_frame_file(tmp_path / "o.fits", frames, header("OBJECT", "K4"))
+    assert _recorded_scenario(tmp_path) == "K4"

@@ -199,6 +199,12 @@ def test_a_report_replaced_in_its_directory_leaves_no_plot_of_the_old_one(
         (out / "report.json").write_text(json.dumps({"label": label}))
         assert main([*args, "--data", str(run["ramp"]), "--ramp", "--label", "second"]) == 0
     assert decoy.read_bytes() == b"keep" and (out / "notes.png").is_file()
+    # the same label again (its report.json its own): its plots are rewritten, not removed
+    assert main([*args, "--data", str(run["ramp"]), "--ramp", "--label", "second"]) == 0
+    assert all((out / name).is_file() for name in report["plots"])
+    # a rebinned camera is said to be in the report
+    assert main([*args, "--data", str(run["ramp"]), "--ramp", "--resample"]) == 0
+    assert json.loads((out / "report.json").read_text())["resampled"] is True
 
 
 def test_evaluate_first_exposures_only(
