@@ -45,7 +45,13 @@ import numpy as np
 import numpy.typing as npt
 
 from service.atomic import write_atomic
-from service.fitsfiles import FitsLayoutError, FrameFile, list_frame_files, read_frame_file
+from service.fitsfiles import (
+    FitsLayoutError,
+    FrameFile,
+    list_frame_files,
+    read_file_header,
+    read_frame_file,
+)
 from service.frames import out_of_range_rows
 from service.masters import BackgroundShapeError, Masters
 from service.model_meta import ModelMetadata
@@ -270,8 +276,10 @@ def estimate_files(
     warned_backgrounds: set[tuple[Path, tuple[str, float, tuple[int, int]], float]] = set()
     meta = estimator.metadata
     for path in files:
-        f = read_frame_file(path)
-        if f.kind is FrameKind.OBJECT:
+        # a background's pixels are read, and judged, where its directory's master is
+        # built (Masters): read here as well, every background would be read twice
+        if read_file_header(path).kind is FrameKind.OBJECT:
+            f = read_frame_file(path)
             shape = (int(f.data.shape[1]), int(f.data.shape[2]))
             camera = (f.header.band, f.header.pixscale_arcsec, shape)
             if camera not in warned:

@@ -418,6 +418,8 @@ def test_a_bad_later_file_is_named_and_each_object_file_read_once(
     Building the first file's master background read the whole directory, and
     that file's name went in front of whatever broke later; the backgrounds
     are now found from the headers, and errors name files by their path.
+    Every file's pixels are read once: the objects' by the estimates, the
+    backgrounds' by the master.
     """
     from astropy.io import fits
 
@@ -440,8 +442,7 @@ def test_a_bad_later_file_is_named_and_each_object_file_read_once(
     monkeypatch.setattr(masters, "read_frame_file", counting_read)
     rows = estimate_files(offline.expand_paths([d]), estimator)
     assert len(rows) == 6
-    steps = sorted(name for name in reads if name.startswith("step_"))
-    assert steps == ["step_000.fits", "step_001.fits", "step_002.fits"]  # once each
+    assert sorted(reads) == ["bg.fits", "step_000.fits", "step_001.fits", "step_002.fits"]
     monkeypatch.undo()
     # the last step's pixels broken: its own path is named, not step_000's
     with fits.open(d / "step_002.fits") as hdul:
