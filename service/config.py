@@ -35,6 +35,7 @@ from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
 )
+from service.sampling import band_centre_m
 
 ENV_PREFIX: Final = "FOCUSLOOP_"
 ENV_NESTED_DELIMITER: Final = "__"
@@ -351,6 +352,15 @@ def config_warnings(
     narrow = None if valid_range_nm is None else narrow_range_warning(valid_range_nm)
     if narrow is not None:
         out.append(f"model.path: {narrow}")
+    elif valid_range_nm is not None and cfg.model.resample:
+        # frames of another band are read in their band's nm (focus_scale = the ratio
+        # of the band centres): a K model's range is narrower in H frames' nm
+        for band in sorted(set(cfg.model.accept_bands or ()) - {model_band}):
+            scale = band_centre_m(band) / band_centre_m(model_band)
+            lo, hi = valid_range_nm
+            narrow = narrow_range_warning((lo * scale, hi * scale))
+            if narrow is not None:
+                out.append(f"model.resample: for {band} frames, {narrow} (in {band}'s nm)")
     bands = cfg.model.accept_bands
     if bands and model_band not in bands:
         out.append(

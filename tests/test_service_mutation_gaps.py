@@ -240,3 +240,27 @@ def test_an_unknown_command_is_echoed_in_40_characters_at_most() -> None:
         P.decode_request(raw)
     assert f"'{'x' * 40}...'" in str(caught.value)
     assert "x" * 41 not in str(caught.value)
+
+
+def test_a_resampled_band_whose_nm_narrow_the_valid_range_is_warned_of(tmp_path: Path) -> None:
+    """Review 2026-12-25: with model.resample, another band reads the range in its own nm.
+
+    A K model's -1100..+1100 nm covers the sodium range in K, but H frames'
+    focus is the model's times lambda_H / lambda_K: about +-835 nm.
+    """
+    cfg = load_config(
+        write_config(
+            tmp_path / "c.toml", {"model": {"resample": True, "accept_bands": ["H", "K", "Ks"]}}
+        )
+    )
+    said = config_warnings(cfg, model_band="K", valid_range_nm=(-1100.0, 1100.0))
+    assert [w.split(",")[0] for w in said] == [
+        "model.resample: for H frames",
+        "model.resample: for Ks frames",
+    ]
+    assert "valid range -834.97..834.97 nm does not cover" in said[0]
+    # an H model read in K (longer wavelength: a wider range) is not warned of
+    assert config_warnings(cfg, model_band="H", valid_range_nm=(-1250.0, 1500.0)) == []
+    # nor without model.resample: frames of another band are read as the model's, unconverted
+    plain = load_config(write_config(tmp_path / "p.toml", {"model": {"accept_bands": ["H", "K"]}}))
+    assert config_warnings(plain, model_band="K", valid_range_nm=(-1100.0, 1100.0)) == []
