@@ -33,7 +33,7 @@ from service.fitsfiles import (
     RAMP_MANIFEST,
     FitsLayoutError,
     FrameFile,
-    is_our_manifest,
+    our_manifest,
     split_directory,
     unfinished_manifest,
 )
@@ -149,14 +149,7 @@ def is_ramp(directory: str | os.PathLike[str]) -> bool:
     validity ramp whose range export records. Trained on, each step would
     pass for a batch, and the valid range would be measured on training data.
     """
-    import json
-
-    path = Path(directory) / RAMP_MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return False
-    return is_our_manifest(manifest, RAMP_MANIFEST)
+    return our_manifest(directory, RAMP_MANIFEST) is not None
 
 
 # Noll index of the diversity the x/y flips are valid for (Z6, cos 2 theta).

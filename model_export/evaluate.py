@@ -288,7 +288,7 @@ def _report_plots(out: Path) -> set[str]:
     if not isinstance(label, str) or not label:
         return set()
     # a report.json edited by hand must not name files outside ``out`` for removal
-    names = [n for n in _plot_names(label).values() if Path(n).name == n and "/" not in n]
+    names = [n for n in _plot_names(label).values() if Path(n).name == n]
     return {name for name in names if _is_file(out / name)}
 
 

@@ -355,9 +355,9 @@ def config_warnings(
     elif valid_range_nm is not None and cfg.model.resample:
         # frames of another band are read in their band's nm (focus_scale = the ratio
         # of the band centres): a K model's range is narrower in H frames' nm
+        lo, hi = valid_range_nm
         for band in sorted(set(cfg.model.accept_bands or ()) - {model_band}):
             scale = band_centre_m(band) / band_centre_m(model_band)
-            lo, hi = valid_range_nm
             narrow = narrow_range_warning((lo * scale, hi * scale))
             if narrow is not None:
                 out.append(f"model.resample: for {band} frames, {narrow} (in {band}'s nm)")

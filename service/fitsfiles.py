@@ -670,14 +670,22 @@ def unfinished_manifest(directory: str | os.PathLike[str]) -> Path | None:
     """
     d = Path(directory)
     for name in MANIFEST_NAMES:
-        path = d / name
-        try:
-            manifest = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue  # absent or unreadable: nothing to say
-        if is_our_manifest(manifest, name) and manifest.get("complete") is False:
-            return path
+        manifest = our_manifest(d, name)
+        if manifest is not None and manifest.get("complete") is False:
+            return d / name
     return None
+
+
+def our_manifest(directory: str | os.PathLike[str], name: str) -> dict[str, Any] | None:
+    """The parsed manifest ``name`` of ``directory``, if our writers wrote it.
+
+    None where it is absent, unreadable, or another tool's (:func:`is_our_manifest`).
+    """
+    try:
+        manifest = json.loads((Path(directory) / name).read_text())
+    except (OSError, ValueError):
+        return None
+    return manifest if is_our_manifest(manifest, name) else None
 
 
 def split_directory(
