@@ -52,7 +52,14 @@ from service.loopback import free_endpoints
 from service.outgoing import OutgoingFrame
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT, TOPIC_ESTIMATE
 
-__all__ = ["BenchConfig", "BenchError", "raw_onnxruntime", "run_bench", "started_daemon"]
+__all__ = [
+    "BenchConfig",
+    "BenchError",
+    "DaemonLifetime",
+    "raw_onnxruntime",
+    "run_bench",
+    "started_daemon",
+]
 
 
 class BenchConfig(BaseModel):
@@ -186,6 +193,41 @@ class DaemonEndpoints:
     control: str
 
 
+@dataclass
+class DaemonLifetime:
+    """How long a started daemon took to come up and to go down.
+
+    Filled in by :func:`started_daemon`: ``start_s`` when the daemon first
+    answers ``status``, the rest when the context exits.
+
+    Attributes
+    ----------
+    start_s
+        From launching the process to its first ``status`` reply, s (Python
+        start-up, imports, model load and the first inference).
+    sigterm_to_exit_s
+        From SIGTERM to the process's exit, s: the final offset, the state
+        save and the sockets' close. None when it was killed or had exited.
+    exit_code
+        The process's exit status (0 on a clean shutdown; -9 when killed
+        after 10 s without exiting).
+    """
+
+    start_s: float | None = None
+    sigterm_to_exit_s: float | None = None
+    exit_code: int | None = None
+
+    def as_json(self) -> dict[str, Any]:
+        """The figures as JSON values, times rounded to 0.1 ms."""
+        return {
+            "start_s": None if self.start_s is None else round(self.start_s, 4),
+            "sigterm_to_exit_s": (
+                None if self.sigterm_to_exit_s is None else round(self.sigterm_to_exit_s, 4)
+            ),
+            "exit_code": self.exit_code,
+        }
+
+
 def daemon_toml(model_path: Path, state_path: Path, ep: DaemonEndpoints) -> str:
     """A minimal ``focusloop serve`` config on the given loopback endpoints."""
     from service.config import render_toml
@@ -202,12 +244,17 @@ def daemon_toml(model_path: Path, state_path: Path, ep: DaemonEndpoints) -> str:
 
 
 @contextlib.contextmanager
-def started_daemon(model_path: Path, *, timeout_s: float = 60.0) -> Iterator[DaemonEndpoints]:
+def started_daemon(
+    model_path: Path, *, timeout_s: float = 60.0, lifetime: DaemonLifetime | None = None
+) -> Iterator[DaemonEndpoints]:
     """Run ``python -m service.cli serve`` on free loopback ports; SIGTERM it on exit.
 
     Waits until the control socket answers ``status``. The daemon's output
-    goes to a log file whose tail is shown if it fails to start.
+    goes to a log file whose tail is shown if it fails to start. A given
+    ``lifetime`` receives the start-up and shutdown times (the shutdown is
+    the one a unit's ``systemctl stop`` waits for).
     """
+    times = lifetime if lifetime is not None else DaemonLifetime()
     from service.client import ControlClient, ControlClientConfig, ControlTimeoutError
 
     with tempfile.TemporaryDirectory(prefix="focusloop-bench-") as tmp:
@@ -216,6 +263,7 @@ def started_daemon(model_path: Path, *, timeout_s: float = 60.0) -> Iterator[Dae
         cfg = Path(tmp) / "focusloop.toml"
         cfg.write_text(daemon_toml(model_path.resolve(), Path(tmp) / "state.json", ep))
         log_path = Path(tmp) / "daemon.log"
+        launched = time.monotonic()
         with log_path.open("wb") as log:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "service.cli", "serve", "--config", str(cfg)],
@@ -235,6 +283,7 @@ def started_daemon(model_path: Path, *, timeout_s: float = 60.0) -> Iterator[Dae
                         )
                     try:
                         client.status()
+                        times.start_s = time.monotonic() - launched
                         break
                     except ControlTimeoutError:
                         if time.monotonic() > deadline:
@@ -245,11 +294,14 @@ def started_daemon(model_path: Path, *, timeout_s: float = 60.0) -> Iterator[Dae
         finally:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
+                signalled = time.monotonic()
                 try:
                     proc.wait(10.0)
+                    times.sigterm_to_exit_s = time.monotonic() - signalled
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(5.0)
+            times.exit_code = proc.returncode
 
 
 # --------------------------------------------------------------------------- the run

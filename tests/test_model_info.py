@@ -60,3 +60,23 @@ def test_info_says_what_a_free_form_recipe_holds_without_a_traceback(
         model = write_tiny_model(tmp_path / f"r{i}.onnx", recipe={"data": data})
         assert main(["info", str(model.path)]) == 0, data
     assert "data        ?: ? (sampling 1/3 Nyquist, seed a)" in capsys.readouterr().out
+
+
+def test_export_over_a_model_names_the_model_it_replaced(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``make model`` exports over the shipped model: the output says which one went."""
+    from service.model_meta import model_id
+
+    out = tmp_path / "m.onnx"
+    old = write_tiny_model(out)
+    old_id = model_id(sha256_file(old.path))
+    argv = ["export", "--untrained", "--valid-range", "-1200", "1200", "--width", "8"]
+    assert main([*argv, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    new_id = model_id(sha256_file(out))
+    assert new_id != old_id and f"(id {new_id})" in printed
+    assert f"replaced the model {out} held before: id {old_id}\n" in printed
+    fresh = tmp_path / "fresh.onnx"
+    assert main([*argv, "--out", str(fresh)]) == 0
+    assert "replaced" not in capsys.readouterr().out  # nothing was there to replace

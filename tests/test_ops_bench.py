@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
@@ -272,6 +273,37 @@ def test_bench_cli_prints_json_report(
     assert report.keys() >= REPORT_KEYS
     assert report["model"]["input_shape"] == [WINDOW_PX, WINDOW_PX]
     assert report["frames_published"] == report["frames_estimated"] + report["frames_lost"]
+    assert report["daemon_lifetime"] is None  # no daemon of its own to time
+
+
+def test_bench_warns_of_a_started_daemon_that_exits_badly(
+    echo: tuple[str, EchoDaemon],
+    model_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    frames_endpoint, daemon = echo
+
+    @contextlib.contextmanager
+    def crashing_daemon(
+        _model: Path, *, lifetime: bm.DaemonLifetime
+    ) -> Iterator[bm.DaemonEndpoints]:
+        lifetime.start_s = 1.5
+        yield bm.DaemonEndpoints(
+            frames=frames_endpoint, publish=daemon.results_endpoint, control="tcp://127.0.0.1:1"
+        )
+        lifetime.exit_code = 1
+
+    monkeypatch.setattr(bm, "started_daemon", crashing_daemon)
+    rc = bench_cli(
+        "--start-daemon", "--rate", "300", "--duration-s", "0.3", "--model", str(model_path),
+        "--ort-time-s", "0.05",
+    )  # fmt: skip
+    assert rc == 0
+    out, err = capsys.readouterr()
+    life = json.loads(out)["daemon_lifetime"]
+    assert life == {"start_s": 1.5, "sigterm_to_exit_s": None, "exit_code": 1}
+    assert "focusloop: warning: the started daemon exited with 1" in err
 
 
 def _closed_loop_report(
@@ -358,6 +390,10 @@ def test_bench_against_a_started_daemon(
     report = json.loads(capsys.readouterr().out)
     assert report.keys() >= REPORT_KEYS and report["started_daemon"] is True
     assert report["frames_published"] > 0
+    life = report["daemon_lifetime"]
+    # a clean SIGTERM shutdown: exit 0, well inside the bench's 10 s kill
+    assert life["exit_code"] == 0
+    assert 0 < life["sigterm_to_exit_s"] < 10 and life["start_s"] > 0
 
 
 def write_ramp(directory: Path) -> None:

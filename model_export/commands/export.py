@@ -285,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
     """Export; the output file appears only once the check has passed."""
     from model_export.export import git_revision
     from service.guard import narrow_range_warning
+    from service.model_meta import model_id, sha256_file
 
     _check_args(args)
     rev = git_revision()
@@ -295,13 +296,20 @@ def run(args: argparse.Namespace) -> int:
         model, meta, check = _trained(args, rev)
     window_px = meta.window_px
     check_windows, reference = check or (_synthetic_windows(window_px), None)
+    # --out may be a model in use (make model exports over the shipped one):
+    # say which model it replaced, by the id the daemon and its metrics show
+    replaced = model_id(sha256_file(args.out)) if args.out.is_file() else None
     rel = _write_checked(model, meta, args.out, check_windows, reference)
     size_mb = args.out.stat().st_size / 1e6
+    new_id = model_id(sha256_file(args.out))
     print(
-        f"wrote {args.out} ({size_mb:.2f} MB): {meta.name}, input (batch, 1, {window_px}, "
-        f"{window_px}); onnxruntime vs torch max relative difference {rel:.1e} "
+        f"wrote {args.out} ({size_mb:.2f} MB): {meta.name} (id {new_id}), input (batch, 1, "
+        f"{window_px}, {window_px}); onnxruntime vs torch max relative difference {rel:.1e} "
         f"on {len(check_windows)} windows"
     )
+    if replaced is not None:
+        same = " (the same bytes)" if replaced == new_id else ""
+        print(f"replaced the model {args.out} held before: id {replaced}{same}")
     narrow = narrow_range_warning(meta.valid_range_nm)
     if narrow is not None:  # the daemon would load it, and clip the drift it should report
         print(f"model-export: warning: {narrow}", file=sys.stderr)

@@ -193,12 +193,13 @@ def _run(args: argparse.Namespace) -> int:
     # bracketed by two raw timings and compared with their mean.
     raws = [time_raw()]
     results: list[dict[str, Any]] = []
+    lifetime = bm.DaemonLifetime()
     try:
         with contextlib.ExitStack() as stack:
             run_cfg = cfg
             if args.start_daemon:
                 _say(f"starting a daemon with {model_path}")
-                ep = stack.enter_context(bm.started_daemon(model_path))
+                ep = stack.enter_context(bm.started_daemon(model_path, lifetime=lifetime))
                 run_cfg = cfg.model_copy(
                     update={"frames_endpoint": ep.frames, "results_endpoint": ep.publish}
                 )
@@ -225,6 +226,8 @@ def _run(args: argparse.Namespace) -> int:
         "bench_nice": args.nice if cfg.rate_hz == 0 else 0,
         "source": f"data:{args.data}" if args.data is not None else "synthetic",
         "started_daemon": bool(args.start_daemon),
+        # a started daemon's start-up and SIGTERM-to-exit times, after the runs
+        "daemon_lifetime": lifetime.as_json() if args.start_daemon else None,
         **result,
         "onnxruntime": raw,
         "throughput_ratio": rounds[pick]["throughput_ratio"] if est else None,
@@ -244,4 +247,10 @@ def _run(args: argparse.Namespace) -> int:
         },
     }
     print(json.dumps(report, indent=2))
+    if args.start_daemon and lifetime.exit_code != 0:
+        print(
+            f"focusloop: warning: the started daemon exited with {lifetime.exit_code}, "
+            "not 0, at SIGTERM",
+            file=sys.stderr,
+        )
     return 0
