@@ -18,6 +18,7 @@ batches only.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -52,17 +53,16 @@ NYQUIST_LIMIT_ARCSEC = 0.03
 
 
 def _manifest(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The parsed ``dataset.json`` or ``ramp.json`` of a directory (None: none, or unreadable)."""
-    import json
+    """The ``dataset.json`` or ``ramp.json`` of a directory, if our writers wrote it.
 
+    None where there is none, it is unreadable, or another tool's: such a file
+    is one of the "other files" fits-frames.md ignores, so it may neither set
+    the flips nor put its seed or bench into a model's metadata.
+    """
     for name in MANIFEST_NAMES:
-        path = Path(directory) / name
-        if path.is_file():
-            try:
-                manifest = json.loads(path.read_text())
-            except (OSError, ValueError):
-                return None
-            return manifest if isinstance(manifest, dict) else None
+        manifest = our_manifest(directory, name)
+        if manifest is not None:
+            return manifest
     return None
 
 
@@ -252,20 +252,14 @@ class Dataset:
         return int(self.focus_nm.shape[0])
 
     def subset(self, mask: npt.NDArray[np.bool_]) -> Dataset:
-        """The exposures where ``mask`` is True."""
-        return Dataset(
+        """The exposures where ``mask`` is True; every per-set field is kept."""
+        return dataclasses.replace(
+            self,
             windows=self.windows[mask],
             focus_nm=self.focus_nm[mask],
             astig_nm=self.astig_nm[mask],
             batch=self.batch[mask],
             seed=self.seed[mask],
-            band=self.band,
-            pixscale_arcsec=self.pixscale_arcsec,
-            read_noise_adu=self.read_noise_adu,
-            gain_e_per_adu=self.gain_e_per_adu,
-            scenario=self.scenario,
-            source=self.source,
-            focus_scale=self.focus_scale,
         )
 
     def keys(self) -> npt.NDArray[np.int64]:

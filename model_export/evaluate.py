@@ -163,6 +163,7 @@ def evaluate(
     ds, n_excluded = exclude_training(ds, meta)
     if len(ds) == 0:
         raise ValueError(f"{data_dir}: every exposure was used in training or validation")
+    # model nm -> nm at the data's band, every column (the spread is nm too)
     out = predict_onnx(sess, ds.windows) * ds.focus_scale
     pred = out[:, 0]
     steps, means, sems = step_stats(ds.focus_nm, pred)
@@ -182,7 +183,7 @@ def evaluate(
     spread: npt.NDArray[np.float64] | None = None
     cuts: tuple[SpreadCut, ...] = ()
     if "focus_sd_nm" in meta.outputs:
-        spread = out[:, meta.outputs.index("focus_sd_nm")] * ds.focus_scale
+        spread = out[:, meta.outputs.index("focus_sd_nm")]
         cuts = tuple(spread_cuts(ds.focus_nm, pred, spread))
     scores = score(ds.focus_nm, pred)
     ev = Evaluation(

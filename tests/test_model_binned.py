@@ -168,6 +168,27 @@ def test_evaluate_scores_the_frames_a_spread_limit_keeps(
     assert all((out / name).is_file() for name in report["plots"])
 
 
+def test_a_resampled_spread_is_converted_to_the_data_band_once(
+    bins_run: dict[str, Path], data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Focus and spread are both model nm: one focus_scale each (the spread had two)."""
+    import dataclasses
+
+    import model_export.evaluate as ev_mod
+
+    plain, _, _ = ev_mod.evaluate(bins_run["model"], data, threads=1)
+    real_load = ev_mod.load_dataset
+
+    def rebinned(*args: object, **kwargs: object) -> object:
+        return dataclasses.replace(real_load(*args, **kwargs), focus_scale=1.5)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ev_mod, "load_dataset", rebinned)
+    scaled, _, _ = ev_mod.evaluate(bins_run["model"], data, threads=1)
+    assert plain.spread_nm is not None and scaled.spread_nm is not None
+    np.testing.assert_allclose(scaled.pred_nm, 1.5 * plain.pred_nm, rtol=1e-6)
+    np.testing.assert_allclose(scaled.spread_nm, 1.5 * plain.spread_nm, rtol=1e-6)
+
+
 def test_spread_cuts_on_known_values() -> None:
     t = np.array([0.0, 100.0, 200.0, -300.0])
     p = t + np.array([5.0, -5.0, 300.0, 10.0])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
 from pathlib import Path
 
@@ -14,6 +16,9 @@ from model_export.data import (
     SplitConfig,
     in_batches,
     load_dataset,
+    manifest_bench,
+    manifest_diversity_mode,
+    manifest_seed,
     split_batches,
 )
 from model_export.synthetic import SyntheticConfig, write_dataset
@@ -59,6 +64,23 @@ def test_load_dataset_windows_and_truth(tiny_dir: Path) -> None:
     assert abs(peak[0] - 16) <= 3 and abs(peak[1] - 16) <= 3
     sub = ds.subset(in_batches(ds, (1, 3)))
     assert len(sub) == 8 and set(np.unique(sub.batch)) == {1, 3}
+
+
+def test_a_subset_keeps_every_field_of_the_set(tiny_dir: Path) -> None:
+    """The style audit found subset dropping background_mismatch: evaluate lost its warning."""
+    ds = dataclasses.replace(
+        load_dataset(tiny_dir, window_px=32),
+        background_mismatch="FILTER Kp, objects K",
+        focus_scale=1.25,
+        scenario="S4",
+    )
+    sub = ds.subset(in_batches(ds, (2,)))
+    for field in dataclasses.fields(ds):
+        kept, whole = getattr(sub, field.name), getattr(ds, field.name)
+        if isinstance(whole, np.ndarray):
+            np.testing.assert_array_equal(kept, whole[ds.batch == 2])
+        else:
+            assert kept == whole, field.name
 
 
 def test_average_cubes_of_a_data_set_is_per_focus_step(tiny_dir: Path) -> None:
@@ -354,3 +376,16 @@ def test_bench_differences_name_what_shifts_a_valid_range() -> None:
         "diversity mode Z5 (data: diversity mode Z6)",
         "diversity 200..200 nm (data: 150..250 nm)",
     ]
+
+
+def test_another_tools_manifest_says_nothing_of_seed_bench_or_diversity(tmp_path: Path) -> None:
+    """fits-frames.md ignores other files: only our writers' manifests are read (style audit)."""
+    foreign = {"tool": "other", "seed": 9, "scenario": {"camera": {"diversity_mode": 7}}}
+    (tmp_path / "dataset.json").write_text(json.dumps(foreign))
+    assert manifest_seed(tmp_path) is None
+    assert manifest_diversity_mode(tmp_path) is None
+    assert manifest_bench(tmp_path) is None
+    ours = {**foreign, "format": 1, "kind": "dataset"}
+    (tmp_path / "dataset.json").write_text(json.dumps(ours))
+    assert manifest_seed(tmp_path) == 9 and manifest_diversity_mode(tmp_path) == 7
+    assert manifest_bench(tmp_path) == {"diversity_mode": 7, "seed": 9}

@@ -237,7 +237,7 @@ def test_evaluate_warns_that_a_data_set_is_no_ramp(
 ) -> None:
     data = tmp_path / "set"
     shutil.copytree(run["data"], data)
-    (data / "dataset.json").write_text(json.dumps({"kind": "dataset", "seed": 5}))
+    (data / "dataset.json").write_text(json.dumps({"format": 1, "kind": "dataset", "seed": 5}))
     args = ["evaluate", "--model", str(run["model"]), "--data", str(data), "--ramp"]
     assert main([*args, "--out", str(tmp_path / "r")]) == 0
     err = capsys.readouterr().err
@@ -632,7 +632,8 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     for f in sorted(data.glob("*.fits")):
         fits.setval(f, "SCENARIO", value="K4")
     # a manifest's camera overrides go into the checkpoint, and so into the metadata
-    manifest = {"seed": 4, "scenario": {"name": "K4", "camera": {"band": "K", "magnitude": 12.5}}}
+    scenario = {"name": "K4", "camera": {"band": "K", "magnitude": 12.5}}
+    manifest = {"format": 1, "kind": "dataset", "seed": 4, "scenario": scenario}
     (data / "dataset.json").write_text(json.dumps(manifest))
     assert main([*args, "--threads", "1", "--out", str(tmp_path / "rk")]) == 0
     assert "SCENARIO header" not in capsys.readouterr().out
@@ -648,7 +649,8 @@ def test_train_says_when_the_scenario_label_is_not_the_datas(
     # a validity ramp of another star is said to be one, before its range is measured
     ramp = write_ramp(tmp_path / "ramp", SyntheticConfig(frame_px=36), steps_nm=[-200, 0, 200],
                       shots=2, seed=6)  # fmt: skip
-    (ramp / "ramp.json").write_text(json.dumps({"ramp": {"camera": {"magnitude": 13.0}}}))
+    ramp_manifest = {"format": 1, "kind": "ramp", "ramp": {"camera": {"magnitude": 13.0}}}
+    (ramp / "ramp.json").write_text(json.dumps(ramp_manifest))
     argv = ["export", "--checkpoint", str(tmp_path / "rk" / "best.pt"), "--ramp", str(ramp)]
     main([*argv, "--out", str(tmp_path / "rk.onnx")])  # the 1-epoch model may have no range
     assert (

@@ -177,7 +177,7 @@ def test_resume_may_run_longer(data: Path, tmp_path: Path) -> None:
 
 
 def _with_diversity_mode(directory: Path, mode: int) -> Path:
-    manifest = {"kind": "dataset", "complete": True, "seed": 5}
+    manifest = {"format": 1, "kind": "dataset", "complete": True, "seed": 5}
     manifest["scenario"] = {"camera": {"diversity_mode": mode}}
     (directory / "dataset.json").write_text(json.dumps(manifest))
     return directory

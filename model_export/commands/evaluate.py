@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from model_export.data import DataError
     from model_export.evaluate import evaluate, write_report
     from service.clitools import UserError
-    from service.fitsfiles import DATASET_MANIFEST, FitsLayoutError
+    from service.fitsfiles import DATASET_MANIFEST, FitsLayoutError, our_manifest
     from service.model_meta import ModelMetadataError, model_id, sha256_file
     from service.offline import daemon_verdict
 
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--exposures must be at least 1, got {args.exposures}")
     check_out_dir(args.out)
     average = bool(args.ramp or args.average_cubes)
-    if average and (args.data / DATASET_MANIFEST).is_file():
+    if average and our_manifest(args.data, DATASET_MANIFEST) is not None:
         print(
             f"model-export: warning: --data {args.data} is a data set ({DATASET_MANIFEST}), not a "
             "ramp: its exposures have focus values of their own, so each is its own step, "
