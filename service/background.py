@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.frames import MAX_PIXEL_ADU
+from service.protocol import FrameKind
 from service.sampling import Resampling
 from service.window import master_background, preprocess, preprocess_batch
 
@@ -103,7 +104,7 @@ def load_background_file(
         ff = read_frame_file(path)
     except FitsLayoutError as exc:
         raise BackgroundError(f"background.file: {exc}") from None
-    if str(ff.kind) != "background":
+    if ff.kind is not FrameKind.BACKGROUND:
         raise BackgroundError(f"background.file: {path} has IMAGETYP OBJECT, not a background")
     if mask is not None and mask.shape != ff.data.shape[1:]:
         raise BackgroundError(

@@ -128,9 +128,11 @@ class EstimateCollector:
         self._thread = threading.Thread(target=self._run, name="bench-collector", daemon=True)
 
     def start(self) -> None:
+        """Start receiving in a thread of its own."""
         self._thread.start()
 
     def stop(self) -> None:
+        """Stop the receiving thread (waits up to 5 s for it)."""
         self._stop.set()
         self._thread.join(5.0)
 

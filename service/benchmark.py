@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -51,6 +51,9 @@ from service.endpoints import bind
 from service.loopback import free_endpoints
 from service.outgoing import OutgoingFrame
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT, TOPIC_ESTIMATE
+
+if TYPE_CHECKING:
+    from service.estimator import LoadedModel
 
 __all__ = [
     "BenchConfig",
@@ -97,7 +100,9 @@ class BenchConfig(BaseModel):
         Seed of the synthetic frames' noise.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # finite floats only: an infinite duration or timing would loop for ever (or
+    # overflow round()), as config.py's sections refuse for the daemon
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     rate_hz: float = Field(default=1000.0, ge=0.0, le=1e6)
     duration_s: float = Field(default=60.0, gt=0.0)
@@ -117,46 +122,58 @@ class BenchConfig(BaseModel):
 
 
 def raw_onnxruntime(
-    model_path: Path,
+    model: LoadedModel,
     windows: npt.NDArray[np.float32],
     *,
     batch: int,
     threads: int,
     time_s: float,
+    warmup_runs: int = 5,
     clock: Clock = time.perf_counter,
 ) -> dict[str, Any]:
     """Time the model directly: median per-window time at batch 1 and throughput at ``batch``.
 
-    ``windows`` is ``(n, 1, ny, nx)`` float32, preprocessed like the daemon's
-    input. Session options match the daemon's (sequential execution,
-    ``threads`` intra-op threads, one inter-op thread).
+    Parameters
+    ----------
+    model
+        The model, loaded by :func:`service.estimator.load_model` (so with the
+        daemon's session options) with ``threads`` intra-op threads and one
+        inter-op thread.
+    windows
+        ``(n, 1, ny, nx)`` float32, preprocessed like the daemon's input.
+    batch
+        Batch size of the throughput timing.
+    threads
+        The intra-op threads ``model`` was loaded with (reported).
+    time_s
+        Time spent on each of the two timings, s.
+    warmup_runs
+        Untimed runs first (the first runs allocate), as the daemon's
+        default ``model.warmup_runs``.
+    clock
+        Monotonic clock, s.
     """
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    sess = ort.InferenceSession(str(model_path), so, providers=["CPUExecutionProvider"])
-    name = sess.get_inputs()[0].name
-    for _ in range(5):  # first runs allocate; not part of the timing
-        sess.run(None, {name: windows[:1]})
+    sess = model.session
+    # the names the metadata declares, as the daemon's Estimator runs the model
+    name, out = model.meta.input_name, [model.meta.output_name]
+    for _ in range(warmup_runs):
+        sess.run(out, {name: windows[:1]})
     one: list[float] = []
     t_end = clock() + time_s
     i = 0
     while clock() < t_end or len(one) < 20:
         x = windows[i % len(windows)][np.newaxis]
         t = clock()
-        sess.run(None, {name: x})
+        sess.run(out, {name: x})
         one.append(clock() - t)
         i += 1
     reps = -(-batch // len(windows))
     xb = np.ascontiguousarray(np.concatenate([windows] * reps)[:batch])
-    sess.run(None, {name: xb})
+    sess.run(out, {name: xb})
     n_calls = 0
     t0 = clock()
     while clock() - t0 < time_s or n_calls < 3:
-        sess.run(None, {name: xb})
+        sess.run(out, {name: xb})
         n_calls += 1
     elapsed = clock() - t0
     med = float(np.median(one))
@@ -256,6 +273,7 @@ def started_daemon(
     """
     times = lifetime if lifetime is not None else DaemonLifetime()
     from service.client import ControlClient, ControlClientConfig, ControlTimeoutError
+    from service.config import ENV_PREFIX
 
     with tempfile.TemporaryDirectory(prefix="focusloop-bench-") as tmp:
         frames, publish, control = free_endpoints(3)
@@ -269,7 +287,8 @@ def started_daemon(
                 [sys.executable, "-m", "service.cli", "serve", "--config", str(cfg)],
                 stdout=log,
                 stderr=subprocess.STDOUT,
-                env={k: v for k, v in os.environ.items() if not k.startswith("FOCUSLOOP_")},
+                # the config file alone: no FOCUSLOOP_* override of the caller's applies
+                env={k: v for k, v in os.environ.items() if not k.startswith(ENV_PREFIX)},
             )
         try:
             client = ControlClient(ControlClientConfig(endpoint=ep.control, timeout_s=0.5))
@@ -326,7 +345,9 @@ def run_bench(
     pub = ctx.socket(zmq.PUB)
     sub = ctx.socket(zmq.SUB)
     # The receiver thread timestamps estimates; with the default 5 ms GIL
-    # switch interval it could wait that long behind the publisher.
+    # switch interval it could wait that long behind the publisher. Set here,
+    # not by the entry point, because the latencies measured depend on it for
+    # any caller; it is process-wide, so it is restored when the run ends.
     switch_s = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)
     try:

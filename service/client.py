@@ -40,7 +40,7 @@ class ControlClientConfig(BaseModel):
         Longest wait for one reply, s.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     endpoint: str = Field(default=DEFAULT_CONTROL_ENDPOINT, min_length=1)
     timeout_s: float = Field(default=2.0, gt=0, le=3600)
@@ -70,7 +70,9 @@ class ControlClient:
         instance when omitted.
     """
 
-    def __init__(self, config: ControlClientConfig, *, context: zmq.Context[Any] | None = None):
+    def __init__(
+        self, config: ControlClientConfig, *, context: zmq.Context[Any] | None = None
+    ) -> None:
         self.config = config
         self._ctx = context if context is not None else zmq.Context.instance()
         self._sock: zmq.Socket[Any] | None = None
@@ -134,14 +136,17 @@ class ControlClient:
         ControlTimeoutError
             No reply within ``config.timeout_s``; the socket is recreated.
         service.protocol.ProtocolError
-            The reply is not a valid control reply.
+            The request is outside the protocol's ranges (raised before
+            anything is sent, by :func:`~service.protocol.encode_request`), or
+            the reply is not a valid control reply.
         """
+        body = encode_request(req)  # an invalid request raises here, before any socket
         sock = self._socket()
         timeout_ms = max(1, round(self.config.timeout_s * 1000.0))  # zmq polls in ms
         try:
             if not sock.poll(timeout_ms, zmq.POLLOUT):
                 raise ControlTimeoutError(self._timeout_text())
-            sock.send(encode_request(req), zmq.NOBLOCK)
+            sock.send(body, zmq.NOBLOCK)
             if not sock.poll(timeout_ms, zmq.POLLIN):
                 raise ControlTimeoutError(self._timeout_text())
             raw = sock.recv(zmq.NOBLOCK)
@@ -183,7 +188,11 @@ class ControlClient:
     def set(
         self, *, gain: float | None = None, frames_per_update: int | None = None
     ) -> dict[str, Any]:
-        """Change the loop gain (0 < g <= 1) and/or frames per update (>= 1)."""
+        """Change the loop gain (0 < g <= 1) and/or frames per update (>= 1).
+
+        A value outside those ranges raises :class:`~service.protocol.ProtocolError`
+        before anything is sent.
+        """
         if gain is None and frames_per_update is None:
             raise ValueError("set needs gain and/or frames_per_update")
         return self.request(

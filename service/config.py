@@ -34,6 +34,9 @@ from service.protocol import (
     DEFAULT_CONTROL_ENDPOINT,
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
+    GAIN_MAX,
+    GAIN_MIN,
+    MIN_FRAMES_PER_UPDATE,
 )
 from service.sampling import band_centre_m
 
@@ -218,9 +221,14 @@ class LoopConfig(BaseModel):
 
     model_config = _SECTION
 
-    gain: float = Field(default=0.3, gt=0.0, le=1.0, description="Integrator gain, 0 < g <= 1")
+    gain: float = Field(
+        default=0.3, gt=GAIN_MIN, le=GAIN_MAX, description="Integrator gain, 0 < g <= 1"
+    )
     frames_per_update: int = Field(
-        default=30, ge=1, le=MAX_FRAMES_PER_UPDATE, description="Accepted frames per loop update"
+        default=30,
+        ge=MIN_FRAMES_PER_UPDATE,
+        le=MAX_FRAMES_PER_UPDATE,
+        description="Accepted frames per loop update",
     )
     step_limit_nm: float = Field(
         default=100.0, gt=0, description="Largest offset change per update, nm RMS"

@@ -26,7 +26,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import numpy as np
 import zmq
@@ -40,7 +40,7 @@ from service.frames import INFERENCE, NONFINITE_ESTIMATE, FrameCriteria
 from service.guard import range_guard
 from service.inference import Inference, InferenceWorker, run_timed
 from service.intake import FrameIntake, Prepared, Rejections, to_frame_band
-from service.logs import RejectionSummary
+from service.logs import Logger, RejectionSummary
 from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
@@ -101,7 +101,7 @@ class Daemon:
         *,
         context: zmq.Context,
         metrics: Metrics,
-        log: Any,
+        log: Logger,
         notifier: SystemdNotifier,
         background: BackgroundStore,
         restored: PersistedState | None,
@@ -116,16 +116,7 @@ class Daemon:
         self.clocks = clocks
         meta = model.meta
         self.estimator = Estimator(model.session, meta)
-        criteria = FrameCriteria(
-            window_px=meta.window_px,
-            accept_bands=frozenset(cfg.model.accept_bands or (meta.band,)),
-            pixscale_arcsec=meta.pixscale_arcsec,
-            pixscale_rtol=cfg.model.pixscale_rtol,
-            saturation_adu=cfg.checks.saturation_adu,
-            min_flux_adu=cfg.checks.min_flux_adu,
-            resample=cfg.model.resample,
-            max_frame_px=cfg.checks.max_frame_px,
-        )
+        criteria = FrameCriteria.for_model(meta, cfg.model, cfg.checks)
         lc = cfg.loop
         params = LoopParams(
             gain=lc.gain,
@@ -170,10 +161,14 @@ class Daemon:
         self._status_due_s = 0.0  # monotonic time of the next STATUS= refresh
         ep = cfg.endpoints
         self.source = FrameSource(
-            context, ep.frames, ep.rcvhwm, clocks.wall, max_message_bytes=ep.max_message_bytes
+            context,
+            ep.frames,
+            rcvhwm=ep.rcvhwm,
+            clock=clocks.wall,
+            max_message_bytes=ep.max_message_bytes,
         )
         self.publisher = _bind(
-            lambda: Publisher(context, ep.publish, ep.sndhwm), "publish", ep.publish
+            lambda: Publisher(context, ep.publish, sndhwm=ep.sndhwm), "publish", ep.publish
         )
         self.control = _bind(lambda: ControlServer(context, ep.control), "control", ep.control)
         self.poller = zmq.Poller()
@@ -363,7 +358,7 @@ class Daemon:
             r = float(raw[it.index]) if ok and raw is not None else None
             c = bool(clipped[it.index]) if ok and clipped is not None else False
             now = self.clocks.wall()
-            latency = max(0.0, now - it.t_recv)
+            latency = max(0.0, now - it.t_recv_s)
             self.publisher.estimate(
                 EstimateMsg(
                     frame_seq=it.seq,
@@ -547,7 +542,11 @@ class Daemon:
         return {"frames": frames}
 
 
-def _bind(make: Callable[[], Any], key: str, endpoint: str) -> Any:
+_Bound = TypeVar("_Bound")
+
+
+def _bind(make: Callable[[], _Bound], key: str, endpoint: str) -> _Bound:
+    """``make()``, which binds ``endpoint``; a failed bind is a start-up error naming ``key``."""
     try:
         return make()
     except zmq.ZMQError as exc:

@@ -22,6 +22,15 @@ IPC_PREFIX = "ipc://"
 _ABSTRACT = "@"
 
 
+def unix_socket_address(path: str) -> str:
+    """The ``AF_UNIX`` address of a socket path; ``@name`` is in the abstract namespace.
+
+    Linux spells an abstract-namespace name with a leading NUL byte (no file);
+    systemd's ``$NOTIFY_SOCKET`` and ``ipc://@name`` endpoints spell it ``@``.
+    """
+    return "\0" + path[1:] if path.startswith(_ABSTRACT) else path
+
+
 def ipc_path_in_use(path: str, *, timeout_s: float = 0.5) -> bool:
     """Whether a process listens on the Unix socket ``path`` (an ``ipc://`` endpoint's path).
 
@@ -30,12 +39,9 @@ def ipc_path_in_use(path: str, *, timeout_s: float = 0.5) -> bool:
     that this process may not connect to, is in use: the bind would take it
     over, or fail later without saying why.
     """
-    if path.startswith(_ABSTRACT):
-        address = "\0" + path[1:]
-    elif not os.path.exists(path):
+    if not path.startswith(_ABSTRACT) and not os.path.exists(path):
         return False
-    else:
-        address = path
+    address = unix_socket_address(path)
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     probe.settimeout(timeout_s)
     try:

@@ -39,9 +39,9 @@ class Session(Protocol):
 
 @dataclass(frozen=True)
 class LoadedModel:
-    """A loaded, verified model."""
+    """A loaded, verified model: its session, metadata, sha256 and file."""
 
-    session: Any
+    session: Session
     meta: ModelMetadata
     sha256: str
     path: Path
@@ -50,6 +50,25 @@ class LoadedModel:
     def id(self) -> str:
         """Protocol model identifier: first 12 hex digits of the sha256."""
         return model_id(self.sha256)
+
+
+def make_session(path: Path, *, intra_op_threads: int, inter_op_threads: int) -> Any:
+    """An onnxruntime CPU session of ``path`` with the daemon's session options.
+
+    All graph optimisations, sequential execution, the given thread pools (0:
+    onnxruntime's default) and errors only in onnxruntime's log. The one place
+    sessions are made, so the benchmark's raw timing runs the model as the
+    daemon does. onnxruntime's own exceptions pass through.
+    """
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = intra_op_threads
+    opts.inter_op_num_threads = inter_op_threads
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3  # errors only: onnxruntime warnings are not ours to show
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
 def load_model(
@@ -85,16 +104,10 @@ def load_model(
             f"model.sha256: {path.name} has sha256 {digest[:12]}..., the config pins "
             f"{sha256_pin[:12]}..."
         )
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.intra_op_num_threads = intra_op_threads
-    opts.inter_op_num_threads = inter_op_threads
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.log_severity_level = 3  # errors only: onnxruntime warnings are not ours to show
     try:
-        session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        session = make_session(
+            path, intra_op_threads=intra_op_threads, inter_op_threads=inter_op_threads
+        )
     except Exception as exc:  # onnxruntime raises its own unrelated exception types
         raise ModelLoadError(
             f"{key}: {path.name} is not a loadable ONNX model ({error_line(exc)})"

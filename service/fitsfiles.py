@@ -271,10 +271,12 @@ class FrameFile:
 
     @property
     def n_frames(self) -> int:
+        """Frames in the file (the cube's first axis)."""
         return int(self.data.shape[0])
 
     @property
     def kind(self) -> FrameKind:
+        """Object or background, from the header's ``IMAGETYP``."""
         return self.header.kind
 
     def focus_nm(self, index: int) -> float | None:
@@ -616,6 +618,7 @@ def read_file_header(path: str | os.PathLike[str]) -> FileHeader:
 
 
 def is_fits_name(path: Path) -> bool:
+    """Whether ``path``'s name is a FITS file's (:data:`FITS_SUFFIXES`, not hidden)."""
     name = path.name.lower()
     return not name.startswith(".") and name.endswith(FITS_SUFFIXES)
 

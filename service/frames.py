@@ -9,7 +9,7 @@ background-subtracted model windows, both over a batch's stack at once.
 from __future__ import annotations
 
 import math
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -17,6 +17,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.protocol import FrameHeader
 from service.sampling import Resampling
+
+if TYPE_CHECKING:
+    # config imports this module (DEFAULT_SATURATION_ADU): its sections are types only here
+    from service.config import ChecksConfig, ModelConfig
+    from service.model_meta import ModelMetadata
 
 SHAPE: Final = "shape"
 BAND: Final = "band"
@@ -82,6 +87,34 @@ class FrameCriteria(BaseModel):
     min_flux_adu: float = Field(ge=0)
     resample: bool = False
     max_frame_px: int | None = Field(default=None, ge=1)
+
+    @classmethod
+    def for_model(
+        cls, meta: ModelMetadata, model: ModelConfig, checks: ChecksConfig | None = None
+    ) -> FrameCriteria:
+        """The daemon's criteria for the model ``meta`` under the config's sections.
+
+        Parameters
+        ----------
+        meta
+            The model's metadata (window, band, pixel scale).
+        model
+            The config's ``model`` section (``accept_bands``, unset: the
+            model's band; ``pixscale_rtol``; ``resample``).
+        checks
+            The config's ``checks`` section; None judges the frame's camera
+            only (shape, band, pixel scale): no saturation, flux or size limit.
+        """
+        return cls(
+            window_px=meta.window_px,
+            accept_bands=frozenset(model.accept_bands or (meta.band,)),
+            pixscale_arcsec=meta.pixscale_arcsec,
+            pixscale_rtol=model.pixscale_rtol,
+            saturation_adu=checks.saturation_adu if checks is not None else math.inf,
+            min_flux_adu=checks.min_flux_adu if checks is not None else 0.0,
+            resample=model.resample,
+            max_frame_px=checks.max_frame_px if checks is not None else None,
+        )
 
 
 def check_header(

@@ -50,7 +50,9 @@ def narrow_range_warning(valid_range_nm: tuple[float, float]) -> str | None:
     s_lo, s_hi = focus_range_nm((SODIUM_MIN_M, SODIUM_MAX_M))
     if lo <= s_lo and hi >= s_hi:
         return None
+    # m -> km for the message; the higher layer gives the lower focus
+    km = f"{SODIUM_MAX_M / 1e3:.0f}..{SODIUM_MIN_M / 1e3:.0f} km"
     return (
         f"the model's valid range {lo:g}..{hi:g} nm does not cover the sodium range's focus "
-        f"({s_lo:.0f}..{s_hi:+.0f} nm, 92..88 km): the range guard clips every estimate to it"
+        f"({s_lo:.0f}..{s_hi:+.0f} nm, {km}): the range guard clips every estimate to it"
     )

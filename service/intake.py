@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from service.background import BackgroundError, BackgroundStore
 from service.frames import (
@@ -39,7 +40,7 @@ from service.frames import (
     saturated_rows,
     window_totals_adu,
 )
-from service.logs import RejectionSummary
+from service.logs import Logger, RejectionSummary
 from service.metrics import Metrics
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind, ProtocolError, decode_frame, peek_frame_identity
@@ -54,12 +55,12 @@ MAX_RESAMPLINGS = 64
 RESET_LOG_INTERVAL_S = 10.0
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Item:
     """One object frame of a batch, in arrival order."""
 
     seq: int
-    t_recv: float  # s since the epoch, when the message was received
+    t_recv_s: float  # s since the epoch, when the message was received
     reason: str | None  # None: accepted so far
     index: int  # row in the batch's window stack, -1 if rejected
     resampling: Resampling | None = None  # model.resample: the frame camera's
@@ -70,7 +71,7 @@ class Prepared:
     """A decoded, checked micro-batch: its object frames and the accepted ones' windows."""
 
     items: list[Item]
-    stack: np.ndarray[Any, Any] | None  # (n, 1, w, w) float32, row = Item.index; None if n = 0
+    stack: npt.NDArray[np.float32] | None  # (n, 1, w, w), row = Item.index; None if n = 0
 
 
 class Rejections:
@@ -90,7 +91,7 @@ class Rejections:
         Structured logger, for unforeseen errors (each distinct one logged once).
     """
 
-    def __init__(self, metrics: Metrics, summary: RejectionSummary, log: Any) -> None:
+    def __init__(self, metrics: Metrics, summary: RejectionSummary, log: Logger) -> None:
         self._metrics = metrics
         self._summary = summary
         self._log = log
@@ -147,7 +148,7 @@ class FrameIntake:
         background: BackgroundStore,
         rejections: Rejections,
         metrics: Metrics,
-        log: Any,
+        log: Logger,
     ) -> None:
         self.criteria = criteria
         self._meta = meta
@@ -232,9 +233,11 @@ class FrameIntake:
             if ident is None:
                 return None
             seq, kind = ident
-            self._track(seq, rec.t_recv)
-            return Item(seq, rec.t_recv, exc.reason, -1) if kind is FrameKind.OBJECT else None
-        self._track(header.seq, rec.t_recv)
+            self._track(seq, rec.t_recv_s)
+            if kind is not FrameKind.OBJECT:
+                return None
+            return Item(seq=seq, t_recv_s=rec.t_recv_s, reason=exc.reason, index=-1)
+        self._track(header.seq, rec.t_recv_s)
         crit = self.criteria
         res = (
             self.resampling(header.band, header.pixscale_arcsec)
@@ -253,11 +256,13 @@ class FrameIntake:
         if reason is None and not self._background.usable_for(header.shape):
             reason = BACKGROUND
         if reason is None:
-            item = Item(header.seq, rec.t_recv, None, -1, res)
+            item = Item(
+                seq=header.seq, t_recv_s=rec.t_recv_s, reason=None, index=-1, resampling=res
+            )
             pending.append((item, pixels))
             return item
         reject(reason)
-        return Item(header.seq, rec.t_recv, reason, -1)
+        return Item(seq=header.seq, t_recv_s=rec.t_recv_s, reason=reason, index=-1)
 
     def resampling(self, band: str, pixscale_arcsec: float) -> Resampling | None:
         """The rebinning of frames from ``band`` at ``pixscale_arcsec`` (None: refused)."""
@@ -400,15 +405,18 @@ def failed_item(rec: Received) -> Item | None:
         return None
     if ident is None or ident[1] is not FrameKind.OBJECT:
         return None
-    return Item(ident[0], rec.t_recv, INTERNAL, -1)
+    return Item(seq=ident[0], t_recv_s=rec.t_recv_s, reason=INTERNAL, index=-1)
 
 
 def to_frame_band(
-    items: list[Item], raw: np.ndarray[Any, Any], est: np.ndarray[Any, Any]
-) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
-    """Raw and guarded estimates times each frame's ``focus_scale`` (nm at its band)."""
-    scale = np.ones(len(raw), dtype=np.float64)
+    items: list[Item], raw_nm: npt.NDArray[np.float64], est_nm: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Raw and guarded estimates (nm at the model's band) times each frame's ``focus_scale``.
+
+    Returns them in nm at each frame's band.
+    """
+    scale = np.ones(len(raw_nm), dtype=np.float64)
     for it in items:
         if it.index >= 0 and it.reason is None and it.resampling is not None:
             scale[it.index] = it.resampling.focus_scale
-    return raw * scale, est * scale
+    return raw_nm * scale, est_nm * scale

@@ -7,17 +7,41 @@ rejections are counted and summarised at most once per
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from collections.abc import Callable
-from typing import Any, TextIO
+from typing import Any, Final, Protocol, TextIO
 
 import structlog
 
-_LEVELS = {"debug": 10, "info": 20, "warning": 30, "error": 40}
+from service.config import LogLevel
+
+# the stdlib's numbers, which structlog's filtering loggers compare against
+_LEVELS: Final[dict[LogLevel, int]] = {
+    LogLevel.DEBUG: logging.DEBUG,
+    LogLevel.INFO: logging.INFO,
+    LogLevel.WARNING: logging.WARNING,
+    LogLevel.ERROR: logging.ERROR,
+}
 
 
-def make_logger(level: str, stream: TextIO) -> Any:
-    """A JSON event logger writing one line per event to ``stream``.
+class Logger(Protocol):
+    """The part of a structlog logger the service uses: an event name and its fields.
+
+    :func:`make_logger` builds the real one; tests pass fakes that keep the events.
+    """
+
+    def debug(self, event: str, **fields: Any) -> Any: ...
+
+    def info(self, event: str, **fields: Any) -> Any: ...
+
+    def warning(self, event: str, **fields: Any) -> Any: ...
+
+    def error(self, event: str, **fields: Any) -> Any: ...
+
+
+def make_logger(level: LogLevel, stream: TextIO) -> Logger:
+    """A JSON event logger writing one line per event at ``level`` or above to ``stream``.
 
     Built with :func:`structlog.wrap_logger` rather than the global
     ``structlog.configure``, so nothing global changes (tests build several).
@@ -47,7 +71,7 @@ class RejectionSummary:
         Monotonic clock, s (injected).
     """
 
-    def __init__(self, log: Any, interval_s: float, clock: Callable[[], float]) -> None:
+    def __init__(self, log: Logger, interval_s: float, clock: Callable[[], float]) -> None:
         self._log = log
         self._interval_s = interval_s
         self._clock = clock
@@ -69,15 +93,18 @@ class RejectionSummary:
         self.flush(now)
         return True
 
-    def flush(self, now: float | None = None) -> None:
-        """Log what was counted now (if anything) and start a new interval."""
-        now = self._clock() if now is None else now
+    def flush(self, now_s: float | None = None) -> None:
+        """Log what was counted (if anything) and start a new interval at ``now_s``.
+
+        ``now_s`` is a time of the injected clock, s; None reads the clock.
+        """
+        now_s = self._clock() if now_s is None else now_s
         if self._counts:
             self._log.warning(
                 "frames_rejected",
                 counts=dict(self._counts),
                 total=sum(self._counts.values()),
-                interval_s=round(now - self._since, 3),
+                interval_s=round(now_s - self._since, 3),
             )
         self._counts.clear()
-        self._since = now
+        self._since = now_s

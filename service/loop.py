@@ -28,14 +28,15 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.frames import NONFINITE_ESTIMATE, SATURATED
-from service.protocol import LoopState
+from service.protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE, Guard, LoopState
 
-RANGE_CLIP = "range_clip"
-STEP_LIMIT = "step_limit"
-OFFSET_LIMIT = "offset_limit"
-LOW_FLUX_GUARD = "low_flux"
-SATURATED_GUARD = "saturated"
-STALE = "stale"
+# the guards' names are the protocol's (service.protocol.Guard), defined there once
+RANGE_CLIP = Guard.RANGE_CLIP
+STEP_LIMIT = Guard.STEP_LIMIT
+OFFSET_LIMIT = Guard.OFFSET_LIMIT
+LOW_FLUX_GUARD = Guard.LOW_FLUX
+SATURATED_GUARD = Guard.SATURATED
+STALE = Guard.STALE
 
 # the window's values are held in memory; the config file and ``set`` share the bound
 MAX_FRAMES_PER_UPDATE = 100_000
@@ -48,10 +49,11 @@ MAX_OFFSET_LIMIT_NM = 20_000.0
 class LoopParams(BaseModel):
     """Parameters of the loop (see ``service.config.LoopConfig`` for meanings and units)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # finite floats only, as the config's sections: a NaN limit would pass every guard
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    gain: float = Field(gt=0.0, le=1.0)
-    frames_per_update: int = Field(ge=1, le=MAX_FRAMES_PER_UPDATE)
+    gain: float = Field(gt=GAIN_MIN, le=GAIN_MAX)
+    frames_per_update: int = Field(ge=MIN_FRAMES_PER_UPDATE, le=MAX_FRAMES_PER_UPDATE)
     step_limit_nm: float = Field(gt=0)
     offset_limit_nm: float = Field(gt=0, le=MAX_OFFSET_LIMIT_NM)
     min_valid_fraction: float = Field(gt=0.0, le=1.0)
@@ -285,25 +287,26 @@ class FocusLoop:
 
     def _emit(
         self,
-        mean: float,
-        err: float,
+        mean_nm: float,
+        err_nm: float,
         used: int,
         rejected: int,
-        delta: float,
+        delta_nm: float,
         guards: tuple[str, ...],
     ) -> Update:
+        """The next update (``seq`` + 1) of the current window and offset."""
         self.update_seq += 1
         first = self._first_seq if self._first_seq is not None else self._last_seq
         return Update(
             seq=self.update_seq,
             state=self.state,
-            estimate_nm=mean,
-            estimate_err_nm=err,
+            estimate_nm=mean_nm,
+            estimate_err_nm=err_nm,
             frames_used=used,
             frames_rejected=rejected,
             first_frame_seq=first,
             last_frame_seq=self._last_seq,
-            delta_nm=delta,
+            delta_nm=delta_nm,
             offset_nm=self.offset_nm,
             guards=guards,
             rejected_by=tuple(self._reasons.most_common()),

@@ -23,6 +23,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 METADATA_KEY: Final = "focusloop"
 SCHEMA_VERSION: Final = 1
 
+# The names of the output columns (ModelMetadata.outputs), the contract between
+# export, evaluation and the daemon: focus always first; then the astigmatism
+# of a two-output regression head, or the bins head's own spread.
+FOCUS_OUTPUT: Final = "focus_nm"
+ASTIG_OUTPUT: Final = "astig_nm"
+FOCUS_SD_OUTPUT: Final = "focus_sd_nm"
+
 
 class ModelMetadataError(ValueError):
     """The model file lacks valid focusloop metadata (one-line message)."""
@@ -40,7 +47,7 @@ class ModelMetadata(BaseModel):
     input_shape: tuple[int, int] = Field(description="(ny, nx) of the model window, pixels")
     input_name: str = "window"
     output_name: str = "focus_nm"
-    outputs: tuple[str, ...] = Field(default=("focus_nm",), description="Output columns, nm RMS")
+    outputs: tuple[str, ...] = Field(default=(FOCUS_OUTPUT,), description="Output columns, nm RMS")
     units: str = "nm RMS"
     normalisation: str = Field(default="flux", description="Normalisation inside the graph")
     scenario: str = Field(description="Training scenario(s), e.g. 'S4' or 'S1>S2>S3>S4'")
@@ -69,8 +76,8 @@ class ModelMetadata(BaseModel):
             raise ValueError(f"valid_range_nm must contain 0, got {lo}, {hi}")
         if min(self.input_shape) < 1:
             raise ValueError(f"input_shape must be positive, got {self.input_shape}")
-        if not self.outputs or self.outputs[0] != "focus_nm":
-            raise ValueError("the first output must be focus_nm")
+        if not self.outputs or self.outputs[0] != FOCUS_OUTPUT:
+            raise ValueError(f"the first output must be {FOCUS_OUTPUT}")
         return self
 
     @property

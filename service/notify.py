@@ -12,6 +12,8 @@ import os
 import socket
 from collections.abc import Callable, Mapping
 
+from service.endpoints import unix_socket_address
+
 
 class SystemdNotifier:
     """Datagram client of systemd's notification socket.
@@ -27,17 +29,17 @@ class SystemdNotifier:
 
     def __init__(self, environ: Mapping[str, str], clock: Callable[[], float]) -> None:
         addr = environ.get("NOTIFY_SOCKET", "")
-        # "@name" is an abstract-namespace socket: a leading NUL byte on Linux
-        self._address = "\0" + addr[1:] if addr.startswith("@") else addr
+        self._address = unix_socket_address(addr)  # "@name": the abstract namespace
         self._clock = clock
         self._sock: socket.socket | None = None
         usec = environ.get("WATCHDOG_USEC", "")
         pid = environ.get("WATCHDOG_PID", "")
         wd_for_us = not pid or pid == str(os.getpid())
-        # systemd asks for a ping at least every WATCHDOG_USEC; half leaves margin
-        self.watchdog_interval_s: float | None = (
-            int(usec) / 2e6 if usec.isdigit() and int(usec) > 0 and wd_for_us else None
-        )
+        # systemd asks for a ping at least every WATCHDOG_USEC (in µs); half leaves margin
+        self.watchdog_interval_s: float | None = None
+        if usec.isdigit() and int(usec) > 0 and wd_for_us:
+            interval_s = int(usec) / 1e6  # µs -> s
+            self.watchdog_interval_s = interval_s / 2
         self._last_ping = -float("inf")
 
     @property

@@ -3,8 +3,12 @@
 The same steps as the daemon: a master background from the background files
 of each directory (:func:`service.window.master_background`), then
 :func:`service.window.preprocess_batch` and the ONNX model, whose output
-column 0 is focus in nm RMS. ``raw`` is the model's output; the estimate is
-``raw`` clipped to the model's valid range (the daemon's range guard).
+column 0 is focus in nm RMS (run by the daemon's
+:class:`service.estimator.Estimator`). ``raw`` is the model's output; the
+estimate is ``raw`` clipped to the model's valid range by the daemon's range
+guard (:func:`service.guard.range_guard`). A NaN or infinite model output is
+what the daemon rejects as ``nonfinite_estimate``: its row has an empty
+estimate and raw estimate, is not scored, and ``warn`` is told.
 
 With ``average_cubes`` each focus step is estimated once from the average
 of its frames minus the master background (the paper's on-bench scoring of
@@ -45,6 +49,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.atomic import write_atomic
+from service.estimator import Estimator, Session
 from service.fitsfiles import (
     FitsLayoutError,
     FrameFile,
@@ -52,7 +57,8 @@ from service.fitsfiles import (
     read_file_header,
     read_frame_file,
 )
-from service.frames import out_of_range_rows
+from service.frames import MAX_PIXEL_ADU, NONFINITE_ESTIMATE, PIXSCALE, SHAPE, out_of_range_rows
+from service.guard import range_guard
 from service.masters import BackgroundShapeError, Masters
 from service.model_meta import ModelMetadata
 from service.protocol import FrameKind
@@ -101,40 +107,38 @@ def score(pred_nm: npt.ArrayLike, true_nm: npt.ArrayLike) -> Scores:
 
 
 class OnnxEstimator:
-    """A loaded focus model: windows in, focus (nm RMS) out.
+    """A loaded focus model: windows in, focus (nm RMS) out, through the daemon's estimator.
 
     Parameters
     ----------
     session
         An ``onnxruntime.InferenceSession`` of the model, checked against its
-        metadata by :func:`service.estimator.load_model`.
+        metadata by :func:`service.estimator.load_model` (or a fake with ``run``).
     metadata
         Its metadata (:func:`service.model_meta.read_metadata`).
     batch_size
         Windows per ``session.run`` call.
     """
 
-    def __init__(self, session: Any, metadata: ModelMetadata, *, batch_size: int = 256) -> None:
-        self._session = session
+    def __init__(self, session: Session, metadata: ModelMetadata, *, batch_size: int = 256) -> None:
+        self._estimator = Estimator(session, metadata)
         self.metadata = metadata
-        # the names the metadata declares, as the daemon's Estimator uses
-        self._input = metadata.input_name
-        self._output = metadata.output_name
         self._batch = batch_size
 
     def raw(self, windows: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
-        """Model output column 0 for ``(n, 1, w, w)`` windows, nm RMS."""
-        out = []
-        for i in range(0, windows.shape[0], self._batch):
-            chunk = np.ascontiguousarray(windows[i : i + self._batch], dtype=np.float32)
-            (res,) = self._session.run([self._output], {self._input: chunk})
-            out.append(np.asarray(res)[:, 0])
-        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
+        """Model output column 0 for ``(n, 1, w, w)`` windows, nm RMS (NaN or inf kept)."""
+        out = [
+            self._estimator.estimate(
+                np.ascontiguousarray(windows[i : i + self._batch], dtype=np.float32)
+            )
+            for i in range(0, windows.shape[0], self._batch)
+        ]
+        return np.concatenate(out) if out else np.zeros(0)
 
     def clip(self, raw_nm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        """The range guard: clip to the model's valid range."""
-        lo, hi = self.metadata.valid_range_nm
-        return np.clip(raw_nm, lo, hi)
+        """The daemon's range guard (:func:`service.guard.range_guard`): clip to the valid range."""
+        clipped, _ = range_guard(raw_nm, self.metadata.valid_range_nm)
+        return clipped
 
 
 @dataclass(frozen=True)
@@ -142,13 +146,15 @@ class EstimateRow:
     """One estimate: a frame (``index``) or a focus step's average (``index`` = ``"mean"``).
 
     A step's ``file`` is the file of its first frame; ``focus_nm`` is the
-    mean true focus of its frames (None where unknown).
+    mean true focus of its frames (None where unknown). ``estimate_nm`` and
+    ``raw_estimate_nm`` are None where the model's output was NaN or infinite
+    (the daemon's ``nonfinite_estimate``).
     """
 
     file: str
     index: int | str
-    estimate_nm: float
-    raw_estimate_nm: float
+    estimate_nm: float | None
+    raw_estimate_nm: float | None
     focus_nm: float | None
 
 
@@ -196,23 +202,18 @@ def daemon_verdict(
     """
     from service.config import ModelConfig
     from service.frames import FrameCriteria, check_header
-    from service.protocol import BANDS, FrameHeader, FrameKind
+    from service.protocol import BANDS, FrameHeader
 
     res = None
     if resample:
         try:
             res = resampling_to_model(meta, frame_band=band, frame_pixscale_arcsec=pixscale_arcsec)
         except SamplingError:
-            return "pixscale"
-    crit = FrameCriteria(
-        window_px=meta.window_px,
-        accept_bands=frozenset(BANDS) if resample else frozenset({meta.band}),
-        pixscale_arcsec=meta.pixscale_arcsec,
-        pixscale_rtol=ModelConfig.model_fields["pixscale_rtol"].default,
-        saturation_adu=math.inf,
-        min_flux_adu=0.0,
-        resample=resample,
-    )
+            return PIXSCALE
+    # the default model section (the model's band, its pixel-scale tolerance), or every band
+    # with model.resample; the camera only, not the pixels' checks
+    model = ModelConfig(accept_bands=tuple(sorted(BANDS)) if resample else None, resample=resample)
+    crit = FrameCriteria.for_model(meta, model)
     if shape is None:
         shape = (2**31 - 1, 2**31 - 1)  # larger than any window's span: not judged
     header = FrameHeader(
@@ -260,14 +261,17 @@ def estimate_files(
         Called with 1 after each file is read.
     warn
         Called with a one-line message for each camera the daemon would reject,
-        and for each directory whose backgrounds were taken with another
+        for each directory whose backgrounds were taken with another
         filter, plate scale or exposure time than its object frames (they are
-        subtracted all the same, as fits-frames.md says).
+        subtracted all the same, as fits-frames.md says), and for each file
+        (or focus step) with a NaN or infinite model output, which the daemon
+        rejects (``nonfinite_estimate``): such a row has no estimate.
 
     Returns
     -------
     list of EstimateRow
-        Estimates in nm RMS, one per frame, or one per focus step.
+        Estimates in nm RMS, one per frame, or one per focus step (None
+        where the model's output was not finite).
     """
     masters = Masters()
     rows: list[EstimateRow] = []
@@ -305,11 +309,11 @@ def estimate_files(
             else:
                 truth = [f.focus_nm(i) for i in range(f.n_frames)]
                 indices: list[int | str] = list(range(f.n_frames))
-                rows += _estimate(f, f.data, indices, truth, estimator, masters, resample)
+                rows += _estimate(f, f.data, indices, truth, estimator, masters, resample, warn)
         if progress is not None:
             progress(1)
     if average_cubes:
-        rows = _estimate_steps(objects, estimator, masters, resample)
+        rows = _estimate_steps(objects, estimator, masters, resample, warn)
     return rows
 
 
@@ -326,7 +330,7 @@ def _check_camera(
     verdict = daemon_verdict(
         meta, band=h.band, pixscale_arcsec=h.pixscale_arcsec, shape=shape, resample=resample
     )
-    if verdict == "shape":
+    if verdict == SHAPE:
         raise CameraMismatchError(
             f"{path}: frames of {shape[0]} x {shape[1]} px are smaller than the model's "
             f"window{' span' if resample else ''}, so the daemon would reject them (shape)"
@@ -350,13 +354,18 @@ def _check_pixel_range(path: Path, frames: npt.NDArray[Any]) -> None:
     wild = out_of_range_rows(frames)
     if wild.any():
         raise FitsLayoutError(
-            f"{path}: frame {int(np.flatnonzero(wild)[0])} has pixels beyond +-2^32 ADU, "
+            f"{path}: frame {int(np.flatnonzero(wild)[0])} has pixels beyond "
+            f"+-2^{math.log2(MAX_PIXEL_ADU):g} ADU, "
             "which the daemon rejects (pixel_range)"
         )
 
 
 def _estimate_steps(
-    objects: Sequence[FrameFile], estimator: OnnxEstimator, masters: Masters, resample: bool
+    objects: Sequence[FrameFile],
+    estimator: OnnxEstimator,
+    masters: Masters,
+    resample: bool,
+    warn: Callable[[str], None] | None,
 ) -> list[EstimateRow]:
     """One row per focus step of the object files ``objects`` (see :func:`estimate_files`)."""
     focus: list[float | None] = []
@@ -380,7 +389,7 @@ def _estimate_steps(
         known = [focus[j] for j in step if focus[j] is not None]
         label: float | None = float(np.mean(known)) if known else None
         first = objects[held[0][0]]
-        rows += _estimate(first, images, [CUBE_INDEX], [label], estimator, masters, resample)
+        rows += _estimate(first, images, [CUBE_INDEX], [label], estimator, masters, resample, warn)
     return rows
 
 
@@ -392,6 +401,7 @@ def _estimate(
     estimator: OnnxEstimator,
     masters: Masters,
     resample: bool,
+    warn: Callable[[str], None] | None,
 ) -> list[EstimateRow]:
     """Rows for ``images`` (frames of ``f``'s camera and directory, or their average)."""
     meta = estimator.metadata
@@ -407,6 +417,16 @@ def _estimate(
             raise SamplingError(f"{f.path}: {exc}") from None
     wins = preprocess_batch(images, window_px=meta.window_px, background=bg, resampling=res)
     raw = estimator.raw(wins)
+    # the daemon's rule: a NaN or inf output rejects its frame (nonfinite_estimate), so
+    # no such value reaches the guard's result, the CSV or the scores
+    ok = np.isfinite(raw)
+    if not ok.all() and warn is not None:
+        what = "focus-step average" if indices[0] == CUBE_INDEX else "frames"
+        warn(
+            f"{f.path}: the model returns NaN or inf for {int((~ok).sum())} of {ok.size} "
+            f"{what}, which the daemon rejects ({NONFINITE_ESTIMATE}): written without "
+            "an estimate and not scored"
+        )
     est = estimator.clip(raw)  # the guard acts in the model's units
     if res is not None:
         raw, est = raw * res.focus_scale, est * res.focus_scale
@@ -414,16 +434,20 @@ def _estimate(
         EstimateRow(
             file=f.path.name,
             index=idx,
-            estimate_nm=float(e),
-            raw_estimate_nm=float(r),
+            estimate_nm=float(e) if good else None,
+            raw_estimate_nm=float(r) if good else None,
             focus_nm=lab,
         )
-        for idx, e, r, lab in zip(indices, est, raw, labels, strict=True)
+        for idx, e, r, good, lab in zip(indices, est, raw, ok, labels, strict=True)
     ]
 
 
 def write_csv(rows: Sequence[EstimateRow], path: Path) -> None:
-    """Write the estimates atomically; ``focus_nm`` only when some row knows it."""
+    """Write the estimates atomically; ``focus_nm`` only when some row knows it.
+
+    A row without an estimate (a non-finite model output) has empty
+    ``estimate_nm`` and ``raw_estimate_nm`` cells, as an unknown ``focus_nm``.
+    """
     with_truth = any(r.focus_nm is not None for r in rows)
     columns = CSV_COLUMNS if with_truth else CSV_COLUMNS[:-1]
 
@@ -435,8 +459,8 @@ def write_csv(rows: Sequence[EstimateRow], path: Path) -> None:
                 line: list[Any] = [
                     r.file,
                     r.index,
-                    f"{r.estimate_nm:.3f}",
-                    f"{r.raw_estimate_nm:.3f}",
+                    "" if r.estimate_nm is None else f"{r.estimate_nm:.3f}",
+                    "" if r.raw_estimate_nm is None else f"{r.raw_estimate_nm:.3f}",
                 ]
                 if with_truth:
                     line.append("" if r.focus_nm is None else f"{r.focus_nm:.3f}")
@@ -446,8 +470,11 @@ def write_csv(rows: Sequence[EstimateRow], path: Path) -> None:
 
 
 def score_rows(rows: Sequence[EstimateRow]) -> tuple[Scores, Scores] | None:
-    """Scores of the estimates and the raw estimates for rows with truth (None if < 2)."""
-    known = [r for r in rows if r.focus_nm is not None]
+    """Scores of the estimates and the raw estimates for rows with truth and an estimate.
+
+    None if fewer than 2 such rows.
+    """
+    known = [r for r in rows if r.focus_nm is not None and r.estimate_nm is not None]
     if len(known) < 2:
         return None
     truth = np.array([r.focus_nm for r in known], dtype=np.float64)

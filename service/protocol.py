@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Final
 
@@ -37,14 +37,33 @@ DEFAULT_CONTROL_ENDPOINT: Final = "tcp://127.0.0.1:5557"
 #: Pixel dtypes allowed on the wire (little-endian only, by design).
 WIRE_DTYPES: Final[frozenset[str]] = frozenset({"<u2", "<i2", "<u4", "<i4", "<f4", "<f8"})
 BANDS: Final[frozenset[str]] = frozenset({"H", "K", "Ks"})
-GUARDS: Final[tuple[str, ...]] = (
-    "range_clip",
-    "step_limit",
-    "offset_limit",
-    "low_flux",
-    "saturated",
-    "stale",
-)
+
+
+class Guard(StrEnum):
+    """The guards a ``focus.offset`` message names in ``guards`` (protocol section 2).
+
+    The one list of them: :class:`service.loop.FocusLoop` emits these members
+    and the metrics pre-create a label series for each.
+    """
+
+    RANGE_CLIP = "range_clip"
+    STEP_LIMIT = "step_limit"
+    OFFSET_LIMIT = "offset_limit"
+    LOW_FLUX = "low_flux"
+    SATURATED = "saturated"
+    STALE = "stale"
+
+
+GUARDS: Final[tuple[str, ...]] = tuple(g.value for g in Guard)
+
+# The ranges of the loop parameters that ``set`` carries (protocol section 3),
+# shared by the config's loop section, service.loop.LoopParams and the CLI:
+# GAIN_MIN < gain <= GAIN_MAX (GAIN_MIN exclusive: a gain of 0 is no loop) and
+# frames_per_update >= MIN_FRAMES_PER_UPDATE. The daemon's own upper bound on
+# frames_per_update is service.loop.MAX_FRAMES_PER_UPDATE.
+GAIN_MIN: Final = 0.0
+GAIN_MAX: Final = 1.0
+MIN_FRAMES_PER_UPDATE: Final = 1
 
 #: Characters of a client's string that an error reply repeats.
 MAX_ECHO_CHARS: Final = 40
@@ -154,7 +173,9 @@ def _nullable(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) ->
 def _version(m: Mapping[str, Any]) -> int:
     v: int = _req(m, "v", int)
     if v != PROTOCOL_VERSION:
-        raise ProtocolError("version", f"protocol version {v} is not supported (want 1)")
+        raise ProtocolError(
+            "version", f"protocol version {v} is not supported (want {PROTOCOL_VERSION})"
+        )
     return v
 
 
@@ -428,7 +449,28 @@ def peek_frame_identity(parts: Sequence[bytes]) -> tuple[int, FrameKind] | None:
 
 @dataclass(frozen=True, slots=True)
 class EstimateMsg:
-    """``focus.estimate``: one per accepted or rejected object frame."""
+    """``focus.estimate``: one per accepted or rejected object frame (protocol section 2).
+
+    Attributes
+    ----------
+    frame_seq
+        ``seq`` of the frame this estimate is for.
+    t
+        When the estimate was published, s since the Unix epoch (UTC).
+    accepted
+        Whether the frame was accepted (its estimate went to the loop).
+    reason
+        Why the frame was rejected (a ``focusloop_frames_rejected_total``
+        reason); None when accepted.
+    estimate_nm
+        Focus after the range guard, nm RMS (in the frame's band); None when rejected.
+    raw_estimate_nm
+        The model's output before the guard, nm RMS; None when rejected.
+    latency_s
+        From the frame's receipt by the daemon to this message's publish, s.
+    v
+        Protocol version, :data:`PROTOCOL_VERSION`.
+    """
 
     frame_seq: int
     t: float
@@ -440,6 +482,7 @@ class EstimateMsg:
     v: int = PROTOCOL_VERSION
 
     def to_wire(self) -> dict[str, Any]:
+        """The message as the MessagePack map the protocol names."""
         return {
             "v": self.v,
             "frame_seq": int(self.frame_seq),
@@ -455,6 +498,7 @@ class EstimateMsg:
 
     @classmethod
     def from_wire(cls, m: Mapping[str, Any]) -> EstimateMsg:
+        """Validate a decoded ``focus.estimate`` map; raises :class:`ProtocolError`."""
         est = _nullable(m, "estimate_nm", _NUM)
         raw = _nullable(m, "raw_estimate_nm", _NUM)
         return cls(
@@ -471,7 +515,40 @@ class EstimateMsg:
 
 @dataclass(frozen=True, slots=True)
 class OffsetMsg:
-    """``focus.offset``: one per loop update (every N accepted frames)."""
+    """``focus.offset``: one per loop update (every N accepted frames; protocol section 2).
+
+    Attributes
+    ----------
+    seq
+        Update counter, +1 per message (kept across restarts in the state file).
+    t
+        When the update was published, s since the Unix epoch (UTC).
+    state
+        The loop's effective state (:class:`LoopState`).
+    estimate_nm
+        Sigma-clipped mean of the window's accepted estimates, nm RMS.
+    estimate_err_nm
+        Its standard error, nm RMS.
+    frames_used
+        Accepted frames in the window.
+    frames_rejected
+        Object frames of the window that were rejected.
+    first_frame_seq, last_frame_seq
+        ``seq`` of the window's first and last object frames that reached the
+        loop (-1 before any has).
+    delta_nm
+        Change of the offset by this update, nm RMS (0 unless ``closed``).
+    offset_nm
+        The accumulated focus offset to apply, nm RMS.
+    sodium_km
+        The sodium-altitude change equivalent to ``offset_nm``, km.
+    guards
+        The guards that acted in this update (:class:`Guard` values).
+    model
+        Identifier of the model (first 12 hex digits of its sha256).
+    v
+        Protocol version, :data:`PROTOCOL_VERSION`.
+    """
 
     seq: int
     t: float
@@ -490,6 +567,7 @@ class OffsetMsg:
     v: int = PROTOCOL_VERSION
 
     def to_wire(self) -> dict[str, Any]:
+        """The message as the MessagePack map the protocol names."""
         return {
             "v": self.v,
             "seq": int(self.seq),
@@ -504,12 +582,13 @@ class OffsetMsg:
             "delta_nm": float(self.delta_nm),
             "offset_nm": float(self.offset_nm),
             "sodium_km": float(self.sodium_km),
-            "guards": list(self.guards),
+            "guards": [str(g) for g in self.guards],
             "model": self.model,
         }
 
     @classmethod
     def from_wire(cls, m: Mapping[str, Any]) -> OffsetMsg:
+        """Validate a decoded ``focus.offset`` map; raises :class:`ProtocolError`."""
         state_s = _req(m, "state", str)
         try:
             state = LoopState(state_s)
@@ -585,22 +664,23 @@ class Command(StrEnum):
 
 @dataclass(frozen=True, slots=True)
 class ControlRequest:
-    """A validated control request.
+    """A control request.
 
     ``gain`` and ``frames_per_update`` are only meaningful for ``set``;
     ``frames`` only for ``background``. Range checks that depend on the
     daemon's configuration are left to the daemon; the protocol's own
     ranges (0 < gain <= 1, frames_per_update >= 1, frames >= 1) are
-    enforced here.
+    enforced by :func:`decode_request` and, so that no client sends a
+    request the daemon refuses, by :func:`encode_request`.
     """
 
     cmd: Command
     gain: float | None = None
     frames_per_update: int | None = None
     frames: int | None = None
-    extra: Mapping[str, Any] = field(default_factory=dict)
 
     def to_wire(self) -> dict[str, Any]:
+        """The request as the MessagePack map the protocol names (the command's keys only)."""
         m: dict[str, Any] = {"cmd": str(self.cmd)}
         if self.gain is not None:
             m["gain"] = float(self.gain)
@@ -612,8 +692,15 @@ class ControlRequest:
 
 
 def encode_request(req: ControlRequest) -> bytes:
-    """MessagePack body of a control request."""
-    return _pack(req.to_wire())
+    """MessagePack body of a control request.
+
+    The request is checked as the daemon checks it (:func:`decode_request`,
+    :class:`ProtocolError`), as :func:`encode_frame` checks a header, so no
+    client can put an invalid request on the wire.
+    """
+    raw = _pack(req.to_wire())
+    decode_request(raw)
+    return raw
 
 
 def decode_request(raw: bytes) -> ControlRequest:
@@ -631,10 +718,14 @@ def decode_request(raw: bytes) -> ControlRequest:
         fpu = _opt(m, "frames_per_update", int)
         if gain is None and fpu is None:
             raise ProtocolError("value", "set needs gain and/or frames_per_update")
-        if gain is not None and not (0.0 < float(gain) <= 1.0):
-            raise ProtocolError("value", f"gain must satisfy 0 < gain <= 1, got {gain}")
-        if fpu is not None and fpu < 1:
-            raise ProtocolError("value", f"frames_per_update must be >= 1, got {fpu}")
+        if gain is not None and not (GAIN_MIN < float(gain) <= GAIN_MAX):
+            raise ProtocolError(
+                "value", f"gain must satisfy {GAIN_MIN:g} < gain <= {GAIN_MAX:g}, got {gain}"
+            )
+        if fpu is not None and fpu < MIN_FRAMES_PER_UPDATE:
+            raise ProtocolError(
+                "value", f"frames_per_update must be >= {MIN_FRAMES_PER_UPDATE}, got {fpu}"
+            )
         return ControlRequest(
             cmd=cmd, gain=None if gain is None else float(gain), frames_per_update=fpu
         )

@@ -27,7 +27,7 @@ class Publisher:
         Send high-water mark, messages.
     """
 
-    def __init__(self, context: zmq.Context, endpoint: str, sndhwm: int) -> None:
+    def __init__(self, context: zmq.Context, endpoint: str, *, sndhwm: int) -> None:
         self.socket: zmq.Socket = context.socket(zmq.PUB)
         self.socket.setsockopt(zmq.SNDHWM, sndhwm)
         self.socket.setsockopt(zmq.LINGER, 200)  # let the final offset leave at shutdown

@@ -24,8 +24,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import OBJECT_TYPE, FileHeader, write_frame_file
 from service.protocol import FrameHeader, FrameKind
+from service.source import SequenceTracker
 
 
 class RecordConfig(BaseModel):
@@ -49,15 +50,17 @@ class _Cube:
     pixels: list[npt.NDArray[Any]] = field(default_factory=list)
 
 
-def utc_iso(t: float) -> str:
-    """ISO 8601 UTC of a Unix time, for ``DATE-OBS``."""
-    return dt.datetime.fromtimestamp(t, tz=dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
+def utc_iso(t_s: float) -> str:
+    """ISO 8601 UTC of a Unix time (s since the epoch), for ``DATE-OBS``."""
+    return dt.datetime.fromtimestamp(t_s, tz=dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3]
 
 
 class Recorder:
     """Buffers frames per kind and writes them as FITS cubes.
 
     State: the open cube of each kind, the file counter, frame and gap counts.
+    Lost frames are counted by the daemon's :class:`service.source.SequenceTracker`,
+    so a corrupt or renumbered ``seq`` is a source reset, not 2**63 lost frames.
     """
 
     def __init__(self, config: RecordConfig) -> None:
@@ -66,7 +69,7 @@ class Recorder:
         self.config = config
         self._cubes: dict[FrameKind, _Cube] = {k: _Cube() for k in FrameKind}
         self._counter = 0
-        self._last_seq: int | None = None
+        self._seq = SequenceTracker()
         self.frames = 0
         self.lost = 0
         self.files: list[Path] = []
@@ -80,9 +83,7 @@ class Recorder:
         """Take one frame; returns the files written because of it."""
         if self.done:
             return []
-        if self._last_seq is not None and header.seq > self._last_seq + 1:
-            self.lost += header.seq - self._last_seq - 1
-        self._last_seq = header.seq
+        self.lost += self._seq.observe(header.seq).lost
         written: list[Path] = []
         cube = self._cubes[header.kind]
         if cube.headers and _format_key(cube.headers[0]) != _format_key(header):
@@ -113,7 +114,8 @@ class Recorder:
         if first.source is not None:
             extra["SOURCE"] = first.source[:60]
         header = FileHeader(
-            imagetyp="OBJECT" if kind is FrameKind.OBJECT else "BACKGROUND",
+            # the FITS keyword's spelling of the wire kind: OBJECT or BACKGROUND
+            imagetyp=OBJECT_TYPE if kind is FrameKind.OBJECT else str(kind).upper(),
             exptime_s=first.exptime_s,
             band=first.band,
             pixscale_arcsec=first.pixscale_arcsec,

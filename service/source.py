@@ -27,7 +27,7 @@ class Received:
     """One raw frame message and its receipt time (s since the epoch)."""
 
     parts: list[bytes]
-    t_recv: float
+    t_recv_s: float
 
 
 class FrameSource:
@@ -52,9 +52,9 @@ class FrameSource:
         self,
         context: zmq.Context,
         endpoint: str,
+        *,
         rcvhwm: int,
         clock: Callable[[], float],
-        *,
         max_message_bytes: int = -1,
     ) -> None:
         self.socket: zmq.Socket = context.socket(zmq.SUB)
@@ -75,7 +75,7 @@ class FrameSource:
                 parts = self.socket.recv_multipart(flags=zmq.NOBLOCK, copy=True)
             except zmq.Again:
                 break
-            out.append(Received(parts=parts, t_recv=self._clock()))
+            out.append(Received(parts=parts, t_recv_s=self._clock()))
         return out
 
     def waiting(self) -> bool:

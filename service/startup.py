@@ -22,7 +22,7 @@ from service.background import BackgroundError, BackgroundStore, load_background
 from service.config import DaemonConfig, config_warnings
 from service.daemon import Clocks, Daemon, DaemonStartError
 from service.estimator import Estimator, LoadedModel, ModelLoadError, load_model
-from service.logs import make_logger
+from service.logs import Logger, make_logger
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
 from service.state import PersistedState, StateFileError, load_state, set_aside, state_path_problem
@@ -71,7 +71,7 @@ def check_state_path(path: Path | None) -> None:
 
 
 def restore_state(
-    path: Path | None, log: Any, *, wall: Callable[[], float] = time.time
+    path: Path | None, log: Logger, *, wall: Callable[[], float] = time.time
 ) -> PersistedState | None:
     """The persisted state, or None (no file, or an unusable one: set aside and logged).
 
@@ -115,7 +115,7 @@ def start(
     from prometheus_client import CollectorRegistry, start_http_server
 
     clocks = clocks or Clocks()
-    log = make_logger(str(cfg.logging.level), stdout)
+    log = make_logger(cfg.logging.level, stdout)
     check_state_path(cfg.state.path)  # before the model's load and warm-up, the slow part
     model, _ = load_checked_model(cfg)
     for warning in config_warnings(

@@ -1,7 +1,9 @@
 """The loop's persisted state: offset, commanded state and update counter.
 
-Written atomically (temporary file in the same directory, fsync, rename) at
-every loop update and at shutdown, and read back at start, so a restart or a
+Written atomically (temporary file in the same directory, fsync, rename) by
+:class:`service.persist.StateWriter` after loop updates (at most every
+``state.min_interval_s``; the newest state wins, superseded ones are never
+written) and at shutdown, and read back at start, so a restart or a
 crash resumes with the focus offset the bench already has applied. A missing
 file is a fresh start; an unreadable or invalid one is reported by the caller
 and ignored (start from 0), after :func:`set_aside` has renamed it out of the

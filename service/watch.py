@@ -4,7 +4,8 @@
 messages (and optionally the control ``status`` reply) and keeps counters,
 rates and the time series; :func:`render` turns it into a rich renderable;
 :func:`plot` writes the time series (per-frame estimates, update means and
-the accumulated offset) as a PNG with matplotlib's Agg backend, and
+the accumulated offset) as a PNG on a bare :class:`matplotlib.figure.Figure`
+(no pyplot, so no process-wide backend is chosen or changed), and
 :func:`save_series` as CSV (where ``watch`` keeps them when the plot fails).
 """
 
@@ -44,9 +45,9 @@ class WatchState:
     status: dict[str, Any] | None = None
     status_error: str | None = None
     # time series for the plot
-    est_t: list[float] = field(default_factory=list)
+    est_t_s: list[float] = field(default_factory=list)
     est_nm: list[float] = field(default_factory=list)
-    upd_t: list[float] = field(default_factory=list)
+    upd_t_s: list[float] = field(default_factory=list)
     upd_estimate_nm: list[float] = field(default_factory=list)
     upd_offset_nm: list[float] = field(default_factory=list)
     upd_state: list[str] = field(default_factory=list)
@@ -57,31 +58,34 @@ class WatchState:
         default_factory=lambda: collections.deque(maxlen=10_000)
     )
 
-    def update(self, msg: EstimateMsg | OffsetMsg, received_t: float) -> None:
-        """Account one message received at ``received_t`` (s since the epoch)."""
+    def update(self, msg: EstimateMsg | OffsetMsg, received_t_s: float) -> None:
+        """Account one message received at ``received_t_s`` (s since the epoch)."""
         if isinstance(msg, EstimateMsg):
             self.last_estimate = msg
-            self._recent.append((received_t, msg.accepted))
+            self._recent.append((received_t_s, msg.accepted))
             if msg.accepted:
                 self.estimates_accepted += 1
             else:
                 self.estimates_rejected += 1
                 self.reasons[msg.reason or "unknown"] += 1
             if msg.estimate_nm is not None:
-                self.est_t.append(msg.t)
+                self.est_t_s.append(msg.t)
                 self.est_nm.append(msg.estimate_nm)
         else:
             self.last_offset = msg
-            self._recent_updates.append(received_t)
+            self._recent_updates.append(received_t_s)
             self.guards.update(msg.guards)
-            self.upd_t.append(msg.t)
+            self.upd_t_s.append(msg.t)
             self.upd_estimate_nm.append(msg.estimate_nm)
             self.upd_offset_nm.append(msg.offset_nm)
             self.upd_state.append(str(msg.state))
 
-    def rates(self, now: float) -> tuple[float, float, float]:
-        """Accepted and rejected estimates per second, and updates per second, recently."""
-        t0 = now - RATE_WINDOW_S
+    def rates(self, now_s: float) -> tuple[float, float, float]:
+        """Accepted and rejected estimates per second, and updates per second, recently.
+
+        ``now_s`` is the time of the rates, s since the epoch.
+        """
+        t0 = now_s - RATE_WINDOW_S
         acc = sum(1 for t, ok in self._recent if t >= t0 and ok)
         rej = sum(1 for t, ok in self._recent if t >= t0 and not ok)
         upd = sum(1 for t in self._recent_updates if t >= t0)
@@ -92,10 +96,13 @@ def _fmt(x: float | None, unit: str = "nm") -> str:
     return "-" if x is None else f"{x:+.1f} {unit}"
 
 
-def render(state: WatchState, now: float | None = None) -> RenderableType:
-    """The live view: loop state, last update, rates, guards and rejections."""
-    now = time.time() if now is None else now
-    acc_hz, rej_hz, upd_hz = state.rates(now)
+def render(state: WatchState, now_s: float | None = None) -> RenderableType:
+    """The live view: loop state, last update, rates, guards and rejections.
+
+    ``now_s`` is the time the view shows, s since the epoch (None: the clock's).
+    """
+    now_s = time.time() if now_s is None else now_s
+    acc_hz, rej_hz, upd_hz = state.rates(now_s)
     off = state.last_offset
     loop = Table.grid(padding=(0, 2))
     loop.add_column(style="bold")
@@ -109,7 +116,7 @@ def render(state: WatchState, now: float | None = None) -> RenderableType:
             "last update",
             f"#{off.seq}: estimate {off.estimate_nm:+.1f} +/- {off.estimate_err_nm:.1f} nm, "
             f"delta {off.delta_nm:+.1f} nm, {off.frames_used} used / "
-            f"{off.frames_rejected} rejected, {now - off.t:.1f} s ago",
+            f"{off.frames_rejected} rejected, {now_s - off.t:.1f} s ago",
         )
         loop.add_row("model", off.model)
     est = state.last_estimate
@@ -152,18 +159,20 @@ def render(state: WatchState, now: float | None = None) -> RenderableType:
 
 
 def plot(state: WatchState, path: Path, *, title: str = "focusloop") -> Path:
-    """Write the time series as a PNG (matplotlib Agg); returns ``path``."""
-    import matplotlib
+    """Write the time series as an image (format from ``path``'s suffix); returns ``path``.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on a :class:`matplotlib.figure.Figure` of its own, which renders
+    without pyplot: a caller's matplotlib backend is left as it is.
+    """
+    from matplotlib.figure import Figure
 
-    times = state.est_t + state.upd_t
+    times = state.est_t_s + state.upd_t_s
     t0 = min(times) if times else 0.0
-    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
-    if state.est_t:
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    if state.est_t_s:
         ax.plot(
-            [t - t0 for t in state.est_t],
+            [t - t0 for t in state.est_t_s],
             state.est_nm,
             ".",
             ms=2,
@@ -171,8 +180,8 @@ def plot(state: WatchState, path: Path, *, title: str = "focusloop") -> Path:
             color="tab:gray",
             label="per-frame estimate",
         )
-    if state.upd_t:
-        ut = [t - t0 for t in state.upd_t]
+    if state.upd_t_s:
+        ut = [t - t0 for t in state.upd_t_s]
         ax.plot(ut, state.upd_estimate_nm, "o-", ms=3, color="tab:blue", label="update estimate")
         ax.step(ut, state.upd_offset_nm, where="post", color="tab:red", label="offset")
     ax.axhline(0.0, color="k", lw=0.5)
@@ -187,12 +196,12 @@ def plot(state: WatchState, path: Path, *, title: str = "focusloop") -> Path:
 def series_rows(state: WatchState) -> list[tuple[str, float, float, float | None, str]]:
     """The time series in time order: ``frame`` and ``update`` rows (:data:`SERIES_COLUMNS`)."""
     rows: list[tuple[str, float, float, float | None, str]] = [
-        ("frame", t, e, None, "") for t, e in zip(state.est_t, state.est_nm, strict=True)
+        ("frame", t, e, None, "") for t, e in zip(state.est_t_s, state.est_nm, strict=True)
     ]
     rows += [
         ("update", t, e, o, st)
         for t, e, o, st in zip(
-            state.upd_t, state.upd_estimate_nm, state.upd_offset_nm, state.upd_state, strict=True
+            state.upd_t_s, state.upd_estimate_nm, state.upd_offset_nm, state.upd_state, strict=True
         )
     ]
     return sorted(rows, key=lambda r: r[1])

@@ -110,8 +110,8 @@ def find_star(image: FloatImage, *, smooth_px: int = 3) -> tuple[int, int]:
     return round(float((yy * box).sum()) / total), round(float((xx * box).sum()) / total)
 
 
-def extract_window(image: FloatImage, size_px: int, center: tuple[int, int]) -> FloatImage:
-    """The ``size_px`` x ``size_px`` window whose centre pixel is ``center``.
+def extract_window(image: FloatImage, size_px: int, center_px: tuple[int, int]) -> FloatImage:
+    """The ``size_px`` x ``size_px`` window whose centre pixel is ``center_px`` (y, x).
 
     For even sizes the centre pixel is at index ``size_px // 2``. Parts that
     fall outside the frame are zero (background-subtracted zero).
@@ -119,7 +119,7 @@ def extract_window(image: FloatImage, size_px: int, center: tuple[int, int]) -> 
     if size_px < 1:
         raise ValueError(f"window size must be >= 1 px, got {size_px}")
     ny, nx = image.shape
-    cy, cx = center
+    cy, cx = center_px
     y0, x0 = cy - size_px // 2, cx - size_px // 2
     out = np.zeros((size_px, size_px), dtype=np.float32)
     sy0, sx0 = max(y0, 0), max(x0, 0)

@@ -74,7 +74,7 @@ class Rig:
         dtype = np.dtype(h["dtype"])
         self.seq += 1
         parts = [P.TOPIC_FRAME, msgpack.packb(h), np.ascontiguousarray(pixels, dtype).tobytes()]
-        return Received(parts=parts, t_recv=time.time())
+        return Received(parts=parts, t_recv_s=time.time())
 
     def out(self) -> list[Any]:
         msgs = []
@@ -199,7 +199,7 @@ def test_a_header_without_seq_or_kind_is_only_counted(rig: Rig) -> None:
     h = header(0)
     del h["seq"]
     parts = [P.TOPIC_FRAME, msgpack.packb(h), star_frame(5000.0).tobytes()]
-    rig.d.process([Received(parts=parts, t_recv=time.time())])
+    rig.d.process([Received(parts=parts, t_recv_s=time.time())])
     assert [m for m in rig.out() if isinstance(m, P.EstimateMsg)] == []
     assert rig.d.metrics.frames_rejected.labels(reason="missing")._value.get() == 1
 
@@ -362,7 +362,7 @@ def test_an_oversized_message_is_not_taken(tiny_model: TinyModel, tmp_path: Path
         endpoint = port_factory()
         pub = ctx.socket(zmq.PUB)
         pub.bind(endpoint)
-        src = FrameSource(ctx, endpoint, 1000, time.time, max_message_bytes=1 << 16)
+        src = FrameSource(ctx, endpoint, rcvhwm=1000, clock=time.time, max_message_bytes=1 << 16)
         assert src.socket.getsockopt(zmq.MAXMSGSIZE) == 1 << 16
         small = [P.TOPIC_FRAME, msgpack.packb(header(0)), star_frame(5000.0).tobytes()]
         big = [P.TOPIC_FRAME, msgpack.packb(header(1)), bytes(1 << 17)]

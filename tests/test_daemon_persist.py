@@ -166,7 +166,7 @@ class Events:
     def _log(self, event: str, **kw: Any) -> None:
         self.events.append((event, kw))
 
-    info = warning = error = _log
+    debug = info = warning = error = _log
 
 
 @pytest.mark.parametrize("content", [b"hello", b'{"offset_nm": 12.5, "state": "clo'])

@@ -326,6 +326,7 @@ def inproc_daemon(
     from prometheus_client import CollectorRegistry
 
     from service.background import BackgroundStore
+    from service.config import LogLevel
     from service.daemon import Clocks, Daemon
     from service.estimator import LoadedModel
     from service.logs import make_logger
@@ -338,7 +339,7 @@ def inproc_daemon(
         model,
         context=context,
         metrics=Metrics(CollectorRegistry()),
-        log=make_logger("info", io.StringIO()),
+        log=make_logger(LogLevel.INFO, io.StringIO()),
         notifier=SystemdNotifier({}, time.monotonic),
         background=BackgroundStore(),
         restored=restored,

@@ -17,7 +17,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 
 from service import frames as F
 from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
-from service.config import ConfigError, load_config
+from service.config import ConfigError, LogLevel, load_config
 from service.control import CommandRefusedError, handle_request
 from service.estimator import Estimator, ModelLoadError, load_model
 from service.guard import narrow_range_warning, range_guard
@@ -212,7 +212,7 @@ def test_sd_notify_messages_and_watchdog(tmp_path: Path) -> None:
 def test_rejection_summary_rate_limited() -> None:
     buf = io.StringIO()
     clock = FakeClock()
-    summ = RejectionSummary(make_logger("info", buf), 5.0, clock)
+    summ = RejectionSummary(make_logger(LogLevel.INFO, buf), 5.0, clock)
     for _ in range(1000):
         summ.add("saturated")
     summ.add("band", 3)
@@ -232,7 +232,7 @@ def test_rejection_summary_rate_limited() -> None:
     second = json.loads(buf.getvalue().splitlines()[-1])
     assert second["counts"] == {"band": 1} and second["total"] == 1
     quiet = io.StringIO()
-    make_logger("warning", quiet).info("hidden")
+    make_logger(LogLevel.WARNING, quiet).info("hidden")
     assert quiet.getvalue() == ""
 
 

@@ -249,7 +249,10 @@ def test_run_bench_without_daemon_is_a_bench_error() -> None:
 def test_raw_onnxruntime_timing(model_path: Path) -> None:
     rng = np.random.default_rng(0)
     windows = rng.normal(size=(5, 1, WINDOW_PX, WINDOW_PX)).astype(np.float32)
-    raw = bm.raw_onnxruntime(model_path, windows, batch=8, threads=1, time_s=0.1)
+    from service.estimator import load_model
+
+    model = load_model(model_path, sha256_pin=None, intra_op_threads=1, inter_op_threads=1)
+    raw = bm.raw_onnxruntime(model, windows, batch=8, threads=1, time_s=0.1)
     assert raw["batch_size"] == 8 and raw["threads"] == 1
     assert raw["batch1_median_ms"] > 0 and raw["batch_fps"] > 0
     assert raw["batch1_fps"] == pytest.approx(1e3 / raw["batch1_median_ms"])

@@ -71,10 +71,10 @@ def test_state_counts_rates_and_render() -> None:
     t0 = time.time() - 5.0
     state = WatchState()
     for m in _messages(t0):
-        state.update(m, received_t=m.t)
+        state.update(m, received_t_s=m.t)
     assert state.estimates_accepted == 45 and state.estimates_rejected == 5
     assert state.reasons["low_flux"] == 5 and state.guards["step_limit"] == 1
-    acc, rej, upd = state.rates(now=t0 + 5.0)
+    acc, rej, upd = state.rates(now_s=t0 + 5.0)
     assert acc == pytest.approx(4.5) and rej == pytest.approx(0.5) and upd == pytest.approx(0.5)
     state.status = {
         "state": "closed",
@@ -86,7 +86,7 @@ def test_state_counts_rates_and_render() -> None:
         "background_pending": 5,
     }
     console = Console(record=True, width=140)
-    console.print(render(state, now=t0 + 5.0))
+    console.print(render(state, now_s=t0 + 5.0))
     text = console.export_text()
     assert "CLOSED" in text
     assert f"{state.upd_offset_nm[-1]:+.1f} nm" in text
@@ -106,7 +106,7 @@ def test_render_before_any_message() -> None:
 def test_plot_writes_a_png(tmp_path: Path) -> None:
     state = WatchState()
     for m in _messages(1.8e9):
-        state.update(m, received_t=m.t)
+        state.update(m, received_t_s=m.t)
     out = plot(state, tmp_path / "watch.png")
     img = mpimg.imread(out)
     assert img.shape[0] > 300 and img.shape[1] > 600

@@ -115,19 +115,13 @@ def _say(msg: str) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     import numpy as np
-    import onnxruntime as ort
     from pydantic import ValidationError
 
     from service import bench_load as load
     from service import bench_stats as stats
     from service import benchmark as bm
-    from service.model_meta import (
-        ModelMetadataError,
-        default_model_path,
-        model_id,
-        read_metadata,
-        sha256_file,
-    )
+    from service.estimator import ModelLoadError, load_model
+    from service.model_meta import default_model_path
     from service.window import preprocess_batch
 
     if args.seed < 0:  # numpy's generators take only non-negative seeds
@@ -152,13 +146,17 @@ def _run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         raise UserError(validation_message(exc, {"rate_hz": "--rate"})) from None
     try:
-        sess = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
-        meta = read_metadata(sess, str(model_path))
-    except ModelMetadataError as exc:
-        raise UserError(f"--model: {exc}") from None
-    except Exception as exc:  # onnxruntime raises its own unrelated types
-        raise UserError(f"--model {model_path}: not a loadable ONNX model ({exc})") from None
-    del sess
+        # the daemon's checks and session options; the raw timing runs this session
+        model = load_model(
+            model_path,
+            sha256_pin=None,
+            intra_op_threads=cfg.ort_threads,
+            inter_op_threads=1,
+            key="--model",
+        )
+    except ModelLoadError as exc:
+        raise UserError(str(exc)) from None
+    meta = model.meta
 
     rng = np.random.default_rng(cfg.seed)
     try:
@@ -181,7 +179,7 @@ def _run(args: argparse.Namespace) -> int:
     def time_raw() -> dict[str, Any]:
         _say("timing raw onnxruntime")
         return bm.raw_onnxruntime(
-            model_path,
+            model,
             windows,
             batch=cfg.ort_batch,
             threads=cfg.ort_threads,
@@ -234,7 +232,7 @@ def _run(args: argparse.Namespace) -> int:
         "rounds": rounds,
         "model": {
             "path": str(model_path),
-            "id": model_id(sha256_file(model_path)),
+            "id": model.id,
             "band": meta.band,
             "pixscale_arcsec": meta.pixscale_arcsec,
             "input_shape": list(meta.input_shape),

@@ -14,7 +14,7 @@ import sys
 from typing import Any, Final
 
 from service.clitools import UserError, validation_message
-from service.protocol import DEFAULT_CONTROL_ENDPOINT
+from service.protocol import DEFAULT_CONTROL_ENDPOINT, ControlRequest
 
 EXIT_REFUSED: Final = 1
 
@@ -58,22 +58,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         p.set_defaults(func=_run, control_cmd=name)
 
 
-def build_request(args: argparse.Namespace) -> Any:
+def build_request(args: argparse.Namespace) -> ControlRequest:
     """The :class:`~service.protocol.ControlRequest` for parsed arguments.
 
-    The protocol's own ranges are checked here so that a typo is a usage
-    error (exit 2) rather than a round trip to the daemon.
+    The protocol's own ranges (:data:`~service.protocol.GAIN_MIN` ...) are
+    checked here so that a typo is a usage error (exit 2), naming the flag,
+    rather than a round trip to the daemon.
     """
-    from service.protocol import Command, ControlRequest
+    from service.protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE, Command
 
     cmd = Command(args.control_cmd)
     if cmd is Command.SET:
         if args.gain is None and args.frames_per_update is None:
             raise UserError("set needs --gain and/or --frames-per-update")
-        if args.gain is not None and not 0.0 < args.gain <= 1.0:
-            raise UserError(f"--gain must satisfy 0 < G <= 1, got {args.gain:g}")
-        if args.frames_per_update is not None and args.frames_per_update < 1:
-            raise UserError(f"--frames-per-update must be >= 1, got {args.frames_per_update}")
+        if args.gain is not None and not GAIN_MIN < args.gain <= GAIN_MAX:
+            raise UserError(
+                f"--gain must satisfy {GAIN_MIN:g} < G <= {GAIN_MAX:g}, got {args.gain:g}"
+            )
+        fpu = args.frames_per_update
+        if fpu is not None and fpu < MIN_FRAMES_PER_UPDATE:
+            raise UserError(f"--frames-per-update must be >= {MIN_FRAMES_PER_UPDATE}, got {fpu}")
         return ControlRequest(cmd=cmd, gain=args.gain, frames_per_update=args.frames_per_update)
     if cmd is Command.BACKGROUND:
         if args.frames < 1:
@@ -170,7 +174,7 @@ def format_status(reply: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def format_ack(req: Any, reply: dict[str, Any]) -> str:
+def format_ack(req: ControlRequest, reply: dict[str, Any]) -> str:
     """One line confirming a non-status command, with any state the daemon returned.
 
     Offsets are shown to 0.1 nm, as ``status`` shows them; an automatic hold

@@ -11,6 +11,7 @@ if TYPE_CHECKING:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``estimate``."""
     p = subparsers.add_parser(
         "estimate",
         help="estimate focus offline for FITS files or directories",

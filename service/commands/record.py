@@ -11,6 +11,7 @@ from service.protocol import DEFAULT_FRAME_ENDPOINT
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``record``."""
     p = subparsers.add_parser(
         "record",
         help="record frames from the wire into FITS files (replay with sim-bench replay)",
@@ -40,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.clitools import UserError, stop_on_signals, validation_message
-    from service.config import check_endpoint
+    from service.config import EndpointsConfig, check_endpoint
     from service.paths import output_dir_problem
     from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame
     from service.record import RecordConfig, Recorder
@@ -70,7 +71,7 @@ def _run(args: argparse.Namespace) -> int:
 
     ctx = zmq.Context()
     sock = ctx.socket(zmq.SUB)
-    sock.setsockopt(zmq.RCVHWM, 100_000)
+    sock.setsockopt(zmq.RCVHWM, EndpointsConfig().rcvhwm)  # the daemon's frame SUB's
     sock.setsockopt(zmq.SUBSCRIBE, TOPIC_FRAME)
     try:
         sock.connect(args.endpoint)

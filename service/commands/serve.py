@@ -25,10 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     import os
-    import signal
     import sys
 
-    from service.clitools import UserError
+    from service.clitools import UserError, stop_on_signals
     from service.config import ConfigError, load_config
     from service.daemon import DaemonStartError
     from service.startup import start
@@ -41,17 +40,11 @@ def _run(args: argparse.Namespace) -> int:
         daemon, cleanup = start(cfg, environ=os.environ, stdout=sys.stdout)
     except DaemonStartError as exc:
         raise UserError(str(exc)) from None
-    stop = {"requested": False}
-
-    def _on_signal(signum: int, _frame: object) -> None:
-        # only set a flag: the main loop notices it within one poll interval
-        stop["requested"] = True
-
     # installed once start-up succeeded: a signal during start-up simply ends the
-    # process (nothing is persisted yet), and a failed start leaves handlers alone
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    # process (nothing is persisted yet), and a failed start leaves handlers alone;
+    # the handlers only set the event, which the main loop sees within one poll
+    stop = stop_on_signals()
     try:
-        return daemon.run(lambda: stop["requested"])
+        return daemon.run(stop.is_set)
     finally:
         cleanup()

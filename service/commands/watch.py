@@ -16,6 +16,7 @@ if TYPE_CHECKING:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``watch``."""
     p = subparsers.add_parser(
         "watch",
         help="live terminal view of estimates, offset, state, rates and guards",
