@@ -26,7 +26,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from torch import Tensor
 
 
@@ -49,7 +49,8 @@ class AugmentConfig(BaseModel):
         :func:`service.window.find_star`, so the model must tolerate windows
         a few pixels off the star.
     flux_scale
-        Range of the random flux factor.
+        Range ``(lo, hi)`` of the random flux factor, ``0 < lo <= hi``
+        (log-uniform; ``lo == hi`` scales every window by that one factor).
     extra_read_noise_adu
         Maximum standard deviation of added Gaussian noise, ADU (0 for
         noiseless scenarios; for noisy ones a fraction of the read noise, so
@@ -76,6 +77,16 @@ class AugmentConfig(BaseModel):
     faint_max_mag: float = Field(default=2.0, ge=0, le=5)
     read_noise_adu: float = Field(default=0.0, ge=0)
     gain_e_per_adu: float = Field(default=1.0, gt=0)
+
+    @field_validator("flux_scale")
+    @classmethod
+    def _flux_scale_positive(cls, value: tuple[float, float]) -> tuple[float, float]:
+        # a field's own check: its error names the field; a factor <= 0 makes the
+        # log-uniform draw NaN, and hi < lo would turn the scaling off unsaid
+        lo, hi = value
+        if not 0 < lo <= hi:
+            raise ValueError(f"the flux factors must satisfy 0 < lo <= hi, got {lo:g} .. {hi:g}")
+        return value
 
 
 def flip_x(x: Tensor) -> Tensor:
@@ -183,6 +194,8 @@ def augment(x: Tensor, config: AugmentConfig, generator: torch.Generator) -> Ten
         # log-uniform, so that the scale is symmetric about 1
         log_s = torch.log(torch.tensor(lo)) + uniform(n) * (torch.log(torch.tensor(hi / lo)))
         out = out * torch.exp(log_s).view(n, 1, 1, 1)
+    elif lo != 1.0:  # one factor: no draw
+        out = out * lo
     if config.extra_read_noise_adu > 0:
         sigma = uniform(n).view(n, 1, 1, 1) * config.extra_read_noise_adu
         out = out + sigma * torch.randn(out.shape, generator=generator, dtype=x.dtype)

@@ -23,9 +23,9 @@ import numpy as np
 import numpy.typing as npt
 
 from model_export.metrics import Scores, score, sign_error_fraction
+from model_export.report_json import PREDICTIONS_FILE
 from service.clitools import error_line
 
-PREDICTIONS_FILE: Final = "predictions.npz"
 # Resamples drawn at a time: (chunk, n) indices stay a few tens of MB at the
 # 8,800 exposures of a test set.
 _CHUNK: Final = 256
@@ -130,7 +130,8 @@ class PairedComparison:
     baseline, candidate
         Each model's scores (nm RMS).
     baseline_sign_errors, candidate_sign_errors
-        Fraction of wrong signs where ``|true focus| > 700 nm``
+        Fraction of wrong signs where ``|true focus|`` exceeds
+        :data:`~model_export.metrics.SIGN_ERROR_BEYOND_NM` (700 nm)
         (:func:`~model_export.metrics.sign_error_fraction`); NaN if none is.
     rmse_difference_nm
         Candidate RMSE minus baseline RMSE, nm: negative if the candidate is better.
@@ -156,6 +157,7 @@ class PairedComparison:
     n_resamples: int
 
     def as_dict(self) -> dict[str, Any]:
+        """The comparison for JSON (the report's keys; the interval as ``ci_nm``)."""
         return {
             "n": self.baseline.n,
             "baseline": self.baseline.as_dict(),

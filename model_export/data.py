@@ -432,7 +432,7 @@ def load_dataset(
     mismatch = {background_mismatch(bgs, shape, fh) for (shape, _), fh in settings.items()}
     h = objs[0].header
     gain = 1.0 if h.gain_e_per_adu is None else h.gain_e_per_adu  # > 0: GAIN 0 is refused
-    rdn_adu = (h.rdnoise_e or 0.0) / gain
+    rdn_adu = (h.rdnoise_e or 0.0) / gain  # e- -> ADU
     scen = h.extra.get("SCENARIO")
     return Dataset(
         windows=np.concatenate(windows),

@@ -16,7 +16,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -33,9 +33,12 @@ from model_export.metrics import (
     step_stats,
 )
 from model_export.plots import plot_prediction, plot_residuals, plot_spread_cuts
-from model_export.report_json import write_json_report
+from model_export.report_json import PREDICTIONS_FILE, REPORT_FILE, write_json_report
 from service.atomic import write_atomic
-from service.model_meta import ModelMetadata, ModelMetadataError
+from service.model_meta import ASTIG_OUTPUT, FOCUS_SD_OUTPUT, ModelMetadata, ModelMetadataError
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 
 @dataclass(frozen=True)
@@ -106,7 +109,7 @@ def exclude_training(ds: Dataset, meta: ModelMetadata) -> tuple[Dataset, int]:
 
 def open_model(
     model_path: str | os.PathLike[str], *, threads: int = 2
-) -> tuple[Any, ModelMetadata]:
+) -> tuple[ort.InferenceSession, ModelMetadata]:
     """An onnxruntime session of a focusloop model, checked as the daemon checks it.
 
     The same checks as :func:`service.estimator.load_model` (a loadable ONNX
@@ -178,12 +181,12 @@ def evaluate(
         else:
             rule = RULE_SE if len(ds) > steps.size and not average_cubes else RULE_ANY
     astig = None
-    if meta.outputs[1:2] == ("astig_nm",) and np.isfinite(ds.astig_nm).all():
+    if meta.outputs[1:2] == (ASTIG_OUTPUT,) and np.isfinite(ds.astig_nm).all():
         astig = score(ds.astig_nm, out[:, 1])
     spread: npt.NDArray[np.float64] | None = None
     cuts: tuple[SpreadCut, ...] = ()
-    if "focus_sd_nm" in meta.outputs:
-        spread = out[:, meta.outputs.index("focus_sd_nm")]
+    if FOCUS_SD_OUTPUT in meta.outputs:
+        spread = out[:, meta.outputs.index(FOCUS_SD_OUTPUT)]
         cuts = tuple(spread_cuts(ds.focus_nm, pred, spread))
     scores = score(ds.focus_nm, pred)
     ev = Evaluation(
@@ -265,8 +268,8 @@ def write_report(
         "plots": written,
         **(extra or {}),
     }
-    path = out / "report.json"
-    write_atomic(out / "predictions.npz", lambda tmp: _savez(tmp, ev, ds))
+    path = out / REPORT_FILE
+    write_atomic(out / PREDICTIONS_FILE, lambda tmp: _savez(tmp, ev, ds))
     # last and atomic: a report.json means the whole report is there
     write_json_report(path, report)
     for stale in sorted(before - set(written)):
@@ -282,7 +285,7 @@ def _plot_names(label: str) -> dict[str, str]:
 def _report_plots(out: Path) -> set[str]:
     """The plots of the report already in ``out`` (none: no report of ours there)."""
     try:
-        old = json.loads((out / "report.json").read_text())
+        old = json.loads((out / REPORT_FILE).read_text())
     except (OSError, ValueError):
         return set()
     label = old.get("label") if isinstance(old, dict) else None

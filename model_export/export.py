@@ -14,7 +14,7 @@ import os
 import subprocess
 import warnings
 from pathlib import Path
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -24,6 +24,9 @@ from model_export.resnet import FocusResNet
 from model_export.train import predict
 from service.atomic import write_atomic
 from service.model_meta import ModelMetadata, read_metadata
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 OPSET = 17
 
@@ -105,25 +108,30 @@ def export_onnx(model: FocusResNet, out_path: str | os.PathLike[str], meta: Mode
     return write_atomic(dest, lambda tmp: write_onnx(model, tmp, meta))
 
 
-def onnx_session(path: str | os.PathLike[str], threads: int = 1) -> object:
-    """An onnxruntime CPU session (``threads`` intra-op threads)."""
-    import onnxruntime as ort
+def onnx_session(path: str | os.PathLike[str], threads: int = 1) -> ort.InferenceSession:
+    """An onnxruntime CPU session (``threads`` intra-op threads, one inter-op).
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    Made by :func:`service.estimator.make_session`, with the daemon's
+    session options, so that the check and the timing run the model as the
+    daemon does.
+    """
+    from service.estimator import make_session
+
+    session: ort.InferenceSession = make_session(
+        Path(path), intra_op_threads=threads, inter_op_threads=1
+    )
+    return session
 
 
 def predict_onnx(
-    session: object, windows: npt.NDArray[np.float32], batch: int = 256
+    session: ort.InferenceSession, windows: npt.NDArray[np.float32], batch: int = 256
 ) -> npt.NDArray[np.float64]:
     """Run the exported model over ``(n, 1, w, w)`` windows; ``(n, n_outputs)`` nm."""
     meta = read_metadata(session)
     out = []
     for i in range(0, windows.shape[0], batch):
         chunk = np.ascontiguousarray(windows[i : i + batch], dtype=np.float32)
-        out.append(session.run(None, {meta.input_name: chunk})[0])  # type: ignore[attr-defined]
+        out.append(session.run(None, {meta.input_name: chunk})[0])
     return np.concatenate(out).astype(np.float64)
 
 

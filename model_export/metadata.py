@@ -5,16 +5,21 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from service.model_meta import ModelMetadata
+from service.model_meta import (
+    ASTIG_OUTPUT,
+    FOCUS_OUTPUT,
+    FOCUS_SD_OUTPUT,
+    ModelMetadata,
+)
 
 
 def _dataset_seed(entry: dict[str, Any]) -> int | None:
-    """The ``--seed`` a training data set was generated with (its manifest's)."""
-    seed = entry.get("dataset_seed")
-    if seed is None:
-        from model_export.data import manifest_seed
+    """The ``--seed`` a training data set was generated with, as the stage recorded it.
 
-        seed = manifest_seed(entry["source"])
+    :func:`model_export.stage.run_stage` reads it from the data's manifest
+    when it trains (None: no manifest of ours), so the export reads no file.
+    """
+    seed = entry.get("dataset_seed")
     return None if seed is None else int(seed)
 
 
@@ -25,9 +30,14 @@ def metadata_from_checkpoint(
     metrics: dict[str, float],
     valid_range_nm: tuple[float, float],
     git_revision: str,
+    created_utc: dt.datetime,
     extra_recipe: dict[str, Any] | None = None,
 ) -> ModelMetadata:
-    """Metadata of a trained checkpoint: camera, window, recipe, seeds, metrics, range."""
+    """Metadata of a trained checkpoint: camera, window, recipe, seeds, metrics, range.
+
+    A pure function of its arguments: the caller passes the time
+    (``created_utc``, timezone-aware) and nothing is read from disk.
+    """
     from model_export.resnet import ResNetConfig
 
     info = ckpt["info"]
@@ -41,7 +51,9 @@ def metadata_from_checkpoint(
         else ", regression head"
     )
     outputs = (
-        ("focus_nm", "focus_sd_nm") if resnet.head == "bins" else ("focus_nm", "astig_nm")[:n_out]
+        (FOCUS_OUTPUT, FOCUS_SD_OUTPUT)
+        if resnet.head == "bins"
+        else (FOCUS_OUTPUT, ASTIG_OUTPUT)[:n_out]
     )
     last = info["data"][-1]
     recipe = {
@@ -58,7 +70,8 @@ def metadata_from_checkpoint(
         "params": info["params"],
         "mflops_per_window": info["mflops_per_window"],
         "data": info["data"],
-        # Flat copies for :func:`model_export.evaluate.exclude_training`.
+        # The last stage's keys again, flat: our readers take them from "data",
+        # but models already shipped carry these and outside tools may read them.
         "train_keys": last["train_keys"],
         "val_keys": last["val_keys"],
         "test_keys": last["test_keys"],
@@ -78,5 +91,5 @@ def metadata_from_checkpoint(
         git_revision=git_revision,
         metrics=metrics,
         valid_range_nm=valid_range_nm,
-        created_utc=dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        created_utc=created_utc.astimezone(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
     )

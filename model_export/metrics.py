@@ -108,8 +108,9 @@ class Scores:
     median_abs_error_nm: float
     gross_error_fraction: float
 
-    def as_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in asdict(self).items()}
+    def as_dict(self) -> dict[str, float | int]:
+        """The scores by name, for JSON: ``n`` stays an int, the rest are floats."""
+        return {k: v if k == "n" else float(v) for k, v in asdict(self).items()}
 
 
 def score(true_nm: Array, pred_nm: Array) -> Scores:
@@ -246,6 +247,7 @@ class SpreadCut:
     kept_scores: Scores | None
 
     def as_dict(self) -> dict[str, Any]:
+        """The cut for JSON: its limit, the fraction kept and their scores (None: none kept)."""
         scores = self.kept_scores.as_dict() if self.kept_scores is not None else None
         return {
             "max_spread_nm": self.max_spread_nm,

@@ -1,7 +1,9 @@
 """Figures as in the paper: predicted against true focus, and residuals.
 
-matplotlib with the Agg backend (no display); one PNG per figure, written
-atomically so an interrupted evaluation never leaves a truncated image.
+Drawn on :class:`matplotlib.figure.Figure` itself, without pyplot: no
+display, and the process-wide backend is left to the entry point. One PNG
+per figure, written atomically so an interrupted evaluation never leaves a
+truncated image.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -17,20 +19,22 @@ import numpy.typing as npt
 from service.figures import save_figure_atomic
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
     from model_export.metrics import SpreadCut
 
 
-def _pyplot():  # type: ignore[no-untyped-def]
-    import matplotlib
+def _figure(figsize: tuple[float, float]) -> tuple[Figure, Axes]:
+    """A figure with one axes, outside pyplot (savefig picks the PNG canvas itself)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize, dpi=110)
+    return fig, fig.add_subplot()
 
 
 def _finish(
-    fig: Any, ax: Any, path: str | os.PathLike[str], xlabel: str, ylabel: str, title: str
+    fig: Figure, ax: Axes, path: str | os.PathLike[str], xlabel: str, ylabel: str, title: str
 ) -> Path:
     """Label, grid and write one figure (the same look for every evaluation plot)."""
     ax.set_xlabel(xlabel)
@@ -50,9 +54,8 @@ def plot_prediction(
     valid_range_nm: tuple[float, float] | None = None,
 ) -> Path:
     """Scatter of predicted vs true focus (nm RMS) with the 1:1 line."""
-    plt = _pyplot()
     t, p = np.asarray(true_nm, float), np.asarray(pred_nm, float)
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=110)
+    fig, ax = _figure((5, 5))
     ax.scatter(t, p, s=4 if t.size > 200 else 14, alpha=0.5, color="C0", label="estimates")
     lim = [min(t.min(), p.min()), max(t.max(), p.max())]
     ax.plot(lim, lim, "k--", lw=1, label="1:1")
@@ -69,9 +72,8 @@ def plot_residuals(
     true_nm: npt.ArrayLike, pred_nm: npt.ArrayLike, path: str | os.PathLike[str], *, title: str
 ) -> Path:
     """Residual (estimate - truth) against true focus, nm RMS."""
-    plt = _pyplot()
     t, p = np.asarray(true_nm, float), np.asarray(pred_nm, float)
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
+    fig, ax = _figure((6, 3.5))
     ax.scatter(t, p - t, s=4 if t.size > 200 else 14, alpha=0.5, color="C1")
     ax.axhline(0.0, color="k", lw=1)
     return _finish(fig, ax, path, "true focus [nm RMS]", "estimate - truth [nm RMS]", title)
@@ -81,11 +83,10 @@ def plot_spread_cuts(
     cuts: Sequence[SpreadCut], path: str | os.PathLike[str], *, title: str
 ) -> Path:
     """RMSE of the frames kept against the fraction kept, one point per spread limit."""
-    plt = _pyplot()
     kept = [c for c in cuts if c.kept_scores is not None]
     frac = [100 * c.kept_fraction for c in kept]
     rmse = [c.kept_scores.rmse_nm for c in kept if c.kept_scores is not None]
-    fig, ax = plt.subplots(figsize=(5, 4), dpi=110)
+    fig, ax = _figure((5, 4))
     ax.plot(frac, rmse, "o-", color="C0")
     for f, r, c in zip(frac, rmse, kept, strict=True):
         ax.annotate(f"< {c.max_spread_nm:g} nm", (f, r), textcoords="offset points",
@@ -103,10 +104,9 @@ def plot_comparison(
     title: str,
 ) -> Path:
     """RMSE in bins of true focus (nm RMS), one line per model, to show where two models differ."""
-    plt = _pyplot()
     edges = np.asarray(edges_nm, float)
     centres = 0.5 * (edges[:-1] + edges[1:])
-    fig, ax = plt.subplots(figsize=(6, 3.8), dpi=110)
+    fig, ax = _figure((6, 3.8))
     for i, (r, label) in enumerate(zip(rmse_nm, labels, strict=True)):
         ax.plot(centres, np.asarray(r, float), "o-", ms=3, color=f"C{i}", label=label)
     ax.set_yscale("log")

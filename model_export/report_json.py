@@ -11,9 +11,14 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from service.atomic import write_text_atomic
+
+# The files of an ``evaluate`` report directory: written by
+# :func:`model_export.evaluate.write_report`, read by ``compare``.
+REPORT_FILE: Final = "report.json"
+PREDICTIONS_FILE: Final = "predictions.npz"
 
 
 def finite_or_null(value: Any) -> Any:

@@ -2,7 +2,8 @@
 
 BasicBlock residual units in four stages of ``[2, 2, 2, 2]`` blocks, batch
 normalisation after every convolution, global average pooling, dropout and a
-linear regression head, as in the paper. Adapted to small, undersampled
+linear head, as in the paper: a regression head (the estimate itself) or a
+bins head (logits over focus bins, :mod:`model_export.binned`). Adapted to small, undersampled
 windows (32 px for TRICK in H): a 3x3 stem without max-pool, and a narrow
 width, so that one window costs a few MFLOPs and onnxruntime estimates it in
 well under 0.25 ms on one CPU thread (the daemon's budget).
@@ -33,7 +34,8 @@ class ResNetConfig(BaseModel):
     layers
         BasicBlocks per stage (ResNet18: ``(2, 2, 2, 2)``).
     stem_stride
-        Stride of the 3x3 stem convolution (2 halves the cost of every stage).
+        Stride of the 3x3 stem convolution (2 quarters the cost of every stage:
+        half the side, a quarter of the pixels).
     dropout
         Dropout probability before the head.
     n_outputs
@@ -53,9 +55,10 @@ class ResNetConfig(BaseModel):
         The network is trained on ``label_nm / target_scale_nm``; the graph
         multiplies back so that it outputs nm RMS.
     flux_floor
-        Lower clamp of the window's total flux (ADU) before dividing, so that
+        Lower clamp of the window's total flux, ADU, before dividing, so that
         an empty or noise-only window cannot blow up the activations (and the
         batch-norm statistics); 50 ADU is a sixth of an S8 (H = 15) star.
+        (No ``_adu`` in the name: it is a key of every checkpoint and recipe.)
     input_scale
         Fixed factor applied after flux normalisation, so that a window of
         ``w * w`` pixels has pixel values of order one.
@@ -98,13 +101,13 @@ class FluxNorm(nn.Module):
     shape of its PSF; doing this inside the graph keeps the daemon simple.
     """
 
-    def __init__(self, *, flux_floor: float, scale: float) -> None:
+    def __init__(self, *, flux_floor_adu: float, scale: float) -> None:
         super().__init__()
-        self.flux_floor = float(flux_floor)
+        self.flux_floor_adu = float(flux_floor_adu)
         self.scale = float(scale)
 
     def forward(self, x: Tensor) -> Tensor:
-        total = x.sum(dim=(1, 2, 3), keepdim=True).clamp(min=self.flux_floor)
+        total = x.sum(dim=(1, 2, 3), keepdim=True).clamp(min=self.flux_floor_adu)
         return x * (self.scale / total)
 
 
@@ -155,7 +158,7 @@ class FocusResNet(nn.Module):
         super().__init__()
         self.config = config
         w = config.width
-        self.norm = FluxNorm(flux_floor=config.flux_floor, scale=config.input_scale)
+        self.norm = FluxNorm(flux_floor_adu=config.flux_floor, scale=config.input_scale)
         self.conv1 = conv3x3(1, w, stride=config.stem_stride)
         self.bn1 = nn.BatchNorm2d(w)
         self.relu = nn.ReLU(inplace=True)

@@ -27,9 +27,8 @@ if TYPE_CHECKING:
 
 COMMANDS = ("model_export.commands.valid_ramp", "model_export.commands.kdata")
 
-# K-band TRICK: the ramps' camera (sim_bench.ramp): 50 mas pixels, warm-bench
-# thermal background; the magnitude sits between T1 (11.2) and T2 (12.3).
-K_PIXSCALE_ARCSEC = 0.05
+# K-band TRICK at the ramps' pixels (sim_bench.ramp.TRICK_PIXSCALE_ARCSEC) with a
+# warm-bench thermal background; the magnitude sits between T1 (11.2) and T2 (12.3).
 K_MAGNITUDE = 11.7
 K_BACKGROUND_E_PER_PX = 5.0
 
@@ -84,7 +83,7 @@ def k_band_scenario(
     *, magnitude: float = K_MAGNITUDE, n_exposures: int | None = None
 ) -> ScenarioConfig:
     """S4 with TRICK in K at 50 mas (a ``sim_bench.scenarios.ScenarioConfig`` named 'K4')."""
-    from sim_bench.ramp import TRICK_K_FRAME_PX
+    from sim_bench.ramp import TRICK_K_FRAME_PX, TRICK_PIXSCALE_ARCSEC
     from sim_bench.scenarios import CameraConfig, ScenarioConfig, scenario
 
     s4 = scenario("S4")
@@ -94,7 +93,7 @@ def k_band_scenario(
             "band": "K",
             "magnitude": magnitude,
             "sampling_nyquist": None,
-            "pixscale_arcsec": K_PIXSCALE_ARCSEC,
+            "pixscale_arcsec": TRICK_PIXSCALE_ARCSEC,
             "background_e_per_px": K_BACKGROUND_E_PER_PX,
             # the T1/T2 ramps' frames: at 50 mas the 1.5 arcsec minimum is 31 px,
             # which the models' 32 px window (and the daemon) would refuse

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 
 from model_export.augment import AugmentConfig
 from model_export.data import (
@@ -48,6 +49,35 @@ from service.fitsfiles import RAMP_MANIFEST
 # Default added read noise for augmentation, as a fraction of the scenario's
 # read noise: keeps noisy-scenario windows statistically close to the simulated ones.
 EXTRA_NOISE_FRACTION = 0.5
+
+
+class TrainingPlan(BaseModel):
+    """Everything a curriculum trains with, but the data and where it writes.
+
+    Attributes
+    ----------
+    train_config
+        Optimiser, schedule and seed.
+    resnet_config
+        The network to build (a stage started from a checkpoint keeps its network).
+    split_config
+        The batch split.
+    augment_config
+        The augmentation; each stage sets its noise fields from its data.
+    extra_noise_fraction
+        Maximum added Gaussian noise, as a fraction of the data's read noise.
+    window_px
+        Window side, px (None: :func:`model_export.data.load_dataset`'s default).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    train_config: TrainConfig
+    resnet_config: ResNetConfig
+    split_config: SplitConfig
+    augment_config: AugmentConfig = Field(default_factory=AugmentConfig)
+    extra_noise_fraction: float = Field(default=EXTRA_NOISE_FRACTION, ge=0)
+    window_px: int | None = Field(default=None, ge=1)
 
 
 def _keys(ds: Dataset) -> list[list[int]]:
@@ -126,13 +156,17 @@ def run_stage(
         f"{w} px windows: train {len(train_ds)}, val {len(val_ds)}, test {len(test_ds)} "
         f"({time.perf_counter() - t0:.1f} s)"
     )
-    torch.manual_seed(train_config.seed)
+    # The weight init draws from torch's global generator (nn.init takes none):
+    # seeded inside fork_rng, so that the caller's generator state is left as it was.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(train_config.seed)
+        if prev is not None:
+            # the previous stage's network, whatever resnet_config was asked for
+            model = model_from_checkpoint(prev, where=str(init))
+        else:
+            model = resnet18_focus(resnet_config)
     if prev is not None:
-        # the previous stage's network, whatever resnet_config was asked for
-        model = model_from_checkpoint(prev, where=str(init))
         log(f"[{scenario}] initialised from {init}")
-    else:
-        model = resnet18_focus(resnet_config)
     # The added noise follows each stage's data (0 for noiseless scenarios).
     augment_config = augment_config.model_copy(
         update={
@@ -251,23 +285,56 @@ def check_flips_allowed(data_dir: str | os.PathLike[str], augment_config: Augmen
 
 def run_curriculum(
     stages: Sequence[tuple[str, Path]],
+    plan: TrainingPlan,
     *,
     run_dir: Path,
     init: str | os.PathLike[str] | None = None,
-    **kwargs: Any,
+    resume: bool = False,
+    log: Callable[[str], None] = print,
 ) -> Path:
     """Train the stages in order, each from the previous stage's best checkpoint.
 
     With one stage the checkpoints go straight into ``run_dir``; with several,
     into ``run_dir/<scenario>/``.
+
+    Parameters
+    ----------
+    stages
+        (scenario, data directory) of each stage, in training order.
+    plan
+        The configurations every stage trains with.
+    run_dir
+        Where the checkpoints go.
+    init
+        A checkpoint whose network the first stage starts from (None: a new one).
+    resume
+        Continue each stage from its ``last.pt`` where there is one.
+    log
+        Where the progress lines go.
+
+    Returns
+    -------
+    The last stage's ``best.pt``.
     """
-    augment_config = kwargs.get("augment_config") or AugmentConfig()
     # every stage's manifest before the first stage trains (a manifest read, no data load)
     for _, data_dir in stages:
-        check_flips_allowed(data_dir, augment_config)
+        check_flips_allowed(data_dir, plan.augment_config)
     best: str | os.PathLike[str] | None = init
     for scenario, data_dir in stages:
         sub = run_dir if len(stages) == 1 else run_dir / scenario
-        best = run_stage(scenario=scenario, data_dir=data_dir, run_dir=sub, init=best, **kwargs)
+        best = run_stage(
+            scenario=scenario,
+            data_dir=data_dir,
+            run_dir=sub,
+            train_config=plan.train_config,
+            split_config=plan.split_config,
+            resnet_config=plan.resnet_config,
+            augment_config=plan.augment_config,
+            extra_noise_fraction=plan.extra_noise_fraction,
+            init=best,
+            window_px=plan.window_px,
+            resume=resume,
+            log=log,
+        )
     assert best is not None
     return Path(best)

@@ -11,13 +11,17 @@ and by smoke runs; not a model of the Keck pupil or of the atmosphere.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.fitsfiles import FileHeader, write_frame_file
+from service.sampling import BAND_CENTRE_M
 
+# The frames are H-band frames (their BAND header says so), at the band's centre.
+H_WAVELENGTH_M: Final = BAND_CENTRE_M["H"]
 LAMBDA_OVER_2D_ARCSEC_H = 0.0156  # conventions.md: lambda/2D at 1.654 um for D = 10.949 m
 
 
@@ -31,14 +35,15 @@ class SyntheticConfig(BaseModel):
     bin_factor
         Pixels per lambda/(2D): 1 is Nyquist (S1-like), 3 is 1/3 Nyquist (S4-like).
     wavelength_m
-        Wavelength of the monochromatic PSF, m.
+        Wavelength of the monochromatic PSF, m: the H band's centre
+        (:data:`H_WAVELENGTH_M`), the only one, since the frames are labelled H.
     astig_nm
-        Z6 diversity, nm RMS.
+        Z6 diversity, nm RMS (positive: the sign convention of the focus labels).
     astig_rms_nm
         RMS of a random per-exposure Z6 added to the diversity, nm; labelled
         in ``ASTIGNM`` (diversity plus it), for training an astigmatism output.
     focus_range_nm
-        Labels are drawn uniformly in this interval, nm RMS.
+        Labels are drawn uniformly in this interval ``(lo, hi)``, ``lo <= hi``, nm RMS.
     static_rms_nm
         RMS of the random per-batch Z5, Z7, Z8 aberration, nm (batches differ).
     photons
@@ -49,18 +54,39 @@ class SyntheticConfig(BaseModel):
         Constant background level, ADU (subtracted by the master background).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     frame_px: int = Field(default=40, ge=8)
     bin_factor: int = Field(default=3, ge=1, le=4)
-    wavelength_m: float = Field(default=1.654e-6, gt=0)
-    astig_nm: float = 200.0
+    wavelength_m: float = Field(default=H_WAVELENGTH_M, gt=0)
+    astig_nm: float = Field(default=200.0, gt=0)
     astig_rms_nm: float = Field(default=0.0, ge=0)
     focus_range_nm: tuple[float, float] = (-1100.0, 1100.0)
     static_rms_nm: float = Field(default=20.0, ge=0)
     photons: float = Field(default=0.0, ge=0)
     read_noise_e: float = Field(default=0.0, ge=0)
     sky_adu: float = Field(default=10.0, ge=0)
+
+    @field_validator("wavelength_m")
+    @classmethod
+    def _h_band(cls, value: float) -> float:
+        # every frame's BAND header says H: another wavelength would be mislabelled
+        if value != H_WAVELENGTH_M:
+            raise ValueError(
+                f"the synthetic frames are H-band frames: wavelength_m must be "
+                f"{H_WAVELENGTH_M:g} m (the H centre), got {value:g}"
+            )
+        return value
+
+    @field_validator("focus_range_nm")
+    @classmethod
+    def _range_ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = value
+        if not lo <= hi:
+            raise ValueError(
+                f"the focus range must be (lo, hi) with lo <= hi, got {lo:g} .. {hi:g}"
+            )
+        return value
 
 
 def _pupil_grid(n: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -77,7 +103,7 @@ def psf(
     extra_nm: tuple[float, float, float] = (0.0, 0.0, 0.0),
     frame_px: int = 40,
     bin_factor: int = 3,
-    wavelength_m: float = 1.654e-6,
+    wavelength_m: float = H_WAVELENGTH_M,
 ) -> npt.NDArray[np.float64]:
     """Unit-flux PSF ``(frame_px, frame_px)`` for focus (Z4) and Z6 diversity.
 
@@ -113,7 +139,10 @@ def write_dataset(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    pixscale = LAMBDA_OVER_2D_ARCSEC_H * config.bin_factor * config.wavelength_m / 1.654e-6
+    # lambda/2D scales with the wavelength (H_WAVELENGTH_M, as validated)
+    pixscale_arcsec = (
+        LAMBDA_OVER_2D_ARCSEC_H * config.bin_factor * config.wavelength_m / H_WAVELENGTH_M
+    )
     n = config.frame_px
     noisy = config.photons > 0
 
@@ -122,7 +151,7 @@ def write_dataset(
             imagetyp=kind,
             exptime_s=0.01,
             band="H",
-            pixscale_arcsec=pixscale,
+            pixscale_arcsec=pixscale_arcsec,
             rdnoise_e=config.read_noise_e,
             gain_e_per_adu=1.0,
         )

@@ -10,10 +10,15 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 # The model's share of the daemon's 5 ms p99 budget at 1000 frames/s on 2 cores:
 # one window at batch 1 on one thread (the daemon's worst case, a lone frame).
@@ -31,6 +36,7 @@ class Timing:
 
     @property
     def per_window_s(self) -> float:
+        """Median latency per window of the batch, seconds."""
         return self.median_s / self.batch
 
 
@@ -41,21 +47,29 @@ def time_onnx(
     threads: Sequence[int] = (1, 2),
     runs: int = 500,
     seed: int = 0,
+    session_factory: Callable[[int], ort.InferenceSession] | None = None,
 ) -> list[Timing]:
-    """Time ``session.run`` for each (threads, batch) on random windows."""
-    import onnxruntime as ort
+    """Time ``session.run`` for each (threads, batch) on random windows.
 
+    ``session_factory(threads)`` makes each session (default:
+    :func:`service.estimator.make_session` of ``model_path``, the daemon's
+    session options, one inter-op thread); tests may pass their own.
+    """
     from service.model_meta import read_metadata
+
+    if session_factory is None:
+        from service.estimator import make_session
+
+        def session_factory(n: int) -> ort.InferenceSession:
+            session: ort.InferenceSession = make_session(
+                Path(model_path), intra_op_threads=n, inter_op_threads=1
+            )
+            return session
 
     rng = np.random.default_rng(seed)
     out: list[Timing] = []
     for n_threads in threads:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = n_threads
-        opts.inter_op_num_threads = 1
-        sess = ort.InferenceSession(
-            str(model_path), sess_options=opts, providers=["CPUExecutionProvider"]
-        )
+        sess = session_factory(n_threads)
         meta = read_metadata(sess)
         ny, nx = meta.input_shape
         for batch in batches:

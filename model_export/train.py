@@ -1,7 +1,9 @@
 """Training loop: seeded, checkpointed each epoch, resumable, with progress lines.
 
 AdamW on a Huber (or MSE) loss of the scaled target ``focus_nm /
-target_scale_nm``, a linear warm-up then cosine learning rate computed from
+target_scale_nm`` for the regression head, or on the cross-entropy against
+two-hot labels for the bins head (:mod:`model_export.binned`), a linear
+warm-up then cosine learning rate computed from
 the global step (so a resumed run follows the same schedule without a
 scheduler state), and model selection on the validation batches only.
 
@@ -128,7 +130,9 @@ class TrainConfig(BaseModel):
         Seeds torch (init, dropout, shuffling, augmentation); nothing in training draws
         from numpy's global generator (the split has its own).
     threads
-        ``torch.set_num_threads``: the machine has 2 cores.
+        Torch threads, recorded as provenance: the entry point
+        (``model-export train``) sets them, since ``torch.set_num_threads``
+        is process-wide and a library call must not change it.
     bn_batches
         Batches of augmented training windows over which the batch-norm
         statistics are re-estimated after each epoch (0: keep the running
@@ -193,7 +197,9 @@ def _check_bins_cover(model_config: ResNetConfig, *datasets: Dataset) -> None:
         )
 
 
-def predict(model: FocusResNet, windows: npt.NDArray[np.float32], batch: int = 512) -> npt.NDArray:
+def predict(
+    model: FocusResNet, windows: npt.NDArray[np.float32], batch: int = 512
+) -> npt.NDArray[np.float64]:
     """Model output in nm, ``(n, n_outputs)``, eval mode, no gradients."""
     model.eval()
     out = []
@@ -444,7 +450,7 @@ class _RunState:
 
     start_epoch: int = 0
     history: list[dict[str, float]] = field(default_factory=list)
-    best_rmse: float = math.inf  # nm RMS
+    best_rmse_nm: float = math.inf
     best_epoch: int = -1  # 1-based; -1: none yet
 
 
@@ -472,9 +478,18 @@ def _resumed_state(
     return _RunState(
         start_epoch=int(last["epoch"]),
         history=list(last["history"]),
-        best_rmse=float(last["best_val_rmse_nm"]),
+        best_rmse_nm=float(last["best_val_rmse_nm"]),
         best_epoch=int(last["best_epoch"]),
     )
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """The seed of epoch ``epoch`` (0-based) of a run seeded ``seed``.
+
+    Per-epoch seeds: a resumed run draws the same shuffles, augmentation
+    and dropout masks as the uninterrupted one from its epoch on.
+    """
+    return seed * 100_003 + epoch
 
 
 def _train_epoch(
@@ -523,12 +538,31 @@ def train(
 ) -> dict[str, Any]:
     """Train ``model`` and write ``last.pt``/``best.pt`` under ``run_dir``.
 
+    Torch's global generator is left as the caller had it (the dropout draws
+    from it under :func:`torch.random.fork_rng`); the thread count is the
+    caller's to set.
+
     Parameters
     ----------
+    model
+        The network to train, in place (its head must suit ``config.loss``).
+    train_ds
+        The training windows and labels.
+    val_ds
+        The validation windows and labels (model selection, patience).
+    config
+        Optimiser, schedule, loss and seed.
+    augment_config
+        The augmentation of every training batch.
+    run_dir
+        Where ``last.pt``, ``best.pt`` and ``history.json`` are written
+        (created if absent).
     info
         Provenance stored in every checkpoint (scenario, camera, splits, seeds).
     resume
         Continue from ``run_dir/last.pt`` (same configuration).
+    log
+        Where the progress lines go.
 
     Returns
     -------
@@ -537,7 +571,6 @@ def train(
     problem = loss_problem(model.config.head, config.loss)
     if problem is not None:
         raise ValueError(problem)
-    torch.set_num_threads(config.threads)
     run_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(run_dir, {LAST, BEST, HISTORY}.__contains__)
     mcfg = model.config
@@ -561,7 +594,7 @@ def train(
             "model": model.state_dict(),
             "optimizer": opt.state_dict(),
             "epoch": epoch,
-            "best_val_rmse_nm": st.best_rmse,
+            "best_val_rmse_nm": st.best_rmse_nm,
             "best_epoch": st.best_epoch,
             "history": st.history,
             "resnet_config": mcfg.model_dump(mode="json"),
@@ -578,36 +611,40 @@ def train(
         return load_checkpoint(run_dir / BEST)
     for epoch in range(st.start_epoch, config.epochs):
         t0 = time.perf_counter()
-        # Per-epoch seeds: a resumed run draws the same shuffles and noise.
-        torch.manual_seed(config.seed * 100_003 + epoch)
-        gen = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
-        train_loss, lr = _train_epoch(
-            model,
-            opt,
-            x_train,
-            y_train,
-            epoch=epoch,
-            config=config,
-            augment_config=augment_config,
-            gen=gen,
-        )
-        if config.bn_batches:
-            recompute_batchnorm(
+        gen = torch.Generator().manual_seed(epoch_seed(config.seed, epoch))
+        # nn.Dropout cannot take a generator: it draws from torch's global one,
+        # seeded per epoch inside fork_rng so that the caller's state is restored.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(epoch_seed(config.seed, epoch))
+            train_loss, lr = _train_epoch(
                 model,
+                opt,
                 x_train,
-                n_batches=config.bn_batches,
-                batch_size=config.batch_size,
+                y_train,
+                epoch=epoch,
+                config=config,
                 augment_config=augment_config,
-                generator=gen,
+                gen=gen,
             )
+            if config.bn_batches:
+                recompute_batchnorm(
+                    model,
+                    x_train,
+                    n_batches=config.bn_batches,
+                    batch_size=config.batch_size,
+                    augment_config=augment_config,
+                    generator=gen,
+                )
         pred_val, val_loss = validation_pass(model, val_ds.windows, y_val, config)
-        val_rmse = float(np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2)))
-        val_rmse *= mcfg.target_scale_nm
-        entry = EpochLog(epoch + 1, train_loss, val_loss, val_rmse, lr, time.perf_counter() - t0)
+        # scaled units -> nm
+        val_rmse_nm = mcfg.target_scale_nm * float(
+            np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2))
+        )
+        entry = EpochLog(epoch + 1, train_loss, val_loss, val_rmse_nm, lr, time.perf_counter() - t0)
         st.history.append(entry.__dict__)
-        improved = val_rmse < st.best_rmse
+        improved = val_rmse_nm < st.best_rmse_nm
         if improved:
-            st.best_rmse, st.best_epoch = val_rmse, epoch + 1
+            st.best_rmse_nm, st.best_epoch = val_rmse_nm, epoch + 1
             patience_left = config.patience
         else:
             patience_left -= 1
@@ -618,7 +655,7 @@ def train(
         write_text_atomic(run_dir / HISTORY, json.dumps(st.history, indent=1))
         log(
             f"epoch {epoch + 1}/{config.epochs}  train {entry.train_loss:.5f}  "
-            f"val {val_loss:.5f}  val RMSE {val_rmse:.1f} nm{' *' if improved else ''}  "
+            f"val {val_loss:.5f}  val RMSE {val_rmse_nm:.1f} nm{' *' if improved else ''}  "
             f"lr {lr:.2e}  {entry.time_s:.1f} s"
         )
         if config.patience and patience_left <= 0:

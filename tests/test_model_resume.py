@@ -13,7 +13,7 @@ import torch
 from model_export.augment import AugmentConfig
 from model_export.data import DataError, SplitConfig
 from model_export.resnet import ResNetConfig
-from model_export.stage import run_curriculum, run_stage
+from model_export.stage import TrainingPlan, run_curriculum, run_stage
 from model_export.synthetic import SyntheticConfig, write_dataset
 from model_export.train import CheckpointError, TrainConfig, load_checkpoint
 
@@ -231,10 +231,12 @@ def test_a_curriculum_checks_every_stage_before_the_first_trains(tmp_path: Path)
     with pytest.raises(DataError, match="Z7"):
         run_curriculum(
             [("S1", z6), ("S2", z7)],
+            TrainingPlan(
+                train_config=CONFIG.model_copy(update={"epochs": 1}),
+                split_config=SplitConfig(),
+                resnet_config=ResNetConfig(width=4),
+            ),
             run_dir=tmp_path / "run",
-            train_config=CONFIG.model_copy(update={"epochs": 1}),
-            split_config=SplitConfig(),
-            resnet_config=ResNetConfig(width=4),
             log=_quiet,
         )
     assert not (tmp_path / "run").exists()  # stage S1 never started

@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         paired_bootstrap,
         rmse_by_focus,
     )
+    from model_export.metrics import GROSS_ERROR_NM, SIGN_ERROR_BEYOND_NM
     from service.clitools import UserError
 
     if not 100 <= args.resamples <= MAX_RESAMPLES:
@@ -86,9 +87,9 @@ def run(args: argparse.Namespace) -> int:
          cmp.candidate.rmse_mean_removed_nm, "{:12.1f}"),
         ("median |error| [nm]", cmp.baseline.median_abs_error_nm,
          cmp.candidate.median_abs_error_nm, "{:12.1f}"),
-        ("off by > 250 nm [%]", 100 * cmp.baseline.gross_error_fraction,
+        (f"off by > {GROSS_ERROR_NM:g} nm [%]", 100 * cmp.baseline.gross_error_fraction,
          100 * cmp.candidate.gross_error_fraction, "{:12.2f}"),
-        ("wrong sign beyond 700 nm [%]", 100 * cmp.baseline_sign_errors,
+        (f"wrong sign beyond {SIGN_ERROR_BEYOND_NM:g} nm [%]", 100 * cmp.baseline_sign_errors,
          100 * cmp.candidate_sign_errors, "{:12.2f}"),
     )  # fmt: skip
     for label, va, vb, fmt in rows:
@@ -140,12 +141,14 @@ def _model_of(predictions: Path) -> str:
     """The model and data an evaluate report names, read from its ``report.json``."""
     import json
 
+    from model_export.report_json import REPORT_FILE
+
     try:
-        report = json.loads((predictions.parent / "report.json").read_text())
+        report = json.loads((predictions.parent / REPORT_FILE).read_text())
     except (OSError, ValueError):
-        return f"{predictions} (no report.json beside it)"
+        return f"{predictions} (no {REPORT_FILE} beside it)"
     if not isinstance(report, dict):
-        return f"{predictions} (its report.json is not an evaluate report)"
+        return f"{predictions} (its {REPORT_FILE} is not an evaluate report)"
     model = report.get("model", "?")
     ident = report.get("model_id")
     return f"{model}{f' ({ident})' if ident else ''} on {report.get('data', '?')}"
@@ -153,7 +156,7 @@ def _model_of(predictions: Path) -> str:
 
 def _name(path: Path) -> str:
     """A model's name in the figure: its report directory, or the archive's own name."""
-    from model_export.compare import PREDICTIONS_FILE
+    from model_export.report_json import PREDICTIONS_FILE
 
     p = path.resolve()
     if p.is_dir() or p.name == PREDICTIONS_FILE:

@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from model_export.commands.checks import check_file_name, check_out_dir
     from model_export.data import DataError
     from model_export.evaluate import evaluate, write_report
+    from model_export.metrics import GROSS_ERROR_NM
     from service.clitools import UserError
     from service.fitsfiles import DATASET_MANIFEST, FitsLayoutError, our_manifest
     from service.model_meta import ModelMetadataError, model_id, sha256_file
@@ -143,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         f"R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}  "
         f"| mean-removed R2 {s.r2_mean_removed:.4f} RMSE {s.rmse_mean_removed_nm:.1f} nm "
         f"| median |error| {s.median_abs_error_nm:.1f} nm, "
-        f"{100 * s.gross_error_fraction:.2f} % off by > 250 nm"
+        f"{100 * s.gross_error_fraction:.2f} % off by > {GROSS_ERROR_NM:g} nm"
     )
     if ev.astig_scores is not None:
         a = ev.astig_scores
@@ -156,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
         kept = (
             "none"
             if k is None
-            else f"RMSE {k.rmse_nm:.1f} nm, {100 * k.gross_error_fraction:.2f} % off by > 250 nm"
+            else f"RMSE {k.rmse_nm:.1f} nm, {100 * k.gross_error_fraction:.2f} % off by > "
+            f"{GROSS_ERROR_NM:g} nm"
         )
         print(f"  spread < {cut.max_spread_nm:g} nm: {100 * cut.kept_fraction:.1f} % kept, {kept}")
     if ev.monotonic_range_nm is not None:

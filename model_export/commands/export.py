@@ -16,8 +16,29 @@ if TYPE_CHECKING:
     from service.model_meta import ModelMetadata
 
 
+def _untrained_default(dest: str) -> Any:
+    """The default of ``--window`` (the undersampled window) or ``--width`` (the network's).
+
+    Defined where they belong; looked up only when the help is printed or
+    the flag is left out (the network's configuration imports torch).
+    """
+    if dest == "window":
+        from model_export.data import WINDOW_UNDERSAMPLED_PX
+
+        return WINDOW_UNDERSAMPLED_PX
+    from model_export.resnet import ResNetConfig
+
+    return ResNetConfig.model_fields[dest].default
+
+
+# --untrained flags that default to None and stand for _untrained_default
+UNTRAINED_DEFAULTS: frozenset[str] = frozenset({"window", "width"})
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``export`` subcommand."""
+    from model_export.commands.checks import lazy_defaults_formatter
+
     p = subparsers.add_parser(
         "export",
         help="export a checkpoint to ONNX with focusloop metadata",
@@ -25,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Export to ONNX (dynamic batch), embed the metadata, check onnxruntime "
             "against torch, and measure the valid (monotonic) range on a ramp."
         ),
+        formatter_class=lazy_defaults_formatter(_untrained_default, UNTRAINED_DEFAULTS),
     )
     p.add_argument("--checkpoint", type=Path, help="best.pt of a training run")
     p.add_argument("--out", type=Path, required=True, help="output .onnx file")
@@ -48,8 +70,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="S4", help="with --untrained: scenario it stands for")
     p.add_argument("--band", default="H", help="with --untrained: band")
     p.add_argument("--pixscale", type=float, default=0.0467, help="with --untrained: arcsec/px")
-    p.add_argument("--window", type=int, default=32, help="with --untrained: window side, px")
-    p.add_argument("--width", type=int, default=16, help="with --untrained: first-stage width")
+    p.add_argument(
+        "--window", type=int, help="with --untrained: window side, px (default %(default)s)"
+    )
+    p.add_argument(
+        "--width", type=int, help="with --untrained: first-stage width (default %(default)s)"
+    )
     p.add_argument("--seed", type=int, default=0, help="with --untrained: init seed")
     p.add_argument("--time", action="store_true", help="measure onnxruntime latency afterwards")
     p.set_defaults(func=run)
@@ -87,6 +113,9 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.untrained:
         if args.valid_range is None:
             raise UserError("--untrained needs --valid-range LO HI")
+        for dest in sorted(UNTRAINED_DEFAULTS):  # not given: the default it stands for
+            if getattr(args, dest) is None:
+                setattr(args, dest, _untrained_default(dest))
         check_finite("--pixscale", args.pixscale)
         check_window("--window", args.window)
         check_seed("--seed", args.seed)
@@ -126,8 +155,11 @@ def _untrained(args: argparse.Namespace, rev: str) -> tuple[FocusResNet, ModelMe
         )
     except ValidationError as exc:
         raise UserError(validation_message(exc, UNTRAINED_FLAGS, "--untrained")) from None
-    torch.manual_seed(args.seed)
-    return resnet18_focus(cfg).eval(), meta
+    # nn.init draws from torch's global generator: seeded on a fork of it
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(args.seed)
+        model = resnet18_focus(cfg).eval()
+    return model, meta
 
 
 def _trained(
@@ -138,6 +170,7 @@ def _trained(
     The check is the test windows with torch's output on them, which scoring
     the split has computed already.
     """
+    import datetime as dt
     import math
 
     from pydantic import ValidationError
@@ -216,6 +249,7 @@ def _trained(
             metrics=metrics,
             valid_range_nm=valid,
             git_revision=rev,
+            created_utc=dt.datetime.now(dt.UTC),
             extra_recipe={"valid_range_source": source, **extra_recipe},
         )
     except ValidationError as exc:

@@ -6,7 +6,7 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``k-data`` subcommand (of ``python -m model_export.simdata``)."""
+    """Add the ``k-data`` subcommand (to ``model-export`` and ``model_export.simdata``)."""
     from sim_bench.arguments import add_scenario_overrides
 
     p = subparsers.add_parser(

@@ -9,13 +9,57 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from pydantic import BaseModel
 
+    from model_export.stage import TrainingPlan
+
+# Flags whose default is a configuration field's (flag dest -> configuration,
+# field): the flag defaults to None, so that only a flag given overrides the
+# field, and the help reads the field's default when it is printed (the
+# configurations import torch, which a plain parse must not wait for).
+CONFIG_DEFAULTS: dict[str, tuple[str, str]] = {
+    "epochs": ("train_config", "epochs"),
+    "batch_size": ("train_config", "batch_size"),
+    "lr": ("train_config", "lr"),
+    "patience": ("train_config", "patience"),
+    "threads": ("train_config", "threads"),
+    "width": ("resnet_config", "width"),
+    "stem_stride": ("resnet_config", "stem_stride"),
+    "dropout": ("resnet_config", "dropout"),
+    "bins": ("resnet_config", "n_bins"),
+    "bins_range_nm": ("resnet_config", "bins_range_nm"),
+    "shift_px": ("augment_config", "shift_px"),
+    "int_shift_px": ("augment_config", "int_shift_px"),
+    "faint": ("augment_config", "faint_probability"),
+    "faint_mag": ("augment_config", "faint_max_mag"),
+    "extra_noise": ("plan", "extra_noise_fraction"),
+}
+
+
+def config_default(dest: str) -> Any:
+    """The default of the configuration field behind the flag ``dest`` (:data:`CONFIG_DEFAULTS`)."""
+    from model_export.augment import AugmentConfig
+    from model_export.resnet import ResNetConfig
+    from model_export.stage import TrainingPlan
+    from model_export.train import TrainConfig
+
+    owners: dict[str, type[BaseModel]] = {
+        "train_config": TrainConfig,
+        "resnet_config": ResNetConfig,
+        "augment_config": AugmentConfig,
+        "plan": TrainingPlan,
+    }
+    owner, field = CONFIG_DEFAULTS[dest]
+    return owners[owner].model_fields[field].default
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``train`` subcommand."""
+    from model_export.commands.checks import lazy_defaults_formatter
+
     p = subparsers.add_parser(
         "train",
         help="train the ResNet18 focus estimator",
         description="Train on a sim-bench data set (or a curriculum of them), split by batch.",
+        formatter_class=lazy_defaults_formatter(config_default, frozenset(CONFIG_DEFAULTS)),
     )
     p.add_argument(
         "--scenario",
@@ -34,11 +78,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--resume", action="store_true",
         help="continue from OUT/last.pt if it exists (else start afresh)",
     )  # fmt: skip
-    p.add_argument("--epochs", type=int, default=40, help="epochs per stage (default 40)")
-    p.add_argument("--seed", type=int, default=0, help="torch/numpy seed (default 0)")
+    p.add_argument("--epochs", type=int, help="epochs per stage (default %(default)s)")
+    p.add_argument(
+        "--seed", type=int, default=0,
+        help="torch seed: weight init, dropout, shuffles, augmentation (default 0)",
+    )  # fmt: skip
     p.add_argument("--split-seed", type=int, default=0, help="seed of the batch split (default 0)")
-    p.add_argument("--batch-size", type=int, default=128, help="windows per step (default 128)")
-    p.add_argument("--lr", type=float, default=3e-3, help="peak AdamW learning rate (default 3e-3)")
+    p.add_argument("--batch-size", type=int, help="windows per step (default %(default)s)")
+    p.add_argument("--lr", type=float, help="peak AdamW learning rate (default %(default)s)")
     p.add_argument(
         "--loss", choices=("huber", "mse", "cross-entropy"),
         help="huber (the regression head's default) or mse; cross-entropy, the bins head's "
@@ -50,21 +97,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "cross-entropy, output their expectation (the posterior mean) and spread; with "
         "--init, the checkpoint's head",
     )  # fmt: skip
-    p.add_argument("--bins", type=int, default=65, help="bins of the bins head (default 65)")
+    p.add_argument("--bins", type=int, help="bins of the bins head (default %(default)s)")
     p.add_argument(
-        "--bins-range-nm", type=float, nargs=2, default=(-1600.0, 1600.0),
-        metavar=("LO", "HI"),
-        help="centres of the first and last bin, nm RMS (default -1600 1600)",
-    )  # fmt: skip
-    p.add_argument("--patience", type=int, default=0, help="early-stopping patience (0: off)")
-    p.add_argument("--width", type=int, default=16, help="channels of the first stage (default 16)")
-    p.add_argument(
-        "--stem-stride", type=int, default=2,
-        help="stride of the 3x3 stem, 1 or 2 (default 2; 1 costs four times the compute)",
+        "--bins-range-nm", type=float, nargs=2, metavar=("LO", "HI"),
+        help="centres of the first and last bin, nm RMS (default %(default)s)",
     )  # fmt: skip
     p.add_argument(
-        "--dropout", type=float, default=0.05, help="dropout before the head (default 0.05)"
+        "--patience", type=int, help="early-stopping patience (0: off; default %(default)s)"
     )
+    p.add_argument("--width", type=int, help="channels of the first stage (default %(default)s)")
+    p.add_argument(
+        "--stem-stride", type=int,
+        help="stride of the 3x3 stem, 1 or 2 (default %(default)s; 1 costs four times the "
+        "compute)",
+    )  # fmt: skip
+    p.add_argument("--dropout", type=float, help="dropout before the head (default %(default)s)")
     p.add_argument("--outputs", type=int, choices=(1, 2), default=1, help="2 adds astigmatism")
     p.add_argument(
         "--window", type=int,
@@ -74,13 +121,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )  # fmt: skip
     p.add_argument(
-        "--shift-px", type=float, default=0.0,
-        help="max random sub-pixel shift, px (bilinear; 0 = off, the default: interpolation "
-        "blurs undersampled PSFs, which mimics focus)",
+        "--shift-px", type=float,
+        help="max random sub-pixel shift, px (bilinear; 0 = off; default %(default)s: "
+        "interpolation blurs undersampled PSFs, which mimics focus)",
     )  # fmt: skip
     p.add_argument(
-        "--int-shift-px", type=int, default=2,
-        help="max whole-pixel window shift, px (default 2; faint stars are centred worse)",
+        "--int-shift-px", type=int,
+        help="max whole-pixel window shift, px (default %(default)s; faint stars are centred "
+        "worse)",
     )  # fmt: skip
     p.add_argument(
         "--no-flips",
@@ -88,16 +136,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="disable the flips (x/y flips; for a Z5 diversity the 180-degree rotation)",
     )
     p.add_argument(
-        "--extra-noise", type=float, default=0.5,
-        help="max added Gaussian noise, as a fraction of the data's read noise (default 0.5)",
+        "--extra-noise", type=float,
+        help="max added Gaussian noise, as a fraction of the data's read noise "
+        "(default %(default)s)",
     )  # fmt: skip
     p.add_argument(
-        "--faint", type=float, default=0.5,
+        "--faint", type=float,
         help="fraction of windows made up to --faint-mag fainter, with consistent noise "
-        "(noisy data only; default 0.5)",
+        "(noisy data only; default %(default)s)",
     )  # fmt: skip
-    p.add_argument("--faint-mag", type=float, default=2.0, help="max magnitude offset (2.0)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--faint-mag", type=float, help="max magnitude offset (default %(default)s)")
+    p.add_argument("--threads", type=int, help="torch threads (default %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -121,6 +170,7 @@ RESNET_FLAGS: dict[str, str] = {
     "bins_range_nm": "--bins-range-nm",
 }
 SPLIT_FLAGS: dict[str, str] = {"seed": "--split-seed"}
+PLAN_FLAGS: dict[str, str] = {"extra_noise_fraction": "--extra-noise", "window_px": "--window"}
 AUGMENT_FLAGS: dict[str, str] = {
     "flips": "--no-flips",
     "shift_px": "--shift-px",
@@ -202,8 +252,9 @@ def _check_numbers(args: argparse.Namespace) -> None:
     from service.clitools import UserError
 
     for name in FLOAT_FLAGS:
-        check_finite(f"--{name.replace('_', '-')}", getattr(args, name))
-    if args.extra_noise < 0:
+        if getattr(args, name) is not None:  # None: the configuration's default
+            check_finite(f"--{name.replace('_', '-')}", getattr(args, name))
+    if args.extra_noise is not None and args.extra_noise < 0:
         raise UserError(f"--extra-noise must be >= 0, got {args.extra_noise}")
     check_seed("--seed", args.seed)
     check_seed("--split-seed", args.split_seed)
@@ -241,59 +292,72 @@ def _loss_of(args: argparse.Namespace, head: str) -> str:
     return str(args.loss)
 
 
-def _configs(args: argparse.Namespace, head: str) -> dict[str, Any]:
-    """The training, network, split and augmentation configurations; flags named in errors."""
-    from pydantic import ValidationError
+def _given(args: argparse.Namespace, owner: str) -> dict[str, Any]:
+    """The fields of ``owner`` (:data:`CONFIG_DEFAULTS`) whose flag was given, by field."""
+    out: dict[str, Any] = {}
+    for dest, (config, field) in CONFIG_DEFAULTS.items():
+        value = getattr(args, dest)
+        if config == owner and value is not None:
+            out[field] = tuple(value) if isinstance(value, list) else value
+    return out
 
+
+def _plan(args: argparse.Namespace, head: str) -> TrainingPlan:
+    """The training plan: its training, network, split and augmentation configurations.
+
+    A flag not given leaves its field at the configuration's default; a bad
+    value is refused in one line naming the flag.
+    """
     from model_export.augment import AugmentConfig
     from model_export.data import SplitConfig
     from model_export.resnet import ResNetConfig
+    from model_export.stage import TrainingPlan
     from model_export.train import TrainConfig
-    from service.clitools import UserError, validation_message
 
     wanted: dict[str, tuple[type[BaseModel], dict[str, Any], dict[str, str]]] = {
         "train_config": (
             TrainConfig,
-            {k: getattr(args, k) for k in TRAIN_FLAGS} | {"loss": _loss_of(args, head)},
+            _given(args, "train_config") | {"seed": args.seed, "loss": _loss_of(args, head)},
             TRAIN_FLAGS,
         ),
         "resnet_config": (
             ResNetConfig,
-            {
-                "width": args.width,
-                "stem_stride": args.stem_stride,
-                "dropout": args.dropout,
-                "n_outputs": args.outputs,
-                "head": head,
-                "n_bins": args.bins,
-                "bins_range_nm": tuple(args.bins_range_nm),
-            },
+            _given(args, "resnet_config") | {"n_outputs": args.outputs, "head": head},
             RESNET_FLAGS,
         ),
         "split_config": (SplitConfig, {"seed": args.split_seed}, SPLIT_FLAGS),
         "augment_config": (
             AugmentConfig,
-            {
-                "flips": not args.no_flips,
-                "shift_px": args.shift_px,
-                "int_shift_px": args.int_shift_px,
-                "faint_probability": args.faint,
-                "faint_max_mag": args.faint_mag,
-            },
+            _given(args, "augment_config") | {"flips": not args.no_flips},
             AUGMENT_FLAGS,
         ),
     }
-    out: dict[str, Any] = {}
+    built: dict[str, Any] = {}
     for key, (cls, values, flags) in wanted.items():
-        try:
-            out[key] = cls(**values)
-        except ValidationError as exc:
-            raise UserError(validation_message(exc, flags, default="--" + key)) from None
-    return out
+        built[key] = _validated(cls, values, flags, default="--" + key)
+    plan = _validated(
+        TrainingPlan, _given(args, "plan") | {"window_px": args.window} | built, PLAN_FLAGS
+    )
+    assert isinstance(plan, TrainingPlan)
+    return plan
+
+
+def _validated(
+    cls: type[BaseModel], values: dict[str, Any], flags: dict[str, str], default: str | None = None
+) -> BaseModel:
+    """``cls(**values)``; a bad value is a one-line error naming its flag (``field -> flag``)."""
+    from pydantic import ValidationError
+
+    from service.clitools import UserError, validation_message
+
+    try:
+        return cls(**values)
+    except ValidationError as exc:
+        raise UserError(validation_message(exc, flags, default=default)) from None
 
 
 def _check_run_dirs(
-    args: argparse.Namespace, stages: list[tuple[str, Path]], configs: dict[str, BaseModel]
+    args: argparse.Namespace, stages: list[tuple[str, Path]], plan: TrainingPlan
 ) -> None:
     """``--out`` is usable, and each stage's checkpoints are absent (or resumable).
 
@@ -309,10 +373,15 @@ def _check_run_dirs(
     from service.clitools import UserError
 
     check_out_dir(args.out)
-    resumable = {
-        "train_config": {k: v for k, v in TRAIN_FLAGS.items() if k not in RESUME_MAY_CHANGE},
-        "augment_config": AUGMENT_FLAGS,
-    }
+    # (checkpoint key, the run's configuration, the fields that must match -> flag)
+    resumable: list[tuple[str, BaseModel, dict[str, str]]] = [
+        (
+            "train_config",
+            plan.train_config,
+            {k: v for k, v in TRAIN_FLAGS.items() if k not in RESUME_MAY_CHANGE},
+        ),
+        ("augment_config", plan.augment_config, AUGMENT_FLAGS),
+    ]
     for k, (name, _) in enumerate(stages):
         last = (args.out if len(stages) == 1 else args.out / name) / LAST
         if not last.exists():
@@ -321,11 +390,11 @@ def _check_run_dirs(
             raise UserError(f"--out: {last} exists: pass --resume or choose another --out")
         ckpt, _ = read_checkpoint(last, "--resume")
         if k == 0 and args.init is None:
-            want = configs["resnet_config"].model_dump(mode="json")
+            want = plan.resnet_config.model_dump(mode="json")
             _check_same_flags(last, _with_defaults(ckpt["resnet_config"]), want, RESNET_FLAGS)
-        for key, flags in resumable.items():
-            _check_same_flags(last, ckpt[key], configs[key].model_dump(mode="json"), flags)
-        want = configs["split_config"].model_dump(mode="json")
+        for key, config, flags in resumable:
+            _check_same_flags(last, ckpt[key], config.model_dump(mode="json"), flags)
+        want = plan.split_config.model_dump(mode="json")
         _check_same_flags(last, ckpt["info"]["split_config"], want, SPLIT_FLAGS)
 
 
@@ -360,6 +429,8 @@ def _check_same_flags(
 
 def run(args: argparse.Namespace) -> int:
     """Run the training; one-line errors for bad input, all found before the data load."""
+    import torch
+
     from model_export.commands.checks import read_checkpoint
     from model_export.data import DataError
     from model_export.stage import run_curriculum
@@ -372,18 +443,12 @@ def run(args: argparse.Namespace) -> int:
     init_head = None
     if args.init is not None:
         init_head = read_checkpoint(args.init, "--init")[1].config.head
-    configs = _configs(args, _head_of(args, init_head))
-    _check_run_dirs(args, stages, configs)
+    plan = _plan(args, _head_of(args, init_head))
+    _check_run_dirs(args, stages, plan)
+    # the entry point's to set: process-wide, so not the library's
+    torch.set_num_threads(plan.train_config.threads)
     try:
-        best = run_curriculum(
-            stages,
-            run_dir=args.out,
-            init=args.init,
-            extra_noise_fraction=args.extra_noise,
-            window_px=args.window,
-            resume=args.resume,
-            **configs,
-        )
+        best = run_curriculum(stages, plan, run_dir=args.out, init=args.init, resume=args.resume)
     except (DataError, FitsLayoutError) as exc:
         raise UserError(f"{'--data-root' if args.curriculum else '--data'}: {exc}") from None
     except ResumeError as exc:

@@ -17,7 +17,7 @@ RAMP_FLAGS: Final = {
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``valid-ramp`` subcommand (of ``python -m model_export.simdata``)."""
+    """Add the ``valid-ramp`` subcommand (to ``model-export`` and ``model_export.simdata``)."""
     from sim_bench.arguments import add_scenario_overrides
 
     p = subparsers.add_parser(
