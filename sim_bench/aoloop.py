@@ -30,9 +30,10 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sim_bench.atmosphere import AtmosphereConfig, LayeredAtmosphere
 from sim_bench.dm import DeformableMirror
-from sim_bench.pupil import Pupil, keck_pupil
+from sim_bench.pupil import Pupil, grid_coordinates_m, keck_pupil
 from sim_bench.reconstructor import filtered_reconstructor, interaction_matrix
-from sim_bench.wfs import ARCSEC_RAD, ShackHartmann, photons_per_subaperture
+from sim_bench.units import RAD_PER_ARCSEC
+from sim_bench.wfs import ShackHartmann, photons_per_subaperture
 from sim_bench.zernike import zernike_basis
 
 
@@ -76,7 +77,7 @@ class AOLoopConfig(BaseModel):
         Add photon noise to the slopes.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     loop_rate_hz: float = Field(default=1000.0, gt=0)
     gain: float = Field(default=0.25, gt=0, lt=2)
@@ -113,7 +114,8 @@ def slope_noise_rad(config: AOLoopConfig, wfs: ShackHartmann) -> npt.NDArray[np.
     )
     d_m = math.sqrt(wfs.subaperture_area_m2.max())  # full subaperture side
     diffraction_rad = config.wfs_wavelength_m / d_m
-    fwhm_rad = math.hypot(config.lgs_spot_fwhm_arcsec * ARCSEC_RAD, diffraction_rad)
+    # arcsec -> rad
+    fwhm_rad = math.hypot(config.lgs_spot_fwhm_arcsec * RAD_PER_ARCSEC, diffraction_rad)
     sigma_spot_rad = fwhm_rad / (2.0 * math.sqrt(2.0 * math.log(2.0)))
     return sigma_spot_rad / np.sqrt(n_ph)
 
@@ -195,7 +197,7 @@ def calibrate(config: AOLoopConfig, pupil: Pupil) -> LoopCalibration:
     # the loop fits it on the atmosphere and subtracts it with the DM surface,
     # in the same small matrix product, through two extra columns (1, 2x/R)
     # of the separable 1-D influence basis.
-    coord = (np.arange(n) - (n - 1) / 2.0) * pupil.pixel_m / (pupil.diameter_m / 2.0)
+    coord = grid_coordinates_m(n, pupil.pixel_m) / (pupil.diameter_m / 2.0)  # m -> x/R
     basis = np.concatenate([dm.basis_1d, np.ones((n, 1)), 2.0 * coord[:, None]], axis=1)
     return LoopCalibration(
         config=config,

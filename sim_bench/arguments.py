@@ -14,6 +14,7 @@ from pydantic import ValidationError
 
 from service.clitools import validation_message
 from sim_bench.planning import DatasetError
+from sim_bench.units import M_PER_KM
 
 if TYPE_CHECKING:
     import argparse
@@ -46,17 +47,17 @@ def sampling_factor(text: str) -> float:
 def resolve_camera(
     camera: CameraConfig, *, magnitude: float | None, sampling: float | None
 ) -> CameraConfig:
-    """``camera`` with the command line's overrides, validated (DatasetError names the flag)."""
+    """``camera`` with the command line's overrides, validated (DatasetError names the flag).
+
+    The ranges are :class:`~sim_bench.scenarios.CameraConfig`'s; this maps its
+    fields to the flags.
+    """
+    from sim_bench.scenarios import MIN_FRAME_ARCSEC
+
     update: dict[str, Any] = {}
     if magnitude is not None:
-        # A star brighter than 0 mag saturates TRICK in one exposure and is no
-        # guide star for this loop; negative values are typing errors.
-        if not (np.isfinite(magnitude) and magnitude >= 0):
-            raise DatasetError(f"--magnitude must be a finite number >= 0, got {magnitude}")
         update["magnitude"] = magnitude
     if sampling is not None:
-        if not (np.isfinite(sampling) and sampling > 0):
-            raise DatasetError(f"--sampling must be > 0, got {sampling}")
         update.update(sampling_nyquist=sampling, pixscale_arcsec=None)
     # the pixel scale follows from --sampling, so its errors are that flag's
     flags = {
@@ -71,7 +72,7 @@ def resolve_camera(
     ny, nx = out.frame_shape
     if max(ny, nx) > MAX_FRAME_PX:
         raise DatasetError(
-            f"--sampling {sampling}: the 1.5 arcsec window would be {nx} px wide "
+            f"--sampling {sampling}: the {MIN_FRAME_ARCSEC:g} arcsec window would be {nx} px wide "
             f"(at most {MAX_FRAME_PX})"
         )
     if min(ny, nx) < MIN_FRAME_PX:
@@ -102,10 +103,15 @@ def resolve_scenario(
     sampling
         Pixel as a fraction of Nyquist (the pixel scale follows).
     sodium_range_km
-        Sodium altitudes drawn per exposure, km (70 <= LO < HI <= 110).
+        Sodium altitudes drawn per exposure, km (70 <= LO < HI <= 110,
+        ``scenarios.SODIUM_RANGE_LIMITS_M``).
     diversity_range_nm
-        Diversity drawn per batch, nm RMS (0 < LO <= HI <= 1000; LO == HI
-        is a fixed diversity).
+        Diversity drawn per batch, nm RMS (0 < LO <= HI <= 1000,
+        ``scenarios.MAX_DIVERSITY_NM``; LO == HI is a fixed diversity).
+
+    The ranges are :class:`~sim_bench.scenarios.ScenarioConfig`'s and
+    :class:`~sim_bench.scenarios.CameraConfig`'s; this maps their fields to
+    the flags.
     extra
         Scenarios a command knows besides the paper's (``valid-ramp``'s K4),
         listed with them when ``name`` is unknown.
@@ -121,20 +127,9 @@ def resolve_scenario(
     update: dict[str, Any] = {"camera": camera.model_dump()}
     if sodium_range_km is not None:
         lo_km, hi_km = sodium_range_km
-        # a sodium layer outside 70-110 km is a typing error, not a layer
-        if not (np.isfinite([lo_km, hi_km]).all() and 70.0 <= lo_km < hi_km <= 110.0):
-            raise DatasetError(
-                f"--sodium-range-km must be LO HI with 70 <= LO < HI <= 110, got {lo_km} {hi_km}"
-            )
-        update["sodium_range_m"] = (lo_km * 1e3, hi_km * 1e3)  # km -> m at the boundary
+        update["sodium_range_m"] = (lo_km * M_PER_KM, hi_km * M_PER_KM)  # km -> m at the boundary
     if diversity_range_nm is not None:
         lo_nm, hi_nm = diversity_range_nm
-        # beyond 1000 nm RMS the diversity would swamp the focus it is there to sign;
-        # LO == HI is a fixed diversity (another bench's own astigmatism)
-        if not (np.isfinite([lo_nm, hi_nm]).all() and 0.0 < lo_nm <= hi_nm <= 1000.0):
-            raise DatasetError(
-                f"--diversity-range-nm must be LO HI with 0 < LO <= HI <= 1000, got {lo_nm} {hi_nm}"
-            )
         update["diversity_range_nm"] = (float(lo_nm), float(hi_nm))
     flags = {"sodium_range_m": "--sodium-range-km", "diversity_range_nm": "--diversity-range-nm"}
     try:

@@ -65,7 +65,7 @@ class AtmosphereConfig(BaseModel):
         Extra pixels of the stored screen beyond the pupil plus interpolation.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     r0_m: float = Field(default=0.165, gt=0)
     wavelength_ref_m: float = Field(default=500e-9, gt=0)
@@ -430,6 +430,7 @@ class LayeredAtmosphere:
             )
             # The unit-r0 operators scale as r0^(-5/6) in phase.
             b = (self._op.b_unit * r0_layer_m ** (-5.0 / 6.0) * to_m).astype(np.float32)
+            # m/s -> px/s on the screen's grid
             v_px_s = (speed * math.cos(theta) / pixel_m, speed * math.sin(theta) / pixel_m)
             self._layers.append(
                 _FrozenLayer(

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -20,10 +20,11 @@ from sim_bench.dataset import DatasetPlan
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.observer import ObservedBatch, ObserverGrid, observe_batch, summarise
 from sim_bench.scenarios import ScenarioConfig
+from sim_bench.units import M_PER_KM
 
 
 def observe_plan(
-    plan: DatasetPlan,
+    plan: DatasetPlan[ScenarioConfig],
     *,
     grid: ObserverGrid,
     execution: ExecutionConfig,
@@ -44,7 +45,7 @@ def observe_plan(
             i,
             functools.partial(
                 observe_batch,
-                cast(ScenarioConfig, plan.batch_config(n)),
+                plan.batch_config(n),
                 batch_index=i,
                 seed=plan.batch_seed(i),
                 n_keep=n,
@@ -56,7 +57,7 @@ def observe_plan(
     ]
     results: dict[int, ObservedBatch] = {}
     start = time.monotonic()
-    name = f"{getattr(plan.scenario, 'name', 'data set')} bound"
+    name = f"{plan.scenario.name} bound"
     with Executor(execution) as ex, progress_bar(len(sizes), 0, name, "batch", progress) as bar:
         for i, batch in ex.run(tasks):
             results[i] = batch
@@ -72,16 +73,16 @@ def observe_plan(
         columns["map_nm"],
         rng=np.random.default_rng(plan.seed),
     )
-    scenario = cast(ScenarioConfig, plan.scenario)
+    scenario = plan.scenario
     return {
         # told the residual, the observer bounds every estimator; untold, it is one
         "kind": "ideal-observer bound" if residual_known else "model observer, residual unknown",
-        "scenario": str(getattr(plan.scenario, "name", "")),
+        "scenario": scenario.name,
         "seed": plan.seed,
         # the overrides that make it another data set than the scenario's own
         "magnitude": scenario.camera.magnitude,
         "sampling_nyquist": scenario.camera.sampling_nyquist,
-        "sodium_range_km": [h_m / 1e3 for h_m in scenario.sodium_range_m],  # m -> km
+        "sodium_range_km": [h_m / M_PER_KM for h_m in scenario.sodium_range_m],  # m -> km
         "diversity_range_nm": scenario.diversity_range_nm,
         "grid": grid.model_dump(),
         "summary": summary,

@@ -29,10 +29,8 @@ def plot_bound(report: Mapping[str, Any], path: Path) -> Path:
     so the exposures whose sign the frames leave open stand out from those
     the observer reads with confidence. Written atomically.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure of its own, not pyplot's: no global backend is set for the caller
+    from matplotlib.figure import Figure
 
     ex = report["exposures"]
     t = np.asarray(ex["truth_nm"], dtype=float)
@@ -41,7 +39,8 @@ def plot_bound(report: Mapping[str, Any], path: Path) -> Path:
     p_wrong = np.where(t > 0, p_neg, 1.0 - p_neg)
     s = report["summary"]
     lo, hi = s["rmse_ci95_nm"]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.4), dpi=110, layout="constrained")
+    fig = Figure(figsize=(11, 4.4), dpi=110, layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2)
     order = np.argsort(p_wrong)  # the doubtful ones on top
     size = 4 if t.size > 200 else 14
     style = {"c": p_wrong[order], "cmap": "viridis", "vmin": 0.0, "vmax": 1.0, "s": size}

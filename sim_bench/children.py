@@ -40,9 +40,11 @@ class Child:
         )
 
     def alive(self) -> bool:
+        """Whether the child's process is still running."""
         return self.proc.poll() is None
 
     def log_tail(self, n_chars: int = 2000) -> str:
+        """The last ``n_chars`` characters of the child's log (empty without one)."""
         if self.log_path is None or not self.log_path.exists():
             return ""
         return self.log_path.read_text(errors="replace")[-n_chars:]
@@ -72,11 +74,13 @@ class Children:
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
     def start(self, name: str, argv: Sequence[str], log_path: Path | None) -> Child:
+        """Start ``argv`` as child ``name``, its output to ``log_path`` (None: inherited)."""
         child = Child(name, argv, log_path=log_path, env=self.env)
         self.children.append(child)
         return child
 
     def stop_all(self) -> dict[str, int]:
+        """Stop every child, last started first; their exit codes by name."""
         codes: dict[str, int] = {}
         for child in reversed(self.children):
             codes[child.name] = child.stop()

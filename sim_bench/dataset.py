@@ -20,7 +20,7 @@ import dataclasses
 import functools
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Protocol
+from typing import TYPE_CHECKING, Any, Final, Generic, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -41,6 +41,7 @@ from sim_bench.outdir import (
     prepare_output_dir,
     software_version,
     source_digest,
+    warn_on_stderr,
 )
 from sim_bench.planning import DatasetError, batch_sizes, derive_seed
 
@@ -78,8 +79,16 @@ def _owned_by_dataset(name: str) -> bool:
     )
 
 
-class DatasetPlan(BaseModel):
+# The plan's configuration: ScenarioConfig, or a test's stand-in (the writer only
+# dumps it and forwards it to the batch function).
+ScenarioT = TypeVar("ScenarioT", bound=BaseModel)
+
+
+class DatasetPlan(BaseModel, Generic[ScenarioT]):
     """What a data set holds; it determines every pixel of the output.
+
+    Generic in its configuration: :func:`dataset_plan` gives a
+    ``DatasetPlan[ScenarioConfig]``.
 
     Attributes
     ----------
@@ -93,9 +102,11 @@ class DatasetPlan(BaseModel):
         Exposures one simulation batch yields (the last batch may be cut short).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+    model_config = ConfigDict(
+        frozen=True, extra="forbid", arbitrary_types_allowed=True, allow_inf_nan=False
+    )
 
-    scenario: BaseModel
+    scenario: ScenarioT
     seed: int = Field(ge=0)
     n_exposures: int = Field(ge=1)
     exposures_per_batch: int = Field(ge=1)
@@ -109,7 +120,7 @@ class DatasetPlan(BaseModel):
         """Seed passed to the simulation of batch ``index``."""
         return derive_seed(self.seed, index)
 
-    def batch_config(self, n: int) -> BaseModel:
+    def batch_config(self, n: int) -> ScenarioT:
         """The configuration that simulates a batch of ``n`` exposures.
 
         A short last batch runs only the loop steps its exposures need (a
@@ -186,11 +197,13 @@ def generate_dataset(
     overwrite: bool = False,
     batch_fn: BatchFunction | None = None,
     progress: bool = True,
+    warn: Callable[[str], object] = warn_on_stderr,
 ) -> Path:
     """Simulate and write the data set ``plan`` into ``out_dir``; resumes a killed run.
 
     Returns the manifest's path. Raises :class:`DatasetError` for an unusable
-    directory or a directory holding a different data set.
+    directory or a directory holding a different data set. ``warn``: see
+    :func:`~sim_bench.outdir.prepare_output_dir`.
     """
     fn = batch_fn if batch_fn is not None else _default_batch_fn()
     manifest = plan.manifest()
@@ -202,6 +215,7 @@ def generate_dataset(
             manifest_name=DATASET_MANIFEST,
             owned=_owned_by_dataset,
             overwrite=overwrite,
+            warn=warn,
         )
 
         def done(i: int) -> bool:
@@ -249,7 +263,9 @@ def generate_dataset(
     return out_dir / DATASET_MANIFEST
 
 
-def dataset_plan(config: ScenarioConfig, *, n_exposures: int | None, seed: int) -> DatasetPlan:
+def dataset_plan(
+    config: ScenarioConfig, *, n_exposures: int | None, seed: int
+) -> DatasetPlan[ScenarioConfig]:
     """The plan of a data set of ``n_exposures`` (default: the scenario's) exposures."""
     n = config.n_exposures if n_exposures is None else n_exposures
     if n < 1:

@@ -29,12 +29,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, Final
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from service.clitools import OneLineParser, validation_message
-from service.config import render_toml
+from service.config import (
+    EndpointsConfig,
+    InitialState,
+    LoopConfig,
+    MetricsConfig,
+    ModelConfig,
+    StateConfig,
+    render_toml,
+)
 from service.loopback import free_endpoints
 from sim_bench.arguments import add_scenario_overrides, scenario_from_args
 from sim_bench.children import Child, Children, wait_for
@@ -46,7 +54,7 @@ from sim_bench.planning import DatasetError
 class DemoConfig(BaseModel):
     """Settings of one demo run (times in s, altitudes in km, focus in nm RMS)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     duration_s: float = Field(default=90.0, gt=0.0, description="Total run time, s")
     open_s: float = Field(default=20.0, ge=0.0, description="Open-loop period before closing")
@@ -88,6 +96,7 @@ class DemoConfig(BaseModel):
 
     @property
     def figure_path(self) -> Path:
+        """Where the figure goes: ``figure``, or ``out_dir/closed_loop.png``."""
         return self.figure if self.figure is not None else self.out_dir / "closed_loop.png"
 
 
@@ -105,6 +114,7 @@ class Endpoints:
 
     @classmethod
     def free(cls) -> Endpoints:
+        """Four loopback endpoints free at the time of the call."""
         return cls(*free_endpoints(4))
 
 
@@ -120,36 +130,63 @@ def daemon_toml(
     accept_bands: Sequence[str],
     pixscale_rtol: float,
 ) -> str:
-    """The daemon's TOML configuration for a bench on loopback (keys of ``service.config``)."""
-    model_sec: dict[str, Any] = {"accept_bands": list(accept_bands), "pixscale_rtol": pixscale_rtol}
-    if model is not None:
-        model_sec["path"] = model.resolve()
-    sections: dict[str, dict[str, Any]] = {
-        "endpoints": {
-            "frames": endpoints.frames,
-            "publish": endpoints.publish,
-            "control": endpoints.control,
-        },
-        # port 0: any free port, so that demos and tests never collide on 9108
-        "metrics": {"enabled": True, "host": "127.0.0.1", "port": 0},
-        "model": model_sec,
-        "loop": {
-            "gain": gain,
-            "frames_per_update": frames_per_update,
-            "step_limit_nm": step_limit_nm,
-            "offset_limit_nm": offset_limit_nm,
-            "initial_state": "open",
-        },
-        "state": {"path": state_path.resolve()},
+    """The daemon's TOML configuration for a bench on loopback.
+
+    Each section is built and validated as ``service.config``'s model of it,
+    so that a key or bound the daemon would refuse is a one-line
+    ``ValueError`` here, not an error in the child's log; only the keys set
+    here are written (the daemon's defaults stand for the rest).
+    """
+    model_fields: dict[str, Any] = {
+        "accept_bands": tuple(accept_bands),
+        "pixscale_rtol": pixscale_rtol,
     }
+    if model is not None:
+        model_fields["path"] = model.resolve()
+    builders: dict[str, tuple[type[BaseModel], dict[str, Any]]] = {
+        "endpoints": (
+            EndpointsConfig,
+            {
+                "frames": endpoints.frames,
+                "publish": endpoints.publish,
+                "control": endpoints.control,
+            },
+        ),
+        # port 0: any free port, so that demos and tests never collide on 9108
+        "metrics": (MetricsConfig, {"enabled": True, "host": "127.0.0.1", "port": 0}),
+        "model": (ModelConfig, model_fields),
+        "loop": (
+            LoopConfig,
+            {
+                "gain": gain,
+                "frames_per_update": frames_per_update,
+                "step_limit_nm": step_limit_nm,
+                "offset_limit_nm": offset_limit_nm,
+                "initial_state": InitialState.OPEN,
+            },
+        ),
+        "state": (StateConfig, {"path": state_path.resolve()}),
+    }
+    sections: dict[str, dict[str, Any]] = {}
+    for name, (section, fields) in builders.items():
+        try:
+            built = section(**fields)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            key = ".".join(str(part) for part in err["loc"])
+            msg = str(err["msg"]).removeprefix("Value error, ")
+            raise ValueError(f"daemon configuration [{name}] {key}: {msg}") from None
+        sections[name] = built.model_dump(mode="json", exclude_unset=True)
     return render_toml(sections)
 
 
 def daemon_argv(config_path: Path) -> list[str]:
+    """The command line of the daemon child, reading ``config_path``."""
     return [sys.executable, "-m", "service.cli", "serve", "--config", str(config_path)]
 
 
 def bench_argv(cfg: DemoConfig, endpoints: Endpoints, truth_log: Path) -> list[str]:
+    """The command line of the ``sim-bench serve`` child of a demo."""
     return [
         sys.executable, "-m", "sim_bench.cli", "serve",
         "--scenario", cfg.scenario,
@@ -199,28 +236,28 @@ def _say(msg: str) -> None:
 class _Progress:
     """What a run has reached; kept when it is interrupted (times: s since the epoch)."""
 
-    t_close: float | None = None  # when the loop was closed (None: not yet)
+    t_close_s: float | None = None  # when the loop was closed (None: not yet)
     model_id: str = ""  # the daemon's model, from its first status
 
 
 def _fresh_run_dir(cfg: DemoConfig, ep: Endpoints) -> tuple[Path, Path]:
     """Write the daemon's configuration and clear the last run's files; (config, truth log)."""
     out = cfg.out_dir
+    # built (and checked) before anything is written
+    text = daemon_toml(
+        endpoints=ep,
+        state_path=out / "daemon-state.json",
+        model=cfg.model,
+        gain=cfg.gain,
+        frames_per_update=cfg.frames_per_update,
+        step_limit_nm=cfg.step_limit_nm,
+        offset_limit_nm=cfg.offset_limit_nm,
+        accept_bands=cfg.accept_bands,
+        pixscale_rtol=cfg.pixscale_rtol,
+    )
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / "daemon.toml"
-    config_path.write_text(
-        daemon_toml(
-            endpoints=ep,
-            state_path=out / "daemon-state.json",
-            model=cfg.model,
-            gain=cfg.gain,
-            frames_per_update=cfg.frames_per_update,
-            step_limit_nm=cfg.step_limit_nm,
-            offset_limit_nm=cfg.offset_limit_nm,
-            accept_bands=cfg.accept_bands,
-            pixscale_rtol=cfg.pixscale_rtol,
-        )
-    )
+    config_path.write_text(text)
     (out / "daemon-state.json").unlink(missing_ok=True)  # start from a zero offset
     truth_path = out / "truth.csv"
     # a run's files are its own: a stale truth log would be scored and drawn as
@@ -331,9 +368,9 @@ def _open_then_closed(
             if not child.alive():
                 raise RuntimeError(f"{child.name} exited:\n{child.log_tail()}")
         now = time.time()
-        if progress.t_close is None and now >= t_open_end:
+        if progress.t_close_s is None and now >= t_open_end:
             ctl.daemon.close_loop()
-            progress.t_close = now
+            progress.t_close_s = now
             if not watch:  # the live view shows CLOSED; a line would tear its screen
                 _say("loop closed")
         if now >= next_note and not watch:  # the live view shows the same
@@ -353,10 +390,10 @@ def _report(cfg: DemoConfig, truth_path: Path, progress: _Progress) -> LoopScore
     rows = read_truth_log(truth_path)
     if rows.t.size < 2:
         return None
-    t_close = progress.t_close
+    t_close_s = progress.t_close_s
     scores = None
-    if t_close is not None:
-        scores = loop_scores(rows, t_close=t_close, settle_s=cfg.settle_s)
+    if t_close_s is not None:
+        scores = loop_scores(rows, t_close=t_close_s, settle_s=cfg.settle_s)
     if scores is not None and scores.n_closed == 0:
         _say(f"stopped within {cfg.settle_s:g} s of closing the loop: nothing to score")
         scores = None
@@ -382,7 +419,7 @@ def _report(cfg: DemoConfig, truth_path: Path, progress: _Progress) -> LoopScore
     camera = " ".join([cfg.scenario, *bench_overrides(cfg)])
     closed_loop_figure(
         rows,
-        t_close=t_close,
+        t_close=t_close_s,
         path=fig,
         title=f"focusloop demo: {camera} bench, {model_name}, {drift}",
         scores=scores,
@@ -396,7 +433,10 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     from service.client import ControlRefusedError
 
     ep = Endpoints.free()
-    paths = _fresh_run_dir(cfg, ep)
+    try:
+        paths = _fresh_run_dir(cfg, ep)
+    except ValueError as exc:  # a setting the daemon would refuse, before any child starts
+        raise RuntimeError(str(exc)) from None
     watch = sys.stdout.isatty() if cfg.watch is None else cfg.watch
     progress = _Progress()
     old_term = signal.signal(signal.SIGTERM, _on_sigterm)
@@ -426,40 +466,75 @@ def run_demo(cfg: DemoConfig) -> LoopScores | None:
     return _report(cfg, paths[1], progress)
 
 
+def _default(name: str) -> Any:
+    """``DemoConfig``'s default of field ``name`` (the flags' defaults are the model's)."""
+    return DemoConfig.model_fields[name].default
+
+
+def _bounds(name: str) -> str:
+    """``lo-hi`` of field ``name``'s ``ge``/``le`` constraints, for its flag's help."""
+    meta = DemoConfig.model_fields[name].metadata
+    lo = next(m.ge for m in meta if hasattr(m, "ge"))
+    hi = next(m.le for m in meta if hasattr(m, "le"))
+    return f"{lo:g}-{hi:g}"
+
+
+# DemoConfig field -> (flag, argparse dest) of the flags that set it as given
+_FLAGS: Final = {
+    "duration_s": ("--duration-s", "duration_s"),
+    "open_s": ("--open-s", "open_s"),
+    "scenario": ("--scenario", "scenario"),
+    "magnitude": ("--magnitude", "magnitude"),
+    "sampling": ("--sampling", "sampling"),
+    "rate_hz": ("--rate", "rate"),
+    "frames_per_update": ("--frames-per-update", "frames_per_update"),
+    "gain": ("--gain", "gain"),
+    "drift": ("--drift", "drift"),
+    "time_compression": ("--time-compression", "time_compression"),
+    "drift_start_km": ("--drift-start-km", "drift_start_km"),
+    "seed": ("--seed", "seed"),
+    "watch": ("--watch", "watch"),
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m sim_bench.demo``."""
+    d = _default
     p = OneLineParser(prog="python -m sim_bench.demo", description=__doc__.split("\n")[0])
-    p.add_argument("--duration-s", type=float, default=90.0, help="run time, s (default 90)")
+    p.add_argument("--duration-s", type=float, help=f"run time, s (default {d('duration_s'):g})")
     p.add_argument(
-        "--open-s", type=float, default=20.0,
-        help="open-loop period after the background, s (default 20)",
+        "--open-s", type=float,
+        help=f"open-loop period after the background, s (default {d('open_s'):g})",
     )  # fmt: skip
-    p.add_argument("--out", default="runs/demo", help="run directory (default runs/demo)")
+    p.add_argument("--out", default=None, help=f"run directory (default {d('out_dir')})")
     p.add_argument("--figure", default=None, help="figure path (default OUT/closed_loop.png)")
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped model)")
-    p.add_argument("--scenario", default="S4", help="bench scenario (default S4)")
+    p.add_argument("--scenario", help=f"bench scenario (default {d('scenario')})")
     # the live bench's camera overrides, as sim-bench serve (and generate) take them
     add_scenario_overrides(p, sodium=False)
-    p.add_argument("--rate", type=float, default=5.0, help="bench frame rate, Hz (default 5)")
+    p.add_argument("--rate", type=float, help=f"bench frame rate, Hz (default {d('rate_hz'):g})")
     p.add_argument(
-        "--frames-per-update", type=int, default=10, help="daemon frames per update (default 10)"
-    )
-    p.add_argument("--gain", type=float, default=0.5, help="integrator gain (default 0.5)")
+        "--frames-per-update", type=int,
+        help=f"daemon frames per update (default {d('frames_per_update')})",
+    )  # fmt: skip
+    p.add_argument("--gain", type=float, help=f"integrator gain (default {d('gain'):g})")
     p.add_argument(
-        "--drift", choices=("constant", "ramp", "random-walk"), default="ramp",
-        help="sodium drift: constant, ramp (-0.4 km/h) or random walk (default ramp)",
+        "--drift", choices=("constant", "ramp", "random-walk"),
+        help=f"sodium drift: constant, ramp ({d('drift_rate_km_per_hour'):g} km/h) or random walk "
+        f"(default {d('drift')})",
     )  # fmt: skip
     p.add_argument(
-        "--time-compression", type=float, default=60.0,
-        help="drift clock / wall clock (default 60: an hour's drift in a minute)",
+        "--time-compression", type=float,
+        help=f"drift clock / wall clock (default {d('time_compression'):g}: an hour's drift in a "
+        "minute)",
     )  # fmt: skip
     p.add_argument(
         "--drift-start-km",
         type=float,
-        default=89.4,
-        help="sodium altitude at start, km (85-95, default 89.4)",
+        help=f"sodium altitude at start, km ({_bounds('drift_start_km')}, "
+        f"default {d('drift_start_km'):g})",
     )
-    p.add_argument("--seed", type=int, default=1, help="bench seed (default 1)")
+    p.add_argument("--seed", type=int, help=f"bench seed (default {d('seed')})")
     view = p.add_mutually_exclusive_group()
     view.add_argument(
         "--watch", dest="watch", action="store_true", default=None,
@@ -467,34 +542,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     )  # fmt: skip
     view.add_argument("--no-watch", dest="watch", action="store_false", help="no live view")
     args = p.parse_args(argv)
-    flags = {"duration_s": "--duration-s", "open_s": "--open-s", "rate_hz": "--rate",
-             "frames_per_update": "--frames-per-update", "gain": "--gain",
-             "time_compression": "--time-compression", "seed": "--seed",
-             "drift_start_km": "--drift-start-km"}  # fmt: skip
-    diversity = None if args.diversity_range_nm is None else tuple(args.diversity_range_nm)
+    given: dict[str, Any] = {
+        field: getattr(args, dest)
+        for field, (_, dest) in _FLAGS.items()
+        if getattr(args, dest) is not None
+    }
+    if args.out is not None:
+        given["out_dir"] = Path(args.out)
+    if args.figure is not None:
+        given["figure"] = Path(args.figure)
+    if args.model is not None:
+        given["model"] = Path(args.model)
+    if args.diversity_range_nm is not None:
+        given["diversity_range_nm"] = tuple(args.diversity_range_nm)
+    flags = {field: flag for field, (flag, _) in _FLAGS.items()}
     try:
-        cfg = DemoConfig(
-            duration_s=args.duration_s,
-            open_s=args.open_s,
-            out_dir=Path(args.out),
-            figure=None if args.figure is None else Path(args.figure),
-            model=None if args.model is None else Path(args.model),
-            scenario=args.scenario,
-            magnitude=args.magnitude,
-            sampling=args.sampling,
-            diversity_range_nm=diversity,
-            rate_hz=args.rate,
-            frames_per_update=args.frames_per_update,
-            gain=args.gain,
-            drift=args.drift,
-            time_compression=args.time_compression,
-            drift_start_km=args.drift_start_km,
-            seed=args.seed,
-            watch=args.watch,
-        )
+        cfg = DemoConfig(**given)
     except ValidationError as exc:
         print(f"demo: error: {validation_message(exc, flags)}", file=sys.stderr)
         return 2
+    if args.scenario is None:
+        args.scenario = cfg.scenario  # scenario_from_args reads the flag's value
     try:
         # the bench would refuse them only once started: its one line here instead
         scenario_from_args(args)

@@ -53,6 +53,9 @@ def _rms(x: np.ndarray[Any, Any]) -> float:
 def loop_scores(rows: TruthRows, *, t_close: float, settle_s: float) -> LoopScores:
     """Score a run: after ``t_close + settle_s``, the residual against the sodium focus.
 
+    ``t_close`` is when the loop was closed, s since the epoch (the clock of
+    ``rows.t``); ``settle_s`` is a duration, s.
+
     The open-loop RMS is that of the sodium focus over the scored interval,
     i.e. the residual the bench would have shown with no correction.
     """
@@ -81,17 +84,17 @@ def closed_loop_figure(
     title: str,
     scores: LoopScores | None = None,
 ) -> Path:
-    """True residual focus versus time, open and closed loop, as a PNG (atomic write)."""
-    import matplotlib
+    """True residual focus versus time, open and closed loop, as a PNG (atomic write).
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    ``t_close``: when the loop was closed, s since the epoch (None: never).
+    """
+    # a Figure of its own, not pyplot's: no global backend is set for the caller
+    from matplotlib.figure import Figure
 
     t0 = float(rows.t[0]) if rows.t.size else 0.0
     t = rows.t - t0
-    fig, (ax1, ax2) = plt.subplots(
-        2, 1, figsize=(8, 6), sharex=True, constrained_layout=True, height_ratios=(1, 1)
-    )
+    fig = Figure(figsize=(8, 6), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(1, 1))
     ax1.plot(t, rows.sodium_focus_nm, color="tab:gray", label="sodium focus (open-loop residual)")
     ax1.plot(t, rows.offset_nm, color="tab:red", label="applied offset")
     ax1.set_ylabel("focus (nm RMS)")

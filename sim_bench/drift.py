@@ -37,16 +37,15 @@ from service.sodium import (
     sodium_altitude_m,
     sodium_focus_nm,
 )
-
-_S_PER_HOUR = 3600.0
-_M_PER_KM = 1e3
+from sim_bench.units import M_PER_KM, S_PER_HOUR
 
 # Where any drift keeps the layer, m: the 80-100 km that --drift-start-km
 # allows. The random walk reflects at these limits and a ramp holds at them;
 # a profile value outside them is a typing error (a profile in m, not km), and
 # near 0 km the focus becomes infinite.
-LAYER_MIN_M = 80.0 * _M_PER_KM
-LAYER_MAX_M = 100.0 * _M_PER_KM
+LAYER_MIN_M = 80.0 * M_PER_KM
+LAYER_MAX_M = 100.0 * M_PER_KM
+_LAYER_KM = (LAYER_MIN_M / M_PER_KM, LAYER_MAX_M / M_PER_KM)  # m -> km, for messages
 
 
 class DriftKind(StrEnum):
@@ -61,11 +60,14 @@ class DriftKind(StrEnum):
 class DriftConfig(BaseModel):
     """Configuration of a sodium drift model (altitudes in km, times in s/h)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     kind: DriftKind = DriftKind.RAMP
     start_km: float = Field(
-        default=90.0, ge=80.0, le=100.0, description="Sodium altitude at t = 0, km"
+        default=90.0,
+        ge=_LAYER_KM[0],
+        le=_LAYER_KM[1],
+        description="Sodium altitude at t = 0, km",
     )
     rate_km_per_hour: float = Field(
         default=0.5, ge=-20.0, le=20.0, description="Ramp rate of the altitude, km per hour"
@@ -105,6 +107,7 @@ class ConstantDrift:
     altitude_m: float
 
     def focus_nm(self, t_s: float) -> float:
+        """Sodium focus, nm RMS, at drift time ``t_s`` (s): the same at every time."""
         return float(sodium_focus_nm(self.altitude_m))
 
 
@@ -120,6 +123,7 @@ class RampDrift:
     rate_m_per_s: float
 
     def focus_nm(self, t_s: float) -> float:
+        """Sodium focus, nm RMS, at drift time ``t_s`` (s); the layer held at its limits."""
         h = min(max(self.start_m + self.rate_m_per_s * t_s, LAYER_MIN_M), LAYER_MAX_M)
         return float(sodium_focus_nm(h))
 
@@ -161,6 +165,7 @@ class RandomWalkDrift:
             self._alt_m.append(h)
 
     def altitude_m(self, t_s: float) -> float:
+        """Layer altitude, m, at drift time ``t_s`` (s), linear between the walk's steps."""
         u = max(t_s, 0.0) / self._step_s
         i = int(u)
         self._extend(i + 1)
@@ -168,6 +173,7 @@ class RandomWalkDrift:
         return (1 - frac) * self._alt_m[i] + frac * self._alt_m[i + 1]
 
     def focus_nm(self, t_s: float) -> float:
+        """Sodium focus, nm RMS, at drift time ``t_s`` (s)."""
         return float(sodium_focus_nm(self.altitude_m(t_s)))
 
 
@@ -190,6 +196,7 @@ class ProfileDrift:
             raise ValueError("profile time_s must be strictly increasing")
 
     def focus_nm(self, t_s: float) -> float:
+        """Sodium focus, nm RMS, at ``t_s`` (s), interpolated; held beyond the profile's ends."""
         return float(np.interp(t_s, self.time_s, self.focus_values_nm))
 
 
@@ -222,13 +229,14 @@ def _profile_row(
         if not lo_nm <= focus <= hi_nm:
             raise ValueError(
                 f"{where}: focus_nm {focus:g} is outside {lo_nm:.0f}..{hi_nm:.0f} nm "
-                "(the 80-100 km layer)"
+                f"(the {_LAYER_KM[0]:g}-{_LAYER_KM[1]:g} km layer)"
             )
         return t, focus
     alt_km = _cell(row, "altitude_km", where)
-    if not LAYER_MIN_M <= alt_km * _M_PER_KM <= LAYER_MAX_M:  # km -> m at the file boundary
-        raise ValueError(f"{where}: altitude_km {alt_km:g} is outside 80..100 km")
-    return t, float(sodium_focus_nm(alt_km * _M_PER_KM))
+    if not LAYER_MIN_M <= alt_km * M_PER_KM <= LAYER_MAX_M:  # km -> m at the file boundary
+        lo_km, hi_km = _LAYER_KM
+        raise ValueError(f"{where}: altitude_km {alt_km:g} is outside {lo_km:g}..{hi_km:g} km")
+    return t, float(sodium_focus_nm(alt_km * M_PER_KM))
 
 
 def read_profile(path: Path) -> ProfileDrift:
@@ -274,20 +282,21 @@ def read_profile(path: Path) -> ProfileDrift:
 
 def make_drift(config: DriftConfig, *, rng: np.random.Generator) -> Drift:
     """Build the drift model a configuration names."""
-    start_m = config.start_km * _M_PER_KM
+    # km -> m, and km/h, km/sqrt(h), h -> m/s, m/sqrt(s), s: SI inside the models
+    start_m = config.start_km * M_PER_KM
     if config.kind is DriftKind.CONSTANT:
         return ConstantDrift(altitude_m=start_m)
     if config.kind is DriftKind.RAMP:
         return RampDrift(
-            start_m=start_m, rate_m_per_s=config.rate_km_per_hour * _M_PER_KM / _S_PER_HOUR
+            start_m=start_m, rate_m_per_s=config.rate_km_per_hour * M_PER_KM / S_PER_HOUR
         )
     if config.kind is DriftKind.RANDOM_WALK:
         return RandomWalkDrift(
             start_m=start_m,
-            sigma_m_per_sqrt_s=config.sigma_km_per_sqrt_hour * _M_PER_KM / math.sqrt(_S_PER_HOUR),
+            sigma_m_per_sqrt_s=config.sigma_km_per_sqrt_hour * M_PER_KM / math.sqrt(S_PER_HOUR),
             step_s=config.step_s,
             rng=rng,
-            restore_s=None if config.restore_hours is None else config.restore_hours * _S_PER_HOUR,
+            restore_s=None if config.restore_hours is None else config.restore_hours * S_PER_HOUR,
         )
     assert config.profile is not None  # checked by the validator
     return read_profile(config.profile)

@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any, Final, TypeVar
+from typing import Any, Final, Protocol, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -67,7 +67,7 @@ class ExecutionConfig(BaseModel):
         How long to try to reach the scheduler, s.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     workers: int = Field(default_factory=usable_cores, ge=1)
     scheduler: str | None = None
@@ -243,7 +243,19 @@ def execution_config(*, workers: int | None, scheduler: str | None) -> Execution
     return ExecutionConfig(workers=workers, scheduler=scheduler)
 
 
-def progress_bar(total: int, initial: int, desc: str, unit: str, enabled: bool) -> Any:
+class ProgressBar(Protocol):
+    """What the writers use of a tqdm bar: a context manager that counts."""
+
+    def update(self, n: float = 1) -> object:
+        """Count ``n`` more done."""
+        ...
+
+    def __enter__(self) -> ProgressBar: ...
+
+    def __exit__(self, *exc_info: object) -> object: ...
+
+
+def progress_bar(total: int, initial: int, desc: str, unit: str, enabled: bool) -> ProgressBar:
     """A tqdm bar on stderr (so stdout stays clean for JSON output)."""
     from tqdm import tqdm
 

@@ -15,7 +15,6 @@ every random stream derives from ``SeedSequence([seed, batch_index])``.
 from __future__ import annotations
 
 import functools
-import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Final, Protocol
@@ -30,12 +29,12 @@ from sim_bench.atmosphere import LayeredAtmosphere
 from sim_bench.detector import read_out
 from sim_bench.propagation import MFTPropagator
 from sim_bench.pupil import Pupil, keck_pupil
-from sim_bench.scenarios import CameraConfig, ScenarioConfig
+from sim_bench.scenarios import CameraConfig, ScenarioConfig, camera_with_drawn_diversity
+from sim_bench.units import M_PER_KM, NM_PER_M
 from sim_bench.zernike import ModeProjector, zernike_basis
 
 # Modes fitted and removed from every residual before the focus is substituted.
 _REMOVED_MODES: Final = (1, 2, 3, 4)
-NM_PER_M: Final = 1e9
 
 
 class ResidualSource(Protocol):
@@ -149,7 +148,7 @@ class ExposureRenderer:
         """Residuals ``(k, n, n)`` (m), Z1-Z4 replaced by ``focus_nm`` Z4, plus the diversity."""
         res = np.asarray(residual_m, dtype=np.float32)
         opd = self._projector.remove(res)
-        opd += self._z4 * np.float32(focus_nm / NM_PER_M) + self._diversity_m
+        opd += self._z4 * np.float32(focus_nm / NM_PER_M) + self._diversity_m  # nm -> m
         return opd
 
     def diversity_mode_nm(self, residual_m: npt.NDArray[Any]) -> float:
@@ -162,7 +161,7 @@ class ExposureRenderer:
         # the fit is linear: the mean map's coefficient is the mean of the steps'
         mean_m = np.asarray(residual_m).mean(axis=0, dtype=np.float64)
         c = self._label_projector.coefficients(mean_m)
-        return float(self.camera.diversity_nm + c[-1] * NM_PER_M)
+        return float(self.camera.diversity_nm + c[-1] * NM_PER_M)  # m -> nm
 
     def electrons(self, residual_m: npt.NDArray[Any], focus_nm: float) -> npt.NDArray[np.float32]:
         """Expected star electrons ``(ny, nx)`` of one exposure over the steps of ``residual_m``."""
@@ -295,10 +294,8 @@ def start_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Batch
     ss_loop, ss_sodium, ss_obj, ss_bg = np.random.SeedSequence([seed, batch_index]).spawn(4)
     if config.diversity_range_nm is not None:
         # a stream of its own, so that the other draws stay those of a fixed diversity
-        ss_div = np.random.SeedSequence([seed, batch_index, 1])
-        lo_nm, hi_nm = config.diversity_range_nm
-        drawn_nm = float(np.random.default_rng(ss_div).uniform(lo_nm, hi_nm))
-        cam = cam.model_copy(update={"diversity_nm": drawn_nm})
+        div_rng = np.random.default_rng(np.random.SeedSequence([seed, batch_index, 1]))
+        cam = camera_with_drawn_diversity(cam, config.diversity_range_nm, div_rng)
     pupil = shared_pupil(config.pupil_px)
     renderer = ExposureRenderer(camera=cam, pupil=pupil)
     source = residual_source(config, pupil=pupil, rng=np.random.default_rng(ss_loop))
@@ -351,7 +348,7 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
     table = {
         "FOCUSNM": focus_nm.astype(np.float64),
         "ASTIGNM": astig_nm,
-        "SODIUMKM": altitude_m / 1e3,  # m -> km at the table boundary
+        "SODIUMKM": altitude_m / M_PER_KM,  # m -> km at the table boundary
         "BATCH": np.full(n_exp, batch_index, dtype=np.int64),
         "SEED": np.full(n_exp, seed, dtype=np.int64),
         "STEP": step.astype(np.int64),
@@ -361,33 +358,3 @@ def simulate_batch(config: ScenarioConfig, *, batch_index: int, seed: int) -> Ba
         table["DIVERSNM"] = np.full(n_exp, cam.diversity_nm)  # this batch's draw, nm RMS
     header = object_header(cam, SCENARIO=config.name)
     return BatchResult(frames=frames, backgrounds=backgrounds, table=table, header=header)
-
-
-def time_render(
-    camera: CameraConfig, *, n_exposures: int = 100, pupil_px: int = 160, seed: int = 0
-) -> dict[str, float]:
-    """Measured CPU time per loop step of the optics, s.
-
-    Returns ``psf_s`` (:meth:`MFTPropagator.psf_sum` alone) and ``render_s``
-    (:meth:`ExposureRenderer.electrons`: focus substitution + PSF) over
-    ``n_exposures`` exposures of random 50 nm RMS residuals, after one
-    warm-up. CPU (process) time, so that other jobs on a shared machine
-    inflate it less than wall time; set ``OPENBLAS_NUM_THREADS=1`` before
-    Python starts to measure one core.
-    """
-    if n_exposures < 1:
-        raise ValueError(f"n_exposures must be >= 1, got {n_exposures}")
-    renderer = ExposureRenderer(camera=camera, pupil=shared_pupil(pupil_px))
-    k = camera.steps_per_exposure
-    res = np.random.default_rng(seed).normal(0.0, 50e-9, (k, pupil_px, pupil_px))
-    res = res.astype(np.float32)
-    renderer.electrons(res, 0.0)
-    start = time.process_time()
-    for _ in range(n_exposures):
-        renderer.propagator.psf_sum(res)
-    psf_s = (time.process_time() - start) / (n_exposures * k)
-    start = time.process_time()
-    for _ in range(n_exposures):
-        renderer.electrons(res, 100.0)
-    render_s = (time.process_time() - start) / (n_exposures * k)
-    return {"psf_s": psf_s, "render_s": render_s}

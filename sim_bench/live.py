@@ -49,12 +49,14 @@ from service.protocol import (
     decode_request,
     encode_reply,
 )
+from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M
+from sim_bench.bench_endpoint import DEFAULT_BENCH_CONTROL_ENDPOINT
 from sim_bench.drift import Drift, in_sodium_range
-from sim_bench.replay import Clock
+from sim_bench.pacing import Clock, Ticker
+from sim_bench.units import M_PER_KM
 
 log = logging.getLogger("sim_bench.live")
 
-DEFAULT_BENCH_CONTROL_ENDPOINT = "tcp://127.0.0.1:5558"
 TRUTH_COLUMNS = ("t", "sodium_focus_nm", "offset_nm", "residual_focus_nm", "seq")
 
 # Largest |offset_nm| the bench applies, nm RMS. The 88-92 km sodium range the
@@ -87,7 +89,7 @@ class ExposureSource(Protocol):
 class LiveConfig(BaseModel):
     """Configuration of the live bench."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     rate_hz: float = Field(default=10.0, gt=0.0, le=10_000.0, description="Frames per second")
     frames_endpoint: str = Field(default=DEFAULT_FRAME_ENDPOINT, description="PUB bind")
@@ -121,6 +123,7 @@ class BenchSockets:
     control: zmq.Socket[Any] | None
 
     def close(self) -> None:
+        """Close the sockets that are open."""
         for s in (self.frames, self.offsets, self.control):
             if s is not None:
                 s.close(linger=0)
@@ -207,17 +210,28 @@ class TruthLog:
         self._writer.writerow(TRUTH_COLUMNS)
         stream.flush()
 
-    def write(self, *, t: float, sodium_focus_nm: float, offset_nm: float, seq: int) -> None:
+    def write(self, *, time_s: float, sodium_focus_nm: float, offset_nm: float, seq: int) -> None:
+        """Append the row of frame ``seq`` (``time_s``: s since the epoch; focus in nm RMS)."""
         residual = sodium_focus_nm - offset_nm
         self._writer.writerow(
-            [f"{t:.6f}", f"{sodium_focus_nm:.3f}", f"{offset_nm:.3f}", f"{residual:.3f}", seq]
+            [f"{time_s:.6f}", f"{sodium_focus_nm:.3f}", f"{offset_nm:.3f}", f"{residual:.3f}", seq]
         )
         self._stream.flush()
 
 
 @dataclass(frozen=True)
 class TruthRows:
-    """A truth log read back as arrays."""
+    """A truth log read back as arrays.
+
+    Attributes
+    ----------
+    t
+        Frame time, s since the epoch (the CSV's ``t`` column).
+    sodium_focus_nm, offset_nm, residual_focus_nm
+        Sodium focus, applied offset and their difference, nm RMS.
+    seq
+        Frame sequence number.
+    """
 
     t: npt.NDArray[np.float64]
     sodium_focus_nm: npt.NDArray[np.float64]
@@ -372,7 +386,7 @@ class LiveBench:
     # ----------------------------------------------------------------- output
 
     def _publish(
-        self, pixels: npt.NDArray[Any], kind: FrameKind, t: float, focus_nm: float | None
+        self, pixels: npt.NDArray[Any], kind: FrameKind, time_s: float, focus_nm: float | None
     ) -> None:
         frame = OutgoingFrame(
             pixels=pixels,
@@ -383,22 +397,24 @@ class LiveBench:
             focus_nm=focus_nm,
         )
         self._sockets.frames.send_multipart(
-            frame.parts(seq=self.seq, t=t, source=self.config.source)
+            frame.parts(seq=self.seq, t=time_s, source=self.config.source)
         )
         self.seq += 1
 
     def step(self, drift_time_s: float) -> None:
         """Publish one frame: a pending background, else the next exposure."""
-        t = self._clock.time()
+        time_s = self._clock.time()  # s since the epoch: the frame's timestamp
         self.sodium_focus_nm = self._drift.focus_nm(drift_time_s)
         if not self._warned_range and not in_sodium_range(self.sodium_focus_nm):
             log.warning(
-                "sodium focus %.0f nm is outside the 88-92 km training range",
+                "sodium focus %.0f nm is outside the %g-%g km training range",
                 self.sodium_focus_nm,
+                SODIUM_MIN_M / M_PER_KM,  # m -> km
+                SODIUM_MAX_M / M_PER_KM,
             )
             self._warned_range = True
         if self.pending_backgrounds > 0:
-            self._publish(self._stream.background(), FrameKind.BACKGROUND, t, None)
+            self._publish(self._stream.background(), FrameKind.BACKGROUND, time_s, None)
             self.pending_backgrounds -= 1
             return
         focus_nm = self.sodium_focus_nm - self.offset_nm
@@ -406,19 +422,21 @@ class LiveBench:
         if self._truth is not None:
             # logged before publishing: whoever sees the frame finds its row
             self._truth.write(
-                t=t, sodium_focus_nm=self.sodium_focus_nm, offset_nm=self.offset_nm, seq=self.seq
+                time_s=time_s,
+                sodium_focus_nm=self.sodium_focus_nm,
+                offset_nm=self.offset_nm,
+                seq=self.seq,
             )
-        self._publish(pixels, FrameKind.OBJECT, t, focus_nm)
+        self._publish(pixels, FrameKind.OBJECT, time_s, focus_nm)
 
     def run(self, stop: threading.Event) -> int:
         """Publish until ``stop`` is set or the duration is over; returns frames published."""
         clk, cfg = self._clock, self.config
-        period_s = 1.0 / cfg.rate_hz
         # PUB/SUB drops what is sent before a subscriber has joined
         if clk.sleep(cfg.startup_delay_s, stop):
             return 0
         t0 = clk.monotonic()
-        next_tick = t0
+        ticker = Ticker(clk, period_s=1.0 / cfg.rate_hz, start_s=t0)
         next_bg = t0 if cfg.background_every_s is not None else math.inf
         next_progress = t0 + cfg.progress_every_s
         behind_since: float | None = None
@@ -450,21 +468,18 @@ class LiveBench:
                     sum(self.offsets_ignored.values()),
                 )
                 next_progress += cfg.progress_every_s
-            next_tick += period_s
-            wait_s = next_tick - clk.monotonic()
-            if wait_s < -period_s:
-                # Behind by more than a frame: say so (once a minute) and restart the
-                # schedule from now instead of bursting to catch up.
-                now = clk.monotonic()
-                if behind_since is None or now - behind_since > 60.0:
-                    log.warning(
-                        "simulator cannot keep up with %.1f Hz; publishing as fast as it can",
-                        cfg.rate_hz,
-                    )
-                    behind_since = now
-                next_tick = now
-            elif clk.sleep(wait_s, stop):
+            if ticker.wait(stop):
                 break
+            behind_at_s = ticker.behind_at_s
+            # behind by more than a frame, the ticker restarts from now: say so once a minute
+            if behind_at_s is not None and (
+                behind_since is None or behind_at_s - behind_since > 60.0
+            ):
+                log.warning(
+                    "simulator cannot keep up with %.1f Hz; publishing as fast as it can",
+                    cfg.rate_hz,
+                )
+                behind_since = behind_at_s
         log.info("bench stopped after %d frames", self.seq)
         if self.offsets_ignored:
             kinds = ", ".join(f"{k} {n}" for k, n in sorted(self.offsets_ignored.items()))

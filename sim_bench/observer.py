@@ -60,7 +60,7 @@ class ObserverGrid(BaseModel):
         tens of thousands of points.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     coarse_step_nm: float = Field(default=20.0, ge=1.0, le=200)
     fine_step_nm: float = Field(default=4.0, ge=0.1)
@@ -410,5 +410,7 @@ def summarise(
         "median_abs_error_nm": float(np.median(np.sqrt(err2))),
         "gross_fraction": float(np.mean(err2 > GROSS_ERROR_NM**2)),
         # None (JSON null) when no exposure is that far out of focus
-        "sign_error_fraction_beyond_700_nm": float(wrong[big].mean()) if big.any() else None,
+        f"sign_error_fraction_beyond_{SIGN_TEST_ABOVE_NM:g}_nm": (
+            float(wrong[big].mean()) if big.any() else None
+        ),
     }

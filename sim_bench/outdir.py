@@ -134,6 +134,11 @@ def difference_message(old: Mapping[str, Any], new: Mapping[str, Any], manifest_
     return message
 
 
+def warn_on_stderr(message: str) -> None:
+    """Print ``message`` as a ``warning:`` line on stderr (what the commands show)."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def prepare_output_dir(
     out_dir: Path,
     manifest: Mapping[str, Any],
@@ -141,13 +146,16 @@ def prepare_output_dir(
     manifest_name: str,
     owned: Callable[[str], bool],
     overwrite: bool,
+    warn: Callable[[str], object] = warn_on_stderr,
 ) -> None:
     """Make ``out_dir`` ready for a run described by ``manifest``.
 
     Deletes stray temporary files of a killed run. An existing manifest must
     equal ``manifest`` (then the run resumes) unless ``overwrite``, which
     deletes the files the run owns (``owned(name)``). FITS files the run does
-    not own would join the data set, so they are refused.
+    not own would join the data set, so they are refused. ``warn(message)``
+    is told of a resume after the simulator's source changed (default: a line
+    on stderr).
     """
     check_output_dir(out_dir)
     try:
@@ -170,10 +178,9 @@ def prepare_output_dir(
                 "replace it, or another --out"
             )
         if old.get("source_sha256") != manifest.get("source_sha256"):
-            print(
-                f"warning: the simulator's source changed since {out_dir} was started; "
-                "resumed files may differ from the existing ones (--overwrite restarts)",
-                file=sys.stderr,
+            warn(
+                f"the simulator's source changed since {out_dir} was started; "
+                "resumed files may differ from the existing ones (--overwrite restarts)"
             )
     names = sorted(p.name for p in out_dir.iterdir() if p.is_file())
     foreign = [n for n in names if is_fits_name(Path(n)) and not owned(n)]

@@ -38,14 +38,15 @@ in each GEMM, and reused work buffers.
 from __future__ import annotations
 
 import math
-from typing import Any, Final
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from sim_bench.pupil import Pupil, grid_coordinates_m
 
-ARCSEC_PER_RAD: Final = 180.0 / math.pi * 3600.0
+# re-exported: tests and callers take it from here
+from sim_bench.units import ARCSEC_PER_RAD as ARCSEC_PER_RAD
 
 
 def nyquist_pixscale_arcsec(wavelength_m: float, diameter_m: float) -> float:
@@ -79,9 +80,9 @@ def _mft_matrix(
     return np.exp(1j * arg)
 
 
-def _subpixel_angles_rad(n_pixels: int, q: int, pixscale_arcsec: float) -> npt.NDArray:
+def _subpixel_angles_rad(n_pixels: int, q: int, pixscale_arcsec: float) -> npt.NDArray[np.float64]:
     """Sub-pixel centre angles (rad); pixel n // 2 is centred on the optical axis."""
-    pix_rad = pixscale_arcsec / ARCSEC_PER_RAD
+    pix_rad = pixscale_arcsec / ARCSEC_PER_RAD  # arcsec -> rad
     j = np.arange(n_pixels * q, dtype=np.float64)
     return ((j + 0.5) / q - 0.5 - n_pixels // 2) * pix_rad
 
@@ -164,7 +165,7 @@ class MFTPropagator:
         self._yr = np.ascontiguousarray(mxt.real, dtype=f32)
         self._yi = np.ascontiguousarray(mxt.imag, dtype=f32)
         self._yr_plus_yi = np.ascontiguousarray(mxt.real + mxt.imag, dtype=f32)
-        dtheta_rad = pixscale_arcsec / ARCSEC_PER_RAD / self.q
+        dtheta_rad = pixscale_arcsec / ARCSEC_PER_RAD / self.q  # arcsec -> rad, per sub-pixel
         # Fraction per sub-pixel = |E|^2 (dx dtheta / lambda)^2 / sum(A): the collected
         # light (the area sum(A) dx^2), not Parseval's sum(A^2), which would credit the
         # core with the light the sharp edges scatter beyond the alias period

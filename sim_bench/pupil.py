@@ -45,7 +45,9 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-KECK_DIAMETER_M: Final = 10.949
+# one D for the focus labels (sodium formula) and the simulated pupil: re-exported
+from service.sodium import KECK_DIAMETER_M as KECK_DIAMETER_M
+
 KECK_SEGMENT_FLAT_M: Final = 1.559
 KECK_RINGS: Final = 3
 
@@ -85,7 +87,9 @@ def grid_coordinates_m(n_px: int, pixel_m: float) -> npt.NDArray[np.float64]:
     return (np.arange(n_px, dtype=np.float64) - (n_px - 1) / 2.0) * pixel_m
 
 
-def segment_centres_m(*, flat_m: float, gap_m: float, rings: int = KECK_RINGS) -> npt.NDArray:
+def segment_centres_m(
+    *, flat_m: float, gap_m: float, rings: int = KECK_RINGS
+) -> npt.NDArray[np.float64]:
     """Centres ``(n, 2)`` as (x, y) in m of the segments in ``rings`` rings, centre excluded."""
     pitch_m = flat_m + gap_m
     a = pitch_m * np.array([math.cos(math.pi / 6), math.sin(math.pi / 6)])

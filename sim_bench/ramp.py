@@ -15,14 +15,15 @@ its diversity from that range, as each batch of a data set does.
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from sim_bench.exposure import ExposureRenderer, detector_frames, shared_pupil
-from sim_bench.scenarios import CameraConfig, check_diversity_range
+from sim_bench.scenarios import CameraConfig, camera_with_drawn_diversity, check_diversity_range
+from sim_bench.units import NM_PER_M
 from sim_bench.zernike import zernike_basis
 
 TRICK_PIXSCALE_ARCSEC: Final = 0.05
@@ -42,7 +43,6 @@ DEFAULT_NCPA_NM: Final = (
     (11, 15.0),
 )
 _RESIDUAL_MODES: Final = tuple(range(5, 22))
-NM_PER_M: Final = 1e9
 # Most focus steps in one ramp. The paper's ramps have 61; 10,000 steps of 30
 # shots of 41x41 px are already 1 GB of FITS files and hours of simulation,
 # while a typing slip such as a 1e-9 nm step would ask for 6e11 steps (TiB of
@@ -96,10 +96,16 @@ class RampConfig(BaseModel):
     pupil_px: int = Field(default=160, ge=16, le=512)
     diversity_range_nm: tuple[float, float] | None = None
 
+    # a field's check, not the model's: the error names the field
+    @field_validator("diversity_range_nm")
+    @classmethod
+    def _diversity_range(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None:
+            check_diversity_range(*value)
+        return value
+
     @model_validator(mode="after")
     def _check(self) -> RampConfig:
-        if self.diversity_range_nm is not None:
-            check_diversity_range(*self.diversity_range_nm)
         if self.stop_nm < self.start_nm:
             raise ValueError(f"stop_nm ({self.stop_nm}) must be >= start_nm ({self.start_nm})")
         check_ramp_size(self.start_nm, self.stop_nm, self.step_nm)
@@ -173,18 +179,73 @@ def _bench_static_m(config: RampConfig) -> npt.NDArray[np.float32]:
     return np.tensordot(coeff_m, basis, axes=1).astype(np.float32)
 
 
-def ramp_step_diversity_nm(config: RampConfig, *, step_index: int, seed: int) -> float:
-    """The diversity of step ``step_index``, nm RMS: the camera's, or the step's draw.
+def ramp_step_camera(config: RampConfig, *, step_index: int, seed: int) -> CameraConfig:
+    """The camera of step ``step_index``: ``config.camera``, or with the step's diversity draw.
 
     With ``config.diversity_range_nm`` the draw comes from a stream of its
     own, ``SeedSequence([seed, 1, step_index, 1])``, so that the step's other
     draws are those of a fixed diversity.
     """
     if config.diversity_range_nm is None:
-        return config.camera.diversity_nm
-    lo_nm, hi_nm = config.diversity_range_nm
-    ss_div = np.random.SeedSequence([seed, 1, step_index, 1])
-    return float(np.random.default_rng(ss_div).uniform(lo_nm, hi_nm))
+        return config.camera
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 1, step_index, 1]))
+    return camera_with_drawn_diversity(config.camera, config.diversity_range_nm, rng)
+
+
+def ramp_step_diversity_nm(config: RampConfig, *, step_index: int, seed: int) -> float:
+    """The diversity of step ``step_index``, nm RMS: the camera's, or the step's draw."""
+    return ramp_step_camera(config, step_index=step_index, seed=seed).diversity_nm
+
+
+class RampStep(NamedTuple):
+    """What one ramp step gives: its shots, commanded focus and drawn diversity.
+
+    Attributes
+    ----------
+    shots
+        ``(shots_per_step, ny, nx)`` ADU (uint16; float32 for a noiseless camera).
+    focus_nm
+        Commanded focus, nm RMS (Noll Z4).
+    diversity_nm
+        The diversity the shots were rendered with, nm RMS, when the ramp
+        draws it (``diversity_range_nm``; the ``DIVERSNM`` column); None for
+        the camera's fixed diversity.
+    """
+
+    shots: npt.NDArray[Any]
+    focus_nm: float
+    diversity_nm: float | None
+
+
+def ramp_step(config: RampConfig, *, step_index: int, seed: int) -> RampStep:
+    """Simulate step ``step_index``: shots, commanded focus and the diversity used.
+
+    Deterministic in ``(config, step_index, seed)``; streams from
+    ``SeedSequence([seed, 1, step_index])`` (and the diversity's,
+    :func:`ramp_step_camera`).
+    """
+    focus = ramp_focus_values_nm(config)
+    if not 0 <= step_index < len(focus):
+        raise ValueError(f"step_index must be in 0..{len(focus) - 1}, got {step_index}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    cam = ramp_step_camera(config, step_index=step_index, seed=seed)
+    ss_res, ss_det = np.random.SeedSequence([seed, 1, step_index]).spawn(2)
+    renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(config.pupil_px))
+    static = _bench_static_m(config)
+    k = cam.steps_per_exposure
+    res_basis = zernike_basis(_RESIDUAL_MODES, n_px=config.pupil_px).astype(np.float32)
+    rng = np.random.default_rng(ss_res)
+    sigma_m = config.residual_rms_nm / NM_PER_M / np.sqrt(len(_RESIDUAL_MODES))  # nm -> m
+    true_focus_nm = float(focus[step_index]) + config.focus_offset_nm
+    electrons = np.empty((config.shots_per_step, *cam.frame_shape), dtype=np.float32)
+    for i in range(config.shots_per_step):
+        coeff = rng.normal(0.0, sigma_m, size=(k, len(_RESIDUAL_MODES))).astype(np.float32)
+        opd = np.tensordot(coeff, res_basis, axes=1) + static
+        electrons[i] = renderer.electrons(opd, true_focus_nm)
+    shots = detector_frames(cam, electrons, np.random.default_rng(ss_det))
+    drawn_nm = None if config.diversity_range_nm is None else cam.diversity_nm
+    return RampStep(shots, float(focus[step_index]), drawn_nm)
 
 
 def simulate_ramp_step(
@@ -192,33 +253,10 @@ def simulate_ramp_step(
 ) -> tuple[npt.NDArray[np.uint16] | npt.NDArray[np.float32], float]:
     """Shots ``(shots_per_step, ny, nx)`` ADU of step ``step_index`` and its commanded focus (nm).
 
-    Deterministic in ``(config, step_index, seed)``; streams from
-    ``SeedSequence([seed, 1, step_index])`` (and the diversity's,
-    :func:`ramp_step_diversity_nm`).
+    :func:`ramp_step` without the diversity (what the writer records).
     """
-    focus = ramp_focus_values_nm(config)
-    if not 0 <= step_index < len(focus):
-        raise ValueError(f"step_index must be in 0..{len(focus) - 1}, got {step_index}")
-    if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed}")
-    cam = config.camera
-    if config.diversity_range_nm is not None:
-        diversity_nm = ramp_step_diversity_nm(config, step_index=step_index, seed=seed)
-        cam = cam.model_copy(update={"diversity_nm": diversity_nm})
-    ss_res, ss_det = np.random.SeedSequence([seed, 1, step_index]).spawn(2)
-    renderer = ExposureRenderer(camera=cam, pupil=shared_pupil(config.pupil_px))
-    static = _bench_static_m(config)
-    k = cam.steps_per_exposure
-    res_basis = zernike_basis(_RESIDUAL_MODES, n_px=config.pupil_px).astype(np.float32)
-    rng = np.random.default_rng(ss_res)
-    sigma_m = config.residual_rms_nm / NM_PER_M / np.sqrt(len(_RESIDUAL_MODES))
-    true_focus_nm = float(focus[step_index]) + config.focus_offset_nm
-    electrons = np.empty((config.shots_per_step, *cam.frame_shape), dtype=np.float32)
-    for i in range(config.shots_per_step):
-        coeff = rng.normal(0.0, sigma_m, size=(k, len(_RESIDUAL_MODES))).astype(np.float32)
-        opd = np.tensordot(coeff, res_basis, axes=1) + static
-        electrons[i] = renderer.electrons(opd, true_focus_nm)
-    return detector_frames(cam, electrons, np.random.default_rng(ss_det)), float(focus[step_index])
+    step = ramp_step(config, step_index=step_index, seed=seed)
+    return step.shots, step.focus_nm
 
 
 def simulate_ramp_background(

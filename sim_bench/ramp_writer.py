@@ -13,7 +13,7 @@ import dataclasses
 import functools
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any, Final, Generic, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -34,17 +34,22 @@ from sim_bench.outdir import (
     prepare_output_dir,
     software_version,
     source_digest,
+    warn_on_stderr,
 )
 from sim_bench.planning import DatasetError, derive_seed
 
 if TYPE_CHECKING:
-    from sim_bench.ramp import RampConfig
+    from sim_bench.ramp import RampConfig, RampStep
 
 RAMP_BACKGROUND: Final = "00_background.fits"
 
 
-RampStepFunction = Callable[..., tuple[npt.NDArray[Any], float]]
-"""``simulate_ramp_step(config, *, step_index, seed) -> (shots, focus_nm)``."""
+RampStepFunction = Callable[..., "tuple[npt.NDArray[Any], float] | RampStep"]
+"""``ramp_step(config, *, step_index, seed) -> RampStep``, or a ``(shots, focus_nm)`` pair.
+
+A :class:`~sim_bench.ramp.RampStep` with a ``diversity_nm`` gets the step's
+``DIVERSNM`` column from it; a plain pair, none.
+"""
 RampBackgroundFunction = Callable[..., npt.NDArray[Any]]
 """``simulate_ramp_background(config, *, seed) -> frames``."""
 
@@ -61,8 +66,13 @@ def _owned_by_ramp(name: str) -> bool:
     return name == RAMP_BACKGROUND or (name.startswith("step_") and name.endswith("nm.fits"))
 
 
-class RampPlan(BaseModel):
-    """What a ramp holds.
+# The plan's configuration: RampConfig, or a test's stand-in (the writer only dumps
+# it and forwards it to the step and background functions).
+RampT = TypeVar("RampT", bound=BaseModel)
+
+
+class RampPlan(BaseModel, Generic[RampT]):
+    """What a ramp holds (:func:`ramp_plan` gives a ``RampPlan[RampConfig]``).
 
     Attributes
     ----------
@@ -79,22 +89,27 @@ class RampPlan(BaseModel):
         Keywords shared by every file (band, exposure, pixel scale, ...).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+    model_config = ConfigDict(
+        frozen=True, extra="forbid", arbitrary_types_allowed=True, allow_inf_nan=False
+    )
 
-    ramp: BaseModel
+    ramp: RampT
     seed: int = Field(ge=0)
     focus_nm: tuple[float, ...] = Field(min_length=1)
     shots_per_step: int = Field(ge=1)
     header: FileHeader
 
     def file_name(self, index: int) -> str:
+        """The file of step ``index`` (:func:`step_file_name`)."""
         return step_file_name(index, self.focus_nm[index], len(self.focus_nm))
 
     def step_seed(self, index: int) -> int:
+        """The seed of step ``index``: ``derive_seed(seed, 1, index)``."""
         return derive_seed(self.seed, 1, index)
 
     @property
     def background_seed(self) -> int:
+        """The seed of the ramp's background: ``derive_seed(seed, 0)``."""
         return derive_seed(self.seed, 0)
 
     def manifest(self) -> dict[str, Any]:
@@ -126,11 +141,14 @@ def simulate_step_file(
     """Simulate the shots of one ramp step as an OBJECT cube (runs in a worker).
 
     A ramp whose steps draw their diversity (``RampConfig.diversity_range_nm``)
-    records the step's draw in the ``DIVERSNM`` column, nm RMS.
+    records the step's draw in the ``DIVERSNM`` column, nm RMS: the value
+    ``step_fn`` reports it rendered with (:class:`~sim_bench.ramp.RampStep`).
     """
-    from sim_bench.ramp import RampConfig, ramp_step_diversity_nm
+    from sim_bench.ramp import RampStep
 
-    shots, focus_nm = step_fn(config, step_index=step_index, seed=seed)
+    result = step_fn(config, step_index=step_index, seed=seed)
+    diversity_nm = result.diversity_nm if isinstance(result, RampStep) else None
+    shots, focus_nm = result[0], result[1]
     cube = np.asarray(shots)
     if cube.ndim == 2:
         cube = cube[np.newaxis]
@@ -140,8 +158,7 @@ def simulate_step_file(
         "STEP": np.full(n, step_index),
         "SHOT": np.arange(n),
     }
-    if isinstance(config, RampConfig) and config.diversity_range_nm is not None:
-        diversity_nm = ramp_step_diversity_nm(config, step_index=step_index, seed=seed)
+    if diversity_nm is not None:
         table["DIVERSNM"] = np.full(n, diversity_nm)
     extra = {**header.extra, "STEP": step_index, "SEED": seed}
     h = dataclasses.replace(header, imagetyp="OBJECT", focus_nm=float(focus_nm), extra=extra)
@@ -159,9 +176,9 @@ def simulate_background_file(
 
 
 def _default_ramp_fns() -> tuple[RampStepFunction, RampBackgroundFunction]:
-    from sim_bench.ramp import simulate_ramp_background, simulate_ramp_step
+    from sim_bench.ramp import ramp_step, simulate_ramp_background
 
-    return simulate_ramp_step, simulate_ramp_background
+    return ramp_step, simulate_ramp_background
 
 
 _BACKGROUND_KEY: Final = -1
@@ -176,11 +193,13 @@ def generate_ramp(
     step_fn: RampStepFunction | None = None,
     background_fn: RampBackgroundFunction | None = None,
     progress: bool = True,
+    warn: Callable[[str], object] = warn_on_stderr,
 ) -> Path:
     """Simulate and write the ramp ``plan`` into ``out_dir``; resumes a killed run.
 
     Returns the manifest's path. Raises :class:`DatasetError` for an unusable
-    directory or a directory holding a different ramp.
+    directory or a directory holding a different ramp. ``warn``: see
+    :func:`~sim_bench.outdir.prepare_output_dir`.
     """
     if step_fn is None or background_fn is None:
         default_step, default_bg = _default_ramp_fns()
@@ -195,6 +214,7 @@ def generate_ramp(
             manifest_name=RAMP_MANIFEST,
             owned=_owned_by_ramp,
             overwrite=overwrite,
+            warn=warn,
         )
         tasks: list[tuple[int, Callable[[], FileContent]]] = []
         if not is_complete(out_dir / RAMP_BACKGROUND):
@@ -230,7 +250,7 @@ def generate_ramp(
     return out_dir / RAMP_MANIFEST
 
 
-def ramp_plan(config: RampConfig, *, seed: int) -> RampPlan:
+def ramp_plan(config: RampConfig, *, seed: int) -> RampPlan[RampConfig]:
     """The plan of the ramp ``config``, its files sharing ``object_header``'s keywords."""
     from sim_bench.exposure import object_header
     from sim_bench.ramp import ramp_focus_values_nm

@@ -22,14 +22,16 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.outgoing import OutgoingFrame
 from service.protocol import DEFAULT_FRAME_ENDPOINT
+
+# re-exported: the clock was defined here first
+from sim_bench.pacing import Clock as Clock
+from sim_bench.pacing import Ticker
 
 log = logging.getLogger("sim_bench.replay")
 
@@ -37,7 +39,7 @@ log = logging.getLogger("sim_bench.replay")
 class ReplayConfig(BaseModel):
     """Configuration of a replay."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     rate_hz: float = Field(default=20.0, gt=0.0, le=10_000.0, description="Frames per second")
     loop: bool = Field(default=False, description="Repeat the directory until stopped")
@@ -48,28 +50,14 @@ class ReplayConfig(BaseModel):
     source: str = Field(default="sim-bench-replay", description="Source name in the headers")
 
 
-class Clock:
-    """Wall and monotonic clocks and sleeping, injectable for tests."""
-
-    def time(self) -> float:
-        return time.time()
-
-    def monotonic(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float, stop: threading.Event) -> bool:
-        """Sleep up to ``seconds``; return True if ``stop`` was set meanwhile."""
-        return stop.wait(max(seconds, 0.0))
-
-
 def replay(
     frames: Sequence[OutgoingFrame],
     *,
     config: ReplayConfig,
-    send: Any,
+    send: Callable[[list[bytes]], object],
     stop: threading.Event,
     clock: Clock | None = None,
-    progress: Any = None,
+    progress: Callable[[int], object] | None = None,
 ) -> int:
     """Publish ``frames`` at ``config.rate_hz`` through ``send(parts)``.
 
@@ -98,9 +86,8 @@ def replay(
         return 0
     if clk.sleep(config.startup_delay_s, stop):
         return 0
-    period_s = 1.0 / config.rate_hz
+    ticker = Ticker(clk, period_s=1.0 / config.rate_hz, start_s=clk.monotonic())
     seq = 0
-    next_t = clk.monotonic()
     behind_logged = False
     while not stop.is_set():
         for fr in frames:
@@ -110,18 +97,14 @@ def replay(
             seq += 1
             if progress is not None:
                 progress(seq)
-            next_t += period_s
-            wait_s = next_t - clk.monotonic()
-            if wait_s < -period_s:
-                if not behind_logged:
-                    log.warning(
-                        "replay cannot keep up with %.1f Hz; publishing as fast as it can",
-                        config.rate_hz,
-                    )
-                    behind_logged = True
-                next_t = clk.monotonic()
-            elif clk.sleep(wait_s, stop):
+            if ticker.wait(stop):
                 break
+            if ticker.behind_at_s is not None and not behind_logged:
+                log.warning(
+                    "replay cannot keep up with %.1f Hz; publishing as fast as it can",
+                    config.rate_hz,
+                )
+                behind_logged = True
         if not config.loop:
             break
     return seq

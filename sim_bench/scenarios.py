@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from typing import Final, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M
@@ -21,11 +22,13 @@ from sim_bench.atmosphere import AtmosphereConfig
 from sim_bench.photometry import (
     DEFAULT_THROUGHPUT,
     KECK_COLLECTING_AREA_M2,
+    Band,
     band_data,
     photons_per_exposure,
 )
 from sim_bench.propagation import nyquist_pixscale_arcsec
 from sim_bench.pupil import KECK_DIAMETER_M
+from sim_bench.units import M_PER_KM
 
 MIN_FRAME_ARCSEC: Final = 1.5
 # Noll 1-4 (piston, tip, tilt, focus) are fitted and removed from every
@@ -33,15 +36,58 @@ MIN_FRAME_ARCSEC: Final = 1.5
 MIN_DIVERSITY_MODE: Final = 5
 
 
+# Beyond 1000 nm RMS the diversity would swamp the focus it is there to sign.
+MAX_DIVERSITY_NM: Final = 1000.0
+# A sodium layer outside 70-110 km is a typing error, not a layer (it lies at 80-100 km).
+SODIUM_RANGE_LIMITS_M: Final = (70.0 * M_PER_KM, 110.0 * M_PER_KM)
+# A star brighter than 0 mag saturates TRICK in one exposure and is no guide
+# star for this loop; negative values are typing errors.
+MIN_MAGNITUDE: Final = 0.0
+MAX_MAGNITUDE: Final = 30.0
+
+
 def check_diversity_range(lo_nm: float, hi_nm: float) -> None:
-    """Refuse a diversity range that is not ``0 < lo <= hi``, finite (ValueError, one line).
+    """Refuse a diversity range that is not ``0 < lo <= hi <= MAX_DIVERSITY_NM``, finite.
 
     ``lo == hi`` is a fixed diversity; a uniform draw from it gives ``lo``.
+    Raises ValueError, one line that does not name the field (pydantic and
+    the command line name it).
     """
-    if not (math.isfinite(lo_nm) and math.isfinite(hi_nm) and 0.0 < lo_nm <= hi_nm):
+    ok = math.isfinite(lo_nm) and math.isfinite(hi_nm)
+    if not (ok and 0.0 < lo_nm <= hi_nm <= MAX_DIVERSITY_NM):
         raise ValueError(
-            f"diversity_range_nm must be (lo, hi) with 0 < lo <= hi, got {lo_nm}, {hi_nm}"
+            f"must be (lo, hi) with 0 < lo <= hi <= {MAX_DIVERSITY_NM:g} nm RMS,"
+            f" got {lo_nm}, {hi_nm}"
         )
+
+
+def check_sodium_range(lo_m: float, hi_m: float) -> None:
+    """Refuse a sodium range, m, outside ``SODIUM_RANGE_LIMITS_M`` or not ``lo < hi``.
+
+    Raises ValueError, one line in km (the unit the command line takes) that
+    does not name the field.
+    """
+    min_m, max_m = SODIUM_RANGE_LIMITS_M
+    ok = math.isfinite(lo_m) and math.isfinite(hi_m)
+    if not (ok and min_m <= lo_m < hi_m <= max_m):
+        raise ValueError(
+            f"must be (lo, hi) with {min_m / M_PER_KM:g} km <= lo < hi <= {max_m / M_PER_KM:g} km,"
+            f" got {lo_m / M_PER_KM:g} km, {hi_m / M_PER_KM:g} km"  # m -> km
+        )
+
+
+def camera_with_drawn_diversity(
+    camera: CameraConfig, range_nm: tuple[float, float], rng: np.random.Generator
+) -> CameraConfig:
+    """``camera`` with its diversity drawn uniformly from ``range_nm`` (nm RMS) by ``rng``.
+
+    The one draw of a data set's batch, a ramp's step and a live bench; each
+    caller builds ``rng`` from a stream of its own, so that its other draws
+    stay those of a fixed diversity.
+    """
+    lo_nm, hi_nm = range_nm
+    drawn_nm = float(rng.uniform(lo_nm, hi_nm))
+    return camera.model_copy(update={"diversity_nm": drawn_nm})
 
 
 class CameraConfig(BaseModel):
@@ -52,7 +98,7 @@ class CameraConfig(BaseModel):
     band
         Filter: H, K or Ks (monochromatic PSF at the band centre).
     magnitude
-        Star magnitude in ``band``.
+        Star magnitude in ``band``, ``MIN_MAGNITUDE..MAX_MAGNITUDE`` (0..30).
     photon_noise
         Poisson noise on star and background.
     read_noise_e
@@ -81,7 +127,7 @@ class CameraConfig(BaseModel):
     throughput
         Atmosphere-top to detected-electron efficiency (see photometry.py).
     diversity_nm
-        Phase-diversity astigmatism, nm RMS.
+        Phase-diversity astigmatism, nm RMS, 0..``MAX_DIVERSITY_NM`` (1000).
     diversity_mode
         Noll index of the diversity mode (6: Z6, cos 2 theta); at least
         ``MIN_DIVERSITY_MODE`` (5), since Noll 1-4 are removed from the
@@ -94,10 +140,11 @@ class CameraConfig(BaseModel):
         extra wavelength costs one more PSF per step.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    band: Literal["H", "K", "Ks"] = "H"
-    magnitude: float = Field(ge=-5.0, le=30.0)
+    band: Band = "H"
+    # finite here, not by the model's allow_inf_nan: a NaN gets the same message as -1
+    magnitude: float = Field(allow_inf_nan=True)
     photon_noise: bool
     read_noise_e: float = Field(ge=0.0)
     sampling_nyquist: float | None = Field(default=None, gt=0.0)
@@ -110,10 +157,20 @@ class CameraConfig(BaseModel):
     gain_e_per_adu: float = Field(default=2.0, gt=0.0)
     collecting_area_m2: float = Field(default=KECK_COLLECTING_AREA_M2, gt=0.0)
     throughput: float = Field(default=DEFAULT_THROUGHPUT, gt=0.0, le=1.0)
-    diversity_nm: float = 200.0
+    diversity_nm: float = Field(default=200.0, ge=0.0, le=MAX_DIVERSITY_NM)
     diversity_mode: int = 6
     subpixel_per_nyquist: float = Field(default=1.0, gt=0.0, le=8.0)
     n_wavelengths: int = Field(default=1, ge=1, le=15)
+
+    @field_validator("magnitude")
+    @classmethod
+    def _magnitude_in_range(cls, value: float) -> float:
+        if not (math.isfinite(value) and MIN_MAGNITUDE <= value <= MAX_MAGNITUDE):
+            raise ValueError(
+                f"must be a finite number >= {MIN_MAGNITUDE:g} and <= {MAX_MAGNITUDE:g},"
+                f" got {value}"
+            )
+        return value
 
     @field_validator("diversity_mode")
     @classmethod
@@ -214,7 +271,8 @@ class ScenarioConfig(BaseModel):
         (zero residual, diffraction-limited apart from focus and diversity),
         for fast tests and checks of the optics alone.
     sodium_range_m
-        Sodium altitudes drawn per exposure, m: conventions.md's 88-92 km.
+        Sodium altitudes drawn per exposure, m: conventions.md's 88-92 km;
+        within ``SODIUM_RANGE_LIMITS_M`` (70-110 km), lo < hi.
         A wider range gives training labels beyond the sodium range
         (87.28-92.90 km is -1500..+1500 nm).
     diversity_range_nm
@@ -222,10 +280,11 @@ class ScenarioConfig(BaseModel):
         batch draws its diversity uniformly from it, nm RMS, so that a model
         learns to read frames whose diversity, in its own waves, differs
         (another band's camera: 200 nm in K is 152 nm in H waves); lo == hi
-        is a fixed diversity (``DIVERSNM`` records it all the same).
+        is a fixed diversity (``DIVERSNM`` records it all the same); hi at
+        most ``MAX_DIVERSITY_NM``.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     name: str = Field(min_length=1)
     n_exposures: int = Field(ge=1)
@@ -240,16 +299,22 @@ class ScenarioConfig(BaseModel):
     sodium_range_m: tuple[float, float] = (SODIUM_MIN_M, SODIUM_MAX_M)
     diversity_range_nm: tuple[float, float] | None = None
 
+    # field checks, not the model's: the error names the field (and the CLI its flag)
+    @field_validator("sodium_range_m")
+    @classmethod
+    def _sodium_range(cls, value: tuple[float, float]) -> tuple[float, float]:
+        check_sodium_range(*value)
+        return value
+
+    @field_validator("diversity_range_nm")
+    @classmethod
+    def _diversity_range(cls, value: tuple[float, float] | None) -> tuple[float, float] | None:
+        if value is not None:
+            check_diversity_range(*value)
+        return value
+
     @model_validator(mode="after")
     def _check(self) -> ScenarioConfig:
-        lo_m, hi_m = self.sodium_range_m
-        if not 0.0 < lo_m < hi_m:
-            raise ValueError(
-                f"sodium_range_m must be (lo, hi) with 0 < lo < hi, got {lo_m}, {hi_m}"
-            )
-        if self.diversity_range_nm is not None:
-            lo_nm, hi_nm = self.diversity_range_nm
-            check_diversity_range(lo_nm, hi_nm)
         kept = self.steps_per_batch - self.discard_steps
         if kept < self.camera.steps_per_exposure:
             raise ValueError(

@@ -8,14 +8,13 @@ real-time simulated bench (``sim_bench.live``) at up to 100 Hz.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from sim_bench.exposure import ExposureRenderer, detector_frames, residual_source, shared_pupil
-from sim_bench.scenarios import ScenarioConfig
+from sim_bench.scenarios import ScenarioConfig, camera_with_drawn_diversity
 
 
 class ExposureStream:
@@ -57,9 +56,7 @@ class ExposureStream:
             # spawned after the loop's and the detector's: their streams stay those of
             # a fixed diversity
             (div_rng,) = gen.spawn(1)
-            lo_nm, hi_nm = config.diversity_range_nm
-            drawn_nm = float(div_rng.uniform(lo_nm, hi_nm))
-            camera = camera.model_copy(update={"diversity_nm": drawn_nm})
+            camera = camera_with_drawn_diversity(camera, config.diversity_range_nm, div_rng)
         self._camera = camera
         self._source = residual_source(config, pupil=pupil, rng=loop_rng)
         self._renderer = ExposureRenderer(camera=camera, pupil=pupil)
@@ -126,19 +123,3 @@ class ExposureStream:
         """One star-free ``(ny, nx)`` frame of the same detector (no loop time passes)."""
         zeros = np.zeros(self.frame_shape, dtype=np.float32)
         return detector_frames(self._camera, zeros, self._det_rng)
-
-
-def time_stream(config: ScenarioConfig, *, n_exposures: int = 100, seed: int = 0) -> float:
-    """Measured CPU time (s) per :meth:`ExposureStream.next_exposure` (loop + PSF + detector).
-
-    Construction and one warm-up exposure are not timed. Set
-    ``OPENBLAS_NUM_THREADS=1`` before Python starts to measure one core.
-    """
-    if n_exposures < 1:
-        raise ValueError(f"n_exposures must be >= 1, got {n_exposures}")
-    stream = ExposureStream(config=config, seed=seed)
-    stream.next_exposure(0.0)
-    start = time.process_time()
-    for _ in range(n_exposures):
-        stream.next_exposure(100.0)
-    return (time.process_time() - start) / n_exposures

@@ -26,13 +26,9 @@ noise limit, e.g. Rousset 1999 with no read noise), so the slope noise is
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import numpy.typing as npt
 import scipy.sparse
-
-ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 
 
 def slope_kernels(

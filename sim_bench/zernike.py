@@ -24,7 +24,7 @@ import numpy.typing as npt
 from sim_bench.pupil import KECK_DIAMETER_M, grid_coordinates_m
 
 
-def noll_to_nm(j: int) -> tuple[int, int]:
+def noll_orders(j: int) -> tuple[int, int]:
     """Radial order n and signed azimuthal frequency m of Noll index ``j`` (>= 1).
 
     m > 0 is the cos(m theta) term (even j), m < 0 the sin term (odd j).
@@ -55,7 +55,7 @@ def _radial(n: int, m_abs: int, rho: npt.NDArray[np.float64]) -> npt.NDArray[np.
 
 def zernike(j: int, rho: npt.NDArray[Any], theta: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
     """Noll Zernike ``j`` at polar coordinates (rho unitless, theta rad); no support cut."""
-    n, m = noll_to_nm(j)
+    n, m = noll_orders(j)
     r = np.asarray(rho, dtype=np.float64)
     t = np.asarray(theta, dtype=np.float64)
     rad = _radial(n, abs(m), r)

@@ -37,8 +37,8 @@ def test_read_truth_log_skips_a_partial_last_line(tmp_path: Path) -> None:
     path = tmp_path / "truth.csv"
     with path.open("w", newline="") as f:
         log = TruthLog(f)
-        log.write(t=10.0, sodium_focus_nm=300.0, offset_nm=50.0, seq=0)
-        log.write(t=10.1, sodium_focus_nm=301.0, offset_nm=60.0, seq=1)
+        log.write(time_s=10.0, sodium_focus_nm=300.0, offset_nm=50.0, seq=0)
+        log.write(time_s=10.1, sodium_focus_nm=301.0, offset_nm=60.0, seq=1)
         f.write("12.5,100.0,3")  # cut after three of five columns, no newline
     rows = read_truth_log(path)
     np.testing.assert_array_equal(rows.seq, [0, 1])

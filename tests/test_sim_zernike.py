@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 
 from sim_bench.pupil import keck_pupil
-from sim_bench.zernike import ModeProjector, noll_to_nm, polar_grid, zernike, zernike_basis
+from sim_bench.zernike import ModeProjector, noll_orders, polar_grid, zernike, zernike_basis
 
 
 def test_noll_table_start() -> None:
     # Noll (1976) Table 1: j -> (n, m), cos terms (m > 0) at even j.
     expected = [(0, 0), (1, 1), (1, -1), (2, 0), (2, -2), (2, 2), (3, -1), (3, 1)]
     expected += [(3, -3), (3, 3), (4, 0), (4, 2), (4, -2), (4, 4), (4, -4)]
-    assert [noll_to_nm(j) for j in range(1, 16)] == expected
+    assert [noll_orders(j) for j in range(1, 16)] == expected
     with pytest.raises(ValueError, match="Noll index"):
-        noll_to_nm(0)
+        noll_orders(0)
 
 
 def test_low_order_closed_forms() -> None:

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sim_bench.scenarios import ScenarioConfig
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``bench`` subcommand and its flags to ``subparsers``."""
     p = subparsers.add_parser(
         "bench",
         help="time the simulator (steps/s, exposures/s, pupil scaling); JSON on stdout",
@@ -34,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
-def override(config: Any, n_steps: int, pupil_px: int) -> Any:
+def override(config: ScenarioConfig, n_steps: int, pupil_px: int) -> ScenarioConfig:
     """``config`` keeping ``n_steps`` loop steps per batch on a ``pupil_px`` grid."""
     update = {"steps_per_batch": config.discard_steps + n_steps, "pupil_px": pupil_px}
     return type(config).model_validate({**config.model_dump(), **update})
@@ -77,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
         batch_fn=simulate_batch,
         time_loop=time_loop,
         progress=say,
+        quick=bool(args.quick),
     )
-    result["quick"] = bool(args.quick)
     print(json.dumps(result, indent=2))
     return 0

@@ -6,6 +6,7 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``bound`` subcommand and its flags to ``subparsers``."""
     from sim_bench.arguments import add_scenario_overrides
 
     p = subparsers.add_parser(
@@ -29,11 +30,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the data set (default 0)")
     add_scenario_overrides(p)
+    # the grid's defaults are ObserverGrid's (None: not given), written out so that --help
+    # does not import the simulator (tests/test_sim_style_cli_defaults.py checks them)
     p.add_argument(
-        "--coarse-step-nm", type=float, default=20.0, help="coarse focus grid, nm (default 20)"
+        "--coarse-step-nm", type=float, default=None, help="coarse focus grid, nm (default 20)"
     )
     p.add_argument(
-        "--fine-step-nm", type=float, default=4.0, help="refined focus grid, nm (default 4)"
+        "--fine-step-nm", type=float, default=None, help="refined focus grid, nm (default 4)"
     )
     p.add_argument(
         "--residual-unknown",
@@ -86,7 +89,8 @@ def _run(args: argparse.Namespace) -> int:
         if problem is not None:
             raise UserError(f"--plot: {problem}")
     try:
-        grid = ObserverGrid(coarse_step_nm=args.coarse_step_nm, fine_step_nm=args.fine_step_nm)
+        steps = {"coarse_step_nm": args.coarse_step_nm, "fine_step_nm": args.fine_step_nm}
+        grid = ObserverGrid(**{k: v for k, v in steps.items() if v is not None})
     except ValidationError as exc:
         flags = {"coarse_step_nm": "--coarse-step-nm", "fine_step_nm": "--fine-step-nm"}
         # the model's own check compares the two steps: name the finer one

@@ -6,6 +6,7 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``generate`` subcommand and its flags to ``subparsers``."""
     from sim_bench.arguments import add_scenario_overrides
 
     p = subparsers.add_parser(

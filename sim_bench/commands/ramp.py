@@ -6,6 +6,7 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``ramp`` subcommand and its flags to ``subparsers``."""
     p = subparsers.add_parser(
         "ramp",
         help="simulate an on-bench focus ramp (T1, T2) into FITS files",

@@ -8,6 +8,7 @@ from service.protocol import DEFAULT_FRAME_ENDPOINT
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``replay`` subcommand and its flags to ``subparsers``."""
     p = subparsers.add_parser(
         "replay",
         help="publish a FITS directory (ramp, recording, data set) as frames",
@@ -18,7 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("directory", help="directory of FITS files")
-    p.add_argument("--rate", type=float, default=20.0, help="frames per second (default 20)")
+    # --rate's and --startup-delay-s's defaults are ReplayConfig's (None: not given), written
+    # out so that --help does not import zmq (tests/test_sim_style_cli_defaults.py checks them)
+    p.add_argument("--rate", type=float, default=None, help="frames per second (default 20)")
     p.add_argument("--loop", action="store_true", help="repeat until stopped")
     p.add_argument(
         "--endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB endpoint to bind (%(default)s)"
@@ -26,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--startup-delay-s",
         type=float,
-        default=1.0,
+        default=None,
         help="wait after binding before the first frame, s (default 1)",
     )
     p.set_defaults(func=_run)
@@ -49,11 +52,11 @@ def _run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
+        given = {"rate_hz": args.rate, "startup_delay_s": args.startup_delay_s}
         config = ReplayConfig(
-            rate_hz=args.rate,
             loop=args.loop,
             endpoint=args.endpoint,
-            startup_delay_s=args.startup_delay_s,
+            **{k: v for k, v in given.items() if v is not None},
         )
     except ValidationError as exc:
         raise UserError(validation_message(exc, {"rate_hz": "--rate"})) from None

@@ -7,12 +7,25 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT
+from sim_bench.bench_endpoint import DEFAULT_BENCH_CONTROL_ENDPOINT
 
 if TYPE_CHECKING:
     from sim_bench.drift import DriftConfig
     from sim_bench.live import LiveConfig, TruthLog
 
-DEFAULT_CONTROL = "tcp://127.0.0.1:5558"
+# model field -> argparse dest of the flags whose defaults are the models'
+_LIVE_FLAGS = {
+    "rate_hz": "rate",
+    "time_compression": "time_compression",
+    "background_frames": "background_frames",
+    "startup_delay_s": "startup_delay_s",
+}
+_DRIFT_FLAGS = {
+    "kind": "drift",
+    "start_km": "drift_start_km",
+    "rate_km_per_hour": "drift_rate_km_per_hour",
+    "sigma_km_per_sqrt_hour": "drift_sigma_km_per_sqrt_hour",
+}
 ENDPOINT_FLAGS = {
     "frames_endpoint": "--frames-endpoint",
     "offsets_endpoint": "--offsets-endpoint",
@@ -21,6 +34,7 @@ ENDPOINT_FLAGS = {
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``serve`` subcommand and its flags to ``subparsers``."""
     from sim_bench.arguments import add_scenario_overrides
 
     p = subparsers.add_parser(
@@ -35,7 +49,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--scenario", default="S4", help="scenario S1-S8 (default S4)")
     add_scenario_overrides(p, sodium=False)
-    p.add_argument("--rate", type=float, default=10.0, help="frames per second (default 10)")
+    # The defaults of --rate, the drift flags, --time-compression, --background-frames and
+    # --startup-delay-s are LiveConfig's and DriftConfig's: None here, so that only the flags
+    # given override them. Written out in the help so that --help imports neither zmq nor the
+    # simulator (tests/test_sim_style_cli_defaults.py checks they agree).
+    p.add_argument("--rate", type=float, default=None, help="frames per second (default 10)")
     p.add_argument(
         "--frames-endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB bind (default %(default)s)"
     )
@@ -47,25 +65,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--control-endpoint",
-        default=DEFAULT_CONTROL,
+        default=DEFAULT_BENCH_CONTROL_ENDPOINT,
         help="bench control REP bind ('none': no control socket; default %(default)s)",
     )
     p.add_argument(
         "--drift",
         choices=("constant", "ramp", "random-walk", "profile"),
-        default="ramp",
+        default=None,
         help="sodium drift model (default ramp)",
     )
     p.add_argument(
-        "--drift-start-km", type=float, default=90.0, help="altitude at start, km (default 90)"
+        "--drift-start-km", type=float, default=None, help="altitude at start, km (default 90)"
     )
     p.add_argument(
-        "--drift-rate-km-per-hour", type=float, default=0.5, help="ramp rate, km/h (default 0.5)"
+        "--drift-rate-km-per-hour", type=float, default=None, help="ramp rate, km/h (default 0.5)"
     )
     p.add_argument(
         "--drift-sigma-km-per-sqrt-hour",
         type=float,
-        default=0.5,
+        default=None,
         help="random-walk diffusion, km/sqrt(h) (default 0.5)",
     )
     p.add_argument(
@@ -78,7 +96,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--time-compression",
         type=float,
-        default=1.0,
+        default=None,
         help="drift clock / wall clock, e.g. 60 shows an hour of drift in a minute (default 1)",
     )
     p.add_argument(
@@ -88,7 +106,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="publish a burst of background frames this often, s (default: only on request)",
     )
     p.add_argument(
-        "--background-frames", type=int, default=20, help="frames per background burst (default 20)"
+        "--background-frames",
+        type=int,
+        default=None,
+        help="frames per background burst (default 20)",
     )
     p.add_argument(
         "--truth-log",
@@ -100,7 +121,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--startup-delay-s",
         type=float,
-        default=1.0,
+        default=None,
         help="wait after binding before the first frame, for subscribers to join (default 1)",
     )
     p.set_defaults(func=_run)
@@ -144,6 +165,15 @@ def _check_seed(seed: int | None) -> None:
         raise UserError(f"--seed: must be >= 0, got {seed}")
 
 
+def _given(args: argparse.Namespace, dests: dict[str, str]) -> dict[str, object]:
+    """``{field: args.<dest>}`` of the flags given (not None): the model keeps its defaults."""
+    return {
+        field: getattr(args, dest)
+        for field, dest in dests.items()
+        if getattr(args, dest) is not None
+    }
+
+
 def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
     """The bench's and the drift's configurations; ``UserError`` naming the flag."""
     from pydantic import ValidationError
@@ -167,24 +197,22 @@ def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
         **ENDPOINT_FLAGS,
     }
     try:
-        config = LiveConfig(
-            rate_hz=args.rate,
-            frames_endpoint=args.frames_endpoint,
-            offsets_endpoint=_none(args.offsets_endpoint),
-            control_endpoint=_none(args.control_endpoint),
-            time_compression=args.time_compression,
-            background_every_s=args.background_every_s,
-            background_frames=args.background_frames,
-            duration_s=args.duration_s,
-            startup_delay_s=args.startup_delay_s,
+        config = LiveConfig.model_validate(
+            {
+                "frames_endpoint": args.frames_endpoint,
+                "offsets_endpoint": _none(args.offsets_endpoint),
+                "control_endpoint": _none(args.control_endpoint),
+                "background_every_s": args.background_every_s,
+                "duration_s": args.duration_s,
+                **_given(args, _LIVE_FLAGS),
+            }
         )
-        drift_config = DriftConfig(
-            kind=args.drift,
-            start_km=args.drift_start_km,
-            rate_km_per_hour=args.drift_rate_km_per_hour,
-            sigma_km_per_sqrt_hour=args.drift_sigma_km_per_sqrt_hour,
-            restore_hours=args.drift_restore_hours,
-            profile=None if args.profile is None else Path(args.profile),
+        drift_config = DriftConfig.model_validate(
+            {
+                "restore_hours": args.drift_restore_hours,
+                "profile": None if args.profile is None else Path(args.profile),
+                **_given(args, _DRIFT_FLAGS),
+            }
         )
     except ValidationError as exc:
         raise UserError(validation_message(exc, flags, default="--drift")) from None
