@@ -9,17 +9,14 @@ from service.atomic import write_atomic
 
 
 def save_figure_atomic(fig: Any, path: Path, *, dpi: int = 120) -> Path:
-    """Save ``fig`` (a matplotlib Figure) to ``path`` atomically, then close it.
+    """Save ``fig`` (a :class:`matplotlib.figure.Figure`) to ``path`` atomically.
 
     The figure is written next to the destination and renamed, so a crash or
-    Ctrl-C never leaves a truncated PNG where a plot is expected.
+    Ctrl-C never leaves a truncated PNG where a plot is expected. Our figures
+    are made outside pyplot (no backend is chosen or changed), so there is no
+    pyplot figure manager to close: the figure is freed with its last reference.
     """
-    import matplotlib.pyplot as plt
-
     # the temporary name ends in .tmp: the image format comes from the destination's
     fmt = path.suffix.lstrip(".") or None
-    try:
-        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
-    finally:
-        plt.close(fig)
+    write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
     return path

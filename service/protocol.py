@@ -698,7 +698,12 @@ def encode_request(req: ControlRequest) -> bytes:
     :class:`ProtocolError`), as :func:`encode_frame` checks a header, so no
     client can put an invalid request on the wire.
     """
-    raw = _pack(req.to_wire())
+    wire = req.to_wire()
+    try:
+        raw = _pack(wire)
+    except OverflowError:  # an integer beyond MessagePack's 64 bits
+        big = next(k for k, v in wire.items() if isinstance(v, int) and not -(2**63) <= v < 2**64)
+        raise ProtocolError("value", f"{big} {wire[big]} is beyond 64-bit integers") from None
     decode_request(raw)
     return raw
 

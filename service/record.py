@@ -79,6 +79,14 @@ class Recorder:
         """True once ``max_frames`` frames are in."""
         return self.config.max_frames is not None and self.frames >= self.config.max_frames
 
+    def seen(self, seq: int) -> None:
+        """Count the ``seq`` of a frame that arrived but is not recorded (an invalid one).
+
+        As in the daemon, a frame that came is not lost, whatever was wrong with it.
+        """
+        if not self.done:
+            self.lost += self._seq.observe(seq).lost
+
     def add(self, header: FrameHeader, pixels: npt.NDArray[Any]) -> list[Path]:
         """Take one frame; returns the files written because of it."""
         if self.done:

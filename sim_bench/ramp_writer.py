@@ -143,11 +143,18 @@ def simulate_step_file(
     A ramp whose steps draw their diversity (``RampConfig.diversity_range_nm``)
     records the step's draw in the ``DIVERSNM`` column, nm RMS: the value
     ``step_fn`` reports it rendered with (:class:`~sim_bench.ramp.RampStep`).
+    A step function that returns a plain (shots, focus) pair, such as
+    :func:`~sim_bench.ramp.simulate_ramp_step`, gets the draw of a
+    :class:`~sim_bench.ramp.RampConfig` (:func:`~sim_bench.ramp.ramp_step_diversity_nm`).
     """
-    from sim_bench.ramp import RampStep
+    from sim_bench.ramp import RampConfig, RampStep, ramp_step_diversity_nm
 
     result = step_fn(config, step_index=step_index, seed=seed)
-    diversity_nm = result.diversity_nm if isinstance(result, RampStep) else None
+    diversity_nm: float | None = None
+    if isinstance(result, RampStep):
+        diversity_nm = result.diversity_nm
+    elif isinstance(config, RampConfig) and config.diversity_range_nm is not None:
+        diversity_nm = ramp_step_diversity_nm(config, step_index=step_index, seed=seed)
     shots, focus_nm = result[0], result[1]
     cube = np.asarray(shots)
     if cube.ndim == 2:

@@ -119,3 +119,32 @@ def test_bad_out(tmp_path: Path) -> None:
         cwd=REPO, capture_output=True, text=True, timeout=30,
     )  # fmt: skip
     assert r.returncode == 2 and "--out" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_an_invalid_frame_is_counted_as_invalid_not_lost(tmp_path: Path) -> None:
+    """The diff review: a NaN frame's seq never reached the tracker, so it was lost too."""
+    from service.protocol import FrameHeader, FrameKind, encode_frame
+
+    endpoint = loopback()
+    proc = _record(tmp_path / "rec", endpoint, "--max-frames", "2")
+    assert proc.stderr is not None and proc.stderr.readline().startswith("recording")
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.bind(endpoint)
+    try:
+        time.sleep(1.0)  # the recorder's subscription joins
+        for seq in (0, 1, 2):
+            pixels = np.full((12, 12), 100.0, np.float32)
+            if seq == 1:
+                pixels[3, 3] = np.nan
+            header = FrameHeader(
+                seq=seq, t=1.8e9 + seq, exptime_s=0.1, shape=(12, 12), dtype="<f4",
+                kind=FrameKind.OBJECT, band="K", pixscale_arcsec=0.05,
+            )  # fmt: skip
+            pub.send_multipart(encode_frame(header, pixels))
+        _, err = proc.communicate(timeout=30)
+    finally:
+        pub.close(linger=0)
+        ctx.term()
+    assert proc.returncode == 0, err
+    assert "recorded 2 frames" in err and "(0 lost by seq gaps; invalid: nonfinite: 1)" in err

@@ -64,3 +64,25 @@ def test_the_offline_clip_is_the_daemons_range_guard(tmp_path: Path) -> None:
     est = OnnxEstimator(_Session([-900.0, 700.0]), oracle_metadata(valid_range_nm=(-500.0, 500.0)))
     rows = estimate_files([path], est)
     assert [(r.estimate_nm, r.raw_estimate_nm) for r in rows] == [(-500.0, -900.0), (500.0, 700.0)]
+
+
+def test_the_cli_says_how_many_rows_are_empty(
+    tmp_path: Path, monkeypatch: Any, capsys: Any
+) -> None:
+    """The diff review: 'wrote 4 estimates' where two rows had no estimate."""
+    import service.commands.estimate as command
+    from service.clitools import run_cli
+    from service.estimator import LoadedModel
+
+    path = _file(tmp_path / "f.fits", [-100.0, 0.0, 100.0, 200.0])
+    meta = oracle_metadata(valid_range_nm=(-500.0, 500.0))
+    fake = LoadedModel(
+        session=_Session([np.nan, 1.0, np.inf, 201.0]), meta=meta, sha256="0" * 64, path=path
+    )
+    monkeypatch.setattr(command, "_load_model", lambda _path: fake)
+    out = tmp_path / "e.csv"
+    argv = ["estimate", str(path), "--out", str(out), "--model", str(path)]
+    assert run_cli("focusloop", "", ["service.commands.estimate"], argv) == 0
+    printed = capsys.readouterr().out
+    assert f"wrote 4 rows to {out}, 2 of them empty (non-finite model output)" in printed
+    assert "(2 estimates with known focus)" in printed

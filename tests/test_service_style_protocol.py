@@ -87,6 +87,7 @@ def test_loop_parameter_bounds_are_the_protocols() -> None:
         P.ControlRequest(cmd=P.Command.SET),
         P.ControlRequest(cmd=P.Command.BACKGROUND, frames=0),
         P.ControlRequest(cmd=P.Command.BACKGROUND),
+        P.ControlRequest(cmd=P.Command.BACKGROUND, frames=10**23),  # beyond MessagePack
     ],
 )
 def test_encode_request_checks_as_decode_request_does(request_: P.ControlRequest) -> None:
@@ -106,3 +107,15 @@ def test_client_set_out_of_range_raises_before_sending() -> None:
         assert len(server.requests) == 1
     finally:
         server.stop()
+
+
+def test_the_cli_refuses_an_unencodable_request_in_one_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The diff review: ``background --frames 10**23`` traced back (OverflowError)."""
+    from service.clitools import run_cli
+
+    argv = ["background", "--frames", str(10**23), "--endpoint", "tcp://127.0.0.1:1"]
+    assert run_cli("focusloop", "", ["service.commands.control"], argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"focusloop: error: not sent: frames {10**23} is beyond 64-bit integers"

@@ -28,7 +28,7 @@ from sim_bench.execution import ExecutionConfig
 from sim_bench.live import LiveConfig
 from sim_bench.observer import ObserverGrid
 from sim_bench.planning import DatasetError
-from sim_bench.ramp import RampStep, ramp_preset
+from sim_bench.ramp import RampStep, ramp_preset, ramp_step_diversity_nm
 from sim_bench.ramp_writer import simulate_step_file
 from sim_bench.replay import ReplayConfig
 from sim_bench.scenarios import (
@@ -160,5 +160,11 @@ def test_a_ramp_steps_diversnm_is_what_its_step_function_rendered_with() -> None
     content = simulate_step_file(step, ramp, 0, 4, header)
     assert content.table is not None
     assert list(content.table["DIVERSNM"]) == [123.0, 123.0]
+    # a plain pair (simulate_ramp_step's) renders the ramp's own draw: that is recorded
+    # (the diff review: such a ramp had lost its DIVERSNM column)
     content = simulate_step_file(pair, ramp, 0, 4, header)
-    assert content.table is not None and "DIVERSNM" not in content.table
+    assert content.table is not None
+    drawn = ramp_step_diversity_nm(ramp, step_index=0, seed=4)
+    assert 150.0 <= drawn <= 250.0 and list(content.table["DIVERSNM"]) == [drawn, drawn]
+    fixed = simulate_step_file(pair, ramp_preset("T1"), 0, 4, header)
+    assert fixed.table is not None and "DIVERSNM" not in fixed.table  # the camera's own

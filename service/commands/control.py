@@ -91,11 +91,15 @@ def _run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.client import ControlClient, ControlClientConfig, ControlTimeoutError
-    from service.protocol import ProtocolError
+    from service.protocol import ProtocolError, encode_request
 
     if not args.timeout_s > 0:
         raise UserError(f"--timeout-s must be > 0, got {args.timeout_s:g}")
     req = build_request(args)
+    try:
+        encode_request(req)  # what the client would refuse to send, refused here as input
+    except ProtocolError as exc:
+        raise UserError(f"not sent: {exc.detail}") from None
     try:
         cfg = ControlClientConfig(endpoint=args.endpoint, timeout_s=args.timeout_s)
     except ValidationError as exc:

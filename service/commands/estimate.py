@@ -109,7 +109,9 @@ def _run(args: argparse.Namespace) -> int:
         f"model {meta.name} ({meta.band}, {meta.pixscale_arcsec:.4g} arcsec/px, "
         f"valid {meta.valid_range_nm[0]:.0f}..{meta.valid_range_nm[1]:.0f} nm)"
     )
-    print(f"wrote {len(rows)} estimates to {out}")
+    empty = sum(r.estimate_nm is None for r in rows)  # non-finite model outputs
+    rejected = f", {empty} of them empty (non-finite model output)" if empty else ""
+    print(f"wrote {len(rows)} rows to {out}{rejected}")
     scores = score_rows(rows)
     if scores is not None:
         print(f"{'':>14} {'R^2':>7} {'RMSE nm':>9} {'R^2 (mean rm)':>14} {'RMSE nm (mean rm)':>18}")

@@ -43,7 +43,7 @@ def _run(args: argparse.Namespace) -> int:
     from service.clitools import UserError, stop_on_signals, validation_message
     from service.config import EndpointsConfig, check_endpoint
     from service.paths import output_dir_problem
-    from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame
+    from service.protocol import TOPIC_FRAME, ProtocolError, decode_frame, peek_frame_identity
     from service.record import RecordConfig, Recorder
 
     if args.duration_s is not None and not args.duration_s > 0:
@@ -103,6 +103,9 @@ def _run(args: argparse.Namespace) -> int:
                 header, pixels = decode_frame(parts)
             except ProtocolError as exc:
                 invalid[exc.reason] = invalid.get(exc.reason, 0) + 1
+                identity = peek_frame_identity(parts)  # its seq, if the header has one
+                if identity is not None:
+                    recorder.seen(identity[0])
                 continue
             with _write_errors(out):
                 recorder.add(header, pixels)
