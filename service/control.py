@@ -9,6 +9,7 @@ the request and a :class:`ControlTarget`, so it is tested without sockets.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, Protocol
 
 import zmq
@@ -16,27 +17,31 @@ import zmq
 from service.endpoints import bind
 from service.protocol import (
     MAX_CONTROL_REQUEST_BYTES,
+    BackgroundReply,
     Command,
     ControlRequest,
     LoopState,
+    ParamsReply,
     ProtocolError,
+    StateReply,
+    StatusReply,
     decode_request,
     encode_reply,
 )
 
 
 class ControlTarget(Protocol):
-    """What the commands act on (the daemon)."""
+    """What the commands act on (the daemon); each returns its reply's fields (protocol.py)."""
 
-    def status(self) -> dict[str, Any]: ...
+    def status(self) -> StatusReply: ...
 
-    def set_state(self, state: LoopState) -> dict[str, Any]: ...
+    def set_state(self, state: LoopState) -> StateReply: ...
 
-    def reset(self) -> dict[str, Any]: ...
+    def reset(self) -> StateReply: ...
 
-    def set_params(self, gain: float | None, frames_per_update: int | None) -> dict[str, Any]: ...
+    def set_params(self, gain: float | None, frames_per_update: int | None) -> ParamsReply: ...
 
-    def start_background(self, frames: int) -> dict[str, Any]: ...
+    def start_background(self, frames: int) -> BackgroundReply: ...
 
 
 class CommandRefusedError(ValueError):
@@ -59,6 +64,7 @@ def handle_request(raw: bytes, target: ControlTarget) -> tuple[bytes, ControlReq
         req = decode_request(raw)
     except ProtocolError as exc:
         return encode_reply(False, error=f"bad request: {exc.detail}"), None
+    fields: Mapping[str, Any]
     try:
         if req.cmd is Command.STATUS:
             fields = target.status()

@@ -26,7 +26,7 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final, TypeVar
+from typing import Final, TypeVar
 
 import numpy as np
 import zmq
@@ -45,7 +45,15 @@ from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
 from service.persist import StateWriter
-from service.protocol import EstimateMsg, LoopState, OffsetMsg
+from service.protocol import (
+    BackgroundReply,
+    EstimateMsg,
+    LoopState,
+    OffsetMsg,
+    ParamsReply,
+    StateReply,
+    StatusReply,
+)
 from service.publish import Publisher
 from service.sodium import sodium_change_km
 from service.source import FrameSource, Received
@@ -459,7 +467,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ control (ControlTarget)
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> StatusReply:
         """Reply fields of ``status`` (protocol section 3)."""
         meta = self.model.meta
         master = self.background.background
@@ -488,7 +496,7 @@ class Daemon:
             },
         }
 
-    def set_state(self, state: LoopState) -> dict[str, Any]:
+    def set_state(self, state: LoopState) -> StateReply:
         """``open``, ``close``, ``hold``.
 
         The command clears any automatic hold; without frames the stale guard
@@ -503,7 +511,7 @@ class Daemon:
         self._persist()
         return self._state_reply()
 
-    def reset(self) -> dict[str, Any]:
+    def reset(self) -> StateReply:
         """``reset``: offset back to 0."""
         self.loop.reset()
         self.metrics.offset_nm.set(0.0)
@@ -511,7 +519,7 @@ class Daemon:
         self._persist()
         return self._state_reply()
 
-    def _state_reply(self) -> dict[str, Any]:
+    def _state_reply(self) -> StateReply:
         # hold_cause: beyond the spec's keys, as in status
         return {
             "state": str(self.loop.state),
@@ -519,7 +527,7 @@ class Daemon:
             "hold_cause": self.loop.auto_hold,
         }
 
-    def set_params(self, gain: float | None, frames_per_update: int | None) -> dict[str, Any]:
+    def set_params(self, gain: float | None, frames_per_update: int | None) -> ParamsReply:
         """``set``: refused as a whole if any value is out of range."""
         from pydantic import ValidationError
 
@@ -532,7 +540,7 @@ class Daemon:
         self.log.info("params_set", gain=p.gain, frames_per_update=p.frames_per_update)
         return {"gain": p.gain, "frames_per_update": p.frames_per_update}
 
-    def start_background(self, frames: int) -> dict[str, Any]:
+    def start_background(self, frames: int) -> BackgroundReply:
         """``background``: collect the next ``frames`` background frames."""
         limit = 10_000  # frames are held in memory until the median is taken
         if frames > limit:

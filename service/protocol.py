@@ -18,7 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Final
+from typing import Any, Final, TypedDict
 
 import msgpack
 import numpy as np
@@ -749,6 +749,75 @@ def encode_reply(ok: bool, error: str | None = None, **fields: Any) -> bytes:
         m["error"] = error or "error"
     m.update(fields)
     return _pack(m)
+
+
+class ModelInfo(TypedDict):
+    """The ``model`` map of a ``status`` reply (protocol section 3)."""
+
+    id: str  # first 12 hex digits of the model file's sha256
+    band: str
+    pixscale: float  # arcsec/px
+    input_shape: list[int]  # px
+    valid_range_nm: list[float]  # nm RMS, [lo, hi]
+
+
+class StatusReply(TypedDict):
+    """The fields of a ``status`` reply, besides ``ok``.
+
+    The first eight are protocol.md's (:data:`STATUS_SPEC_KEYS`); the last
+    four go beyond it (receivers ignore unknown keys): why frames are
+    rejected, what holds the loop, and the master background.
+    """
+
+    state: str
+    offset_nm: float
+    gain: float
+    frames_per_update: int
+    frames_received: int
+    frames_rejected: int
+    uptime_s: float
+    model: ModelInfo
+    rejected_by_reason: dict[str, int]
+    hold_cause: str | None  # a Guard value (low_flux, saturated, stale) or None
+    background_shape: list[int] | None  # px, (ny, nx); None: the border median
+    background_pending: int  # frames a running collection still wants; 0: none
+
+
+class StateReply(TypedDict):
+    """The fields of a ``close``, ``open``, ``hold`` or ``reset`` reply, besides ``ok``.
+
+    ``hold_cause`` goes beyond protocol.md, as in :class:`StatusReply`.
+    """
+
+    state: str
+    offset_nm: float
+    hold_cause: str | None
+
+
+class ParamsReply(TypedDict):
+    """The fields of a ``set`` reply: the loop parameters now in force."""
+
+    gain: float
+    frames_per_update: int
+
+
+class BackgroundReply(TypedDict):
+    """The fields of a ``background`` reply: the frames the collection takes."""
+
+    frames: int
+
+
+# The keys protocol.md gives the status reply; StatusReply's others are ours.
+STATUS_SPEC_KEYS: Final = (
+    "state",
+    "offset_nm",
+    "gain",
+    "frames_per_update",
+    "frames_received",
+    "frames_rejected",
+    "uptime_s",
+    "model",
+)
 
 
 def decode_reply(raw: bytes) -> dict[str, Any]:

@@ -348,6 +348,10 @@ def test_status_reply_keys(live: tuple[Bench, DaemonProcess], tiny_model: TinyMo
     # background is (receivers ignore unknown keys)
     beyond = {"rejected_by_reason", "hold_cause", "background_shape", "background_pending"}
     assert set(st) == spec | beyond
+    # the schema protocol.py declares for it, its spec part included
+    assert set(st) - {"ok"} == set(P.StatusReply.__annotations__)
+    assert set(P.STATUS_SPEC_KEYS) == spec - {"ok"}
+    assert set(st["model"]) == set(P.ModelInfo.__annotations__)
     assert sum(st["rejected_by_reason"].values()) == st["frames_rejected"]
     assert st["hold_cause"] in (None, "low_flux", "saturated", "stale")
     assert set(st["model"]) == {"id", "band", "pixscale", "input_shape", "valid_range_nm"}

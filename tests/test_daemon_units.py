@@ -25,7 +25,16 @@ from service.logs import RejectionSummary, make_logger
 from service.metrics import Metrics
 from service.model_meta import sha256_file
 from service.notify import SystemdNotifier
-from service.protocol import FrameHeader, FrameKind, LoopState, decode_reply
+from service.protocol import (
+    BackgroundReply,
+    FrameHeader,
+    FrameKind,
+    LoopState,
+    ParamsReply,
+    StateReply,
+    StatusReply,
+    decode_reply,
+)
 from service.sodium import focus_range_nm
 from service.source import SequenceTracker
 from service.state import PersistedState, StateFileError, load_state, save_state
@@ -306,28 +315,50 @@ def test_config_file_env_and_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 # ------------------------------------------------------------------ control
 
 
+FAKE_STATUS: StatusReply = {
+    "state": "open",
+    "offset_nm": 0.0,
+    "gain": 0.3,
+    "frames_per_update": 50,
+    "frames_received": 0,
+    "frames_rejected": 0,
+    "uptime_s": 1.0,
+    "model": {
+        "id": "0" * 12,
+        "band": "K",
+        "pixscale": 0.05,
+        "input_shape": [32, 32],
+        "valid_range_nm": [-1000.0, 1000.0],
+    },
+    "rejected_by_reason": {},
+    "hold_cause": None,
+    "background_shape": None,
+    "background_pending": 0,
+}
+
+
 class FakeTarget:
     def __init__(self) -> None:
         self.calls: list[tuple[str, Any]] = []
 
-    def status(self) -> dict[str, Any]:
-        return {"state": "open"}
+    def status(self) -> StatusReply:
+        return FAKE_STATUS
 
-    def set_state(self, state: LoopState) -> dict[str, Any]:
+    def set_state(self, state: LoopState) -> StateReply:
         self.calls.append(("state", state))
-        return {"state": str(state)}
+        return {"state": str(state), "offset_nm": 0.0, "hold_cause": None}
 
-    def reset(self) -> dict[str, Any]:
+    def reset(self) -> StateReply:
         self.calls.append(("reset", None))
-        return {"offset_nm": 0.0}
+        return {"state": "open", "offset_nm": 0.0, "hold_cause": None}
 
-    def set_params(self, gain: float | None, frames_per_update: int | None) -> dict[str, Any]:
+    def set_params(self, gain: float | None, frames_per_update: int | None) -> ParamsReply:
         if frames_per_update is not None and frames_per_update > 100:
             raise CommandRefusedError("frames_per_update: too large")
         self.calls.append(("set", (gain, frames_per_update)))
-        return {}
+        return {"gain": gain or 0.3, "frames_per_update": frames_per_update or 50}
 
-    def start_background(self, frames: int) -> dict[str, Any]:
+    def start_background(self, frames: int) -> BackgroundReply:
         self.calls.append(("background", frames))
         return {"frames": frames}
 
@@ -338,7 +369,7 @@ def test_handle_request_dispatch_and_refusals() -> None:
     def ask(m: Any) -> dict[str, Any]:
         return decode_reply(handle_request(msgpack.packb(m), t)[0])
 
-    assert ask({"cmd": "status"}) == {"ok": True, "state": "open"}
+    assert ask({"cmd": "status"}) == {"ok": True, **FAKE_STATUS}
     assert ask({"cmd": "close"})["state"] == "closed"
     assert ask({"cmd": "background", "frames": 4}) == {"ok": True, "frames": 4}
     assert ask({"cmd": "set", "gain": 0.2, "future_key": 1})["ok"] is True
@@ -445,7 +476,7 @@ def test_control_server_survives_a_failing_command() -> None:
     from service.control import ControlServer
 
     class Broken(FakeTarget):
-        def status(self) -> dict[str, Any]:
+        def status(self) -> StatusReply:
             raise RuntimeError("boom")
 
     ctx = zmq.Context()
@@ -462,7 +493,12 @@ def test_control_server_survives_a_failing_command() -> None:
             if body["cmd"] == "status":
                 assert replies["ok"] is False and "boom" in replies["error"]
             else:
-                assert replies == {"ok": True, "state": "closed"}
+                assert replies == {
+                    "ok": True,
+                    "state": "closed",
+                    "offset_nm": 0.0,
+                    "hold_cause": None,
+                }
     finally:
         ctx.destroy(linger=0)
 
