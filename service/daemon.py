@@ -99,7 +99,13 @@ class _InFlight:
 class Daemon:
     """The running daemon: sockets, model, loop and counters.
 
-    Build it with :func:`start`; the constructor only wires injected parts.
+    Build it with :func:`service.startup.start`, which loads the model, the
+    master background and the saved state. The constructor makes the rest
+    from the configuration, on what it is given: the frame, publish and
+    control sockets on the injected ZeroMQ context (publish and control
+    bound, a failure naming the key), the state writer's thread, the
+    estimator on the injected session, and the loop on the injected clocks.
+    Metrics registry, logger and systemd notifier are injected as they are.
     """
 
     def __init__(
