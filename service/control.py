@@ -10,6 +10,7 @@ the request and a :class:`ControlTarget`, so it is tested without sockets.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any, Protocol
 
 import zmq
@@ -48,11 +49,13 @@ class CommandRefusedError(ValueError):
     """A well-formed command the daemon refuses (e.g. a value out of its range)."""
 
 
-_STATES = {
-    Command.CLOSE: LoopState.CLOSED,
-    Command.OPEN: LoopState.OPEN,
-    Command.HOLD: LoopState.HOLD,
-}
+_STATES: Mapping[Command, LoopState] = MappingProxyType(
+    {
+        Command.CLOSE: LoopState.CLOSED,
+        Command.OPEN: LoopState.OPEN,
+        Command.HOLD: LoopState.HOLD,
+    }
+)
 
 
 def handle_request(raw: bytes, target: ControlTarget) -> tuple[bytes, ControlRequest | None]:

@@ -159,7 +159,9 @@ class Daemon:
             if path is not None
             else None
         )
-        self.summary = RejectionSummary(log, cfg.logging.rejection_summary_s, clocks.mono)
+        self.summary = RejectionSummary(
+            log, interval_s=cfg.logging.rejection_summary_s, clock=clocks.mono
+        )
         self.rejections = Rejections(metrics, self.summary, log)
         self.intake = FrameIntake(
             criteria,
@@ -188,15 +190,7 @@ class Daemon:
         self.poller = zmq.Poller()
         self.poller.register(self.source.socket, zmq.POLLIN)
         self.poller.register(self.control.socket, zmq.POLLIN)
-        metrics.set_model(
-            id=model.id,
-            band=meta.band,
-            pixscale_arcsec=meta.pixscale_arcsec,
-            input_shape=f"{meta.input_shape[0]}x{meta.input_shape[1]}",
-            valid_range_nm=f"{meta.valid_range_nm[0]:g},{meta.valid_range_nm[1]:g}",
-            name=meta.name,
-            scenario=meta.scenario,
-        )
+        metrics.set_model(meta, model_id=model.id)
         metrics.offset_nm.set(self.loop.offset_nm)
         metrics.loop_state.state(str(self.loop.state))
 

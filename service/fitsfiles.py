@@ -30,6 +30,7 @@ import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Final
 
 import numpy as np
@@ -50,13 +51,15 @@ _COLUMN_FORMATS: Final = {"f": "D", "i": "K", "u": "K", "b": "L"}
 # The TUNIT the writer gives the FRAMES columns it knows (docs/fits-layout.md);
 # STEP has none, being loop steps in data sets and an index in ramps; TIME is in s
 # in both (from the batch's start in data sets, since the epoch in recordings).
-COLUMN_UNITS: Final = {
-    "FOCUSNM": "nm",
-    "ASTIGNM": "nm",
-    "DIVERSNM": "nm",
-    "SODIUMKM": "km",
-    "TIME": "s",
-}
+COLUMN_UNITS: Final[Mapping[str, str]] = MappingProxyType(
+    {
+        "FOCUSNM": "nm",
+        "ASTIGNM": "nm",
+        "DIVERSNM": "nm",
+        "SODIUMKM": "km",
+        "TIME": "s",
+    }
+)
 # The first word of a FOCUSNM TUNIT that a reader takes as the layout's nm RMS: the
 # words after it say what of ("nm RMS", "nm (RMS) OPD"), and are not judged.
 _NM_UNITS: Final = frozenset({"nm", "nanometer", "nanometers", "nanometre", "nanometres"})

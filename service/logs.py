@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import Any, Final, Protocol, TextIO
 
 import structlog
@@ -17,12 +18,14 @@ import structlog
 from service.config import LogLevel
 
 # the stdlib's numbers, which structlog's filtering loggers compare against
-_LEVELS: Final[dict[LogLevel, int]] = {
-    LogLevel.DEBUG: logging.DEBUG,
-    LogLevel.INFO: logging.INFO,
-    LogLevel.WARNING: logging.WARNING,
-    LogLevel.ERROR: logging.ERROR,
-}
+_LEVELS: Final[Mapping[LogLevel, int]] = MappingProxyType(
+    {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.INFO,
+        LogLevel.WARNING: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
+)
 
 
 class Logger(Protocol):
@@ -71,7 +74,7 @@ class RejectionSummary:
         Monotonic clock, s (injected).
     """
 
-    def __init__(self, log: Logger, interval_s: float, clock: Callable[[], float]) -> None:
+    def __init__(self, log: Logger, *, interval_s: float, clock: Callable[[], float]) -> None:
         self._log = log
         self._interval_s = interval_s
         self._clock = clock

@@ -15,13 +15,16 @@ list of metrics).
 from __future__ import annotations
 
 import math
-from typing import Any, Final
+from typing import TYPE_CHECKING, Final
 
 from prometheus_client import CollectorRegistry, Counter, Enum, Gauge, Histogram, Info
 
 from service.frames import CHECK_REASONS, DAEMON_REASONS
 from service.histogram import BatchHistogram
 from service.protocol import DECODE_REASONS, GUARDS, LoopState
+
+if TYPE_CHECKING:
+    from service.model_meta import ModelMetadata
 
 # every label focusloop_frames_rejected_total can take (decode, checks, daemon)
 REJECT_REASONS: Final = tuple(dict.fromkeys((*DECODE_REASONS, *CHECK_REASONS, *DAEMON_REASONS)))
@@ -119,6 +122,21 @@ class Metrics:
         for r in REJECT_REASONS:
             self.frames_rejected.labels(reason=r)
 
-    def set_model(self, **labels: Any) -> None:
-        """Publish the model's identity as ``focusloop_model_info{...} 1``."""
-        self.model_info.info({k: str(v) for k, v in labels.items()})
+    def set_model(self, meta: ModelMetadata, *, model_id: str) -> None:
+        """Publish the model's identity as ``focusloop_model_info{...} 1``.
+
+        Labels: ``id`` (``model_id``, the sha256's first 12 hex digits),
+        ``band``, ``pixscale_arcsec``, ``input_shape`` (``NYxNX``, px),
+        ``valid_range_nm`` (``lo,hi``), ``name`` and ``scenario``.
+        """
+        self.model_info.info(
+            {
+                "id": model_id,
+                "band": meta.band,
+                "pixscale_arcsec": str(meta.pixscale_arcsec),
+                "input_shape": f"{meta.input_shape[0]}x{meta.input_shape[1]}",
+                "valid_range_nm": f"{meta.valid_range_nm[0]:g},{meta.valid_range_nm[1]:g}",
+                "name": meta.name,
+                "scenario": meta.scenario,
+            }
+        )

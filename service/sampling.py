@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
@@ -39,7 +41,9 @@ if TYPE_CHECKING:
     from service.model_meta import ModelMetadata
 
 # conventions.md, band centres in um, converted to m here (the boundary)
-BAND_CENTRE_M: Final[dict[str, float]] = {"H": 1.654e-6, "K": 2.179e-6, "Ks": 2.157e-6}
+BAND_CENTRE_M: Final[Mapping[str, float]] = MappingProxyType(
+    {"H": 1.654e-6, "K": 2.179e-6, "Ks": 2.157e-6}
+)
 
 # Zooms outside this range are refused: below 1/4 the model would see a
 # quarter of its field, above 8 a window would need > 256 px of frame.

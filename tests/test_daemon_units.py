@@ -23,7 +23,7 @@ from service.estimator import Estimator, ModelLoadError, load_model
 from service.guard import narrow_range_warning, range_guard
 from service.logs import RejectionSummary, make_logger
 from service.metrics import Metrics
-from service.model_meta import sha256_file
+from service.model_meta import ModelMetadata, sha256_file
 from service.notify import SystemdNotifier
 from service.protocol import (
     BackgroundReply,
@@ -221,7 +221,7 @@ def test_sd_notify_messages_and_watchdog(tmp_path: Path) -> None:
 def test_rejection_summary_rate_limited() -> None:
     buf = io.StringIO()
     clock = FakeClock()
-    summ = RejectionSummary(make_logger(LogLevel.INFO, buf), 5.0, clock)
+    summ = RejectionSummary(make_logger(LogLevel.INFO, buf), interval_s=5.0, clock=clock)
     for _ in range(1000):
         summ.add("saturated")
     summ.add("band", 3)
@@ -250,7 +250,17 @@ def test_metrics_names_on_injected_registry() -> None:
     m = Metrics(reg)
     m.frames_rejected.labels(reason="band").inc()
     m.loop_state.state("closed")
-    m.set_model(id="abc", band="K")
+    m.set_model(
+        ModelMetadata(
+            name="m", band="K", pixscale_arcsec=0.05, input_shape=(32, 32), scenario="S4",
+            valid_range_nm=(-1100.0, 1200.5), git_revision="x", recipe={},
+        ),
+        model_id="abc",
+    )  # fmt: skip
+    info = (
+        'focusloop_model_info{band="K",id="abc",input_shape="32x32",name="m",'
+        'pixscale_arcsec="0.05",scenario="S4",valid_range_nm="-1100,1200.5"} 1.0'
+    )
     text = generate_latest(reg).decode()
     for name in [
         "focusloop_frames_received_total",
@@ -262,7 +272,7 @@ def test_metrics_names_on_injected_registry() -> None:
         "focusloop_offset_nm",
         'focusloop_loop_state{focusloop_loop_state="closed"} 1.0',
         'focusloop_guard_actions_total{guard="step_limit"} 0.0',
-        'focusloop_model_info{band="K",id="abc"} 1.0',
+        info,
         "focusloop_updates_total",
     ]:
         assert name in text, name

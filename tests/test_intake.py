@@ -39,7 +39,7 @@ class Log:
 def parts() -> tuple[FrameIntake, Rejections, Metrics, Log]:
     log = Log()
     metrics = Metrics(CollectorRegistry())
-    rejections = Rejections(metrics, RejectionSummary(log, 60.0, lambda: 0.0), log)
+    rejections = Rejections(metrics, RejectionSummary(log, interval_s=60.0, clock=lambda: 0.0), log)
     criteria = FrameCriteria(
         window_px=WINDOW_PX,
         accept_bands=frozenset({"K"}),
@@ -198,7 +198,7 @@ def test_a_refused_master_keeps_the_old_one_and_is_counted(
 def test_an_unforeseen_error_is_counted_each_time_and_logged_once() -> None:
     log = Log()
     metrics = Metrics(CollectorRegistry())
-    rejections = Rejections(metrics, RejectionSummary(log, 60.0, lambda: 0.0), log)
+    rejections = Rejections(metrics, RejectionSummary(log, interval_s=60.0, clock=lambda: 0.0), log)
     for _ in range(3):
         rejections.failed(RuntimeError("boom"))
     rejections.failed(ValueError("other"))
