@@ -29,18 +29,12 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import (
-    MANIFEST_NAMES,
-    RAMP_MANIFEST,
-    FitsLayoutError,
-    FrameFile,
-    our_manifest,
-    split_directory,
-    unfinished_manifest,
-)
+from service.fitsfiles import FitsLayoutError, FrameFile
+from service.fitsread import split_directory
+from service.manifests import MANIFEST_NAMES, RAMP_MANIFEST, our_manifest, unfinished_manifest
 from service.masters import BackgroundShapeError, background_mismatch, master_for_shape
 from service.model_meta import ModelMetadata
-from service.sampling import SamplingError, resampling_to_model
+from service.sampling import Resampling, SamplingError, resampling_to_model
 from service.steps import focus_steps, step_parts
 from service.window import preprocess_batch
 
@@ -334,6 +328,133 @@ def _masters(
     return masters
 
 
+_Labels = tuple[
+    list[npt.NDArray[np.float64]],
+    list[npt.NDArray[np.float64]],
+    list[npt.NDArray[np.int64]],
+    list[npt.NDArray[np.int64]],
+]
+"""Per-file (or per-step) true focus (nm), astigmatism (nm), ``BATCH`` and ``SEED``."""
+
+
+def _object_files(d: Path) -> tuple[list[FrameFile], list[FrameFile]]:
+    """The (background, object) files of a finished data set; :class:`DataError` if none."""
+    if not d.is_dir():
+        raise DataError(f"data directory {d} does not exist")
+    unfinished = unfinished_manifest(d)
+    if unfinished is not None:
+        raise DataError(
+            f"{d}: {unfinished.name} says the run that wrote it was interrupted "
+            "(complete: false); rerun the same command to finish it"
+        )
+    bgs, objs = split_directory(d)
+    if not objs:
+        raise DataError(
+            f"{d}: no OBJECT frames" + (" (only backgrounds)" if bgs else " (no FITS files)")
+        )
+    return bgs, objs
+
+
+def _common_sampling(objs: Sequence[FrameFile]) -> tuple[str, float]:
+    """The band and pixel scale (arcsec/px) every object file shares; :class:`DataError` if not."""
+    band, pixscale = objs[0].header.band, objs[0].header.pixscale_arcsec
+    for f in objs[1:]:
+        if f.header.band != band or not np.isclose(f.header.pixscale_arcsec, pixscale):
+            raise DataError(f"{f.path}: band/pixel scale differ from {objs[0].path}")
+    return band, pixscale
+
+
+def _window_sampling(
+    d: Path,
+    *,
+    window_px: int | None,
+    resample_to: ModelMetadata | None,
+    band: str,
+    pixscale_arcsec: float,
+) -> tuple[int, Resampling | None]:
+    """The window side (px) and the resampling to ``resample_to``'s sampling (None: none)."""
+    w = window_px or default_window_px(pixscale_arcsec)
+    if resample_to is None:
+        return w, None
+    try:
+        resampling = resampling_to_model(
+            resample_to, frame_band=band, frame_pixscale_arcsec=pixscale_arcsec
+        )
+    except SamplingError as exc:
+        raise DataError(f"{d}: {exc}") from None
+    return resample_to.window_px, resampling
+
+
+def _labels(objs: Sequence[FrameFile]) -> _Labels:
+    """Every object file's true focus (nm), astigmatism (nm), ``BATCH`` and ``SEED`` columns."""
+    focus = [_focus(f) for f in objs]
+    astig = [_column(f, "ASTIGNM", np.nan) for f in objs]
+    batch = [_integer_column(f, "BATCH", i) for i, f in enumerate(objs)]
+    seed = [_integer_column(f, "SEED", -1) for f in objs]
+    return focus, astig, batch, seed
+
+
+def _frame_windows(
+    objs: Sequence[FrameFile],
+    masters: Mapping[tuple[int, ...], npt.NDArray[np.float32] | None],
+    *,
+    window_px: int,
+    resampling: Resampling | None,
+) -> list[npt.NDArray[np.float32]]:
+    """One window per object frame, file by file, each file with its shape's master."""
+    windows = []
+    for f in objs:
+        bg = masters[tuple(f.data.shape[1:])]
+        data = f.data.astype(np.float32)
+        windows.append(
+            preprocess_batch(data, window_px=window_px, background=bg, resampling=resampling)
+        )
+    return windows
+
+
+def _step_windows(
+    objs: list[FrameFile],
+    masters: Mapping[tuple[int, ...], npt.NDArray[np.float32] | None],
+    labels: _Labels,
+    *,
+    window_px: int,
+    resampling: Resampling | None,
+) -> tuple[list[npt.NDArray[np.float32]], _Labels]:
+    """One window per focus step (its frames' average) and the step's labels (see load_dataset)."""
+    focus, astig, batch, seed = labels
+    # one sample per focus step, from whichever files hold its frames
+    truth_all, astig_all = np.concatenate(focus), np.concatenate(astig)
+    batch_all, seed_all = np.concatenate(batch), np.concatenate(seed)
+    n_frames = [f.n_frames for f in objs]
+    owner = np.repeat(np.arange(len(objs)), n_frames)
+    steps = focus_steps(
+        truth_all.tolist(), owner.tolist(), [tuple(objs[k].data.shape[1:]) for k in owner]
+    )
+    windows = []
+    focus, astig, batch, seed = [], [], [], []
+    for step in steps:
+        where = step_parts(n_frames, step)
+        data = np.concatenate([objs[k].data[i].astype(np.float32) for k, i in where]).mean(
+            axis=0, keepdims=True
+        )
+        bg = masters[tuple(objs[where[0][0]].data.shape[1:])]
+        windows.append(
+            preprocess_batch(data, window_px=window_px, background=bg, resampling=resampling)
+        )
+        focus.append(truth_all[step].mean(keepdims=True))
+        astig.append(astig_all[step].mean(keepdims=True))
+        batch.append(batch_all[step[:1]])
+        seed.append(seed_all[step[:1]])
+    return windows, (focus, astig, batch, seed)
+
+
+def _mismatch(bgs: Sequence[FrameFile], objs: Sequence[FrameFile]) -> str | None:
+    """How the backgrounds differ from the object frames' settings (None: they match)."""
+    settings = {(f.data.shape[1:], f.header.exptime_s): f.header for f in objs}
+    mismatch = {background_mismatch(bgs, shape, fh) for (shape, _), fh in settings.items()}
+    return "; ".join(sorted(m for m in mismatch if m)) or None
+
+
 def load_dataset(
     directory: str | os.PathLike[str],
     *,
@@ -364,72 +485,19 @@ def load_dataset(
         :attr:`Dataset.focus_scale` converts the model's focus to this band.
     """
     d = Path(directory)
-    if not d.is_dir():
-        raise DataError(f"data directory {d} does not exist")
-    unfinished = unfinished_manifest(d)
-    if unfinished is not None:
-        raise DataError(
-            f"{d}: {unfinished.name} says the run that wrote it was interrupted "
-            "(complete: false); rerun the same command to finish it"
-        )
-    bgs, objs = split_directory(d)
-    if not objs:
-        raise DataError(
-            f"{d}: no OBJECT frames" + (" (only backgrounds)" if bgs else " (no FITS files)")
-        )
-    band, pixscale = objs[0].header.band, objs[0].header.pixscale_arcsec
-    for f in objs[1:]:
-        if f.header.band != band or not np.isclose(f.header.pixscale_arcsec, pixscale):
-            raise DataError(f"{f.path}: band/pixel scale differ from {objs[0].path}")
-    w = window_px or default_window_px(pixscale)
-    resampling = None
-    if resample_to is not None:
-        w = resample_to.window_px
-        try:
-            resampling = resampling_to_model(
-                resample_to, frame_band=band, frame_pixscale_arcsec=pixscale
-            )
-        except SamplingError as exc:
-            raise DataError(f"{d}: {exc}") from None
+    bgs, objs = _object_files(d)
+    band, pixscale = _common_sampling(objs)
+    w, resampling = _window_sampling(
+        d, window_px=window_px, resample_to=resample_to, band=band, pixscale_arcsec=pixscale
+    )
     _check_frames_hold_window(objs, resampling.span_px if resampling is not None else w)
     masters = _masters(d, bgs, objs)
-    focus = [_focus(f) for f in objs]
-    astig = [_column(f, "ASTIGNM", np.nan) for f in objs]
-    batch = [_integer_column(f, "BATCH", i) for i, f in enumerate(objs)]
-    seed = [_integer_column(f, "SEED", -1) for f in objs]
-    windows = []
+    labels = _labels(objs)
     if average_cubes:
-        # one sample per focus step, from whichever files hold its frames
-        truth_all, astig_all = np.concatenate(focus), np.concatenate(astig)
-        batch_all, seed_all = np.concatenate(batch), np.concatenate(seed)
-        n_frames = [f.n_frames for f in objs]
-        owner = np.repeat(np.arange(len(objs)), n_frames)
-        steps = focus_steps(
-            truth_all.tolist(), owner.tolist(), [tuple(objs[k].data.shape[1:]) for k in owner]
-        )
-        focus, astig, batch, seed = [], [], [], []
-        for step in steps:
-            where = step_parts(n_frames, step)
-            data = np.concatenate([objs[k].data[i].astype(np.float32) for k, i in where]).mean(
-                axis=0, keepdims=True
-            )
-            bg = masters[tuple(objs[where[0][0]].data.shape[1:])]
-            windows.append(
-                preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
-            )
-            focus.append(truth_all[step].mean(keepdims=True))
-            astig.append(astig_all[step].mean(keepdims=True))
-            batch.append(batch_all[step[:1]])
-            seed.append(seed_all[step[:1]])
+        windows, labels = _step_windows(objs, masters, labels, window_px=w, resampling=resampling)
     else:
-        for f in objs:
-            bg = masters[tuple(f.data.shape[1:])]
-            data = f.data.astype(np.float32)
-            windows.append(
-                preprocess_batch(data, window_px=w, background=bg, resampling=resampling)
-            )
-    settings = {(f.data.shape[1:], f.header.exptime_s): f.header for f in objs}
-    mismatch = {background_mismatch(bgs, shape, fh) for (shape, _), fh in settings.items()}
+        windows = _frame_windows(objs, masters, window_px=w, resampling=resampling)
+    focus, astig, batch, seed = labels
     h = objs[0].header
     gain = 1.0 if h.gain_e_per_adu is None else h.gain_e_per_adu  # > 0: GAIN 0 is refused
     rdn_adu = (h.rdnoise_e or 0.0) / gain  # e- -> ADU
@@ -447,7 +515,7 @@ def load_dataset(
         scenario=str(scen).strip() if scen is not None else None,
         source=str(d.resolve()),
         focus_scale=resampling.focus_scale if resampling is not None else 1.0,
-        background_mismatch="; ".join(sorted(m for m in mismatch if m)) or None,
+        background_mismatch=_mismatch(bgs, objs),
     )
 
 

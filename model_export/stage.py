@@ -25,6 +25,7 @@ from model_export.data import (
     ROTATE_DIVERSITY_MODE,
     DataError,
     Dataset,
+    Split,
     SplitConfig,
     in_batches,
     is_ramp,
@@ -35,7 +36,7 @@ from model_export.data import (
     split_batches,
 )
 from model_export.flops import count_macs
-from model_export.resnet import ResNetConfig, count_parameters, resnet18_focus
+from model_export.resnet import FocusResNet, ResNetConfig, count_parameters, resnet18_focus
 from model_export.train import (
     BEST,
     LAST,
@@ -44,7 +45,7 @@ from model_export.train import (
     model_from_checkpoint,
     train,
 )
-from service.fitsfiles import RAMP_MANIFEST
+from service.manifests import RAMP_MANIFEST
 
 # Default added read noise for augmentation, as a fraction of the scenario's
 # read noise: keeps noisy-scenario windows statistically close to the simulated ones.
@@ -101,13 +102,73 @@ def run_stage(
 ) -> Path:
     """Train one scenario; returns the path of the stage's ``best.pt``."""
     t0 = time.perf_counter()
+    _refuse_ramp(data_dir)
+    augment_config, diversity_mode = _flip_policy(
+        scenario, data_dir, augment_config or AugmentConfig(), log
+    )
+    log(f"[{scenario}] loading {data_dir}")
+    ds = load_dataset(data_dir, window_px=window_px)
+    _warn_about_data(scenario, data_dir, ds, log)
+    prev = load_checkpoint(init) if init is not None else None
+    lineage: list[dict[str, Any]] = [] if prev is None else list(prev["info"].get("data", []))
+    split = _split(scenario, ds, lineage, split_config, log)
+    train_ds = ds.subset(in_batches(ds, split.train))
+    val_ds = ds.subset(in_batches(ds, split.val))
+    test_ds = ds.subset(in_batches(ds, split.test))
+    w = int(ds.windows.shape[-1])
+    log(
+        f"[{scenario}] {len(ds)} exposures in {len(np.unique(ds.batch))} batches, "
+        f"{w} px windows: train {len(train_ds)}, val {len(val_ds)}, test {len(test_ds)} "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+    model = _stage_model(prev, init, resnet_config, seed=train_config.seed)
+    if prev is not None:
+        log(f"[{scenario}] initialised from {init}")
+    data_entry = _data_entry(
+        scenario, data_dir, ds, split, (train_ds, val_ds, test_ds), diversity_mode=diversity_mode
+    )
+    info = _provenance(
+        scenario,
+        ds,
+        model,
+        lineage=lineage,
+        data_entry=data_entry,
+        split_config=split_config,
+        init=init,
+    )
+    if (run_dir / LAST).exists() and not resume:
+        raise FileExistsError(f"{run_dir / LAST} exists: pass --resume or choose another --out")
+    train(
+        model,
+        train_ds,
+        val_ds,
+        config=train_config,
+        augment_config=_noise_from_data(augment_config, ds, extra_noise_fraction),
+        run_dir=run_dir,
+        info=info,
+        resume=resume,
+        log=lambda msg: log(f"[{scenario}] {msg}"),
+    )
+    return run_dir / BEST
+
+
+def _refuse_ramp(data_dir: str | os.PathLike[str]) -> None:
+    """Raise :class:`DataError` where ``data_dir`` is a focus ramp, not a data set."""
     if is_ramp(data_dir):
         raise DataError(
             f"{data_dir} is a focus ramp ({RAMP_MANIFEST}), not a data set: its steps would pass "
             "for simulation batches, and a validity ramp trained on no longer tests the model; "
             "train on a sim-bench generate data set"
         )
-    augment_config = augment_config or AugmentConfig()
+
+
+def _flip_policy(
+    scenario: str,
+    data_dir: str | os.PathLike[str],
+    augment_config: AugmentConfig,
+    log: Callable[[str], None],
+) -> tuple[AugmentConfig, int | None]:
+    """The flips the data's diversity mode allows, and that mode (Noll index; None: unknown)."""
     check_flips_allowed(data_dir, augment_config)
     diversity_mode = manifest_diversity_mode(data_dir)
     if augment_config.flips and diversity_mode == ROTATE_DIVERSITY_MODE:
@@ -122,8 +183,13 @@ def run_stage(
             f"x/y flips keep the focus sign of a Z{FLIP_DIVERSITY_MODE} diversity only "
             "(train with --no-flips for another)"
         )
-    log(f"[{scenario}] loading {data_dir}")
-    ds = load_dataset(data_dir, window_px=window_px)
+    return augment_config, diversity_mode
+
+
+def _warn_about_data(
+    scenario: str, data_dir: str | os.PathLike[str], ds: Dataset, log: Callable[[str], None]
+) -> None:
+    """Log the warnings the loaded data call for: mismatched backgrounds, another scenario."""
     if ds.background_mismatch is not None:
         log(
             f"[{scenario}] warning: the backgrounds of {data_dir} have "
@@ -135,47 +201,68 @@ def run_stage(
             f"[{scenario}] warning: the data's SCENARIO header says {ds.scenario}; the model "
             f"is labelled {scenario} (--scenario), and named for it unless export --name"
         )
-    lineage: list[dict[str, Any]] = []
-    prev: dict[str, Any] | None = None
-    if init is not None:
-        prev = load_checkpoint(init)
-        lineage = list(prev["info"].get("data", []))
+
+
+def _split(
+    scenario: str,
+    ds: Dataset,
+    lineage: Sequence[dict[str, Any]],
+    split_config: SplitConfig,
+    log: Callable[[str], None],
+) -> Split:
+    """The batch split of ``ds``, keeping the split of batches earlier stages split."""
     fixed = inherited_splits(ds, lineage)
     if fixed:
         log(
             f"[{scenario}] {len(fixed)} of its batches hold atmospheres an earlier stage "
             "already split: they keep their split there"
         )
-    split = split_batches(ds.batch, split_config, fixed)
-    train_ds = ds.subset(in_batches(ds, split.train))
-    val_ds = ds.subset(in_batches(ds, split.val))
-    test_ds = ds.subset(in_batches(ds, split.test))
-    w = int(ds.windows.shape[-1])
-    log(
-        f"[{scenario}] {len(ds)} exposures in {len(np.unique(ds.batch))} batches, "
-        f"{w} px windows: train {len(train_ds)}, val {len(val_ds)}, test {len(test_ds)} "
-        f"({time.perf_counter() - t0:.1f} s)"
-    )
+    return split_batches(ds.batch, split_config, fixed)
+
+
+def _stage_model(
+    prev: dict[str, Any] | None,
+    init: str | os.PathLike[str] | None,
+    resnet_config: ResNetConfig,
+    *,
+    seed: int,
+) -> FocusResNet:
+    """The previous stage's network (whatever ``resnet_config`` asks), else a fresh one."""
     # The weight init draws from torch's global generator (nn.init takes none):
     # seeded inside fork_rng, so that the caller's generator state is left as it was.
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(train_config.seed)
+        torch.manual_seed(seed)
         if prev is not None:
-            # the previous stage's network, whatever resnet_config was asked for
-            model = model_from_checkpoint(prev, where=str(init))
-        else:
-            model = resnet18_focus(resnet_config)
-    if prev is not None:
-        log(f"[{scenario}] initialised from {init}")
+            return model_from_checkpoint(prev, where=str(init))
+        return resnet18_focus(resnet_config)
+
+
+def _noise_from_data(
+    augment_config: AugmentConfig, ds: Dataset, extra_noise_fraction: float
+) -> AugmentConfig:
+    """``augment_config`` with the noise fields (ADU, e-/ADU) of the stage's data."""
     # The added noise follows each stage's data (0 for noiseless scenarios).
-    augment_config = augment_config.model_copy(
+    return augment_config.model_copy(
         update={
             "extra_read_noise_adu": extra_noise_fraction * ds.read_noise_adu,
             "read_noise_adu": ds.read_noise_adu,
             "gain_e_per_adu": ds.gain_e_per_adu,
         }
     )
-    data_entry = {
+
+
+def _data_entry(
+    scenario: str,
+    data_dir: str | os.PathLike[str],
+    ds: Dataset,
+    split: Split,
+    parts: tuple[Dataset, Dataset, Dataset],
+    *,
+    diversity_mode: int | None,
+) -> dict[str, Any]:
+    """This stage's record in ``info["data"]``: source, seeds, camera, split and split keys."""
+    train_ds, val_ds, test_ds = parts
+    return {
         "scenario": scenario,
         "header_scenario": ds.scenario or "",
         "source": ds.source,
@@ -188,7 +275,21 @@ def run_stage(
         "val_keys": _keys(val_ds),
         "test_keys": _keys(test_ds),
     }
-    info = {
+
+
+def _provenance(
+    scenario: str,
+    ds: Dataset,
+    model: FocusResNet,
+    *,
+    lineage: Sequence[dict[str, Any]],
+    data_entry: dict[str, Any],
+    split_config: SplitConfig,
+    init: str | os.PathLike[str] | None,
+) -> dict[str, Any]:
+    """The ``info`` record every checkpoint of the stage carries (camera, window, splits, cost)."""
+    w = int(ds.windows.shape[-1])
+    return {
         "scenario": scenario,
         "curriculum": [e["scenario"] for e in lineage] + [scenario],
         "band": ds.band,
@@ -200,20 +301,6 @@ def run_stage(
         "mflops_per_window": 2 * count_macs(model, w) / 1e6,
         "init": str(init) if init else "",
     }
-    if (run_dir / LAST).exists() and not resume:
-        raise FileExistsError(f"{run_dir / LAST} exists: pass --resume or choose another --out")
-    train(
-        model,
-        train_ds,
-        val_ds,
-        config=train_config,
-        augment_config=augment_config,
-        run_dir=run_dir,
-        info=info,
-        resume=resume,
-        log=lambda msg: log(f"[{scenario}] {msg}"),
-    )
-    return run_dir / BEST
 
 
 def inherited_splits(ds: Dataset, lineage: Sequence[dict[str, Any]]) -> dict[int, str]:

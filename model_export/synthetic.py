@@ -17,7 +17,8 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
 from service.sampling import BAND_CENTRE_M
 
 # The frames are H-band frames (their BAND header says so), at the band's centre.

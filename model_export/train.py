@@ -568,17 +568,10 @@ def train(
     -------
     The best checkpoint's dict.
     """
-    problem = loss_problem(model.config.head, config.loss)
-    if problem is not None:
-        raise ValueError(problem)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(run_dir, {LAST, BEST, HISTORY}.__contains__)
-    mcfg = model.config
-    if mcfg.head == "bins":
-        _check_bins_cover(mcfg, train_ds, val_ds)
+    _prepare_run(model, train_ds, val_ds, config=config, run_dir=run_dir)
     x_train = torch.from_numpy(train_ds.windows)
-    y_train = torch.from_numpy(targets(train_ds, mcfg))
-    y_val = targets(val_ds, mcfg)
+    y_train = torch.from_numpy(targets(train_ds, model.config))
+    y_val = targets(val_ds, model.config)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     st = _RunState()
     if resume and (run_dir / LAST).exists():
@@ -588,56 +581,55 @@ def train(
         log(f"resuming {run_dir} after epoch {st.start_epoch}")
         if st.start_epoch >= config.epochs:
             log(f"nothing to do: {st.start_epoch} of {config.epochs} epochs are done")
-
-    def checkpoint(epoch: int) -> dict[str, Any]:
-        return {
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "epoch": epoch,
-            "best_val_rmse_nm": st.best_rmse_nm,
-            "best_epoch": st.best_epoch,
-            "history": st.history,
-            "resnet_config": mcfg.model_dump(mode="json"),
-            "train_config": config.model_dump(mode="json"),
-            "augment_config": augment_config.model_dump(mode="json"),
-            "info": info,
-        }
-
     # Epochs without improvement so far count against the patience, as they
     # would have in an uninterrupted run; a run that stopped early stays stopped.
     patience_left = config.patience - (st.start_epoch - max(st.best_epoch, 0))
     if config.patience and st.start_epoch > 0 and patience_left <= 0:
         log(f"early stop: no better validation RMSE for {config.patience} epochs (before resuming)")
         return load_checkpoint(run_dir / BEST)
+    _run_epochs(
+        model,
+        opt,
+        st,
+        x_train=x_train,
+        y_train=y_train,
+        x_val=val_ds.windows,
+        y_val=y_val,
+        patience_left=patience_left,
+        config=config,
+        augment_config=augment_config,
+        run_dir=run_dir,
+        info=info,
+        log=log,
+    )
+    return load_checkpoint(run_dir / BEST)
+
+
+def _run_epochs(
+    model: FocusResNet,
+    opt: torch.optim.Optimizer,
+    st: _RunState,
+    *,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    x_val: npt.NDArray[np.float32],
+    y_val: npt.NDArray[np.float32],
+    patience_left: int,
+    config: TrainConfig,
+    augment_config: AugmentConfig,
+    run_dir: Path,
+    info: dict[str, Any],
+    log: Callable[[str], None],
+) -> None:
+    """Epochs ``st.start_epoch`` on, each written as it ends, until done or out of patience."""
     for epoch in range(st.start_epoch, config.epochs):
         t0 = time.perf_counter()
-        gen = torch.Generator().manual_seed(epoch_seed(config.seed, epoch))
-        # nn.Dropout cannot take a generator: it draws from torch's global one,
-        # seeded per epoch inside fork_rng so that the caller's state is restored.
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(epoch_seed(config.seed, epoch))
-            train_loss, lr = _train_epoch(
-                model,
-                opt,
-                x_train,
-                y_train,
-                epoch=epoch,
-                config=config,
-                augment_config=augment_config,
-                gen=gen,
-            )
-            if config.bn_batches:
-                recompute_batchnorm(
-                    model,
-                    x_train,
-                    n_batches=config.bn_batches,
-                    batch_size=config.batch_size,
-                    augment_config=augment_config,
-                    generator=gen,
-                )
-        pred_val, val_loss = validation_pass(model, val_ds.windows, y_val, config)
+        train_loss, lr = _fit_epoch(
+            model, opt, x_train, y_train, epoch=epoch, config=config, augment_config=augment_config
+        )
+        pred_val, val_loss = validation_pass(model, x_val, y_val, config)
         # scaled units -> nm
-        val_rmse_nm = mcfg.target_scale_nm * float(
+        val_rmse_nm = model.config.target_scale_nm * float(
             np.sqrt(np.mean((pred_val[:, 0] - y_val[:, 0]) ** 2))
         )
         entry = EpochLog(epoch + 1, train_loss, val_loss, val_rmse_nm, lr, time.perf_counter() - t0)
@@ -648,11 +640,10 @@ def train(
             patience_left = config.patience
         else:
             patience_left -= 1
-        ck = checkpoint(epoch + 1)
-        if improved:
-            _save(ck, run_dir / BEST)
-        _save(ck, run_dir / LAST)
-        write_text_atomic(run_dir / HISTORY, json.dumps(st.history, indent=1))
+        ck = _checkpoint(
+            model, opt, st, epoch=epoch + 1, config=config, augment_config=augment_config, info=info
+        )
+        _write_epoch(ck, st, run_dir, improved=improved)
         log(
             f"epoch {epoch + 1}/{config.epochs}  train {entry.train_loss:.5f}  "
             f"val {val_loss:.5f}  val RMSE {val_rmse_nm:.1f} nm{' *' if improved else ''}  "
@@ -661,4 +652,87 @@ def train(
         if config.patience and patience_left <= 0:
             log(f"early stop: no better validation RMSE for {config.patience} epochs")
             break
-    return load_checkpoint(run_dir / BEST)
+
+
+def _prepare_run(
+    model: FocusResNet, train_ds: Dataset, val_ds: Dataset, *, config: TrainConfig, run_dir: Path
+) -> None:
+    """Refuse a loss the head cannot take or labels its bins miss; make ``run_dir``, tidy it."""
+    problem = loss_problem(model.config.head, config.loss)
+    if problem is not None:
+        raise ValueError(problem)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(run_dir, {LAST, BEST, HISTORY}.__contains__)
+    if model.config.head == "bins":
+        _check_bins_cover(model.config, train_ds, val_ds)
+
+
+def _fit_epoch(
+    model: FocusResNet,
+    opt: torch.optim.Optimizer,
+    x_train: torch.Tensor,
+    y_train: torch.Tensor,
+    *,
+    epoch: int,
+    config: TrainConfig,
+    augment_config: AugmentConfig,
+) -> tuple[float, float]:
+    """Epoch ``epoch``'s training pass and batch-norm refresh; (mean loss, last learning rate)."""
+    gen = torch.Generator().manual_seed(epoch_seed(config.seed, epoch))
+    # nn.Dropout cannot take a generator: it draws from torch's global one,
+    # seeded per epoch inside fork_rng so that the caller's state is restored.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(epoch_seed(config.seed, epoch))
+        train_loss, lr = _train_epoch(
+            model,
+            opt,
+            x_train,
+            y_train,
+            epoch=epoch,
+            config=config,
+            augment_config=augment_config,
+            gen=gen,
+        )
+        if config.bn_batches:
+            recompute_batchnorm(
+                model,
+                x_train,
+                n_batches=config.bn_batches,
+                batch_size=config.batch_size,
+                augment_config=augment_config,
+                generator=gen,
+            )
+    return train_loss, lr
+
+
+def _checkpoint(
+    model: FocusResNet,
+    opt: torch.optim.Optimizer,
+    st: _RunState,
+    *,
+    epoch: int,
+    config: TrainConfig,
+    augment_config: AugmentConfig,
+    info: dict[str, Any],
+) -> dict[str, Any]:
+    """The checkpoint after ``epoch`` (1-based) epochs: weights, optimiser, history, configs."""
+    return {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "epoch": epoch,
+        "best_val_rmse_nm": st.best_rmse_nm,
+        "best_epoch": st.best_epoch,
+        "history": st.history,
+        "resnet_config": model.config.model_dump(mode="json"),
+        "train_config": config.model_dump(mode="json"),
+        "augment_config": augment_config.model_dump(mode="json"),
+        "info": info,
+    }
+
+
+def _write_epoch(ck: dict[str, Any], st: _RunState, run_dir: Path, *, improved: bool) -> None:
+    """Write ``last.pt``, ``best.pt`` (where ``improved``) and the history, each atomically."""
+    if improved:
+        _save(ck, run_dir / BEST)
+    _save(ck, run_dir / LAST)
+    write_text_atomic(run_dir / HISTORY, json.dumps(st.history, indent=1))

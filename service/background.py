@@ -98,7 +98,8 @@ def load_background_file(
     is ``checks.saturation_adu``, ADU).
     """
     # astropy is slow to import; only a configured background file needs it
-    from service.fitsfiles import FitsLayoutError, read_frame_file
+    from service.fitsfiles import FitsLayoutError
+    from service.fitsread import read_frame_file
 
     try:
         ff = read_frame_file(path)

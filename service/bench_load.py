@@ -68,7 +68,8 @@ def synthetic_templates(
 
 def fits_templates(directory: Path, *, max_frames: int = 2000) -> list[OutgoingFrame]:
     """Object frames of a recorded ramp or data set (``fits-frames.md``), in file order."""
-    from service.fitsfiles import FitsLayoutError, split_directory
+    from service.fitsfiles import FitsLayoutError
+    from service.fitsread import split_directory
     from service.outgoing import file_frames, wire_dtype
 
     try:

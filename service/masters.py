@@ -18,14 +18,8 @@ import numpy as np
 import numpy.typing as npt
 
 from service.background import judged_master
-from service.fitsfiles import (
-    FileHeader,
-    FitsLayoutError,
-    FrameFile,
-    list_frame_files,
-    read_file_header,
-    read_frame_file,
-)
+from service.fitsfiles import FileHeader, FitsLayoutError, FrameFile
+from service.fitsread import list_frame_files, read_file_header, read_frame_file
 from service.frames import DEFAULT_SATURATION_ADU
 from service.protocol import FrameKind
 

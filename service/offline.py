@@ -26,7 +26,7 @@ rejects such frames), and so is a master the daemon would refuse
 (:func:`service.masters.checked_master`); backgrounds of another filter,
 plate scale or exposure time are a warning; a directory without background
 files uses the border-median fallback of :func:`service.window.preprocess`. Files are read by
-:func:`service.fitsfiles.read_frame_file`, which refuses NaN or infinite
+:func:`service.fitsread.read_frame_file`, which refuses NaN or infinite
 pixels and an infinite ``FOCUSNM`` (one line naming the file).
 
 Scores: R^2 and RMSE against the true focus, raw and with the mean
@@ -50,13 +50,8 @@ import numpy.typing as npt
 
 from service.atomic import write_atomic
 from service.estimator import Estimator, Session
-from service.fitsfiles import (
-    FitsLayoutError,
-    FrameFile,
-    list_frame_files,
-    read_file_header,
-    read_frame_file,
-)
+from service.fitsfiles import FitsLayoutError, FrameFile
+from service.fitsread import list_frame_files, read_file_header, read_frame_file
 from service.frames import MAX_PIXEL_ADU, NONFINITE_ESTIMATE, PIXSCALE, SHAPE, out_of_range_rows
 from service.guard import range_guard
 from service.masters import BackgroundShapeError, Masters

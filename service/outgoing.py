@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from service.fitsfiles import FrameFile, split_directory
+from service.fitsfiles import FrameFile
+from service.fitsread import split_directory
 from service.protocol import FrameHeader, FrameKind, encode_frame
 
 # Numpy dtype kind+size -> the protocol's little-endian wire dtypes. 8-bit

@@ -2,7 +2,7 @@
 
 Frames are collected into cubes, one per kind (objects and backgrounds go to
 separate files, ``IMAGETYP`` OBJECT or BACKGROUND), and written with
-:func:`service.fitsfiles.write_frame_file` (atomic) when a cube reaches
+:func:`service.fitswrite.write_frame_file` (atomic) when a cube reaches
 ``frames_per_file`` frames, when the frame format changes (shape, dtype,
 band, pixel scale, exposure time) or when recording stops. Each file carries
 a ``FRAMES`` table with the wire ``SEQ`` and exposure start ``TIME`` (s since
@@ -24,7 +24,8 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import OBJECT_TYPE, FileHeader, write_frame_file
+from service.fitsfiles import OBJECT_TYPE, FileHeader
+from service.fitswrite import write_frame_file
 from service.protocol import FrameHeader, FrameKind
 from service.source import SequenceTracker
 

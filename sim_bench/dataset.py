@@ -26,13 +26,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import (
-    DATASET_KIND,
-    DATASET_MANIFEST,
-    MANIFEST_FORMAT,
-    FileHeader,
-    write_frame_file,
-)
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
+from service.manifests import DATASET_KIND, DATASET_MANIFEST, MANIFEST_FORMAT
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.outdir import (
     FileContent,

@@ -1,6 +1,6 @@
 """Scores and figure of a demo run, from the live bench's truth log.
 
-The truth log (:mod:`sim_bench.live`) holds, per frame, the sodium focus,
+The truth log (:mod:`sim_bench.truthlog`) holds, per frame, the sodium focus,
 the daemon's applied offset and the true residual focus (nm RMS); a run is
 scored after the loop closed and settled, against the residual the bench
 would have shown with no correction.
@@ -16,7 +16,7 @@ from typing import Any, Final
 import numpy as np
 
 from service.figures import save_figure_atomic
-from sim_bench.live import TruthRows
+from sim_bench.truthlog import TruthRows
 
 # The last part of a run scored on its own, s (wall clock of the truth log).
 FINAL_WINDOW_S: Final = 30.0

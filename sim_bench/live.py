@@ -22,26 +22,19 @@ frame, so that subscribers that connect at start (the daemon) miss nothing.
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 import threading
 from collections import Counter
-from dataclasses import dataclass
-from pathlib import Path
-from typing import IO, Any, Final, Protocol
+from typing import TYPE_CHECKING, Any, Final, Protocol
 
-import numpy as np
 import numpy.typing as npt
-import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.endpoints import bind as bind_endpoint
 from service.outgoing import OutgoingFrame
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
-    TOPIC_OFFSET,
     Command,
     FrameKind,
     ProtocolError,
@@ -55,9 +48,11 @@ from sim_bench.drift import Drift, in_sodium_range
 from sim_bench.pacing import Clock, Ticker
 from sim_bench.units import M_PER_KM
 
-log = logging.getLogger("sim_bench.live")
+if TYPE_CHECKING:
+    from sim_bench.live_sockets import BenchSockets
+    from sim_bench.truthlog import TruthLog
 
-TRUTH_COLUMNS = ("t", "sodium_focus_nm", "offset_nm", "residual_focus_nm", "seq")
+log = logging.getLogger("sim_bench.live")
 
 # Largest |offset_nm| the bench applies, nm RMS. The 88-92 km sodium range the
 # model was trained on is about +-1100 nm and the whole 80-100 km layer -4800..+6000 nm, so a
@@ -114,81 +109,6 @@ class LiveConfig(BaseModel):
     source: str = Field(default="sim-bench", description="Source name in the frame headers")
 
 
-@dataclass
-class BenchSockets:
-    """The bench's sockets: frames PUB (bound), offsets SUB and control REP (optional)."""
-
-    frames: zmq.Socket[Any]
-    offsets: zmq.Socket[Any] | None
-    control: zmq.Socket[Any] | None
-
-    def close(self) -> None:
-        """Close the sockets that are open."""
-        for s in (self.frames, self.offsets, self.control):
-            if s is not None:
-                s.close(linger=0)
-
-
-class EndpointError(zmq.ZMQError):
-    """A bench socket could not bind or connect.
-
-    A ``zmq.ZMQError`` (so callers that catch that keep working) that also
-    says which endpoint failed, so the command line can name its flag.
-
-    Attributes
-    ----------
-    field
-        The :class:`LiveConfig` field: ``frames_endpoint``, ``offsets_endpoint``
-        or ``control_endpoint``.
-    endpoint
-        The endpoint as configured.
-    reason
-        ZeroMQ's one-line reason, e.g. ``Address already in use``.
-    """
-
-    def __init__(self, field: str, endpoint: str, action: str, exc: zmq.ZMQError) -> None:
-        self.field = field
-        self.endpoint = endpoint
-        self.reason = str(exc.strerror)
-        super().__init__(exc.errno, f"{endpoint}: cannot {action} ({self.reason})")
-
-
-def _attach(sock: zmq.Socket[Any], field: str, endpoint: str, *, bind: bool) -> None:
-    try:
-        if bind:
-            bind_endpoint(sock, endpoint)
-        else:
-            sock.connect(endpoint)
-    except zmq.ZMQError as exc:
-        raise EndpointError(field, endpoint, "bind" if bind else "connect", exc) from None
-
-
-def open_sockets(ctx: zmq.Context[Any], config: LiveConfig) -> BenchSockets:
-    """Bind and connect the bench's sockets.
-
-    Raises
-    ------
-    EndpointError
-        An endpoint is malformed, in use or unreachable; nothing stays bound.
-    """
-    frames = ctx.socket(zmq.PUB)
-    frames.setsockopt(zmq.SNDHWM, 10_000)
-    offsets = control = None
-    try:
-        _attach(frames, "frames_endpoint", config.frames_endpoint, bind=True)
-        if config.offsets_endpoint is not None:
-            offsets = ctx.socket(zmq.SUB)
-            offsets.setsockopt(zmq.SUBSCRIBE, TOPIC_OFFSET)
-            _attach(offsets, "offsets_endpoint", config.offsets_endpoint, bind=False)
-        if config.control_endpoint is not None:
-            control = ctx.socket(zmq.REP)
-            _attach(control, "control_endpoint", config.control_endpoint, bind=True)
-    except zmq.ZMQError:
-        BenchSockets(frames, offsets, control).close()
-        raise
-    return BenchSockets(frames=frames, offsets=offsets, control=control)
-
-
 def offset_problem(offset_nm: float) -> str | None:
     """Why the bench must not apply ``offset_nm`` (the kind of problem), or None if it may.
 
@@ -199,64 +119,6 @@ def offset_problem(offset_nm: float) -> str | None:
     if abs(offset_nm) > MAX_OFFSET_NM:
         return "out-of-range"
     return None
-
-
-class TruthLog:
-    """CSV log of the true residual focus, one row per object frame, flushed per row."""
-
-    def __init__(self, stream: IO[str]) -> None:
-        self._stream = stream
-        self._writer = csv.writer(stream)
-        self._writer.writerow(TRUTH_COLUMNS)
-        stream.flush()
-
-    def write(self, *, time_s: float, sodium_focus_nm: float, offset_nm: float, seq: int) -> None:
-        """Append the row of frame ``seq`` (``time_s``: s since the epoch; focus in nm RMS)."""
-        residual = sodium_focus_nm - offset_nm
-        self._writer.writerow(
-            [f"{time_s:.6f}", f"{sodium_focus_nm:.3f}", f"{offset_nm:.3f}", f"{residual:.3f}", seq]
-        )
-        self._stream.flush()
-
-
-@dataclass(frozen=True)
-class TruthRows:
-    """A truth log read back as arrays.
-
-    Attributes
-    ----------
-    t
-        Frame time, s since the epoch (the CSV's ``t`` column).
-    sodium_focus_nm, offset_nm, residual_focus_nm
-        Sodium focus, applied offset and their difference, nm RMS.
-    seq
-        Frame sequence number.
-    """
-
-    t: npt.NDArray[np.float64]
-    sodium_focus_nm: npt.NDArray[np.float64]
-    offset_nm: npt.NDArray[np.float64]
-    residual_focus_nm: npt.NDArray[np.float64]
-    seq: npt.NDArray[np.int64]
-
-
-def read_truth_log(path: Path) -> TruthRows:
-    """Read a truth log written by :class:`TruthLog` (partial last lines are skipped)."""
-    rows: list[list[str]] = []
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None or tuple(header) != TRUTH_COLUMNS:
-            raise ValueError(f"{path}: not a truth log (header {header})")
-        rows = [r for r in reader if len(r) == len(TRUTH_COLUMNS)]
-    arr = np.array(rows, dtype=np.float64).reshape(-1, len(TRUTH_COLUMNS))
-    return TruthRows(
-        t=arr[:, 0],
-        sodium_focus_nm=arr[:, 1],
-        offset_nm=arr[:, 2],
-        residual_focus_nm=arr[:, 3],
-        seq=arr[:, 4].astype(np.int64),
-    )
 
 
 class LiveBench:
@@ -271,9 +133,9 @@ class LiveBench:
     drift
         Sodium focus (nm RMS) versus drift time.
     sockets
-        Bound/connected sockets (:func:`open_sockets`).
+        Bound/connected sockets (:func:`sim_bench.live_sockets.open_sockets`).
     truth
-        Where to log the true residual (None: no log).
+        Where to log the true residual (:mod:`sim_bench.truthlog`; None: no log).
     clock
         Time source (system clock by default).
     """

@@ -1,6 +1,6 @@
 """The output directory of a run: manifest, resume, refusal, overwrite, cleanup.
 
-- Each file is written atomically (:func:`service.fitsfiles.write_frame_file`),
+- Each file is written atomically (:func:`service.fitswrite.write_frame_file`),
   so a file that exists is complete. A killed run leaves only complete files
   and perhaps hidden ``.tmp`` files, which the next run deletes; a restart
   with the same arguments skips the files that are complete
@@ -29,7 +29,8 @@ import numpy.typing as npt
 from astropy.io import fits
 
 from service.atomic import remove_stale_temps, write_text_atomic
-from service.fitsfiles import TABLE_NAME, FileHeader, is_fits_name
+from service.fitsfiles import TABLE_NAME, FileHeader
+from service.fitsread import is_fits_name
 from service.paths import output_dir_problem
 from sim_bench.planning import DatasetError
 

@@ -19,13 +19,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.fitsfiles import (
-    MANIFEST_FORMAT,
-    RAMP_KIND,
-    RAMP_MANIFEST,
-    FileHeader,
-    write_frame_file,
-)
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
+from service.manifests import MANIFEST_FORMAT, RAMP_KIND, RAMP_MANIFEST
 from sim_bench.execution import ExecutionConfig, Executor, progress_bar
 from sim_bench.outdir import (
     FileContent,

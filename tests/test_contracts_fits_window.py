@@ -9,6 +9,9 @@ import pytest
 from astropy.io import fits
 
 from service import fitsfiles as F
+from service import fitsread as FR
+from service import fitswrite as FW
+from service import manifests as MF
 from service import model_meta as M
 from service import sodium as S
 from service import window as W
@@ -28,11 +31,11 @@ def _hdr(**kw: object) -> F.FileHeader:
 def test_uint16_cube_round_trip_uses_bzero(tmp_path: Path) -> None:
     cube = (np.arange(2 * 3 * 5).reshape(2, 3, 5) + 65000).astype(np.uint16)
     table = {"FOCUSNM": np.array([-10.0, 20.0]), "BATCH": np.array([4, 4])}
-    p = F.write_frame_file(tmp_path / "a.fits", cube, _hdr(focus_nm=5.0, mag=11.2), table)
+    p = FW.write_frame_file(tmp_path / "a.fits", cube, _hdr(focus_nm=5.0, mag=11.2), table)
     with fits.open(p) as hdul:
         assert hdul[0].header["BITPIX"] == 16 and hdul[0].header["BZERO"] == 32768
         assert hdul[0].header["NAXIS1"] == 5  # NAXIS1 is x
-    f = F.read_frame_file(p)
+    f = FR.read_frame_file(p)
     np.testing.assert_array_equal(f.data, cube)
     assert f.header.mag == 11.2 and f.kind.value == "object"
     assert f.focus_nm(1) == 20.0  # the table overrides the header
@@ -40,17 +43,17 @@ def test_uint16_cube_round_trip_uses_bzero(tmp_path: Path) -> None:
 
 
 def test_2d_frame_reads_as_one_frame_and_header_focus(tmp_path: Path) -> None:
-    p = F.write_frame_file(tmp_path / "b.fits", np.ones((3, 4), np.float32), _hdr(focus_nm=7.0))
-    f = F.read_frame_file(p)
+    p = FW.write_frame_file(tmp_path / "b.fits", np.ones((3, 4), np.float32), _hdr(focus_nm=7.0))
+    f = FR.read_frame_file(p)
     assert f.data.shape == (1, 3, 4) and f.focus_nm(0) == 7.0
 
 
 def test_directory_is_sorted_and_split(tmp_path: Path) -> None:
     for name, typ in [("c.fits", "OBJECT"), ("a.fits", "DARK"), ("b.fits", "OBJECT")]:
-        F.write_frame_file(tmp_path / name, np.zeros((2, 2), np.int32), _hdr(imagetyp=typ))
+        FW.write_frame_file(tmp_path / name, np.zeros((2, 2), np.int32), _hdr(imagetyp=typ))
     (tmp_path / "notes.txt").write_text("ignored")
-    assert [p.name for p in F.list_frame_files(tmp_path)] == ["a.fits", "b.fits", "c.fits"]
-    bgs, objs = F.split_directory(tmp_path)
+    assert [p.name for p in FR.list_frame_files(tmp_path)] == ["a.fits", "b.fits", "c.fits"]
+    bgs, objs = FR.split_directory(tmp_path)
     assert [f.path.name for f in bgs] == ["a.fits"]
     assert [f.path.name for f in objs] == ["b.fits", "c.fits"]
 
@@ -58,11 +61,11 @@ def test_directory_is_sorted_and_split(tmp_path: Path) -> None:
 def test_bad_files_give_one_line_errors(tmp_path: Path) -> None:
     (tmp_path / "junk.fits").write_bytes(b"not fits at all")
     with pytest.raises(F.FitsLayoutError) as exc:
-        F.read_frame_file(tmp_path / "junk.fits")
+        FR.read_frame_file(tmp_path / "junk.fits")
     assert "\n" not in str(exc.value)
     fits.PrimaryHDU(np.zeros((2, 2))).writeto(tmp_path / "nokw.fits")
     with pytest.raises(F.FitsLayoutError, match="IMAGETYP"):
-        F.read_frame_file(tmp_path / "nokw.fits")
+        FR.read_frame_file(tmp_path / "nokw.fits")
     with pytest.raises(F.FitsLayoutError, match="FILTER"):
         _hdr(band="V")
 
@@ -70,11 +73,11 @@ def test_bad_files_give_one_line_errors(tmp_path: Path) -> None:
 def test_write_is_atomic_and_refuses_overwrite(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    p = F.write_frame_file(tmp_path / "a.fits", np.zeros((2, 2), np.int32), _hdr())
+    p = FW.write_frame_file(tmp_path / "a.fits", np.zeros((2, 2), np.int32), _hdr())
     with pytest.raises(F.FitsLayoutError, match="exists"):
-        F.write_frame_file(p, np.zeros((2, 2), np.int32), _hdr())
+        FW.write_frame_file(p, np.zeros((2, 2), np.int32), _hdr())
     with pytest.raises(F.FitsLayoutError):
-        F.write_frame_file(tmp_path / "x.fits", np.zeros((2, 2)), _hdr(), {"FOCUSNM": [1, 2]})
+        FW.write_frame_file(tmp_path / "x.fits", np.zeros((2, 2)), _hdr(), {"FOCUSNM": [1, 2]})
     assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]  # no temporaries left
     # a write interrupted halfway: no file under the new name, the replaced one unchanged
     before = p.read_bytes()
@@ -85,13 +88,13 @@ def test_write_is_atomic_and_refuses_overwrite(
 
     monkeypatch.setattr(fits.HDUList, "writeto", half_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
-        F.write_frame_file(tmp_path / "new.fits", np.ones((2, 2), np.int32), _hdr())
+        FW.write_frame_file(tmp_path / "new.fits", np.ones((2, 2), np.int32), _hdr())
     with pytest.raises(KeyboardInterrupt):
-        F.write_frame_file(p, np.ones((2, 2), np.int32), _hdr(), overwrite=True)
+        FW.write_frame_file(p, np.ones((2, 2), np.int32), _hdr(), overwrite=True)
     monkeypatch.undo()
     assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]
     assert p.read_bytes() == before
-    np.testing.assert_array_equal(F.read_frame_file(p).data, np.zeros((1, 2, 2)))
+    np.testing.assert_array_equal(FR.read_frame_file(p).data, np.zeros((1, 2, 2)))
 
 
 @pytest.mark.parametrize(
@@ -110,10 +113,10 @@ def test_other_dtypes_are_widened_never_wrapped(
     tmp_path: Path, data: np.ndarray, bitpix: int
 ) -> None:
     # fits-frames.md has BITPIX 16, 32, -32 and -64 only; values must survive
-    p = F.write_frame_file(tmp_path / "w.fits", data, _hdr())
+    p = FW.write_frame_file(tmp_path / "w.fits", data, _hdr())
     with fits.open(p) as hdul:
         assert hdul[0].header["BITPIX"] == bitpix
-    got = F.read_frame_file(p).data.astype(np.float64)
+    got = FR.read_frame_file(p).data.astype(np.float64)
     np.testing.assert_array_equal(got.ravel(), data.astype(np.float64).ravel())
 
 
@@ -121,14 +124,14 @@ def test_a_truncated_file_is_one_error_and_no_warning(tmp_path: Path) -> None:
     import warnings
 
     cube = np.arange(4 * 40 * 40, dtype=np.float32).reshape(4, 40, 40)
-    whole = F.write_frame_file(tmp_path / "whole.fits", cube, _hdr())
+    whole = FW.write_frame_file(tmp_path / "whole.fits", cube, _hdr())
     cut = tmp_path / "cut.fits"
     cut.write_bytes(whole.read_bytes()[:20_000])
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # astropy's own warning would fail here
         with pytest.raises(F.FitsLayoutError, match=r"cut\.fits: truncated"):
-            F.read_frame_file(cut)
-        assert F.read_frame_file(whole).data.shape == (4, 40, 40)
+            FR.read_frame_file(cut)
+        assert FR.read_frame_file(whole).data.shape == (4, 40, 40)
 
 
 def test_window_is_centred_on_the_star_and_background_removed() -> None:
@@ -226,8 +229,8 @@ def test_read_gives_native_byte_order_and_plain_permissions(tmp_path: Path) -> N
     import os
     import stat
 
-    p = F.write_frame_file(tmp_path / "f.fits", np.ones((2, 3), np.float32), _hdr())
-    f = F.read_frame_file(p)
+    p = FW.write_frame_file(tmp_path / "f.fits", np.ones((2, 3), np.float32), _hdr())
+    f = FR.read_frame_file(p)
     assert f.data.dtype.isnative and f.data.dtype == np.float32
     umask = os.umask(0)
     os.umask(umask)
@@ -236,7 +239,7 @@ def test_read_gives_native_byte_order_and_plain_permissions(tmp_path: Path) -> N
 
 def _one_line_error(path: Path) -> str:
     with pytest.raises(F.FitsLayoutError) as exc:
-        F.read_frame_file(path)
+        FR.read_frame_file(path)
     message = str(exc.value)
     assert "\n" not in message and message.startswith(f"{path}: ")
     return path.name + message.removeprefix(str(path))
@@ -244,7 +247,7 @@ def _one_line_error(path: Path) -> str:
 
 def test_malformed_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> None:
     cube = np.ones((2, 4, 5), np.float32)
-    good = F.write_frame_file(tmp_path / "good.fits", cube, _hdr())
+    good = FW.write_frame_file(tmp_path / "good.fits", cube, _hdr())
     raw = bytearray(good.read_bytes())
     i = raw.find(b"EXPTIME =")
     raw[i : i + 80] = b"EXPTIME = 1.0.0x".ljust(80)  # a card astropy cannot parse
@@ -253,7 +256,7 @@ def test_malformed_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> 
     image = fits.ImageHDU(np.zeros(2), name="FRAMES")
     fits.HDUList([fits.PrimaryHDU(cube, _hdr().to_fits()), image]).writeto(tmp_path / "img.fits")
     assert "FRAMES extension is ImageHDU, not a table" in _one_line_error(tmp_path / "img.fits")
-    F.write_frame_file(tmp_path / "strfocus.fits", cube, _hdr(), {"FOCUSNM": ["x", "y"]})
+    FW.write_frame_file(tmp_path / "strfocus.fits", cube, _hdr(), {"FOCUSNM": ["x", "y"]})
     message = _one_line_error(tmp_path / "strfocus.fits")
     assert "FRAMES column FOCUSNM is not one number per frame" in message
 
@@ -280,7 +283,7 @@ def test_bad_numeric_keywords_name_the_file_once_and_the_keyword(
 
 def test_writer_casts_numbers_and_refuses_what_fits_cannot_hold(tmp_path: Path) -> None:
     frame = np.ones((3, 4), np.float32)
-    p = F.write_frame_file(tmp_path / "a.fits", frame, _hdr(focus_nm=0, mag=11, gain_e_per_adu=2))
+    p = FW.write_frame_file(tmp_path / "a.fits", frame, _hdr(focus_nm=0, mag=11, gain_e_per_adu=2))
     with fits.open(p) as hdul:
         for key in ("FOCUSNM", "MAG", "GAIN", "EXPTIME"):
             assert type(hdul[0].header[key]) is float  # fits-frames.md: float keywords
@@ -295,19 +298,19 @@ def test_writer_casts_numbers_and_refuses_what_fits_cannot_hold(tmp_path: Path) 
     ]
     for name, header, table, expected in bad:
         with pytest.raises(F.FitsLayoutError) as exc:
-            F.write_frame_file(tmp_path / name, frame, header, table)  # type: ignore[arg-type]
+            FW.write_frame_file(tmp_path / name, frame, header, table)  # type: ignore[arg-type]
         assert str(exc.value).startswith(f"{name}: ") and expected in str(exc.value)
     assert sorted(q.name for q in tmp_path.iterdir()) == ["a.fits"]  # nothing else written
-    ok = F.write_frame_file(
+    ok = FW.write_frame_file(
         tmp_path / "b.fits", frame, _hdr(), {"ID": np.array([2**63 - 1], np.uint64)}
     )
-    assert int(F.read_frame_file(ok).table["ID"][0]) == 2**63 - 1
+    assert int(FR.read_frame_file(ok).table["ID"][0]) == 2**63 - 1
 
 
 def test_a_nan_focus_in_the_table_is_unknown(tmp_path: Path) -> None:
     cube = np.ones((2, 3, 3), np.float32)
-    p = F.write_frame_file(tmp_path / "n.fits", cube, _hdr(focus_nm=5.0), {"FOCUSNM": [np.nan, 2]})
-    f = F.read_frame_file(p)
+    p = FW.write_frame_file(tmp_path / "n.fits", cube, _hdr(focus_nm=5.0), {"FOCUSNM": [np.nan, 2]})
+    f = FR.read_frame_file(p)
     assert f.focus_nm(0) is None and f.focus_nm(1) == 2.0  # no fall-back to the header
 
 
@@ -318,20 +321,20 @@ def test_durable_write_fsyncs_the_file_and_directory(
 
     synced: list[int] = []
     monkeypatch.setattr(service.atomic.os, "fsync", synced.append)
-    F.write_frame_file(tmp_path / "a.fits", np.ones((2, 2), np.float32), _hdr())
+    FW.write_frame_file(tmp_path / "a.fits", np.ones((2, 2), np.float32), _hdr())
     assert synced == []
-    F.write_frame_file(tmp_path / "b.fits", np.ones((2, 2), np.float32), _hdr(), durable=True)
+    FW.write_frame_file(tmp_path / "b.fits", np.ones((2, 2), np.float32), _hdr(), durable=True)
     assert len(synced) == 2
 
 
 def test_only_our_manifests_say_a_run_is_unfinished(tmp_path: Path) -> None:
     import json
 
-    assert F.unfinished_manifest(tmp_path) is None
+    assert MF.unfinished_manifest(tmp_path) is None
     (tmp_path / "dataset.json").write_text(json.dumps({"tool": "other", "complete": False}))
-    assert F.unfinished_manifest(tmp_path) is None
+    assert MF.unfinished_manifest(tmp_path) is None
     ramp = {"format": 1, "kind": "dataset", "complete": False}  # the wrong kind for its name
     (tmp_path / "ramp.json").write_text(json.dumps(ramp))
-    assert F.unfinished_manifest(tmp_path) is None
+    assert MF.unfinished_manifest(tmp_path) is None
     (tmp_path / "ramp.json").write_text(json.dumps({**ramp, "kind": "ramp"}))
-    assert F.unfinished_manifest(tmp_path) == tmp_path / "ramp.json"
+    assert MF.unfinished_manifest(tmp_path) == tmp_path / "ramp.json"

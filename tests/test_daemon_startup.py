@@ -145,7 +145,8 @@ def test_background_file_at_start(
 ) -> None:
     import numpy as np
 
-    from service.fitsfiles import FileHeader, write_frame_file
+    from service.fitsfiles import FileHeader
+    from service.fitswrite import write_frame_file
 
     hdr = FileHeader(imagetyp="SKY", exptime_s=0.01, band="K", pixscale_arcsec=0.05)
     write_frame_file(tmp_path / "sky.fits", np.full((3, 32, 48), 7.0, np.float32), hdr)

@@ -454,7 +454,8 @@ def test_background_collection_median_and_restart() -> None:
 def test_background_and_mask_files(tmp_path: Path) -> None:
     from astropy.io import fits
 
-    from service.fitsfiles import FileHeader, write_frame_file
+    from service.fitsfiles import FileHeader
+    from service.fitswrite import write_frame_file
 
     hdr = FileHeader(imagetyp="DARK", exptime_s=0.01, band="K", pixscale_arcsec=0.05)
     cube = np.stack([np.full((8, 8), v, np.float32) for v in (10.0, 12.0, 11.0)])

@@ -26,10 +26,12 @@ from service.client import ControlClient, ControlClientConfig
 from service.model_meta import default_model_path
 from service.protocol import TOPIC_OFFSET, Command, ControlRequest, decode_offset
 from sim_bench.children import Children, wait_for
-from sim_bench.demo import Endpoints, daemon_argv, daemon_toml
+from sim_bench.demo_config import Endpoints, daemon_argv, daemon_toml
 from sim_bench.demo_scores import loop_scores
 from sim_bench.drift import DriftConfig, DriftKind, make_drift
-from sim_bench.live import LiveBench, LiveConfig, TruthLog, open_sockets, read_truth_log
+from sim_bench.live import LiveBench, LiveConfig
+from sim_bench.live_sockets import open_sockets
+from sim_bench.truthlog import TruthLog, read_truth_log
 
 
 def _run_loop(
@@ -165,7 +167,8 @@ def _model_is_placeholder() -> bool:
 def test_demo_closes_the_loop_on_the_simulated_bench(tmp_path: Path) -> None:
     if _model_is_placeholder():
         pytest.skip("the shipped model is the untrained placeholder: the loop cannot converge")
-    from sim_bench.demo import DemoConfig, run_demo
+    from sim_bench.demo import run_demo
+    from sim_bench.demo_config import DemoConfig
 
     scores = run_demo(
         DemoConfig(duration_s=120.0, open_s=25.0, settle_s=30.0, out_dir=tmp_path, watch=False)

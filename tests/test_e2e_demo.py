@@ -13,9 +13,10 @@ import pytest
 
 from service.config import load_config
 from sim_bench.children import Children
-from sim_bench.demo import DemoConfig, Endpoints, bench_argv, daemon_toml, main
+from sim_bench.demo import main
+from sim_bench.demo_config import DemoConfig, Endpoints, bench_argv, daemon_toml
 from sim_bench.demo_scores import closed_loop_figure, loop_scores
-from sim_bench.live import TruthRows
+from sim_bench.truthlog import TruthRows
 
 
 def test_daemon_toml_is_a_valid_daemon_config(tmp_path: Path) -> None:

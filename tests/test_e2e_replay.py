@@ -22,11 +22,13 @@ import zmq
 from test_e2e_support import BAND, PIXSCALE_ARCSEC, OracleStream, write_oracle_model
 
 from service.client import ControlClient, ControlClientConfig
-from service.fitsfiles import FileHeader, split_directory, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitsread import split_directory
+from service.fitswrite import write_frame_file
 from service.outgoing import directory_frames
 from service.protocol import TOPIC_ESTIMATE, EstimateMsg, decode_published
 from sim_bench.children import Children, wait_for
-from sim_bench.demo import Endpoints, daemon_argv, daemon_toml
+from sim_bench.demo_config import Endpoints, daemon_argv, daemon_toml
 
 REPO = Path(__file__).resolve().parents[1]
 

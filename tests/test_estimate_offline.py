@@ -19,7 +19,8 @@ from test_e2e_support import (
 )
 
 from service.clitools import run_cli
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
 from service.offline import CUBE_INDEX, OnnxEstimator, estimate_files, score
 
 ESTIMATE = ["service.commands.estimate"]

@@ -1,6 +1,6 @@
 """Hostile FITS files (fuzz audit F2, F3, F7, F10, F13): refused at read, in one line.
 
-The reader (``service.fitsfiles.read_frame_file``) is the one place every
+The reader (``service.fitsread.read_frame_file``) is the one place every
 offline path goes through: ``sim-bench replay``, ``focusloop estimate``,
 ``focusloop bench --data``, ``model-export`` and the daemon's
 ``background.file``.
@@ -20,6 +20,8 @@ from astropy.io import fits
 from conftest import TinyModel
 
 import service.fitsfiles as F
+import service.fitsread as FR
+import service.fitswrite as FW
 from service.outgoing import directory_frames, wire_dtype
 
 
@@ -35,7 +37,7 @@ def _error(path: Path) -> str:
     Returned with the file's name in place of that path.
     """
     with pytest.raises(F.FitsLayoutError) as exc:
-        F.read_frame_file(path)
+        FR.read_frame_file(path)
     message = str(exc.value)
     assert "\n" not in message and message.startswith(f"{path}: "), message
     return path.name + message.removeprefix(str(path))  # the asserts below read shorter
@@ -57,14 +59,14 @@ def test_non_finite_pixels_are_refused_naming_the_frame(
 ) -> None:
     cube: np.ndarray = np.ones((5, 6, 7), dtype)
     cube[3, 2, 4] = bad
-    F.write_frame_file(tmp_path / "x.fits", cube, _hdr())
+    FW.write_frame_file(tmp_path / "x.fits", cube, _hdr())
     assert _error(tmp_path / "x.fits") == "x.fits: frame 3 has NaN or inf pixels"
     # a background file as well, and so replay sends neither
     bg: np.ndarray = np.ones((2, 6, 7), dtype)
     bg[0, 0, 0] = bad
     (tmp_path / "x.fits").unlink()
-    F.write_frame_file(tmp_path / "bg.fits", bg, _hdr("DARK"))
-    F.write_frame_file(tmp_path / "ok.fits", np.ones((2, 6, 7), dtype), _hdr())
+    FW.write_frame_file(tmp_path / "bg.fits", bg, _hdr("DARK"))
+    FW.write_frame_file(tmp_path / "ok.fits", np.ones((2, 6, 7), dtype), _hdr())
     bg_path = re.escape(str(tmp_path / "bg.fits"))
     with pytest.raises(F.FitsLayoutError, match=rf"^{bg_path}: frame 0 has NaN or inf pixels$"):
         directory_frames(tmp_path)
@@ -75,7 +77,7 @@ def test_the_daemons_background_file_is_refused_in_its_own_words(tmp_path: Path)
 
     bg = np.ones((2, 6, 7), np.float32)
     bg[1, 0, 0] = np.nan
-    path = F.write_frame_file(tmp_path / "sky.fits", bg, _hdr("SKY"))
+    path = FW.write_frame_file(tmp_path / "sky.fits", bg, _hdr("SKY"))
     where = re.escape(str(path))
     with pytest.raises(BackgroundError, match=rf"^background\.file: {where}: frame 1 has NaN"):
         load_background_file(path, None)
@@ -84,8 +86,8 @@ def test_the_daemons_background_file_is_refused_in_its_own_words(tmp_path: Path)
 def test_integer_and_finite_float_pixels_read_as_they_are(tmp_path: Path) -> None:
     for dtype in (np.uint16, np.int32, np.float32):
         cube = (np.arange(2 * 3 * 4).reshape(2, 3, 4) * 1000).astype(dtype)
-        F.write_frame_file(tmp_path / "f.fits", cube, _hdr(), overwrite=True)
-        np.testing.assert_array_equal(F.read_frame_file(tmp_path / "f.fits").data, cube)
+        FW.write_frame_file(tmp_path / "f.fits", cube, _hdr(), overwrite=True)
+        np.testing.assert_array_equal(FR.read_frame_file(tmp_path / "f.fits").data, cube)
 
 
 def test_a_cube_of_no_frames_is_refused(tmp_path: Path) -> None:
@@ -98,7 +100,7 @@ def test_a_cube_of_no_frames_is_refused(tmp_path: Path) -> None:
 
 def _claiming(tmp_path: Path, name: str, nx: int, ny: int, nz: int, dtype: type = np.int16) -> Path:
     """A 2-block file whose header (of ``dtype``) claims ``nz`` frames of ``ny`` x ``nx`` px."""
-    good = F.write_frame_file(
+    good = FW.write_frame_file(
         tmp_path / "good.fits", np.ones((2, 6, 7), dtype), _hdr(), overwrite=True
     )
     raw = good.read_bytes()[: 2 * 2880]
@@ -133,12 +135,12 @@ def test_a_header_claiming_more_than_the_file_is_refused_before_reading(
 
 
 def test_a_memory_error_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    path = F.write_frame_file(tmp_path / "big.fits", np.ones((2, 6, 7), np.float32), _hdr())
+    path = FW.write_frame_file(tmp_path / "big.fits", np.ones((2, 6, 7), np.float32), _hdr())
 
     def no_memory(*args: object) -> None:
         raise MemoryError("Unable to allocate 1.46 TiB for an array with shape (8e11,)")
 
-    monkeypatch.setattr(F, "_check_primary", no_memory)
+    monkeypatch.setattr(FR, "_check_primary", no_memory)
     message = _error(path)
     assert message == (
         "big.fits: too large to read (Unable to allocate 1.46 TiB for an array with shape (8e11,))"
@@ -147,7 +149,7 @@ def test_a_memory_error_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 
 def test_a_file_cut_inside_its_frames_table_is_refused(tmp_path: Path) -> None:
     """Fuzz F7: astropy drops an extension it cannot read, and with it every true focus."""
-    good = F.write_frame_file(
+    good = FW.write_frame_file(
         tmp_path / "good.fits", np.ones((4, 6, 7), np.uint16), _hdr(), {"FOCUSNM": np.arange(4.0)}
     )
     raw = good.read_bytes()
@@ -165,12 +167,12 @@ def test_a_file_cut_inside_its_frames_table_is_refused(tmp_path: Path) -> None:
             "cut.fits.gz: truncated (the gzip stream ends early)"
         )
     (tmp_path / "whole.fits.gz").write_bytes(packed)
-    whole = F.read_frame_file(tmp_path / "whole.fits.gz")
+    whole = FR.read_frame_file(tmp_path / "whole.fits.gz")
     assert whole.focus_nm(3) == 3.0
 
 
 def test_bscale_zero_is_refused(tmp_path: Path) -> None:
-    good = F.write_frame_file(tmp_path / "good.fits", np.ones((2, 6, 7), np.uint16), _hdr())
+    good = FW.write_frame_file(tmp_path / "good.fits", np.ones((2, 6, 7), np.uint16), _hdr())
     raw = _set_card(good.read_bytes(), b"BSCALE", b"BSCALE  =                  0.0")
     (tmp_path / "b.fits").write_bytes(raw)
     assert _error(tmp_path / "b.fits") == "b.fits: BSCALE is 0, which makes every pixel BZERO"
@@ -193,7 +195,7 @@ def test_bitpix_8_and_64_are_read_leniently(tmp_path: Path) -> None:
         cube = np.arange(2 * 6 * 7).reshape(2, 6, 7).astype(dtype)
         path = tmp_path / f"{np.dtype(dtype).name}.fits"
         fits.PrimaryHDU(cube, _hdr().to_fits()).writeto(path)
-        f = F.read_frame_file(path)
+        f = FR.read_frame_file(path)
         assert f.data.dtype == dtype and fits.getheader(path)["BITPIX"] in (8, 64)
         np.testing.assert_array_equal(f.data, cube)
     assert wire_dtype(np.int64) == "<f8" and wire_dtype(np.uint8) == "<u2"
@@ -202,13 +204,13 @@ def test_bitpix_8_and_64_are_read_leniently(tmp_path: Path) -> None:
 def test_an_infinite_focus_is_refused_and_a_nan_one_is_unknown(tmp_path: Path) -> None:
     """Fuzz F10: one rule, in FrameFile.focus_nm, for every reader."""
     cube = np.ones((3, 6, 7), np.uint16)
-    F.write_frame_file(tmp_path / "n.fits", cube, _hdr(focus_nm=5.0), {"FOCUSNM": [1, np.nan, 2]})
-    f = F.read_frame_file(tmp_path / "n.fits")
+    FW.write_frame_file(tmp_path / "n.fits", cube, _hdr(focus_nm=5.0), {"FOCUSNM": [1, np.nan, 2]})
+    f = FR.read_frame_file(tmp_path / "n.fits")
     assert [f.focus_nm(i) for i in range(3)] == [1.0, None, 2.0]
     np.testing.assert_array_equal(f.focus_column(), [1.0, np.nan, 2.0])
     for bad in (np.inf, -np.inf):
         table = {"FOCUSNM": [1.0, 2.0, bad]}
-        F.write_frame_file(tmp_path / "i.fits", cube, _hdr(), table, overwrite=True)
+        FW.write_frame_file(tmp_path / "i.fits", cube, _hdr(), table, overwrite=True)
         assert _error(tmp_path / "i.fits") == (
             f"i.fits: frame 2 has FOCUSNM {bad} (not a focus; NaN marks an unknown one)"
         )
@@ -231,7 +233,7 @@ def test_the_daemons_benchmark_refuses_an_infinite_focus_as_it_reads(tmp_path: P
     from service.bench_load import BenchError, fits_templates
 
     table = {"FOCUSNM": [0.0, np.inf]}
-    F.write_frame_file(tmp_path / "a.fits", np.ones((2, 6, 7), np.uint16), _hdr(), table)
+    FW.write_frame_file(tmp_path / "a.fits", np.ones((2, 6, 7), np.uint16), _hdr(), table)
     with pytest.raises(BenchError, match=r"a\.fits: frame 1 has FOCUSNM inf") as exc:
         fits_templates(tmp_path)
     assert "\n" not in str(exc.value)
@@ -243,7 +245,7 @@ def _star_data(data: Path, header: F.FileHeader) -> Path:
     yy, xx = np.mgrid[:24, :24]
     star = 100.0 + 3000.0 * np.exp(-((yy - 12) ** 2 + (xx - 12) ** 2) / 6.0)
     for b in range(3):
-        F.write_frame_file(
+        FW.write_frame_file(
             data / f"o{b}.fits",
             np.stack([star, star]).astype(np.float32),
             header,
@@ -292,14 +294,14 @@ def test_optional_keywords_are_checked_as_the_layout_types_them(tmp_path: Path) 
     dates = ["2026-12-25T11:49:00.125", "2016-12-31T23:59:60.250", "2026-12-25T24:00:00"]
     dates += ["2026-12-25T11:49:00+05:30", "2026-12-25 11:49:00Z", "2026-12-25"]
     for i, date in enumerate(dates):
-        path = F.write_frame_file(tmp_path / f"ok{i}.fits", cube, _hdr(date_obs=date, rdnoise_e=0))
-        header = F.read_frame_file(path).header
+        path = FW.write_frame_file(tmp_path / f"ok{i}.fits", cube, _hdr(date_obs=date, rdnoise_e=0))
+        header = FR.read_frame_file(path).header
         assert header.date_obs == date and header.rdnoise_e == 0.0
     # an empty DATE-OBS, which cameras write for "unknown", is an absent one
     h = _hdr().to_fits()
     h["DATE-OBS"] = ""
     fits.PrimaryHDU(cube, h).writeto(tmp_path / "empty.fits")
-    assert F.read_frame_file(tmp_path / "empty.fits").header.date_obs is None
+    assert FR.read_frame_file(tmp_path / "empty.fits").header.date_obs is None
 
 
 def test_filter_is_case_folded_to_the_wire_spelling(tmp_path: Path) -> None:
@@ -309,14 +311,14 @@ def test_filter_is_case_folded_to_the_wire_spelling(tmp_path: Path) -> None:
         h["FILTER"] = written
         path = tmp_path / f"{written}.fits"
         fits.PrimaryHDU(np.ones((2, 6, 7), np.float32), h).writeto(path, overwrite=True)
-        assert F.read_frame_file(path).header.band == band
-        assert F.read_file_header(path).band == band
+        assert FR.read_frame_file(path).header.band == band
+        assert FR.read_file_header(path).band == band
     h = _hdr().to_fits()
     h["FILTER"] = "J"
     fits.PrimaryHDU(np.ones((2, 6, 7), np.float32), h).writeto(tmp_path / "j.fits")
     assert _error(tmp_path / "j.fits") == "j.fits: FILTER 'J' is not H, K or Ks"
     with pytest.raises(F.FitsLayoutError) as exc:  # the header reader names the path too
-        F.read_file_header(tmp_path / "j.fits")
+        FR.read_file_header(tmp_path / "j.fits")
     assert str(exc.value) == f"{tmp_path / 'j.fits'}: FILTER 'J' is not H, K or Ks"
 
 
@@ -333,7 +335,7 @@ def test_a_focus_column_in_another_unit_is_refused(tmp_path: Path) -> None:
             path, overwrite=True
         )
         if ok:
-            assert F.read_frame_file(path).focus_nm(2) == 0.3
+            assert FR.read_frame_file(path).focus_nm(2) == 0.3
         else:
             assert _error(path) == (
                 f"u.fits: FRAMES column FOCUSNM is in {unit!r} (TUNIT); "
@@ -350,23 +352,23 @@ def test_the_writer_gives_known_columns_their_units(tmp_path: Path) -> None:
         "TIME": [0.5],
         "BATCH": [3],
     }
-    path = F.write_frame_file(tmp_path / "t.fits", np.ones((6, 7), np.float32), _hdr(), table)
+    path = FW.write_frame_file(tmp_path / "t.fits", np.ones((6, 7), np.float32), _hdr(), table)
     with fits.open(path) as hdul:
         units = dict(zip(hdul["FRAMES"].columns.names, hdul["FRAMES"].columns.units, strict=True))
     assert units == {"FOCUSNM": "nm", "ASTIGNM": "nm", "SODIUMKM": "km", "TIME": "s", "BATCH": ""}
-    assert F.read_frame_file(path).focus_nm(0) == 1.0  # and reads back as nm
+    assert FR.read_frame_file(path).focus_nm(0) == 1.0  # and reads back as nm
 
 
 def test_a_corrupt_gzip_is_one_line_for_the_header_reader_too(tmp_path: Path) -> None:
     """Review 2026-12-25: read_file_header let zlib.error out of a bad deflate stream."""
-    path = F.write_frame_file(tmp_path / "a.fits", np.ones((2, 6, 7), np.float32), _hdr())
+    path = FW.write_frame_file(tmp_path / "a.fits", np.ones((2, 6, 7), np.float32), _hdr())
     packed = bytearray(gzip.compress(path.read_bytes()))
     packed[20:60] = bytes(40)  # the deflate stream's start overwritten
     bad = tmp_path / "a.fits.gz"
     bad.write_bytes(bytes(packed))
     cut = tmp_path / "cut.fits.gz"  # a stream that ends inside the primary header
     cut.write_bytes(gzip.compress(path.read_bytes())[:40])
-    for read in (F.read_frame_file, F.read_file_header):
+    for read in (FR.read_frame_file, FR.read_file_header):
         for broken in (bad, cut):
             with pytest.raises(F.FitsLayoutError) as exc:
                 read(broken)
@@ -384,7 +386,7 @@ def test_a_file_that_is_not_fits_gets_no_advice_for_programmers(tmp_path: Path) 
     )
     assert _error(path) == want
     with pytest.raises(F.FitsLayoutError) as exc:
-        F.read_file_header(path)
+        FR.read_file_header(path)
     assert str(exc.value) == f"{path}: " + want.removeprefix("g.fits: ")
 
 
@@ -397,9 +399,9 @@ def test_model_export_warns_of_backgrounds_of_another_setting(
 
     data = _star_data(tmp_path / "data", _hdr())
     sky = np.full((2, 24, 24), 100.0, np.float32)
-    F.write_frame_file(data / "bg.fits", sky, _hdr("SKY"))
+    FW.write_frame_file(data / "bg.fits", sky, _hdr("SKY"))
     assert load_dataset(data, window_px=16).background_mismatch is None  # nothing to say
-    F.write_frame_file(data / "bg.fits", sky, _hdr("SKY", exptime_s=1.0), overwrite=True)
+    FW.write_frame_file(data / "bg.fits", sky, _hdr("SKY", exptime_s=1.0), overwrite=True)
     mismatch = load_dataset(data, window_px=16).background_mismatch
     assert mismatch == "EXPTIME 1 s (the frames: 0.01 s)"
     argv = ["evaluate", "--model", str(tiny_model.path), "--data", str(data)]

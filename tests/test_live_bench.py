@@ -26,7 +26,9 @@ from service.protocol import (
 )
 from service.sodium import sodium_focus_nm
 from sim_bench.drift import DriftConfig, DriftKind, make_drift
-from sim_bench.live import LiveBench, LiveConfig, TruthLog, open_sockets, read_truth_log
+from sim_bench.live import LiveBench, LiveConfig
+from sim_bench.live_sockets import open_sockets
+from sim_bench.truthlog import TruthLog, read_truth_log
 
 
 def _offset(offset_nm: float, seq: int = 0) -> list[bytes]:

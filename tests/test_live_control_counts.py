@@ -33,7 +33,8 @@ from service.protocol import (
 )
 from service.sodium import sodium_focus_nm
 from sim_bench.drift import ConstantDrift, in_sodium_range
-from sim_bench.live import BenchSockets, LiveBench, LiveConfig
+from sim_bench.live import LiveBench, LiveConfig
+from sim_bench.live_sockets import BenchSockets
 
 IN_RANGE_M = 89_500.0
 OUT_OF_RANGE_M = 95_000.0  # inside the 80-100 km layer, outside the 88-92 km training range

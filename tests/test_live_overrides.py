@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sim_bench.arguments import resolve_scenario, scenario_from_args
-from sim_bench.demo import DemoConfig, Endpoints, bench_argv, main
+from sim_bench.demo import main
+from sim_bench.demo_config import DemoConfig, Endpoints, bench_argv
 from sim_bench.scenarios import ScenarioConfig
 from sim_bench.stream import ExposureStream
 

@@ -42,17 +42,11 @@ from service.protocol import (
 from service.sodium import sodium_focus_nm
 from sim_bench.cli import main as sim_bench_main
 from sim_bench.drift import ConstantDrift, read_profile
-from sim_bench.live import (
-    MAX_OFFSET_NM,
-    BenchSockets,
-    LiveBench,
-    LiveConfig,
-    TruthLog,
-    open_sockets,
-    read_truth_log,
-)
+from sim_bench.live import MAX_OFFSET_NM, LiveBench, LiveConfig
+from sim_bench.live_sockets import BenchSockets, open_sockets
 from sim_bench.planning import DatasetError
 from sim_bench.ramp import MAX_RAMP_STEPS, RampConfig, ramp_preset
+from sim_bench.truthlog import TruthLog, read_truth_log
 
 REPO = Path(__file__).resolve().parents[1]
 ALTITUDE_M = 89_500.0

@@ -24,7 +24,8 @@ from test_e2e_support import OracleStream
 from service.outgoing import OutgoingFrame
 from service.protocol import FrameKind, decode_frame
 from sim_bench.drift import ConstantDrift
-from sim_bench.live import BenchSockets, LiveBench, LiveConfig
+from sim_bench.live import LiveBench, LiveConfig
+from sim_bench.live_sockets import BenchSockets
 from sim_bench.replay import ReplayConfig, replay
 
 RATE_HZ = 100.0

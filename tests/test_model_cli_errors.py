@@ -514,7 +514,7 @@ def test_k_data_writes_generates_overrides_on_the_k_camera(tmp_path: Path) -> No
     camera = json.loads((out / "dataset.json").read_text())["scenario"]["camera"]
     assert camera["band"] == "K" and camera["sampling_nyquist"] == 0.5
     assert camera["magnitude"] == 12.5
-    from service.fitsfiles import read_frame_file
+    from service.fitsread import read_frame_file
 
     first = read_frame_file(sorted(out.glob("batch_*.fits"))[0])
     # half Nyquist in K: 2 * lambda / (2 D), 41 mas; the 41 px frame holds 1.5 arcsec
@@ -585,7 +585,8 @@ def test_the_label_without_scenario_is_the_object_files(tmp_path: Path) -> None:
     import numpy as np
 
     from model_export.commands.train import _recorded_scenario
-    from service.fitsfiles import FileHeader, write_frame_file
+    from service.fitsfiles import FileHeader
+    from service.fitswrite import write_frame_file
 
     def header(kind: str, scenario: str | None) -> FileHeader:
         extra = {} if scenario is None else {"SCENARIO": scenario}

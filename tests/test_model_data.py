@@ -95,7 +95,7 @@ def test_average_cubes_of_a_data_set_is_per_focus_step(tiny_dir: Path) -> None:
 
 def test_average_cubes_of_a_ramp_is_one_window_per_file(tmp_path: Path) -> None:
     from model_export.synthetic import write_ramp
-    from service.fitsfiles import split_directory
+    from service.fitsread import split_directory
     from service.window import master_background, preprocess
 
     steps = [-300.0, 0.0, 300.0]
@@ -124,7 +124,8 @@ def _star(n: int, shape: tuple[int, int] = (36, 36), seed: int = 0) -> np.ndarra
 
 
 def _write(path: Path, frames: np.ndarray, kind: str = "OBJECT", /, **table: object) -> None:
-    from service.fitsfiles import FileHeader, write_frame_file
+    from service.fitsfiles import FileHeader
+    from service.fitswrite import write_frame_file
 
     header = FileHeader(imagetyp=kind, exptime_s=0.01, band="H", pixscale_arcsec=0.05)
     write_frame_file(path, frames, header, {k: np.asarray(v) for k, v in table.items()} or None)

@@ -75,7 +75,7 @@ def test_train_refuses_a_ramp_as_its_data(
     import json
     import shutil
 
-    from service.fitsfiles import MANIFEST_FORMAT, RAMP_KIND, RAMP_MANIFEST
+    from service.manifests import MANIFEST_FORMAT, RAMP_KIND, RAMP_MANIFEST
 
     ramp = tmp_path / "ramp"
     shutil.copytree(run["ramp"], ramp)

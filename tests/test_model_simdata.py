@@ -110,7 +110,7 @@ def test_valid_ramp_of_generates_overrides_is_accepted_for_the_model_of_that_dat
     from model_export.data import DataError, load_dataset
     from model_export.resnet import FocusResNet, ResNetConfig
     from model_export.simdata import main
-    from service.fitsfiles import split_directory
+    from service.fitsread import split_directory
     from sim_bench.cli import main as sim_bench
 
     data, ramp = tmp_path / "B2", tmp_path / "B2-validity"
@@ -156,7 +156,7 @@ def test_valid_ramp_refusal_names_the_field_and_overwrite_replaces_it(
 
 
 def test_a_fixed_diversity_ramp_has_that_diversity_at_every_step(tmp_path: Path) -> None:
-    from service.fitsfiles import split_directory
+    from service.fitsread import split_directory
     from sim_bench.arguments import resolve_scenario
     from sim_bench.execution import ExecutionConfig
     from sim_bench.ramp import simulate_ramp_step

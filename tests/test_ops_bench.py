@@ -400,7 +400,8 @@ def test_bench_against_a_started_daemon(
 
 
 def write_ramp(directory: Path) -> None:
-    from service.fitsfiles import FileHeader, write_frame_file
+    from service.fitsfiles import FileHeader
+    from service.fitswrite import write_frame_file
 
     rng = np.random.default_rng(3)
     stars = np.stack([t.pixels for t in load.synthetic_templates(META, rng, n=3)])
@@ -428,7 +429,8 @@ def test_fits_templates_send_each_file_dtype_as_the_replay_does(tmp_path: Path) 
     # mapping of service.outgoing.wire_dtype, which the replay uses too
     from astropy.io import fits
 
-    from service.fitsfiles import FileHeader, write_frame_file
+    from service.fitsfiles import FileHeader
+    from service.fitswrite import write_frame_file
 
     header = FileHeader(imagetyp="OBJECT", exptime_s=0.02, band="K", pixscale_arcsec=0.05)
     pixels = np.arange(2 * 16 * 16, dtype=np.int32).reshape(2, 16, 16) % 200

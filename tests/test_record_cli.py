@@ -13,7 +13,9 @@ import numpy as np
 import zmq
 from test_e2e_support import loopback
 
-from service.fitsfiles import FileHeader, list_frame_files, split_directory, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitsread import list_frame_files, split_directory
+from service.fitswrite import write_frame_file
 from service.outgoing import directory_frames
 from sim_bench.replay import ReplayConfig, replay
 

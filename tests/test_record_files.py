@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.fitsfiles import split_directory
+from service.fitsread import split_directory
 from service.outgoing import directory_frames
 from service.protocol import FrameHeader, FrameKind
 from service.record import RecordConfig, Recorder

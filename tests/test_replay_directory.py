@@ -12,7 +12,8 @@ import pytest
 import zmq
 from test_e2e_support import loopback
 
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
 from service.outgoing import directory_frames, wire_dtype
 from service.protocol import TOPIC_FRAME, FrameKind, decode_frame
 from sim_bench.replay import ReplayConfig, replay

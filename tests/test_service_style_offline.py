@@ -10,7 +10,8 @@ import numpy as np
 import numpy.typing as npt
 from test_e2e_support import BAND, PIXSCALE_ARCSEC, OracleStream, oracle_metadata
 
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
 from service.offline import OnnxEstimator, estimate_files, score_rows, write_csv
 
 

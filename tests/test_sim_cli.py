@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import one_line_error
 
-from service.fitsfiles import read_frame_file, split_directory
+from service.fitsread import read_frame_file, split_directory
 from sim_bench.arguments import resolve_scenario, sampling_factor
 from sim_bench.benchmark import QUICK, BenchConfig, run_benchmark
 from sim_bench.cli import main

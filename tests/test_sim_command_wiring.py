@@ -23,7 +23,8 @@ from conftest import one_line_error
 
 import service.clitools as clitools_mod
 import sim_bench.replay as replay_mod
-from service.fitsfiles import FileHeader, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitswrite import write_frame_file
 from sim_bench.cli import main
 from sim_bench.commands.bench import override
 from sim_bench.scenarios import scenario

@@ -19,7 +19,8 @@ import numpy.typing as npt
 import pytest
 from pydantic import BaseModel, ConfigDict
 
-from service.fitsfiles import FileHeader, list_frame_files, read_frame_file, split_directory
+from service.fitsfiles import FileHeader
+from service.fitsread import list_frame_files, read_frame_file, split_directory
 from sim_bench.dataset import DATASET_MANIFEST, DatasetPlan, generate_dataset
 from sim_bench.execution import ExecutionConfig, Executor
 from sim_bench.planning import DatasetError, batch_sizes, derive_seed

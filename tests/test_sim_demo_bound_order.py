@@ -19,7 +19,8 @@ import sim_bench.bound as bound_mod
 from service.config import load_config
 from sim_bench.bound import observe_plan
 from sim_bench.dataset import DatasetPlan
-from sim_bench.demo import DemoConfig, Endpoints, _fresh_run_dir
+from sim_bench.demo import _fresh_run_dir
+from sim_bench.demo_config import DemoConfig, Endpoints
 from sim_bench.execution import ExecutionConfig
 from sim_bench.observer import ObservedBatch, ObserverGrid
 from sim_bench.scenarios import ScenarioConfig, scenario

@@ -11,7 +11,7 @@ import pytest
 from scipy.stats import norm
 
 import sim_bench.observer as observer_mod
-from service.fitsfiles import split_directory
+from service.fitsread import split_directory
 from service.sodium import sodium_focus_nm
 from sim_bench.cli import main
 from sim_bench.exposure import simulate_batch

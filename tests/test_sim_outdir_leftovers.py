@@ -23,7 +23,9 @@ from test_sim_dataset import (
     fake_step,
 )
 
-from service.fitsfiles import FileHeader, read_frame_file, write_frame_file
+from service.fitsfiles import FileHeader
+from service.fitsread import read_frame_file
+from service.fitswrite import write_frame_file
 from sim_bench.dataset import DATASET_MANIFEST, DatasetPlan, generate_dataset
 from sim_bench.planning import DatasetError
 from sim_bench.ramp_writer import RAMP_BACKGROUND, RAMP_MANIFEST, RampPlan, generate_ramp

@@ -17,7 +17,7 @@ import numpy.typing as npt
 import pytest
 
 import sim_bench.ramp
-from service.fitsfiles import read_frame_file
+from service.fitsread import read_frame_file
 from sim_bench.execution import ExecutionConfig
 from sim_bench.exposure import ExposureRenderer, shared_pupil
 from sim_bench.ramp import (

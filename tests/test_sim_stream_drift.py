@@ -22,9 +22,9 @@ from sim_bench.drift import (
     RandomWalkDrift,
     make_drift,
 )
-from sim_bench.live import TruthLog, read_truth_log
 from sim_bench.scenarios import scenario
 from sim_bench.stream import ExposureStream
+from sim_bench.truthlog import TruthLog, read_truth_log
 
 # ------------------------------------------------------------------- truth log (6, L14)
 

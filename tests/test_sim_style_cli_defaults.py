@@ -16,8 +16,8 @@ from pydantic import BaseModel
 
 from service.clitools import build_parser
 from sim_bench.cli import COMMANDS
-from sim_bench.demo import DemoConfig
 from sim_bench.demo import main as demo_main
+from sim_bench.demo_config import DemoConfig
 from sim_bench.drift import DriftConfig
 from sim_bench.live import LiveConfig
 from sim_bench.observer import ObserverGrid

@@ -22,7 +22,7 @@ from sim_bench.aoloop import AOLoopConfig
 from sim_bench.arguments import resolve_camera, resolve_scenario
 from sim_bench.atmosphere import AtmosphereConfig
 from sim_bench.benchmark import BenchConfig
-from sim_bench.demo import DemoConfig
+from sim_bench.demo_config import DemoConfig
 from sim_bench.drift import DriftConfig
 from sim_bench.execution import ExecutionConfig
 from sim_bench.live import LiveConfig

@@ -22,7 +22,7 @@ import pytest
 from sim_bench.benchmark import time_render, time_stream
 from sim_bench.commands.serve import DEFAULT_BENCH_CONTROL_ENDPOINT as SERVE_DEFAULT
 from sim_bench.dataset import DatasetPlan, generate_dataset
-from sim_bench.demo import Endpoints, daemon_toml
+from sim_bench.demo_config import Endpoints, daemon_toml
 from sim_bench.execution import ExecutionConfig
 from sim_bench.live import LiveConfig
 from sim_bench.observer import SIGN_TEST_ABOVE_NM, summarise
@@ -77,7 +77,7 @@ import numpy as np
 from pathlib import Path
 from sim_bench.bound_figure import plot_bound
 from sim_bench.demo_scores import closed_loop_figure
-from sim_bench.live import TruthRows
+from sim_bench.truthlog import TruthRows
 report = {{
     "exposures": {{"truth_nm": [1.0, -2.0], "mean_nm": [1.5, -1.0], "p_negative": [0.1, 0.8]}},
     "summary": {{"rmse_ci95_nm": [1.0, 2.0], "rmse_nm": 1.5, "n_exposures": 2}},

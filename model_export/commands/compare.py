@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Final
+from typing import TYPE_CHECKING, Final
+
+if TYPE_CHECKING:
+    from model_export.compare import PairedComparison, Predictions
 
 # Bins of true focus for the figure, nm RMS: 100 nm wide, wide enough for a
 # few hundred exposures each in a test set.
@@ -34,19 +37,45 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Compare, print a table, and write the report where asked."""
-    import math
-
     import numpy as np
 
-    from model_export.commands.checks import check_out_dir, check_seed
-    from model_export.compare import (
-        ComparisonError,
-        check_paired,
-        load_predictions,
-        paired_bootstrap,
-        rmse_by_focus,
+    from model_export.compare import paired_bootstrap
+
+    _check_args(args)
+    a, b = _paired_predictions(args.baseline, args.candidate)
+    cmp = paired_bootstrap(
+        a.true_nm,
+        a.pred_nm,
+        b.pred_nm,
+        rng=np.random.default_rng(args.seed),
+        n_resamples=args.resamples,
+        confidence=args.confidence,
     )
-    from model_export.metrics import GROSS_ERROR_NM, SIGN_ERROR_BEYOND_NM
+    for role, p in (("baseline", a.source), ("candidate", b.source)):
+        print(f"{role:9s} {_model_of(p)}")
+    print(f"{cmp.baseline.n} estimates of the same exposures or ramp steps")
+    _print_table(cmp)
+    pct = 100 * cmp.confidence
+    print(
+        f"candidate - baseline RMSE: {cmp.rmse_difference_nm:+.1f} nm "
+        f"({pct:g} % paired bootstrap {cmp.ci_low_nm:+.1f} .. {cmp.ci_high_nm:+.1f} nm; "
+        f"candidate better in {100 * cmp.candidate_better_fraction:.1f} % of "
+        f"{cmp.n_resamples} resamples)"
+    )
+    if cmp.ci_low_nm <= 0.0 <= cmp.ci_high_nm:
+        print(f"the {pct:g} % interval contains 0: no difference shown on these exposures")
+    if args.out is None:
+        return 0
+    path = _write_report(args, a, b, cmp)
+    print(f"report: {path}")
+    return 0
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Refuse a resample count, confidence or seed out of range, and an unusable --out."""
+    import math
+
+    from model_export.commands.checks import check_out_dir, check_seed
     from service.clitools import UserError
 
     if not 100 <= args.resamples <= MAX_RESAMPLES:
@@ -56,30 +85,34 @@ def run(args: argparse.Namespace) -> int:
     check_seed("--seed", args.seed)
     if args.out is not None:
         check_out_dir(args.out)
+
+
+def _paired_predictions(baseline: Path, candidate: Path) -> tuple[Predictions, Predictions]:
+    """Both reports' predictions, checked to be of the same exposures."""
+    from model_export.compare import ComparisonError, check_paired, load_predictions
+    from service.clitools import UserError
+
     try:
-        a = load_predictions(args.baseline)
+        a = load_predictions(baseline)
     except ComparisonError as exc:
         raise UserError(f"baseline: {exc}") from None
     try:
-        b = load_predictions(args.candidate)
+        b = load_predictions(candidate)
     except ComparisonError as exc:
         raise UserError(f"candidate: {exc}") from None
     try:
         check_paired(a, b)
     except ComparisonError as exc:
         raise UserError(str(exc)) from None
-    cmp = paired_bootstrap(
-        a.true_nm,
-        a.pred_nm,
-        b.pred_nm,
-        rng=np.random.default_rng(args.seed),
-        n_resamples=args.resamples,
-        confidence=args.confidence,
-    )
-    names = (_name(args.baseline), _name(args.candidate))
-    for role, p in (("baseline", a.source), ("candidate", b.source)):
-        print(f"{role:9s} {_model_of(p)}")
-    print(f"{cmp.baseline.n} estimates of the same exposures or ramp steps")
+    return a, b
+
+
+def _print_table(cmp: PairedComparison) -> None:
+    """Print the two models' scores side by side (nm, %; n/a where undefined)."""
+    import math
+
+    from model_export.metrics import GROSS_ERROR_NM, SIGN_ERROR_BEYOND_NM
+
     print(f"{'':34s}{'baseline':>12s}{'candidate':>12s}")
     rows = (
         ("RMSE [nm]", cmp.baseline.rmse_nm, cmp.candidate.rmse_nm, "{:12.1f}"),
@@ -95,20 +128,22 @@ def run(args: argparse.Namespace) -> int:
     for label, va, vb, fmt in rows:
         cells = ["n/a".rjust(12) if math.isnan(v) else fmt.format(v) for v in (va, vb)]
         print(f"{label:34s}{cells[0]}{cells[1]}")
-    pct = 100 * cmp.confidence
-    print(
-        f"candidate - baseline RMSE: {cmp.rmse_difference_nm:+.1f} nm "
-        f"({pct:g} % paired bootstrap {cmp.ci_low_nm:+.1f} .. {cmp.ci_high_nm:+.1f} nm; "
-        f"candidate better in {100 * cmp.candidate_better_fraction:.1f} % of "
-        f"{cmp.n_resamples} resamples)"
-    )
-    if cmp.ci_low_nm <= 0.0 <= cmp.ci_high_nm:
-        print(f"the {pct:g} % interval contains 0: no difference shown on these exposures")
-    if args.out is None:
-        return 0
+
+
+def _write_report(
+    args: argparse.Namespace, a: Predictions, b: Predictions, cmp: PairedComparison
+) -> Path:
+    """Write ``compare.png`` (RMSE by true focus, nm) and ``compare.json`` under --out."""
+    import math
+
+    import numpy as np
+
+    from model_export.compare import rmse_by_focus
     from model_export.plots import plot_comparison
     from model_export.report_json import write_json_report
 
+    names = (_name(args.baseline), _name(args.candidate))
+    pct = 100 * cmp.confidence
     args.out.mkdir(parents=True, exist_ok=True)
     lo = math.floor(a.true_nm.min() / BIN_WIDTH_NM) * BIN_WIDTH_NM
     hi = math.ceil(a.true_nm.max() / BIN_WIDTH_NM) * BIN_WIDTH_NM
@@ -132,9 +167,7 @@ def run(args: argparse.Namespace) -> int:
             "candidate_nm": curves[1].tolist(),
         },
     }
-    path = write_json_report(args.out / "compare.json", report)
-    print(f"report: {path}")
-    return 0
+    return write_json_report(args.out / "compare.json", report)
 
 
 def _model_of(predictions: Path) -> str:

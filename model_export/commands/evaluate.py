@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from model_export.data import Dataset
+    from model_export.evaluate import Evaluation
+    from service.model_meta import ModelMetadata
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -46,33 +52,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print the scores."""
-    from model_export.commands.checks import check_file_name, check_out_dir
     from model_export.data import DataError
     from model_export.evaluate import evaluate, write_report
-    from model_export.metrics import GROSS_ERROR_NM
     from service.clitools import UserError
-    from service.fitsfiles import DATASET_MANIFEST, FitsLayoutError, our_manifest
-    from service.model_meta import ModelMetadataError, model_id, sha256_file
-    from service.offline import daemon_verdict
+    from service.fitsfiles import FitsLayoutError
+    from service.model_meta import ModelMetadataError
 
-    if not args.model.is_file():
-        raise UserError(f"--model: {args.model} is not a file")
-    if not args.data.is_dir():
-        raise UserError(f"--data: {args.data} is not a directory")
-    # the plots' names hold the label: a path in it would write elsewhere
-    if args.label is not None:
-        check_file_name("--label", args.label)
-    if args.exposures is not None and args.exposures < 1:
-        raise UserError(f"--exposures must be at least 1, got {args.exposures}")
-    check_out_dir(args.out)
+    _check_args(args)
     average = bool(args.ramp or args.average_cubes)
-    if average and our_manifest(args.data, DATASET_MANIFEST) is not None:
-        print(
-            f"model-export: warning: --data {args.data} is a data set ({DATASET_MANIFEST}), not a "
-            "ramp: its exposures have focus values of their own, so each is its own step, "
-            "and a monotonic range over them means nothing",
-            file=sys.stderr,
-        )
+    _warn_if_data_set(args.data, average=average)
     try:
         ev, meta, ds = evaluate(
             args.model,
@@ -85,26 +73,74 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--model: {exc}") from None
     except (DataError, FitsLayoutError, ValueError) as exc:
         raise UserError(f"--data: {exc}") from None
-    verdict: str | None = None
     resampled = ds.focus_scale != 1.0 or bool(args.resample)
+    verdict = _sampling_note(ds, meta, resampled=resampled)
+    _warn_about_data(args, ds, ev)
+    label = args.label or args.data.resolve().name
+    extra = _report_extra(args, resampled=resampled, verdict=verdict)
+    path = write_report(args.out, ev, meta, ds, label=label, extra=extra)
+    _print_scores(label, ev)
+    print(f"report: {path}")
+    return 0
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Refuse a missing model or data directory, a bad label or exposure count, a bad --out."""
+    from model_export.commands.checks import check_file_name, check_out_dir
+    from service.clitools import UserError
+
+    if not args.model.is_file():
+        raise UserError(f"--model: {args.model} is not a file")
+    if not args.data.is_dir():
+        raise UserError(f"--data: {args.data} is not a directory")
+    # the plots' names hold the label: a path in it would write elsewhere
+    if args.label is not None:
+        check_file_name("--label", args.label)
+    if args.exposures is not None and args.exposures < 1:
+        raise UserError(f"--exposures must be at least 1, got {args.exposures}")
+    check_out_dir(args.out)
+
+
+def _warn_if_data_set(data: Path, *, average: bool) -> None:
+    """Warn where a data set, not a ramp, is to be scored per focus step."""
+    from service.manifests import DATASET_MANIFEST, our_manifest
+
+    if average and our_manifest(data, DATASET_MANIFEST) is not None:
+        print(
+            f"model-export: warning: --data {data} is a data set ({DATASET_MANIFEST}), not a "
+            "ramp: its exposures have focus values of their own, so each is its own step, "
+            "and a monotonic range over them means nothing",
+            file=sys.stderr,
+        )
+
+
+def _sampling_note(ds: Dataset, meta: ModelMetadata, *, resampled: bool) -> str | None:
+    """Say how the data were resampled, or warn of frames the daemon would reject (its verdict)."""
+    from service.offline import daemon_verdict
+
     if resampled:
         print(
             f"resampled: data {ds.band} {ds.pixscale_arcsec:.4g} arcsec/px to the model's "
             f"{meta.band} {meta.pixscale_arcsec:.4g} arcsec/px, focus x {ds.focus_scale:.4f}"
         )
-    else:
-        # scored as they are (the paper's way with another camera), but said plainly
-        verdict = daemon_verdict(
-            meta, band=ds.band, pixscale_arcsec=ds.pixscale_arcsec, shape=None, resample=False
+        return None
+    # scored as they are (the paper's way with another camera), but said plainly
+    verdict = daemon_verdict(
+        meta, band=ds.band, pixscale_arcsec=ds.pixscale_arcsec, shape=None, resample=False
+    )
+    if verdict is not None:
+        print(
+            f"model-export: warning: data {ds.band} {ds.pixscale_arcsec:.4g} arcsec/px, "
+            f"model {meta.band} {meta.pixscale_arcsec:.4g} arcsec/px: the daemon would "
+            f"reject these frames ({verdict}) unless model.resample; --resample scores "
+            "them as it would use them",
+            file=sys.stderr,
         )
-        if verdict is not None:
-            print(
-                f"model-export: warning: data {ds.band} {ds.pixscale_arcsec:.4g} arcsec/px, "
-                f"model {meta.band} {meta.pixscale_arcsec:.4g} arcsec/px: the daemon would "
-                f"reject these frames ({verdict}) unless model.resample; --resample scores "
-                "them as it would use them",
-                file=sys.stderr,
-            )
+    return verdict
+
+
+def _warn_about_data(args: argparse.Namespace, ds: Dataset, ev: Evaluation) -> None:
+    """Warn of mismatched backgrounds, and of fewer exposures than --exposures asked for."""
     if ds.background_mismatch is not None:
         print(
             f"model-export: warning: the backgrounds of {args.data} have "
@@ -118,8 +154,15 @@ def run(args: argparse.Namespace) -> int:
             f"{held}: all of them were scored",
             file=sys.stderr,
         )
-    label = args.label or args.data.resolve().name
-    extra = {
+
+
+def _report_extra(
+    args: argparse.Namespace, *, resampled: bool, verdict: str | None
+) -> dict[str, Any]:
+    """The report's fields beyond the scores: what was scored, with which file, and how."""
+    from service.model_meta import model_id, sha256_file
+
+    return {
         "data": str(args.data),
         # which file was scored: two retrained models often share a name
         "model_path": str(args.model.resolve()),
@@ -129,7 +172,12 @@ def run(args: argparse.Namespace) -> int:
         "resampled": resampled,
         "daemon_verdict": verdict,
     }
-    path = write_report(args.out, ev, meta, ds, label=label, extra=extra)
+
+
+def _print_scores(label: str, ev: Evaluation) -> None:
+    """Print the focus scores, the astigmatism scores, the spread cuts and the monotonic range."""
+    from model_export.metrics import GROSS_ERROR_NM
+
     s = ev.scores
     print(
         f"{label}: n={s.n}"
@@ -164,5 +212,3 @@ def run(args: argparse.Namespace) -> int:
     if ev.monotonic_range_nm is not None:
         lo, hi = ev.monotonic_range_nm
         print(f"monotonic over {lo:.0f} .. {hi:.0f} nm ({ev.monotonic_rule})")
-    print(f"report: {path}")
-    return 0

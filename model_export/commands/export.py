@@ -170,27 +170,44 @@ def _trained(
     The check is the test windows with torch's output on them, which scoring
     the split has computed already.
     """
-    import datetime as dt
-    import math
-
-    from pydantic import ValidationError
-
     from model_export.commands.checks import read_checkpoint
-    from model_export.data import DataError, bench_differences, manifest_bench
-    from model_export.metadata import metadata_from_checkpoint
-    from model_export.metrics import NotMonotonicError, score
-    from model_export.train import predict
-    from model_export.valid_range import ramp_valid_range, test_split
-    from service.clitools import UserError, validation_message
-    from service.fitsfiles import FitsLayoutError
 
     ckpt, model = read_checkpoint(args.checkpoint, "--checkpoint")
-    window_px = int(ckpt["info"]["window_px"])
+    metrics, check = _test_metrics(ckpt, args.data, model)
+    valid, source, extra_recipe = _valid_range(args, ckpt, model)
+    meta = _metadata(
+        args, ckpt, rev, metrics=metrics, valid=valid, source=source, extra_recipe=extra_recipe
+    )
+    if args.data is None:
+        # a model exported without its test metrics and the check on its test split
+        # is a draft, and says so where the operator reads it
+        print(
+            "model-export export: warning: no --data, so the model holds no test metrics "
+            "and onnxruntime is checked on 4 synthetic windows only (pass the training "
+            "data set to check it on the whole test split)",
+            file=sys.stderr,
+        )
+    return model, meta, check
+
+
+def _test_metrics(
+    ckpt: dict[str, Any], data: Path | None, model: FocusResNet
+) -> tuple[dict[str, float], _Check | None]:
+    """The test split's finite scores (``test_*``, nm) and its check; none without ``data``."""
+    import math
+
+    from model_export.data import DataError
+    from model_export.metrics import score
+    from model_export.train import predict
+    from model_export.valid_range import test_split
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+
     metrics: dict[str, float] = {}
     check: _Check | None = None
-    if args.data is not None:
+    if data is not None:
         try:
-            test = test_split(ckpt, args.data)
+            test = test_split(ckpt, data)
         except (DataError, FitsLayoutError, ValueError) as exc:
             raise UserError(f"--data: {exc}") from None
         # the export check runs on the whole test split
@@ -203,6 +220,20 @@ def _trained(
             f"test split ({s.n} exposures): R2 {s.r2:.4f}  RMSE {s.rmse_nm:.1f} nm  "
             f"bias {s.bias_nm:.1f} nm  slope {s.slope:.3f}"
         )
+    return metrics, check
+
+
+def _valid_range(
+    args: argparse.Namespace, ckpt: dict[str, Any], model: FocusResNet
+) -> tuple[tuple[float, float], str, dict[str, Any]]:
+    """The valid range (nm), where it came from, and the recipe fields that say so; printed."""
+    from model_export.data import DataError, bench_differences, manifest_bench
+    from model_export.metrics import NotMonotonicError
+    from model_export.valid_range import ramp_valid_range
+    from service.clitools import UserError
+    from service.fitsfiles import FitsLayoutError
+
+    window_px = int(ckpt["info"]["window_px"])
     open_ends = ""
     extra_recipe: dict[str, Any] = {}
     if args.ramp is not None:
@@ -241,6 +272,27 @@ def _trained(
     else:
         valid, source = (float(args.valid_range[0]), float(args.valid_range[1])), "given"
     print(f"valid (monotonic) range: {valid[0]:.0f} .. {valid[1]:.0f} nm ({source}{open_ends})")
+    return valid, source, extra_recipe
+
+
+def _metadata(
+    args: argparse.Namespace,
+    ckpt: dict[str, Any],
+    rev: str,
+    *,
+    metrics: dict[str, float],
+    valid: tuple[float, float],
+    source: str,
+    extra_recipe: dict[str, Any],
+) -> ModelMetadata:
+    """The exported model's metadata, from the checkpoint, test metrics and valid range."""
+    import datetime as dt
+
+    from pydantic import ValidationError
+
+    from model_export.metadata import metadata_from_checkpoint
+    from service.clitools import UserError, validation_message
+
     name = args.name or f"focus-{'>'.join(ckpt['info']['curriculum'])}-resnet18"
     try:
         meta = metadata_from_checkpoint(
@@ -255,16 +307,7 @@ def _trained(
     except ValidationError as exc:
         flags = {"name": "--name", "valid_range_nm": "--ramp" if args.ramp else "--valid-range"}
         raise UserError(validation_message(exc, flags, f"--checkpoint {args.checkpoint}")) from None
-    if args.data is None:
-        # a model exported without its test metrics and the check on its test split
-        # is a draft, and says so where the operator reads it
-        print(
-            "model-export export: warning: no --data, so the model holds no test metrics "
-            "and onnxruntime is checked on 4 synthetic windows only (pass the training "
-            "data set to check it on the whole test split)",
-            file=sys.stderr,
-        )
-    return model, meta, check
+    return meta
 
 
 def _synthetic_windows(window_px: int) -> npt.NDArray[np.float32]:

@@ -61,6 +61,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train on a sim-bench data set (or a curriculum of them), split by batch.",
         formatter_class=lazy_defaults_formatter(config_default, frozenset(CONFIG_DEFAULTS)),
     )
+    _add_run_flags(p)
+    _add_training_flags(p)
+    _add_network_flags(p)
+    _add_augment_flags(p)
+    p.add_argument("--threads", type=int, help="torch threads (default %(default)s)")
+    p.set_defaults(func=run)
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    """The flags naming the data, the curriculum, the starting weights and the run directory."""
     p.add_argument(
         "--scenario",
         default=None,
@@ -78,6 +88,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--resume", action="store_true",
         help="continue from OUT/last.pt if it exists (else start afresh)",
     )  # fmt: skip
+
+
+def _add_training_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of the schedule, seeds, loss, head and early stopping."""
     p.add_argument("--epochs", type=int, help="epochs per stage (default %(default)s)")
     p.add_argument(
         "--seed", type=int, default=0,
@@ -105,6 +119,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--patience", type=int, help="early-stopping patience (0: off; default %(default)s)"
     )
+
+
+def _add_network_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of the network's shape (width, stem, dropout, outputs) and its window (px)."""
     p.add_argument("--width", type=int, help="channels of the first stage (default %(default)s)")
     p.add_argument(
         "--stem-stride", type=int,
@@ -120,6 +138,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "the frames' side, which the daemon requires)"
         ),
     )  # fmt: skip
+
+
+def _add_augment_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of the augmentation: shifts (px), flips, added noise and faint stars (mag)."""
     p.add_argument(
         "--shift-px", type=float,
         help="max random sub-pixel shift, px (bilinear; 0 = off; default %(default)s: "
@@ -146,8 +168,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(noisy data only; default %(default)s)",
     )  # fmt: skip
     p.add_argument("--faint-mag", type=float, help="max magnitude offset (default %(default)s)")
-    p.add_argument("--threads", type=int, help="torch threads (default %(default)s)")
-    p.set_defaults(func=run)
 
 
 # Configuration field -> the flag that sets it, for pydantic's messages.
@@ -232,7 +252,8 @@ def _recorded_scenario(data: Path) -> str | None:
     loader reads its ``SCENARIO`` (its object files'), so that the two agree;
     a file that cannot be read is left to the loader, which names it.
     """
-    from service.fitsfiles import FitsLayoutError, list_frame_files, read_file_header
+    from service.fitsfiles import FitsLayoutError
+    from service.fitsread import list_frame_files, read_file_header
     from service.protocol import FrameKind
 
     try:

@@ -50,7 +50,8 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from service.clitools import UserError
-    from service.fitsfiles import FitsLayoutError, unfinished_manifest
+    from service.fitsfiles import FitsLayoutError
+    from service.manifests import unfinished_manifest
     from service.model_meta import default_model_path
     from service.offline import (
         CameraMismatchError,

@@ -46,7 +46,8 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError, stop_on_signals, validation_message
     from service.endpoints import bind
-    from service.fitsfiles import FitsLayoutError, unfinished_manifest
+    from service.fitsfiles import FitsLayoutError
+    from service.manifests import unfinished_manifest
     from service.outgoing import directory_frames
     from sim_bench.replay import ReplayConfig, replay
 

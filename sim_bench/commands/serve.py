@@ -11,7 +11,8 @@ from sim_bench.bench_endpoint import DEFAULT_BENCH_CONTROL_ENDPOINT
 
 if TYPE_CHECKING:
     from sim_bench.drift import DriftConfig
-    from sim_bench.live import LiveConfig, TruthLog
+    from sim_bench.live import LiveConfig
+    from sim_bench.truthlog import TruthLog
 
 # model field -> argparse dest of the flags whose defaults are the models'
 _LIVE_FLAGS = {
@@ -222,7 +223,7 @@ def _configs(args: argparse.Namespace) -> tuple[LiveConfig, DriftConfig]:
 def _open_truth_log(path: Path) -> tuple[IO[str], TruthLog]:
     """Open (truncate) the truth log and write its header; ``UserError`` if it cannot."""
     from service.clitools import UserError
-    from sim_bench.live import TruthLog
+    from sim_bench.truthlog import TruthLog
 
     f = None
     try:
@@ -242,7 +243,8 @@ def _run(args: argparse.Namespace) -> int:
 
     from service.clitools import UserError, stop_on_signals
     from sim_bench.drift import make_drift
-    from sim_bench.live import EndpointError, LiveBench, open_sockets
+    from sim_bench.live import LiveBench
+    from sim_bench.live_sockets import EndpointError, open_sockets
 
     config, drift_config = _configs(args)
     _check_seed(args.seed)
