@@ -20,31 +20,27 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from model_export.augment import AugmentConfig
+from model_export.checkpoint import load_checkpoint, model_from_checkpoint
 from model_export.data import (
-    FLIP_DIVERSITY_MODE,
-    ROTATE_DIVERSITY_MODE,
     DataError,
     Dataset,
     Split,
     SplitConfig,
     in_batches,
-    is_ramp,
     load_dataset,
+    split_batches,
+)
+from model_export.data_manifest import (
+    FLIP_DIVERSITY_MODE,
+    ROTATE_DIVERSITY_MODE,
+    is_ramp,
     manifest_bench,
     manifest_diversity_mode,
     manifest_seed,
-    split_batches,
 )
 from model_export.flops import count_macs
 from model_export.resnet import FocusResNet, ResNetConfig, count_parameters, resnet18_focus
-from model_export.train import (
-    BEST,
-    LAST,
-    TrainConfig,
-    load_checkpoint,
-    model_from_checkpoint,
-    train,
-)
+from model_export.train import BEST, LAST, TrainConfig, train
 from service.manifests import RAMP_MANIFEST
 
 # Default added read noise for augmentation, as a fraction of the scenario's

@@ -10,14 +10,15 @@ scheduler state), and model selection on the validation batches only.
 Checkpoints are ``torch.save`` of plain dicts of state dicts, numbers, strings
 and lists, so they load with ``torch.load(..., weights_only=True)``:
 ``last.pt`` after every epoch (for ``--resume``) and ``best.pt`` at the best
-validation RMSE (the one to export).
+validation RMSE (the one to export); :mod:`model_export.checkpoint` writes
+and reads them, and :mod:`model_export.resume` says whether a ``last.pt``
+may be resumed.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,75 +33,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from model_export.augment import AugmentConfig, augment
 from model_export.binned import two_hot_cross_entropy
+from model_export.checkpoint import CheckpointError, ResumeError, load_checkpoint, save_checkpoint
 from model_export.data import DataError, Dataset
-from model_export.resnet import FocusResNet, ResNetConfig, resnet18_focus
-from service.atomic import remove_stale_temps, write_atomic, write_text_atomic
+from model_export.resnet import FocusResNet, ResNetConfig
+from model_export.resume import resume_conflict
+from service.atomic import remove_stale_temps, write_text_atomic
 
 LAST: str = "last.pt"
 BEST: str = "best.pt"
 HISTORY: str = "history.json"
-
-# What :func:`train` writes in every checkpoint, and what export, ``--init``
-# and ``--resume`` read from it (``info`` is the stage's provenance).
-CHECKPOINT_KEYS: tuple[str, ...] = (
-    "model",
-    "optimizer",
-    "epoch",
-    "best_val_rmse_nm",
-    "best_epoch",
-    "history",
-    "resnet_config",
-    "train_config",
-    "augment_config",
-    "info",
-)
-INFO_KEYS: tuple[str, ...] = (
-    "scenario",
-    "curriculum",
-    "band",
-    "pixscale_arcsec",
-    "window_px",
-    "split_config",
-    "data",
-    "params",
-    "mflops_per_window",
-)
-DATA_ENTRY_KEYS: tuple[str, ...] = (
-    "scenario",
-    "source",
-    "seeds",
-    "train_keys",
-    "val_keys",
-    "test_keys",
-)
-
-
-# TrainConfig fields that ``--resume`` may change; any other change would make
-# the checkpoint's recipe wrong for the epochs already run. ``epochs`` sets the
-# length of the cosine schedule, so a resume with another count follows the
-# new schedule from its epoch on (the recipe records the final count), which
-# is not the uninterrupted run of either length; ``patience`` and ``threads``
-# change nothing already run.
-RESUME_MAY_CHANGE: frozenset[str] = frozenset({"epochs", "patience", "threads"})
-# Keys of the last ``info["data"]`` entry that a resumed run must share: its
-# scenario and data-set seeds, and the (seed, batch) keys of each split.
-# Another split would move batches already trained on, or used for model
-# selection, into the test split.
-RESUME_SAME_DATA: tuple[str, ...] = ("scenario", "seeds", "train_keys", "val_keys", "test_keys")
-# The train flag behind a setting that is only known once the data are loaded,
-# so that the refusal names what to change.
-_RESUME_FLAGS: Final = {
-    "info.window_px": "--window",
-    "augment_config.extra_read_noise_adu": "--extra-noise (as read noise, ADU)",
-}
-
-
-class CheckpointError(ValueError):
-    """A file that is not a usable checkpoint of :func:`train` (one line, naming the file)."""
-
-
-class ResumeError(CheckpointError):
-    """A ``last.pt`` that the run asked to resume it did not make (:func:`resume_conflict`)."""
 
 
 class TrainConfig(BaseModel):
@@ -286,162 +227,6 @@ def recompute_batchnorm(
     for m, mom in zip(bns, saved, strict=True):
         m.momentum = mom
     model.eval()
-
-
-def _save(obj: dict[str, Any], path: Path) -> None:
-    # atomic: an interrupted or killed run never leaves a truncated checkpoint
-    write_atomic(path, lambda tmp: torch.save(obj, tmp))
-
-
-def _missing_keys(ckpt: dict[str, Any]) -> list[str]:
-    """Dotted names of the :data:`CHECKPOINT_KEYS` (and nested keys) that ``ckpt`` lacks."""
-    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
-    info = ckpt.get("info")
-    if isinstance(info, dict):
-        missing += [f"info.{k}" for k in INFO_KEYS if k not in info]
-        data = info.get("data")
-        if isinstance(data, list) and data and all(isinstance(e, dict) for e in data):
-            missing += [f"info.data.{k}" for k in DATA_ENTRY_KEYS if any(k not in e for e in data)]
-        elif "data" in info:
-            missing.append("info.data (a non-empty list)")
-    elif "info" in ckpt:
-        missing.append("info (a dict)")
-    return missing
-
-
-def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`train` (weights only: no code runs).
-
-    Raises
-    ------
-    CheckpointError
-        The file is unreadable, not a torch file, or lacks what :func:`train` writes.
-    """
-    where = Path(path)
-    try:
-        empty = where.stat().st_size == 0
-        ckpt: Any = None if empty else torch.load(where, map_location="cpu", weights_only=True)
-    except OSError as exc:
-        raise CheckpointError(f"{where}: cannot read ({exc.strerror})") from None
-    except Exception as exc:
-        # torch's unpickler raises whatever the bytes provoke (EOFError,
-        # KeyError, UnpicklingError, RuntimeError, ...): all mean "not ours".
-        raise CheckpointError(
-            f"{where}: not a checkpoint of model-export train ({type(exc).__name__})"
-        ) from None
-    if empty:  # torch would say EOFError
-        raise CheckpointError(f"{where}: empty file, not a checkpoint")
-    if not isinstance(ckpt, dict):  # e.g. a bare tensor or list saved with torch.save
-        raise CheckpointError(
-            f"{where}: not a checkpoint of model-export train (holds a {type(ckpt).__name__})"
-        )
-    missing = _missing_keys(ckpt)
-    if missing:
-        shown = ", ".join(missing[:3]) + (", ..." if len(missing) > 3 else "")
-        raise CheckpointError(f"{where}: not a checkpoint of model-export train (lacks {shown})")
-    return dict(ckpt)
-
-
-def _first_difference(had: Any, want: dict[str, Any], fields: list[str]) -> str | None:
-    """``"field had, not want"`` for the first of ``fields`` that differs, else None."""
-    had = had if isinstance(had, dict) else {}
-    for name in fields:
-        if had.get(name) != want.get(name):
-            return f"{name} {had.get(name)!r}, not {want.get(name)!r}"
-    return None
-
-
-def resume_conflict(
-    last: dict[str, Any],
-    *,
-    config: TrainConfig,
-    augment_config: AugmentConfig | None = None,
-    info: dict[str, Any] | None = None,
-) -> str | None:
-    """Why the checkpoint ``last`` cannot be resumed with these settings (None: it can).
-
-    Parameters
-    ----------
-    last
-        A checkpoint of :func:`train` (``last.pt``).
-    config
-        The resuming run's training configuration; only the fields in
-        :data:`RESUME_MAY_CHANGE` may differ.
-    augment_config
-        Its augmentation (must be the same), if known.
-    info
-        Its provenance (:func:`train`'s ``info``): the window, the split
-        configuration and every split's (seed, batch) keys must be the same,
-        if known.
-
-    Returns
-    -------
-    ``"<what> <had>, not <wanted>"`` naming the first difference, or None.
-    """
-    want = config.model_dump(mode="json")
-    fields = [f for f in want if f not in RESUME_MAY_CHANGE]
-    diff = _first_difference(last.get("train_config"), want, fields)
-    if diff is not None:
-        return f"train_config.{diff}"
-    if augment_config is not None:
-        want = augment_config.model_dump(mode="json")
-        diff = _first_difference(_with_defaults(last.get("augment_config")), want, list(want))
-        if diff is not None:
-            return _with_flag(f"augment_config.{diff}")
-    if info is not None:
-        had_info = last.get("info", {})
-        diff = _first_difference(had_info, info, ["window_px"])
-        if diff is not None:
-            return _with_flag(f"info.{diff}")
-        want = info["split_config"]
-        diff = _first_difference(had_info.get("split_config"), want, list(want))
-        if diff is not None:
-            return f"info.split_config.{diff}"
-        had_data, want_data = had_info.get("data") or [{}], info["data"]
-        for key in RESUME_SAME_DATA:
-            if had_data[-1].get(key) != want_data[-1].get(key):
-                hint = " (--scenario)" if key == "scenario" else ""
-                return f"another data set or batch split (info.data.{key} differs){hint}"
-    return None
-
-
-def _with_defaults(augment: Any) -> Any:
-    """A checkpoint's augmentation with the defaults of fields added since it was written."""
-    if not isinstance(augment, dict):
-        return augment
-    try:
-        return AugmentConfig.model_validate(augment).model_dump(mode="json")
-    except ValueError:  # pydantic's ValidationError: compare what is there
-        return augment
-
-
-def _with_flag(difference: str) -> str:
-    """``difference`` with the train flag that sets it, where one does."""
-    name = difference.split(" ", 1)[0]
-    flag = _RESUME_FLAGS.get(name)
-    return f"{difference} ({flag})" if flag else difference
-
-
-def model_from_checkpoint(ckpt: dict[str, Any], *, where: str = "checkpoint") -> FocusResNet:
-    """The network of a checkpoint, in eval mode.
-
-    Raises
-    ------
-    CheckpointError
-        Its ``resnet_config`` is invalid or its weights do not fit that network.
-    """
-    try:
-        model = resnet18_focus(ResNetConfig.model_validate(ckpt["resnet_config"]))
-    except ValueError as exc:  # pydantic's ValidationError included
-        raise CheckpointError(f"{where}: invalid resnet_config ({type(exc).__name__})") from None
-    try:
-        model.load_state_dict(ckpt["model"])
-    except (RuntimeError, TypeError, AttributeError) as exc:
-        # the weights of another architecture, or not a state dict at all
-        raise CheckpointError(
-            f"{where}: its weights do not fit its resnet_config ({type(exc).__name__})"
-        ) from None
-    return model.eval()
 
 
 @dataclass
@@ -733,6 +518,6 @@ def _checkpoint(
 def _write_epoch(ck: dict[str, Any], st: _RunState, run_dir: Path, *, improved: bool) -> None:
     """Write ``last.pt``, ``best.pt`` (where ``improved``) and the history, each atomically."""
     if improved:
-        _save(ck, run_dir / BEST)
-    _save(ck, run_dir / LAST)
+        save_checkpoint(ck, run_dir / BEST)
+    save_checkpoint(ck, run_dir / LAST)
     write_text_atomic(run_dir / HISTORY, json.dumps(st.history, indent=1))

@@ -2,9 +2,10 @@
 
 Used by the ``focusloop status|open|close|...`` commands, by the benchmark and
 by tests and tools that drive a running daemon. Requests are built with
-:class:`service.protocol.ControlRequest` / :func:`~service.protocol.encode_request`
-and replies parsed with :func:`~service.protocol.decode_reply`, so the client
-cannot drift from the wire schema.
+:class:`service.control_protocol.ControlRequest` /
+:func:`~service.control_protocol.encode_request` and replies parsed with
+:func:`~service.control_protocol.decode_reply`, so the client cannot drift
+from the wire schema.
 
 A REQ socket whose reply never came is stuck in its send-receive cycle; after
 a timeout the client closes it with linger 0 and opens a fresh one, so the
@@ -20,13 +21,8 @@ from typing import Any
 import zmq
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.protocol import (
-    DEFAULT_CONTROL_ENDPOINT,
-    Command,
-    ControlRequest,
-    decode_reply,
-    encode_request,
-)
+from service.control_protocol import Command, ControlRequest, decode_reply, encode_request
+from service.protocol import DEFAULT_CONTROL_ENDPOINT
 
 
 class ControlClientConfig(BaseModel):
@@ -137,7 +133,7 @@ class ControlClient:
             No reply within ``config.timeout_s``; the socket is recreated.
         service.protocol.ProtocolError
             The request is outside the protocol's ranges (raised before
-            anything is sent, by :func:`~service.protocol.encode_request`), or
+            anything is sent, by :func:`~service.control_protocol.encode_request`), or
             the reply is not a valid control reply.
         """
         body = encode_request(req)  # an invalid request raises here, before any socket

@@ -25,6 +25,7 @@ from typing import Any, Final
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from service.control_protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE
 from service.frames import DEFAULT_SATURATION_ADU
 from service.guard import narrow_range_warning
 from service.loop import MAX_FRAMES_PER_UPDATE, MAX_OFFSET_LIMIT_NM
@@ -34,9 +35,6 @@ from service.protocol import (
     DEFAULT_CONTROL_ENDPOINT,
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
-    GAIN_MAX,
-    GAIN_MIN,
-    MIN_FRAMES_PER_UPDATE,
 )
 from service.sampling import band_centre_m
 

@@ -15,24 +15,26 @@ from typing import Any, Protocol
 
 import zmq
 
-from service.endpoints import bind
-from service.protocol import (
+from service.control_protocol import (
     MAX_CONTROL_REQUEST_BYTES,
     BackgroundReply,
     Command,
     ControlRequest,
-    LoopState,
     ParamsReply,
-    ProtocolError,
     StateReply,
     StatusReply,
     decode_request,
     encode_reply,
 )
+from service.endpoints import bind
+from service.protocol import LoopState, ProtocolError
 
 
 class ControlTarget(Protocol):
-    """What the commands act on (the daemon); each returns its reply's fields (protocol.py)."""
+    """What the commands act on (the daemon); each returns its reply's fields.
+
+    The reply types are :mod:`service.control_protocol`'s.
+    """
 
     def status(self) -> StatusReply: ...
 

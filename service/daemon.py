@@ -35,6 +35,7 @@ from service.background import BackgroundStore
 from service.clitools import error_line
 from service.config import DaemonConfig
 from service.control import CommandRefusedError, ControlServer
+from service.control_protocol import BackgroundReply, ParamsReply, StateReply, StatusReply
 from service.estimator import Estimator, LoadedModel
 from service.frames import INFERENCE, NONFINITE_ESTIMATE, FrameCriteria
 from service.guard import range_guard
@@ -45,15 +46,7 @@ from service.loop import RANGE_CLIP, FocusLoop, LoopParams, Update
 from service.metrics import Metrics
 from service.notify import SystemdNotifier
 from service.persist import StateWriter
-from service.protocol import (
-    BackgroundReply,
-    EstimateMsg,
-    LoopState,
-    OffsetMsg,
-    ParamsReply,
-    StateReply,
-    StatusReply,
-)
+from service.protocol import EstimateMsg, LoopState, OffsetMsg
 from service.publish import Publisher
 from service.sodium import sodium_change_km
 from service.source import FrameSource, Received

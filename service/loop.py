@@ -27,8 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.control_protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE
 from service.frames import NONFINITE_ESTIMATE, SATURATED
-from service.protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE, Guard, LoopState
+from service.protocol import Guard, LoopState
 
 # the guards' names are the protocol's (service.protocol.Guard), defined there once
 RANGE_CLIP = Guard.RANGE_CLIP

@@ -1,11 +1,14 @@
 """The ZeroMQ wire protocol, version 1, defined once for senders and receivers.
 
-Everything that crosses a socket is built and parsed here: the three-part
-frame message (topic, MessagePack header, raw pixels), the two-part
-``focus.estimate`` and ``focus.offset`` messages, and the control
-request/reply maps. The camera simulator, the replay tool, the daemon, the
-benchmark and the CLI client all import these functions, so the schema
-cannot drift between sender and receiver (``docs/protocol.md``).
+Everything that crosses a socket is built and parsed here and in
+:mod:`service.control_protocol`: this module has the three-part frame
+message (topic, MessagePack header, raw pixels), the two-part
+``focus.estimate`` and ``focus.offset`` messages, the shared enums and the
+MessagePack helpers (:func:`pack`, :func:`unpack_map`, :func:`required`,
+:func:`optional`); ``control_protocol`` has the control request/reply maps.
+The camera simulator, the replay tool, the daemon, the benchmark and the
+CLI client all import these functions, so the schema cannot drift between
+sender and receiver (``docs/protocol.md``).
 
 Receivers ignore unknown keys (forward compatibility); a missing required
 key or a wrong type raises :class:`ProtocolError` whose ``reason`` is a
@@ -18,7 +21,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Final, TypedDict
+from typing import Any, Final
 
 import msgpack
 import numpy as np
@@ -55,21 +58,6 @@ class Guard(StrEnum):
 
 
 GUARDS: Final[tuple[str, ...]] = tuple(g.value for g in Guard)
-
-# The ranges of the loop parameters that ``set`` carries (protocol section 3),
-# shared by the config's loop section, service.loop.LoopParams and the CLI:
-# GAIN_MIN < gain <= GAIN_MAX (GAIN_MIN exclusive: a gain of 0 is no loop) and
-# frames_per_update >= MIN_FRAMES_PER_UPDATE. The daemon's own upper bound on
-# frames_per_update is service.loop.MAX_FRAMES_PER_UPDATE.
-GAIN_MIN: Final = 0.0
-GAIN_MAX: Final = 1.0
-MIN_FRAMES_PER_UPDATE: Final = 1
-
-#: Characters of a client's string that an error reply repeats.
-MAX_ECHO_CHARS: Final = 40
-#: Largest control request the daemon reads, bytes (ZMQ_MAXMSGSIZE of its REP
-#: socket): a request is a small map; a larger message drops the connection.
-MAX_CONTROL_REQUEST_BYTES: Final = 64 * 1024
 
 # The reasons decode_frame gives a bad frame (ProtocolError.reason): with the
 # checks' (service.frames) the labels of focusloop_frames_rejected_total.
@@ -126,11 +114,16 @@ class ProtocolError(ValueError):
 # --------------------------------------------------------------------------- helpers
 
 
-def _pack(obj: Mapping[str, Any]) -> bytes:
+def pack(obj: Mapping[str, Any]) -> bytes:
+    """MessagePack body of a protocol map (str keys, bytes as bin)."""
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def _unpack_map(raw: bytes, what: str) -> dict[str, Any]:
+def unpack_map(raw: bytes, what: str) -> dict[str, Any]:
+    """Decode a MessagePack map with str keys; ``what`` names it in the error.
+
+    Anything else raises ``ProtocolError("header")``.
+    """
     try:
         obj = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
@@ -143,7 +136,8 @@ def _unpack_map(raw: bytes, what: str) -> dict[str, Any]:
     return obj
 
 
-def _req(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
+def required(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
+    """A required key of one of ``types`` (never bool unless named); else :class:`ProtocolError`."""
     if key not in m:
         raise ProtocolError("missing", f"required key {key!r} is missing")
     value = m[key]
@@ -156,22 +150,22 @@ def _req(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
     return value
 
 
-def _opt(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
+def optional(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
     """An optional key: None when absent; present, it must have its type (nil has not)."""
     if key not in m:
         return None
-    return _req(m, key, types)
+    return required(m, key, types)
 
 
 def _nullable(m: Mapping[str, Any], key: str, types: type | tuple[type, ...]) -> Any:
     """A required key whose value may be nil (the protocol's "X or nil")."""
     if key not in m:
         raise ProtocolError("missing", f"required key {key!r} is missing")
-    return None if m[key] is None else _req(m, key, types)
+    return None if m[key] is None else required(m, key, types)
 
 
 def _version(m: Mapping[str, Any]) -> int:
-    v: int = _req(m, "v", int)
+    v: int = required(m, "v", int)
     if v != PROTOCOL_VERSION:
         raise ProtocolError(
             "version", f"protocol version {v} is not supported (want {PROTOCOL_VERSION})"
@@ -184,7 +178,8 @@ def _names(types: type | tuple[type, ...]) -> str:
     return " or ".join(t.__name__ for t in ts)
 
 
-_NUM = (int, float)
+#: The types a numeric key takes (:func:`required` still refuses bool).
+NUMBER: Final = (int, float)
 _F32_MAX: Final = float(np.finfo(np.float32).max)
 
 
@@ -265,38 +260,38 @@ class FrameHeader:
 def _header_checked(m: Mapping[str, Any]) -> FrameHeader:
     """The general header checks, each failure a :class:`ProtocolError` with its reason."""
     _version(m)
-    seq = _req(m, "seq", int)
+    seq = required(m, "seq", int)
     if seq < 0:
         raise ProtocolError("value", f"seq must be >= 0, got {seq}")
-    t = float(_req(m, "t", _NUM))
+    t = float(required(m, "t", NUMBER))
     if not math.isfinite(t):
         raise ProtocolError("value", f"t must be a finite time, got {t}")
-    exptime = float(_req(m, "exptime", _NUM))
+    exptime = float(required(m, "exptime", NUMBER))
     if not exptime > 0 or not math.isfinite(exptime):
         raise ProtocolError("value", f"exptime must be > 0, got {exptime}")
-    shape = _req(m, "shape", (list, tuple))
+    shape = required(m, "shape", (list, tuple))
     if (
         len(shape) != 2
         or not all(isinstance(s, int) and not isinstance(s, bool) for s in shape)
         or min(shape) < 1
     ):
         raise ProtocolError("shape", f"shape must be [ny, nx] of positive ints, got {shape!r}")
-    dtype = _req(m, "dtype", str)
+    dtype = required(m, "dtype", str)
     if dtype not in WIRE_DTYPES:
         raise ProtocolError("dtype", f"dtype {dtype!r} is not one of {sorted(WIRE_DTYPES)}")
-    kind_s = _req(m, "kind", str)
+    kind_s = required(m, "kind", str)
     try:
         kind = FrameKind(kind_s)
     except ValueError:
         raise ProtocolError("kind", f"kind {kind_s!r} is not object or background") from None
-    band = _req(m, "band", str)
+    band = required(m, "band", str)
     if band not in BANDS:
         raise ProtocolError("band", f"band {band!r} is not H, K or Ks")
-    pixscale = float(_req(m, "pixscale", _NUM))
+    pixscale = float(required(m, "pixscale", NUMBER))
     if not pixscale > 0 or not math.isfinite(pixscale):
         raise ProtocolError("value", f"pixscale must be > 0, got {pixscale}")
-    focus = _opt(m, "focus_nm", _NUM)
-    source = _opt(m, "source", str)
+    focus = optional(m, "focus_nm", NUMBER)
+    source = optional(m, "source", str)
     return FrameHeader(
         seq=seq,
         t=t,
@@ -384,7 +379,7 @@ def encode_frame(header: FrameHeader, pixels: npt.NDArray[Any]) -> list[bytes]:
     arr = np.ascontiguousarray(pixels, dtype=np.dtype(header.dtype))
     if arr.shape != header.shape:
         raise ValueError(f"pixels have shape {arr.shape}, header says {header.shape}")
-    return [TOPIC_FRAME, _pack(wire), arr.tobytes()]
+    return [TOPIC_FRAME, pack(wire), arr.tobytes()]
 
 
 def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]:
@@ -397,7 +392,7 @@ def decode_frame(parts: Sequence[bytes]) -> tuple[FrameHeader, npt.NDArray[Any]]
         raise ProtocolError("parts", f"frame message has {len(parts)} parts, want 3")
     if bytes(parts[0]) != TOPIC_FRAME:
         raise ProtocolError("topic", f"topic {bytes(parts[0])[:32]!r} is not trick.frame")
-    header = FrameHeader.from_wire(_unpack_map(bytes(parts[1]), "frame header"))
+    header = FrameHeader.from_wire(unpack_map(bytes(parts[1]), "frame header"))
     raw = parts[2]
     if len(raw) != header.nbytes:
         raise ProtocolError(
@@ -434,7 +429,7 @@ def peek_frame_identity(parts: Sequence[bytes]) -> tuple[int, FrameKind] | None:
     if len(parts) < 2:
         return None
     try:
-        m = _unpack_map(bytes(parts[1]), "frame header")
+        m = unpack_map(bytes(parts[1]), "frame header")
     except ProtocolError:
         return None
     seq, kind = m.get("seq"), m.get("kind")
@@ -499,17 +494,17 @@ class EstimateMsg:
     @classmethod
     def from_wire(cls, m: Mapping[str, Any]) -> EstimateMsg:
         """Validate a decoded ``focus.estimate`` map; raises :class:`ProtocolError`."""
-        est = _nullable(m, "estimate_nm", _NUM)
-        raw = _nullable(m, "raw_estimate_nm", _NUM)
+        est = _nullable(m, "estimate_nm", NUMBER)
+        raw = _nullable(m, "raw_estimate_nm", NUMBER)
         return cls(
             v=_version(m),
-            frame_seq=_req(m, "frame_seq", int),
-            t=float(_req(m, "t", _NUM)),
-            accepted=_req(m, "accepted", bool),
+            frame_seq=required(m, "frame_seq", int),
+            t=float(required(m, "t", NUMBER)),
+            accepted=required(m, "accepted", bool),
             reason=_nullable(m, "reason", str),
             estimate_nm=None if est is None else float(est),
             raw_estimate_nm=None if raw is None else float(raw),
-            latency_s=float(_req(m, "latency_s", _NUM)),
+            latency_s=float(required(m, "latency_s", NUMBER)),
         )
 
 
@@ -589,41 +584,41 @@ class OffsetMsg:
     @classmethod
     def from_wire(cls, m: Mapping[str, Any]) -> OffsetMsg:
         """Validate a decoded ``focus.offset`` map; raises :class:`ProtocolError`."""
-        state_s = _req(m, "state", str)
+        state_s = required(m, "state", str)
         try:
             state = LoopState(state_s)
         except ValueError:
             raise ProtocolError("value", f"state {state_s!r} is not open, closed or hold") from None
-        guards = _req(m, "guards", (list, tuple))
+        guards = required(m, "guards", (list, tuple))
         if not all(isinstance(g, str) for g in guards):
             raise ProtocolError("type", "guards must be a list of str")
         return cls(
             v=_version(m),
-            seq=_req(m, "seq", int),
-            t=float(_req(m, "t", _NUM)),
+            seq=required(m, "seq", int),
+            t=float(required(m, "t", NUMBER)),
             state=state,
-            estimate_nm=float(_req(m, "estimate_nm", _NUM)),
-            estimate_err_nm=float(_req(m, "estimate_err_nm", _NUM)),
-            frames_used=_req(m, "frames_used", int),
-            frames_rejected=_req(m, "frames_rejected", int),
-            first_frame_seq=_req(m, "first_frame_seq", int),
-            last_frame_seq=_req(m, "last_frame_seq", int),
-            delta_nm=float(_req(m, "delta_nm", _NUM)),
-            offset_nm=float(_req(m, "offset_nm", _NUM)),
-            sodium_km=float(_req(m, "sodium_km", _NUM)),
+            estimate_nm=float(required(m, "estimate_nm", NUMBER)),
+            estimate_err_nm=float(required(m, "estimate_err_nm", NUMBER)),
+            frames_used=required(m, "frames_used", int),
+            frames_rejected=required(m, "frames_rejected", int),
+            first_frame_seq=required(m, "first_frame_seq", int),
+            last_frame_seq=required(m, "last_frame_seq", int),
+            delta_nm=float(required(m, "delta_nm", NUMBER)),
+            offset_nm=float(required(m, "offset_nm", NUMBER)),
+            sodium_km=float(required(m, "sodium_km", NUMBER)),
             guards=tuple(guards),
-            model=_req(m, "model", str),
+            model=required(m, "model", str),
         )
 
 
 def encode_estimate(msg: EstimateMsg) -> list[bytes]:
     """Two-part ``focus.estimate`` message."""
-    return [TOPIC_ESTIMATE, _pack(msg.to_wire())]
+    return [TOPIC_ESTIMATE, pack(msg.to_wire())]
 
 
 def encode_offset(msg: OffsetMsg) -> list[bytes]:
     """Two-part ``focus.offset`` message."""
-    return [TOPIC_OFFSET, _pack(msg.to_wire())]
+    return [TOPIC_OFFSET, pack(msg.to_wire())]
 
 
 def decode_published(parts: Sequence[bytes]) -> EstimateMsg | OffsetMsg:
@@ -631,7 +626,7 @@ def decode_published(parts: Sequence[bytes]) -> EstimateMsg | OffsetMsg:
     if len(parts) != 2:
         raise ProtocolError("parts", f"published message has {len(parts)} parts, want 2")
     topic = bytes(parts[0])
-    body = _unpack_map(bytes(parts[1]), topic.decode(errors="replace"))
+    body = unpack_map(bytes(parts[1]), topic.decode(errors="replace"))
     if topic == TOPIC_ESTIMATE:
         return EstimateMsg.from_wire(body)
     if topic == TOPIC_OFFSET:
@@ -645,185 +640,3 @@ def decode_offset(parts: Sequence[bytes]) -> OffsetMsg:
     if not isinstance(msg, OffsetMsg):
         raise ProtocolError("topic", "expected focus.offset")
     return msg
-
-
-# --------------------------------------------------------------------------- control
-
-
-class Command(StrEnum):
-    """Control-channel commands (protocol section 3)."""
-
-    STATUS = "status"
-    CLOSE = "close"
-    OPEN = "open"
-    HOLD = "hold"
-    RESET = "reset"
-    SET = "set"
-    BACKGROUND = "background"
-
-
-@dataclass(frozen=True, slots=True)
-class ControlRequest:
-    """A control request.
-
-    ``gain`` and ``frames_per_update`` are only meaningful for ``set``;
-    ``frames`` only for ``background``. Range checks that depend on the
-    daemon's configuration are left to the daemon; the protocol's own
-    ranges (0 < gain <= 1, frames_per_update >= 1, frames >= 1) are
-    enforced by :func:`decode_request` and, so that no client sends a
-    request the daemon refuses, by :func:`encode_request`.
-    """
-
-    cmd: Command
-    gain: float | None = None
-    frames_per_update: int | None = None
-    frames: int | None = None
-
-    def to_wire(self) -> dict[str, Any]:
-        """The request as the MessagePack map the protocol names (the command's keys only)."""
-        m: dict[str, Any] = {"cmd": str(self.cmd)}
-        if self.gain is not None:
-            m["gain"] = float(self.gain)
-        if self.frames_per_update is not None:
-            m["frames_per_update"] = int(self.frames_per_update)
-        if self.frames is not None:
-            m["frames"] = int(self.frames)
-        return m
-
-
-def encode_request(req: ControlRequest) -> bytes:
-    """MessagePack body of a control request.
-
-    The request is checked as the daemon checks it (:func:`decode_request`,
-    :class:`ProtocolError`), as :func:`encode_frame` checks a header, so no
-    client can put an invalid request on the wire.
-    """
-    wire = req.to_wire()
-    try:
-        raw = _pack(wire)
-    except OverflowError:  # an integer beyond MessagePack's 64 bits
-        big = next(k for k, v in wire.items() if isinstance(v, int) and not -(2**63) <= v < 2**64)
-        raise ProtocolError("value", f"{big} {wire[big]} is beyond 64-bit integers") from None
-    decode_request(raw)
-    return raw
-
-
-def decode_request(raw: bytes) -> ControlRequest:
-    """Parse and validate a control request; raises :class:`ProtocolError`."""
-    m = _unpack_map(raw, "control request")
-    cmd_s = _req(m, "cmd", str)
-    try:
-        cmd = Command(cmd_s)
-    except ValueError:
-        # the client's string is echoed in part only: a reply must not grow with it
-        shown = cmd_s if len(cmd_s) <= MAX_ECHO_CHARS else cmd_s[:MAX_ECHO_CHARS] + "..."
-        raise ProtocolError("cmd", f"unknown cmd {shown!r}") from None
-    if cmd is Command.SET:
-        gain = _opt(m, "gain", _NUM)
-        fpu = _opt(m, "frames_per_update", int)
-        if gain is None and fpu is None:
-            raise ProtocolError("value", "set needs gain and/or frames_per_update")
-        if gain is not None and not (GAIN_MIN < float(gain) <= GAIN_MAX):
-            raise ProtocolError(
-                "value", f"gain must satisfy {GAIN_MIN:g} < gain <= {GAIN_MAX:g}, got {gain}"
-            )
-        if fpu is not None and fpu < MIN_FRAMES_PER_UPDATE:
-            raise ProtocolError(
-                "value", f"frames_per_update must be >= {MIN_FRAMES_PER_UPDATE}, got {fpu}"
-            )
-        return ControlRequest(
-            cmd=cmd, gain=None if gain is None else float(gain), frames_per_update=fpu
-        )
-    if cmd is Command.BACKGROUND:
-        frames = _req(m, "frames", int)
-        if frames < 1:
-            raise ProtocolError("value", f"frames must be >= 1, got {frames}")
-        return ControlRequest(cmd=cmd, frames=frames)
-    return ControlRequest(cmd=cmd)
-
-
-def encode_reply(ok: bool, error: str | None = None, **fields: Any) -> bytes:
-    """MessagePack body of a control reply: ``ok`` and, when false, ``error``."""
-    m: dict[str, Any] = {"ok": bool(ok)}
-    if not ok:
-        m["error"] = error or "error"
-    m.update(fields)
-    return _pack(m)
-
-
-class ModelInfo(TypedDict):
-    """The ``model`` map of a ``status`` reply (protocol section 3)."""
-
-    id: str  # first 12 hex digits of the model file's sha256
-    band: str
-    pixscale: float  # arcsec/px
-    input_shape: list[int]  # px
-    valid_range_nm: list[float]  # nm RMS, [lo, hi]
-
-
-class StatusReply(TypedDict):
-    """The fields of a ``status`` reply, besides ``ok``.
-
-    The first eight are protocol.md's (:data:`STATUS_SPEC_KEYS`); the last
-    four go beyond it (receivers ignore unknown keys): why frames are
-    rejected, what holds the loop, and the master background.
-    """
-
-    state: str
-    offset_nm: float
-    gain: float
-    frames_per_update: int
-    frames_received: int
-    frames_rejected: int
-    uptime_s: float
-    model: ModelInfo
-    rejected_by_reason: dict[str, int]
-    hold_cause: str | None  # a Guard value (low_flux, saturated, stale) or None
-    background_shape: list[int] | None  # px, (ny, nx); None: the border median
-    background_pending: int  # frames a running collection still wants; 0: none
-
-
-class StateReply(TypedDict):
-    """The fields of a ``close``, ``open``, ``hold`` or ``reset`` reply, besides ``ok``.
-
-    ``hold_cause`` goes beyond protocol.md, as in :class:`StatusReply`.
-    """
-
-    state: str
-    offset_nm: float
-    hold_cause: str | None
-
-
-class ParamsReply(TypedDict):
-    """The fields of a ``set`` reply: the loop parameters now in force."""
-
-    gain: float
-    frames_per_update: int
-
-
-class BackgroundReply(TypedDict):
-    """The fields of a ``background`` reply: the frames the collection takes."""
-
-    frames: int
-
-
-# The keys protocol.md gives the status reply; StatusReply's others are ours.
-STATUS_SPEC_KEYS: Final = (
-    "state",
-    "offset_nm",
-    "gain",
-    "frames_per_update",
-    "frames_received",
-    "frames_rejected",
-    "uptime_s",
-    "model",
-)
-
-
-def decode_reply(raw: bytes) -> dict[str, Any]:
-    """Parse a control reply (for the CLI client and tests)."""
-    m = _unpack_map(raw, "control reply")
-    ok = _req(m, "ok", bool)
-    if not ok:
-        _req(m, "error", str)
-    return m

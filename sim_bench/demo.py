@@ -108,12 +108,12 @@ class _Controls:
         self.bench = ControlClient(ControlClientConfig(endpoint=ep.bench_control, timeout_s=1.0))
 
     def bench_status(self) -> dict[str, Any]:
-        from service.protocol import Command, ControlRequest
+        from service.control_protocol import Command, ControlRequest
 
         return self.bench.request(ControlRequest(cmd=Command.STATUS))
 
     def bench_background(self, frames: int) -> None:
-        from service.protocol import Command, ControlRequest
+        from service.control_protocol import Command, ControlRequest
 
         self.bench.request(ControlRequest(cmd=Command.BACKGROUND, frames=frames))
 

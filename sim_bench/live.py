@@ -31,16 +31,14 @@ from typing import TYPE_CHECKING, Any, Final, Protocol
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.control_protocol import Command, decode_request, encode_reply
 from service.outgoing import OutgoingFrame
 from service.protocol import (
     DEFAULT_FRAME_ENDPOINT,
     DEFAULT_PUB_ENDPOINT,
-    Command,
     FrameKind,
     ProtocolError,
     decode_offset,
-    decode_request,
-    encode_reply,
 )
 from service.sodium import SODIUM_MAX_M, SODIUM_MIN_M
 from sim_bench.bench_endpoint import DEFAULT_BENCH_CONTROL_ENDPOINT

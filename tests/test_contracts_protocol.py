@@ -8,6 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from service import control_protocol as CP
 from service import protocol as P
 
 _DROP = object()  # marks a key to delete
@@ -189,11 +190,11 @@ def test_published_estimate_rejections(change: dict[str, object], reason: str) -
 
 
 def test_control_requests() -> None:
-    req = P.decode_request(P.encode_request(P.ControlRequest(cmd=P.Command.SET, gain=0.5)))
-    assert req.cmd is P.Command.SET and req.gain == 0.5 and req.frames_per_update is None
-    assert P.decode_request(msgpack.packb({"cmd": "status", "x": 1})).cmd is P.Command.STATUS
+    req = CP.decode_request(CP.encode_request(CP.ControlRequest(cmd=CP.Command.SET, gain=0.5)))
+    assert req.cmd is CP.Command.SET and req.gain == 0.5 and req.frames_per_update is None
+    assert CP.decode_request(msgpack.packb({"cmd": "status", "x": 1})).cmd is CP.Command.STATUS
     # the gain's upper bound is inclusive (0 < gain <= 1)
-    assert P.decode_request(msgpack.packb({"cmd": "set", "gain": 1.0})).gain == 1.0
+    assert CP.decode_request(msgpack.packb({"cmd": "set", "gain": 1.0})).gain == 1.0
     bad = [
         (b"\xc1", "header"),
         (msgpack.packb({"nocmd": 1}), "missing"),
@@ -208,13 +209,13 @@ def test_control_requests() -> None:
     ]
     for raw, reason in bad:
         with pytest.raises(P.ProtocolError) as exc:
-            P.decode_request(raw)
+            CP.decode_request(raw)
         assert exc.value.reason == reason, raw
 
 
 def test_reply_has_error_only_when_not_ok() -> None:
-    assert P.decode_reply(P.encode_reply(True, state="open")) == {"ok": True, "state": "open"}
-    err = P.decode_reply(P.encode_reply(False, "gain out of range"))
+    assert CP.decode_reply(CP.encode_reply(True, state="open")) == {"ok": True, "state": "open"}
+    err = CP.decode_reply(CP.encode_reply(False, "gain out of range"))
     assert err == {"ok": False, "error": "gain out of range"}
 
 

@@ -51,12 +51,12 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
         frame = star_frame(5000.0).astype("<f4")
         # the SUB's subscription reaches the PUB asynchronously: wait for a probe
         for _ in range(200):
-            pub.send_multipart([P.TOPIC_FRAME, P._pack(header(0)), frame.tobytes()])
+            pub.send_multipart([P.TOPIC_FRAME, P.pack(header(0)), frame.tobytes()])
             if d.source.socket.poll(10):
                 break
         d.source.drain(1000)
         for seq in range(1, 41):
-            pub.send_multipart([P.TOPIC_FRAME, P._pack(header(seq)), frame.tobytes()])
+            pub.send_multipart([P.TOPIC_FRAME, P.pack(header(seq)), frame.tobytes()])
         time.sleep(0.05)
         batch = d.source.drain(cfg.model.max_batch)
         assert len(batch) == 32
@@ -127,7 +127,7 @@ def test_waiting_frames_run_in_one_session_call(tiny_model: TinyModel, tmp_path:
             d.background.windows = real_batch
             d.background.window = real
             for seq in (41, 42, 43, 44):
-                pub.send_multipart([P.TOPIC_FRAME, P._pack(header(seq)), frame.tobytes()])
+                pub.send_multipart([P.TOPIC_FRAME, P.pack(header(seq)), frame.tobytes()])
             time.sleep(0.05)
             d.process(d.source.drain(cfg.model.max_batch))
         finally:

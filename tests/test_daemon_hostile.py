@@ -510,7 +510,7 @@ def test_a_batch_counts_every_message_and_the_gauge_shows_its_last_estimate(rig:
 
 def test_a_command_replies_with_the_state_the_loop_takes(tiny_model: TinyModel) -> None:
     from service.commands.control import format_ack
-    from service.protocol import Command, ControlRequest
+    from service.control_protocol import Command, ControlRequest
 
     now = [100.0]
     ctx = zmq.Context()

@@ -26,6 +26,7 @@ from test_daemon_support import (
     write_config,
 )
 
+from service import control_protocol as CP
 from service import protocol as P
 from service.sodium import sodium_change_km
 
@@ -348,10 +349,10 @@ def test_status_reply_keys(live: tuple[Bench, DaemonProcess], tiny_model: TinyMo
     # background is (receivers ignore unknown keys)
     beyond = {"rejected_by_reason", "hold_cause", "background_shape", "background_pending"}
     assert set(st) == spec | beyond
-    # the schema protocol.py declares for it, its spec part included
-    assert set(st) - {"ok"} == set(P.StatusReply.__annotations__)
-    assert set(P.STATUS_SPEC_KEYS) == spec - {"ok"}
-    assert set(st["model"]) == set(P.ModelInfo.__annotations__)
+    # the schema control_protocol.py declares for it, its spec part included
+    assert set(st) - {"ok"} == set(CP.StatusReply.__annotations__)
+    assert set(CP.STATUS_SPEC_KEYS) == spec - {"ok"}
+    assert set(st["model"]) == set(CP.ModelInfo.__annotations__)
     assert sum(st["rejected_by_reason"].values()) == st["frames_rejected"]
     assert st["hold_cause"] in (None, "low_flux", "saturated", "stale")
     assert set(st["model"]) == {"id", "band", "pixscale", "input_shape", "valid_range_nm"}

@@ -85,7 +85,7 @@ class Rig:
         self.frame = star_frame(5000.0).astype("<f4")
         # the SUB's subscription reaches the PUB asynchronously: wait for a probe
         for _ in range(200):
-            self.pub.send_multipart([P.TOPIC_FRAME, P._pack(header(0)), self.frame.tobytes()])
+            self.pub.send_multipart([P.TOPIC_FRAME, P.pack(header(0)), self.frame.tobytes()])
             if self.d.source.socket.poll(10):
                 break
         self.d.source.drain(1000)
@@ -98,7 +98,7 @@ class Rig:
 
     def send(self, seqs: range) -> None:
         for s in seqs:
-            self.pub.send_multipart([P.TOPIC_FRAME, P._pack(header(s)), self.frame.tobytes()])
+            self.pub.send_multipart([P.TOPIC_FRAME, P.pack(header(s)), self.frame.tobytes()])
 
     def collect(self, n_estimates: int, timeout_s: float = 10.0) -> list[Any]:
         out: list[Any] = []

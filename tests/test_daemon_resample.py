@@ -53,13 +53,13 @@ def _run(
     try:
         probe = star_frame(5000.0, shape=(16, 16))
         for _ in range(200):  # the subscription reaches the PUB asynchronously
-            pub.send_multipart([P.TOPIC_FRAME, P._pack(header(0, shape=[16, 16])), probe.tobytes()])
+            pub.send_multipart([P.TOPIC_FRAME, P.pack(header(0, shape=[16, 16])), probe.tobytes()])
             if d.source.socket.poll(10):
                 break
         d.source.drain(1000)
         for seq, (px, over) in enumerate(frames, start=1):
             h = header(seq, shape=list(px.shape), **over)
-            pub.send_multipart([P.TOPIC_FRAME, P._pack(h), px.astype("<f4").tobytes()])
+            pub.send_multipart([P.TOPIC_FRAME, P.pack(h), px.astype("<f4").tobytes()])
         batch: list[Any] = []
         for _ in range(100):
             if d.source.socket.poll(20):

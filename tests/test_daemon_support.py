@@ -24,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 import zmq
 
+from service import control_protocol as CP
 from service import protocol as P
 from service.config import render_toml
 from service.loopback import free_ports
@@ -202,7 +203,7 @@ class Bench:
         self.seq = seq + 1
         arr = np.ascontiguousarray(pixels, dtype=np.dtype(over.get("dtype", "<f4")))
         h = header(seq, shape=list(arr.shape), **over)
-        self.pub.send_multipart([P.TOPIC_FRAME, P._pack(h), arr.tobytes()])
+        self.pub.send_multipart([P.TOPIC_FRAME, P.pack(h), arr.tobytes()])
         return seq
 
     # ------------------------------------------------------------ output
@@ -242,14 +243,14 @@ class Bench:
                 self.req.send_multipart(body)
             else:
                 self.req.send(body)
-            return P.decode_reply(self.req.recv())
+            return CP.decode_reply(self.req.recv())
         except zmq.Again:
             self.req.close(linger=0)
             self.req = self._new_req()
             raise TimeoutError("no control reply") from None
 
     def cmd(self, cmd: str, **keys: Any) -> dict[str, Any]:
-        return self.request_raw(P._pack({"cmd": cmd, **keys}))
+        return self.request_raw(P.pack({"cmd": cmd, **keys}))
 
     def wait_ready(self, proc: DaemonProcess, timeout_s: float = 20.0) -> dict[str, Any]:
         """Poll ``status`` until the daemon answers; then make sure our SUB is joined."""

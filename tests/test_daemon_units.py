@@ -19,22 +19,20 @@ from service import frames as F
 from service.background import BackgroundError, BackgroundStore, load_background_file, load_mask
 from service.config import ConfigError, LogLevel, load_config
 from service.control import CommandRefusedError, handle_request
+from service.control_protocol import (
+    BackgroundReply,
+    ParamsReply,
+    StateReply,
+    StatusReply,
+    decode_reply,
+)
 from service.estimator import Estimator, ModelLoadError, load_model
 from service.guard import narrow_range_warning, range_guard
 from service.logs import RejectionSummary, make_logger
 from service.metrics import Metrics
 from service.model_meta import ModelMetadata, sha256_file
 from service.notify import SystemdNotifier
-from service.protocol import (
-    BackgroundReply,
-    FrameHeader,
-    FrameKind,
-    LoopState,
-    ParamsReply,
-    StateReply,
-    StatusReply,
-    decode_reply,
-)
+from service.protocol import FrameHeader, FrameKind, LoopState
 from service.sodium import focus_range_nm
 from service.source import SequenceTracker
 from service.state import PersistedState, StateFileError, load_state, save_state
@@ -518,7 +516,7 @@ def test_control_server_reads_no_oversized_request_and_bounds_its_echo() -> None
     import zmq
 
     from service.control import ControlServer
-    from service.protocol import MAX_CONTROL_REQUEST_BYTES, MAX_ECHO_CHARS
+    from service.control_protocol import MAX_CONTROL_REQUEST_BYTES, MAX_ECHO_CHARS
 
     ctx = zmq.Context()
     try:

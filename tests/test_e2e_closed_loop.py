@@ -23,8 +23,9 @@ import zmq
 from test_e2e_support import OracleStream, write_oracle_model
 
 from service.client import ControlClient, ControlClientConfig
+from service.control_protocol import Command, ControlRequest
 from service.model_meta import default_model_path
-from service.protocol import TOPIC_OFFSET, Command, ControlRequest, decode_offset
+from service.protocol import TOPIC_OFFSET, decode_offset
 from sim_bench.children import Children, wait_for
 from sim_bench.demo_config import Endpoints, daemon_argv, daemon_toml
 from sim_bench.demo_scores import loop_scores

@@ -69,7 +69,7 @@ def parts() -> tuple[FrameIntake, Rejections, Metrics, Log]:
 
 def msg(seq: int, pixels: np.ndarray[Any, Any], t_recv: float = 0.0, **over: Any) -> Received:
     over.setdefault("shape", list(pixels.shape))
-    return Received([P.TOPIC_FRAME, P._pack(header(seq, **over)), pixels.tobytes()], t_recv)
+    return Received([P.TOPIC_FRAME, P.pack(header(seq, **over)), pixels.tobytes()], t_recv)
 
 
 def test_accepted_frames_get_rows_in_arrival_order_and_rejected_ones_their_reason(

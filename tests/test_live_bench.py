@@ -12,17 +12,14 @@ import pytest
 import zmq
 from test_e2e_support import OracleStream, loopback
 
+from service.control_protocol import Command, ControlRequest, decode_reply, encode_request
 from service.protocol import (
     TOPIC_FRAME,
-    Command,
-    ControlRequest,
     FrameKind,
     LoopState,
     OffsetMsg,
     decode_frame,
-    decode_reply,
     encode_offset,
-    encode_request,
 )
 from service.sodium import sodium_focus_nm
 from sim_bench.drift import DriftConfig, DriftKind, make_drift

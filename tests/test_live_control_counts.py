@@ -23,14 +23,8 @@ from test_e2e_support import OracleStream
 from test_live_bench import _offset
 from test_live_robustness import _Inbox
 
-from service.protocol import (
-    Command,
-    ControlRequest,
-    FrameKind,
-    decode_frame,
-    decode_reply,
-    encode_request,
-)
+from service.control_protocol import Command, ControlRequest, decode_reply, encode_request
+from service.protocol import FrameKind, decode_frame
 from service.sodium import sodium_focus_nm
 from sim_bench.drift import ConstantDrift, in_sodium_range
 from sim_bench.live import LiveBench, LiveConfig

@@ -28,17 +28,8 @@ from test_e2e_support import OracleStream, loopback
 from test_live_bench import _offset
 
 import sim_bench.live as live
-from service.protocol import (
-    TOPIC_FRAME,
-    Command,
-    ControlRequest,
-    FrameHeader,
-    FrameKind,
-    OffsetMsg,
-    decode_frame,
-    decode_reply,
-    encode_request,
-)
+from service.control_protocol import Command, ControlRequest, decode_reply, encode_request
+from service.protocol import TOPIC_FRAME, FrameHeader, FrameKind, OffsetMsg, decode_frame
 from service.sodium import sodium_focus_nm
 from sim_bench.cli import main as sim_bench_main
 from sim_bench.drift import ConstantDrift, read_profile

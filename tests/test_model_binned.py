@@ -11,12 +11,13 @@ import pytest
 import torch
 
 from model_export.binned import bin_centres, moments, two_hot, two_hot_cross_entropy
+from model_export.checkpoint import load_checkpoint, model_from_checkpoint
 from model_export.cli import main
 from model_export.data import load_dataset
 from model_export.metrics import SPREAD_LIMITS_NM, spread_cuts
 from model_export.resnet import ResNetConfig, resnet18_focus
 from model_export.synthetic import SyntheticConfig, write_dataset
-from model_export.train import load_checkpoint, loss_problem, model_from_checkpoint
+from model_export.train import loss_problem
 from service.model_meta import read_metadata
 
 CENTRES = bin_centres(-1.6, 1.6, 65)

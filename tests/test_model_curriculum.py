@@ -8,9 +8,9 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from model_export.checkpoint import load_checkpoint
 from model_export.cli import main
 from model_export.synthetic import SyntheticConfig, write_dataset
-from model_export.train import load_checkpoint
 from service.model_meta import read_metadata
 
 # the paper's stages: Nyquist then 1/3 Nyquist, noiseless then noisy

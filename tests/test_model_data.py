@@ -16,11 +16,9 @@ from model_export.data import (
     SplitConfig,
     in_batches,
     load_dataset,
-    manifest_bench,
-    manifest_diversity_mode,
-    manifest_seed,
     split_batches,
 )
+from model_export.data_manifest import manifest_bench, manifest_diversity_mode, manifest_seed
 from model_export.synthetic import SyntheticConfig, write_dataset
 
 
@@ -365,7 +363,7 @@ def test_hostile_files_are_one_line_errors_naming_the_file(tmp_path: Path) -> No
 
 def test_bench_differences_name_what_shifts_a_valid_range() -> None:
     """Retraining audit 2026-12-25: a ramp of the default star measured an H = 14 model's range."""
-    from model_export.data import bench_differences
+    from model_export.data_manifest import bench_differences
 
     data = {"band": "H", "magnitude": 14.0, "diversity_nm": 200.0, "diversity_mode": 6}
     data_drawn = {**data, "diversity_range_nm": [150.0, 250.0]}

@@ -11,10 +11,11 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from model_export.checkpoint import load_checkpoint, model_from_checkpoint
 from model_export.cli import main
-from model_export.data import is_ramp, load_dataset
+from model_export.data import load_dataset
+from model_export.data_manifest import is_ramp
 from model_export.synthetic import SyntheticConfig, write_dataset, write_ramp
-from model_export.train import load_checkpoint, model_from_checkpoint
 from service.model_meta import read_metadata
 
 

@@ -11,11 +11,12 @@ import pytest
 import torch
 
 from model_export.augment import AugmentConfig
+from model_export.checkpoint import CheckpointError, load_checkpoint
 from model_export.data import DataError, SplitConfig
 from model_export.resnet import ResNetConfig
 from model_export.stage import TrainingPlan, run_curriculum, run_stage
 from model_export.synthetic import SyntheticConfig, write_dataset
-from model_export.train import CheckpointError, TrainConfig, load_checkpoint
+from model_export.train import TrainConfig
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ import torch
 from pydantic import ValidationError
 
 from model_export.augment import AugmentConfig, augment
+from model_export.checkpoint import load_checkpoint
 from model_export.commands import train as train_cmd
 from model_export.data import SplitConfig
 from model_export.metadata import metadata_from_checkpoint
@@ -21,7 +22,7 @@ from model_export.metrics import score
 from model_export.resnet import ResNetConfig
 from model_export.stage import EXTRA_NOISE_FRACTION, TrainingPlan, run_stage
 from model_export.synthetic import H_WAVELENGTH_M, SyntheticConfig, write_dataset
-from model_export.train import TrainConfig, load_checkpoint
+from model_export.train import TrainConfig
 
 
 def _one_line(exc: ValidationError) -> str:

@@ -20,7 +20,8 @@ from service.client import (
     ControlTimeoutError,
 )
 from service.clitools import run_cli
-from service.protocol import Command, ControlRequest, ProtocolError, decode_request, encode_reply
+from service.control_protocol import Command, ControlRequest, decode_request, encode_reply
+from service.protocol import ProtocolError
 
 Handler = Callable[[bytes], bytes | None]
 

@@ -108,11 +108,17 @@ def test_daemon_docs_list_the_decode_reasons() -> None:
 
 def test_no_reason_in_the_protocol_module_is_left_off_the_list() -> None:
     # a new ProtocolError reason on the frame path must join DECODE_REASONS, or
-    # its series is not pre-created; "cmd" is the control socket's alone
-    source = (Path(__file__).resolve().parent.parent / "service" / "protocol.py").read_text()
+    # its series is not pre-created; the control socket's reasons (its own module)
+    # label no metric
+    service = Path(__file__).resolve().parent.parent / "service"
+    source = (service / "protocol.py").read_text()
     raised = set(re.findall(r'ProtocolError\(\s*"([a-z_]+)"', source))
     assert "nonfinite" in raised and "size" in raised  # the scan sees the raises
-    assert raised - {"cmd"} <= set(DECODE_REASONS)
+    assert raised <= set(DECODE_REASONS)
+    control = set(
+        re.findall(r'ProtocolError\(\s*"([a-z_]+)"', (service / "control_protocol.py").read_text())
+    )
+    assert "cmd" in control  # and the control module raises its own
 
 
 def test_the_estimate_gauge_is_nan_before_the_first_estimate() -> None:

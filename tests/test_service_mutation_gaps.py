@@ -22,6 +22,7 @@ from test_daemon_support import Endpoints, inproc_daemon, star_frame, write_conf
 from test_intake import msg
 
 import service.endpoints as endpoints
+from service import control_protocol as CP
 from service import protocol as P
 from service.background import judged_master, master_problem
 from service.config import ConfigError, DaemonConfig, config_warnings, load_config
@@ -235,9 +236,9 @@ def test_an_unknown_command_is_echoed_in_40_characters_at_most() -> None:
     A reply (and the log line) must not grow with what a client sends.
     Kills MAX_ECHO_CHARS raised from 40.
     """
-    raw = P._pack({"cmd": "x" * 1000})
+    raw = P.pack({"cmd": "x" * 1000})
     with pytest.raises(P.ProtocolError) as caught:
-        P.decode_request(raw)
+        CP.decode_request(raw)
     assert f"'{'x' * 40}...'" in str(caught.value)
     assert "x" * 41 not in str(caught.value)
 

@@ -9,6 +9,7 @@ import pytest
 from pydantic import ValidationError
 from test_ops_client import FakeRep, client_for, daemon_like
 
+from service import control_protocol as CP
 from service import protocol as P
 from service.config import LoopConfig
 from service.loop import FocusLoop, LoopParams
@@ -66,33 +67,33 @@ def test_loop_parameter_bounds_are_the_protocols() -> None:
         frames_per_update=1, step_limit_nm=1.0, offset_limit_nm=1.0,
         min_valid_fraction=0.5, stale_after_s=1.0, clip_sigma=3.0, clip_iters=0,
     )  # fmt: skip
-    LoopParams.model_validate({**good, "gain": P.GAIN_MAX})
-    LoopConfig(gain=P.GAIN_MAX, frames_per_update=P.MIN_FRAMES_PER_UPDATE)
-    for gain in (P.GAIN_MIN, P.GAIN_MAX * 1.01):
+    LoopParams.model_validate({**good, "gain": CP.GAIN_MAX})
+    LoopConfig(gain=CP.GAIN_MAX, frames_per_update=CP.MIN_FRAMES_PER_UPDATE)
+    for gain in (CP.GAIN_MIN, CP.GAIN_MAX * 1.01):
         with pytest.raises(ValidationError):
             LoopParams.model_validate({**good, "gain": gain})
         with pytest.raises(ValidationError):
             LoopConfig(gain=gain)
         with pytest.raises(P.ProtocolError, match="gain must satisfy 0 < gain <= 1"):
-            P.encode_request(P.ControlRequest(cmd=P.Command.SET, gain=gain))
+            CP.encode_request(CP.ControlRequest(cmd=CP.Command.SET, gain=gain))
     with pytest.raises(ValidationError):
-        LoopConfig(frames_per_update=P.MIN_FRAMES_PER_UPDATE - 1)
+        LoopConfig(frames_per_update=CP.MIN_FRAMES_PER_UPDATE - 1)
 
 
 @pytest.mark.parametrize(
     "request_",
     [
-        P.ControlRequest(cmd=P.Command.SET, gain=5.0),
-        P.ControlRequest(cmd=P.Command.SET, frames_per_update=0),
-        P.ControlRequest(cmd=P.Command.SET),
-        P.ControlRequest(cmd=P.Command.BACKGROUND, frames=0),
-        P.ControlRequest(cmd=P.Command.BACKGROUND),
-        P.ControlRequest(cmd=P.Command.BACKGROUND, frames=10**23),  # beyond MessagePack
+        CP.ControlRequest(cmd=CP.Command.SET, gain=5.0),
+        CP.ControlRequest(cmd=CP.Command.SET, frames_per_update=0),
+        CP.ControlRequest(cmd=CP.Command.SET),
+        CP.ControlRequest(cmd=CP.Command.BACKGROUND, frames=0),
+        CP.ControlRequest(cmd=CP.Command.BACKGROUND),
+        CP.ControlRequest(cmd=CP.Command.BACKGROUND, frames=10**23),  # beyond MessagePack
     ],
 )
-def test_encode_request_checks_as_decode_request_does(request_: P.ControlRequest) -> None:
+def test_encode_request_checks_as_decode_request_does(request_: CP.ControlRequest) -> None:
     with pytest.raises(P.ProtocolError) as info:
-        P.encode_request(request_)
+        CP.encode_request(request_)
     assert info.value.reason in ("value", "missing")
 
 

@@ -13,15 +13,8 @@ from rich.console import Console
 from test_e2e_support import loopback
 
 from service.clitools import run_cli
-from service.protocol import (
-    EstimateMsg,
-    LoopState,
-    OffsetMsg,
-    decode_request,
-    encode_estimate,
-    encode_offset,
-    encode_reply,
-)
+from service.control_protocol import decode_request, encode_reply
+from service.protocol import EstimateMsg, LoopState, OffsetMsg, encode_estimate, encode_offset
 from service.watch import WatchState, plot, render
 
 

@@ -133,7 +133,7 @@ def read_checkpoint(path: Path, flag: str) -> tuple[dict[str, Any], FocusResNet]
     flag
         The flag that named it (``--checkpoint``, ``--init``, ``--resume``).
     """
-    from model_export.train import CheckpointError, load_checkpoint, model_from_checkpoint
+    from model_export.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 
     if not path.is_file():
         raise UserError(f"{flag} {path} is not a file")

@@ -227,7 +227,8 @@ def _valid_range(
     args: argparse.Namespace, ckpt: dict[str, Any], model: FocusResNet
 ) -> tuple[tuple[float, float], str, dict[str, Any]]:
     """The valid range (nm), where it came from, and the recipe fields that say so; printed."""
-    from model_export.data import DataError, bench_differences, manifest_bench
+    from model_export.data import DataError
+    from model_export.data_manifest import bench_differences, manifest_bench
     from model_export.metrics import NotMonotonicError
     from model_export.valid_range import ramp_valid_range
     from service.clitools import UserError

@@ -35,7 +35,7 @@ def _text(value: Any) -> str:
 
 
 def _bench_text(bench: object) -> str:
-    """A bench of :func:`model_export.data.manifest_bench` in a few words.
+    """A bench of :func:`model_export.data_manifest.manifest_bench` in a few words.
 
     The recipe is free-form (another tool's export is loaded all the same),
     so whatever it holds is said, never trusted to be of one type.

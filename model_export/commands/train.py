@@ -233,7 +233,8 @@ def _resumed_scenario(out: Path) -> str | None:
     S4 by default: resumed without ``--scenario`` they keep it. A checkpoint
     that cannot be read is left to the resume checks, which name it.
     """
-    from model_export.train import LAST, CheckpointError, load_checkpoint
+    from model_export.checkpoint import CheckpointError, load_checkpoint
+    from model_export.train import LAST
 
     if not (out / LAST).is_file():
         return None
@@ -390,7 +391,8 @@ def _check_run_dirs(
     batches already trained on or selected on into the test split.
     """
     from model_export.commands.checks import check_out_dir, read_checkpoint
-    from model_export.train import LAST, RESUME_MAY_CHANGE
+    from model_export.resume import RESUME_MAY_CHANGE
+    from model_export.train import LAST
     from service.clitools import UserError
 
     check_out_dir(args.out)
@@ -452,10 +454,10 @@ def run(args: argparse.Namespace) -> int:
     """Run the training; one-line errors for bad input, all found before the data load."""
     import torch
 
+    from model_export.checkpoint import CheckpointError, ResumeError
     from model_export.commands.checks import read_checkpoint
     from model_export.data import DataError
     from model_export.stage import run_curriculum
-    from model_export.train import CheckpointError, ResumeError
     from service.clitools import UserError
     from service.fitsfiles import FitsLayoutError
 

@@ -14,7 +14,8 @@ import sys
 from typing import Any, Final
 
 from service.clitools import UserError, validation_message
-from service.protocol import DEFAULT_CONTROL_ENDPOINT, ControlRequest
+from service.control_protocol import ControlRequest
+from service.protocol import DEFAULT_CONTROL_ENDPOINT
 
 EXIT_REFUSED: Final = 1
 
@@ -59,13 +60,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def build_request(args: argparse.Namespace) -> ControlRequest:
-    """The :class:`~service.protocol.ControlRequest` for parsed arguments.
+    """The :class:`~service.control_protocol.ControlRequest` for parsed arguments.
 
-    The protocol's own ranges (:data:`~service.protocol.GAIN_MIN` ...) are
+    The protocol's own ranges (:data:`~service.control_protocol.GAIN_MIN` ...) are
     checked here so that a typo is a usage error (exit 2), naming the flag,
     rather than a round trip to the daemon.
     """
-    from service.protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE, Command
+    from service.control_protocol import GAIN_MAX, GAIN_MIN, MIN_FRAMES_PER_UPDATE, Command
 
     cmd = Command(args.control_cmd)
     if cmd is Command.SET:
@@ -91,7 +92,8 @@ def _run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.client import ControlClient, ControlClientConfig, ControlTimeoutError
-    from service.protocol import ProtocolError, encode_request
+    from service.control_protocol import encode_request
+    from service.protocol import ProtocolError
 
     if not args.timeout_s > 0:
         raise UserError(f"--timeout-s must be > 0, got {args.timeout_s:g}")
