@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import signal
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -279,25 +281,27 @@ def test_bench_cli_prints_json_report(
     assert report["daemon_lifetime"] is None  # no daemon of its own to time
 
 
+@pytest.mark.parametrize(("exit_code", "shutdown_s"), [(1, None), (0, 0.25)])
 def test_bench_warns_of_a_started_daemon_that_exits_badly(
+    exit_code: int,
+    shutdown_s: float | None,
     echo: tuple[str, EchoDaemon],
     model_path: Path,
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    """A non-zero exit is warned of; a clean one (the mutation round) is not."""
     frames_endpoint, daemon = echo
 
     @contextlib.contextmanager
-    def crashing_daemon(
-        _model: Path, *, lifetime: bm.DaemonLifetime
-    ) -> Iterator[bm.DaemonEndpoints]:
+    def fake_daemon(_model: Path, *, lifetime: bm.DaemonLifetime) -> Iterator[bm.DaemonEndpoints]:
         lifetime.start_s = 1.5
         yield bm.DaemonEndpoints(
             frames=frames_endpoint, publish=daemon.results_endpoint, control="tcp://127.0.0.1:1"
         )
-        lifetime.exit_code = 1
+        lifetime.sigterm_to_exit_s, lifetime.exit_code = shutdown_s, exit_code
 
-    monkeypatch.setattr(bm, "started_daemon", crashing_daemon)
+    monkeypatch.setattr(bm, "started_daemon", fake_daemon)
     rc = bench_cli(
         "--start-daemon", "--rate", "300", "--duration-s", "0.3", "--model", str(model_path),
         "--ort-time-s", "0.05",
@@ -305,8 +309,9 @@ def test_bench_warns_of_a_started_daemon_that_exits_badly(
     assert rc == 0
     out, err = capsys.readouterr()
     life = json.loads(out)["daemon_lifetime"]
-    assert life == {"start_s": 1.5, "sigterm_to_exit_s": None, "exit_code": 1}
-    assert "focusloop: warning: the started daemon exited with 1" in err
+    assert life == {"start_s": 1.5, "sigterm_to_exit_s": shutdown_s, "exit_code": exit_code}
+    warned = "focusloop: warning: the started daemon exited with 1" in err
+    assert warned is (exit_code == 1) and ("warning" in err) is (exit_code == 1)
 
 
 def _closed_loop_report(
@@ -494,3 +499,47 @@ def test_closed_loop_lowers_the_bench_priority_once(
     assert calls == [7] and report["bench_nice"] == 7
     assert bench_cli("--nice", "25", "--model", str(model_path)) == 2
     assert "--nice" in capsys.readouterr().err
+
+
+# Mutation probe (2026-12-25): the daemon-lifetime figures and the exit warning.
+
+
+def test_the_lifetime_is_rounded_to_a_tenth_of_a_millisecond() -> None:
+    life = bm.DaemonLifetime(start_s=1.23456789, sigterm_to_exit_s=0.333333, exit_code=0)
+    assert life.as_json() == {"start_s": 1.2346, "sigterm_to_exit_s": 0.3333, "exit_code": 0}
+
+
+def test_no_warning_without_a_started_daemon(
+    echo: tuple[str, EchoDaemon], model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """No daemon of its own: nothing exited, whatever ``DaemonLifetime`` holds (None)."""
+    frames_endpoint, daemon = echo
+    rc = bench_cli(
+        "--rate", "300", "--duration-s", "0.2", "--model", str(model_path),
+        "--frames-endpoint", frames_endpoint, "--results-endpoint", daemon.results_endpoint,
+        "--ort-time-s", "0.05",
+    )  # fmt: skip
+    assert rc == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_a_daemon_that_died_reports_its_own_exit_status(
+    model_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Killed before the SIGTERM: its exit status (-9), and no shutdown time to report."""
+    procs: list[subprocess.Popen[Any]] = []
+    real_popen = subprocess.Popen
+
+    def popen(*args: Any, **kwargs: Any) -> subprocess.Popen[Any]:
+        procs.append(real_popen(*args, **kwargs))
+        return procs[-1]
+
+    monkeypatch.setattr(bm.subprocess, "Popen", popen)
+    life = bm.DaemonLifetime()
+    with bm.started_daemon(model_path, lifetime=life):
+        (proc,) = procs
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10.0)
+    assert life.exit_code == -signal.SIGKILL and life.sigterm_to_exit_s is None
+    assert life.start_s is not None and life.start_s > 0

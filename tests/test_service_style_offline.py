@@ -15,7 +15,7 @@ from service.fitswrite import write_frame_file
 from service.offline import OnnxEstimator, estimate_files, score_rows, write_csv
 
 
-class _Session:
+class FakeSession:
     """A model that returns ``outputs`` (nm) for the windows of each call, in order."""
 
     def __init__(self, outputs: list[float]) -> None:
@@ -28,7 +28,7 @@ class _Session:
         return [np.asarray(out, dtype=np.float32).reshape(n, 1)]
 
 
-def _file(path: Path, focus_nm: list[float]) -> Path:
+def oracle_file(path: Path, focus_nm: list[float]) -> Path:
     stream = OracleStream(np.random.default_rng(1), noise_adu=0.0)
     cube: npt.NDArray[Any] = np.stack([stream.next_exposure(f)[0] for f in focus_nm])
     hdr = FileHeader(imagetyp="OBJECT", exptime_s=0.01, band=BAND, pixscale_arcsec=PIXSCALE_ARCSEC)
@@ -37,10 +37,10 @@ def _file(path: Path, focus_nm: list[float]) -> Path:
 
 def test_a_nan_model_output_is_rejected_as_the_daemon_does(tmp_path: Path) -> None:
     """A NaN or inf output: no number in the CSV, not scored, ``warn`` told (nonfinite_estimate)."""
-    path = _file(tmp_path / "f.fits", [-100.0, 0.0, 100.0, 200.0])
+    path = oracle_file(tmp_path / "f.fits", [-100.0, 0.0, 100.0, 200.0])
     meta = oracle_metadata(valid_range_nm=(-500.0, 500.0))
     said: list[str] = []
-    est = OnnxEstimator(_Session([np.nan, 1.0, np.inf, 201.0]), meta)
+    est = OnnxEstimator(FakeSession([np.nan, 1.0, np.inf, 201.0]), meta)
     rows = estimate_files([path], est, warn=said.append)
     assert [r.estimate_nm for r in rows] == [None, 1.0, None, 201.0]
     assert [r.raw_estimate_nm for r in rows] == [None, 1.0, None, 201.0]
@@ -61,8 +61,10 @@ def test_a_nan_model_output_is_rejected_as_the_daemon_does(tmp_path: Path) -> No
 
 def test_the_offline_clip_is_the_daemons_range_guard(tmp_path: Path) -> None:
     """Beyond the valid range the estimate is clipped, the raw estimate kept."""
-    path = _file(tmp_path / "f.fits", [0.0, 0.0])
-    est = OnnxEstimator(_Session([-900.0, 700.0]), oracle_metadata(valid_range_nm=(-500.0, 500.0)))
+    path = oracle_file(tmp_path / "f.fits", [0.0, 0.0])
+    est = OnnxEstimator(
+        FakeSession([-900.0, 700.0]), oracle_metadata(valid_range_nm=(-500.0, 500.0))
+    )
     rows = estimate_files([path], est)
     assert [(r.estimate_nm, r.raw_estimate_nm) for r in rows] == [(-500.0, -900.0), (500.0, 700.0)]
 
@@ -75,10 +77,10 @@ def test_the_cli_says_how_many_rows_are_empty(
     from service.clitools import run_cli
     from service.estimator import LoadedModel
 
-    path = _file(tmp_path / "f.fits", [-100.0, 0.0, 100.0, 200.0])
+    path = oracle_file(tmp_path / "f.fits", [-100.0, 0.0, 100.0, 200.0])
     meta = oracle_metadata(valid_range_nm=(-500.0, 500.0))
     fake = LoadedModel(
-        session=_Session([np.nan, 1.0, np.inf, 201.0]), meta=meta, sha256="0" * 64, path=path
+        session=FakeSession([np.nan, 1.0, np.inf, 201.0]), meta=meta, sha256="0" * 64, path=path
     )
     monkeypatch.setattr(command, "_load_model", lambda _path: fake)
     out = tmp_path / "e.csv"
