@@ -92,7 +92,7 @@ class Recorder:
         """Take one frame; returns the files written because of it."""
         if self.done:
             return []
-        self.lost += self._seq.observe(header.seq).lost
+        self.seen(header.seq)
         written: list[Path] = []
         cube = self._cubes[header.kind]
         if cube.headers and _format_key(cube.headers[0]) != _format_key(header):
