@@ -12,13 +12,14 @@ them as one line, ``PROG: error: MESSAGE``, and exits with code 2.
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
 import os
 import signal
 import sys
 import threading
-from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Final, NoReturn
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Final, NoReturn
 
 if TYPE_CHECKING:
     from pydantic import ValidationError
@@ -137,3 +138,29 @@ def stop_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     return stop
+
+
+def lazy_defaults_formatter(
+    default_of: Callable[[str], Any], dests: frozenset[str]
+) -> type[argparse.HelpFormatter]:
+    """A help formatter whose ``%(default)s`` of the flags ``dests`` is ``default_of(dest)``.
+
+    Such a flag defaults to None, so that a flag not given leaves the field
+    it sets at its configuration's default, the one source of it; the help
+    looks that default up only when it is printed (a configuration may
+    import torch, zmq or the simulator, which a plain parse must not wait
+    for). Floats print as ``%g``, an enum as its value, tuples as their items.
+    """
+
+    class Formatter(argparse.HelpFormatter):
+        def _expand_help(self, action: argparse.Action) -> str:
+            if action.dest in dests:
+                default = default_of(action.dest)
+                items = default if isinstance(default, tuple) else (default,)
+                action = copy.copy(action)
+                action.default = " ".join(
+                    f"{v:g}" if isinstance(v, float) else str(getattr(v, "value", v)) for v in items
+                )
+            return super()._expand_help(action)
+
+    return Formatter

@@ -1,8 +1,8 @@
 """The command lines' defaults are the config models' (style review of sim_bench, finding 8).
 
 The flags default to None and the models keep their own defaults; the help
-texts write the defaults out (so that ``--help`` imports neither zmq nor
-the simulator), and these tests keep them in step with the models.
+reads them from the models when it is printed (so that a plain parse imports
+neither zmq nor the simulator), and these tests check what it prints.
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def _subparser(name: str) -> argparse.ArgumentParser:
 def _help_default(parser: argparse.ArgumentParser, flag: str) -> str:
     action = next(a for a in parser._actions if flag in a.option_strings)
     assert action.default is None, f"{flag} must default to None (the model's default)"
-    m = re.search(r"default ([^;),:]+)", action.help or "")
+    shown = parser._get_formatter()._expand_help(action)  # the help as printed
+    m = re.search(r"default ([^;),:]+)", shown)
     assert m, f"{flag}'s help gives no default"
     return m.group(1).strip()
 

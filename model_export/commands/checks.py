@@ -8,10 +8,7 @@ nothing: a refused run leaves no file or directory behind.
 
 from __future__ import annotations
 
-import argparse
-import copy
 import math
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -28,30 +25,6 @@ MIN_WINDOW_PX: Final = 8
 MAX_WINDOW_PX: Final = 256
 # Seeds go to numpy and to torch.manual_seed (which overflows past 64 bits).
 MAX_SEED: Final = 2**32 - 1
-
-
-def lazy_defaults_formatter(
-    default_of: Callable[[str], Any], dests: frozenset[str]
-) -> type[argparse.HelpFormatter]:
-    """A help formatter whose ``%(default)s`` of the flags ``dests`` is ``default_of(dest)``.
-
-    Such a flag defaults to None, so that a flag not given leaves the field
-    it sets at its configuration's default, the one source of it; the help
-    looks that default up only when it is printed (the configurations
-    import torch, which a plain parse must not wait for). Floats print as
-    ``%g``, tuples as their items.
-    """
-
-    class Formatter(argparse.HelpFormatter):
-        def _expand_help(self, action: argparse.Action) -> str:
-            if action.dest in dests:
-                default = default_of(action.dest)
-                items = default if isinstance(default, tuple) else (default,)
-                action = copy.copy(action)
-                action.default = " ".join(f"{v:g}" for v in items)
-            return super()._expand_help(action)
-
-    return Formatter
 
 
 def check_finite(flag: str, value: float) -> None:

@@ -37,7 +37,7 @@ UNTRAINED_DEFAULTS: frozenset[str] = frozenset({"window", "width"})
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``export`` subcommand."""
-    from model_export.commands.checks import lazy_defaults_formatter
+    from service.clitools import lazy_defaults_formatter
 
     p = subparsers.add_parser(
         "export",

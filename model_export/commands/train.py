@@ -53,7 +53,7 @@ def config_default(dest: str) -> Any:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``train`` subcommand."""
-    from model_export.commands.checks import lazy_defaults_formatter
+    from service.clitools import lazy_defaults_formatter
 
     p = subparsers.add_parser(
         "train",

@@ -3,14 +3,27 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
+
+# ObserverGrid fields whose flags (the same dest) default to the grid's own
+_GRID_FLAGS = frozenset({"coarse_step_nm", "fine_step_nm"})
+
+
+def _flag_default(dest: str) -> Any:
+    """The ObserverGrid default behind the flag ``dest`` (for ``--help``)."""
+    from sim_bench.observer import ObserverGrid
+
+    return ObserverGrid.model_fields[dest].default
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``bound`` subcommand and its flags to ``subparsers``."""
+    from service.clitools import lazy_defaults_formatter
     from sim_bench.arguments import add_scenario_overrides
 
     p = subparsers.add_parser(
         "bound",
+        formatter_class=lazy_defaults_formatter(_flag_default, _GRID_FLAGS),
         help="the lowest per-frame focus RMSE any estimator can reach, estimated (ideal observer)",
         description=(
             "Simulate a scenario's exposures, exactly those `generate` writes for the same "
@@ -30,14 +43,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the data set (default 0)")
     add_scenario_overrides(p)
-    # the grid's defaults are ObserverGrid's (None: not given), written out so that --help
-    # does not import the simulator (tests/test_sim_style_cli_defaults.py checks them)
+    # the grid's defaults are ObserverGrid's (None: not given), read when the help is
+    # printed, so that a plain parse does not import the simulator
     p.add_argument(
-        "--coarse-step-nm", type=float, default=None, help="coarse focus grid, nm (default 20)"
-    )
+        "--coarse-step-nm", type=float, default=None,
+        help="coarse focus grid, nm (default %(default)s)",
+    )  # fmt: skip
     p.add_argument(
-        "--fine-step-nm", type=float, default=None, help="refined focus grid, nm (default 4)"
-    )
+        "--fine-step-nm", type=float, default=None,
+        help="refined focus grid, nm (default %(default)s)",
+    )  # fmt: skip
     p.add_argument(
         "--residual-unknown",
         action="store_true",

@@ -3,14 +3,29 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from service.protocol import DEFAULT_FRAME_ENDPOINT
+
+# ReplayConfig field -> argparse dest of the flags whose defaults are its own
+_REPLAY_FLAGS = {"rate_hz": "rate", "startup_delay_s": "startup_delay_s"}
+
+
+def _flag_default(dest: str) -> Any:
+    """The ReplayConfig default behind the flag ``dest`` (for ``--help``)."""
+    from sim_bench.replay import ReplayConfig
+
+    field = next(f for f, d in _REPLAY_FLAGS.items() if d == dest)
+    return ReplayConfig.model_fields[field].default
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``replay`` subcommand and its flags to ``subparsers``."""
+    from service.clitools import lazy_defaults_formatter
+
     p = subparsers.add_parser(
         "replay",
+        formatter_class=lazy_defaults_formatter(_flag_default, frozenset(_REPLAY_FLAGS.values())),
         help="publish a FITS directory (ramp, recording, data set) as frames",
         description=(
             "Publish the frames of a FITS directory (docs/fits-layout.md) on a ZeroMQ PUB socket: "
@@ -19,9 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("directory", help="directory of FITS files")
-    # --rate's and --startup-delay-s's defaults are ReplayConfig's (None: not given), written
-    # out so that --help does not import zmq (tests/test_sim_style_cli_defaults.py checks them)
-    p.add_argument("--rate", type=float, default=None, help="frames per second (default 20)")
+    # --rate's and --startup-delay-s's defaults are ReplayConfig's (None: not given), read
+    # when the help is printed, so that a plain parse does not import zmq
+    p.add_argument(
+        "--rate", type=float, default=None, help="frames per second (default %(default)s)"
+    )
     p.add_argument("--loop", action="store_true", help="repeat until stopped")
     p.add_argument(
         "--endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB endpoint to bind (%(default)s)"
@@ -30,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--startup-delay-s",
         type=float,
         default=None,
-        help="wait after binding before the first frame, s (default 1)",
+        help="wait after binding before the first frame, s (default %(default)s)",
     )
     p.set_defaults(func=_run)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import IO, TYPE_CHECKING, Any
 
 from service.protocol import DEFAULT_FRAME_ENDPOINT, DEFAULT_PUB_ENDPOINT
 from sim_bench.bench_endpoint import DEFAULT_BENCH_CONTROL_ENDPOINT
@@ -34,12 +34,27 @@ ENDPOINT_FLAGS = {
 }
 
 
+def _flag_default(dest: str) -> Any:
+    """The LiveConfig or DriftConfig default behind the flag ``dest`` (for ``--help``)."""
+    from sim_bench.drift import DriftConfig
+    from sim_bench.live import LiveConfig
+
+    for model, flags in ((LiveConfig, _LIVE_FLAGS), (DriftConfig, _DRIFT_FLAGS)):
+        for field, flag_dest in flags.items():
+            if flag_dest == dest:
+                return model.model_fields[field].default
+    raise KeyError(dest)
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``serve`` subcommand and its flags to ``subparsers``."""
+    from service.clitools import lazy_defaults_formatter
     from sim_bench.arguments import add_scenario_overrides
 
+    model_dests = frozenset({*_LIVE_FLAGS.values(), *_DRIFT_FLAGS.values()})
     p = subparsers.add_parser(
         "serve",
+        formatter_class=lazy_defaults_formatter(_flag_default, model_dests),
         help="run the live simulated bench: publish frames, apply the daemon's offsets",
         description=(
             "Publish simulated TRICK frames in real time while the sodium layer drifts, apply "
@@ -52,9 +67,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_scenario_overrides(p, sodium=False)
     # The defaults of --rate, the drift flags, --time-compression, --background-frames and
     # --startup-delay-s are LiveConfig's and DriftConfig's: None here, so that only the flags
-    # given override them. Written out in the help so that --help imports neither zmq nor the
-    # simulator (tests/test_sim_style_cli_defaults.py checks they agree).
-    p.add_argument("--rate", type=float, default=None, help="frames per second (default 10)")
+    # given override them; the help reads them from the models only when it is printed, so
+    # that a plain parse imports neither zmq nor the simulator.
+    p.add_argument(
+        "--rate", type=float, default=None, help="frames per second (default %(default)s)"
+    )
     p.add_argument(
         "--frames-endpoint", default=DEFAULT_FRAME_ENDPOINT, help="PUB bind (default %(default)s)"
     )
@@ -73,19 +90,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--drift",
         choices=("constant", "ramp", "random-walk", "profile"),
         default=None,
-        help="sodium drift model (default ramp)",
+        help="sodium drift model (default %(default)s)",
     )
     p.add_argument(
-        "--drift-start-km", type=float, default=None, help="altitude at start, km (default 90)"
+        "--drift-start-km",
+        type=float,
+        default=None,
+        help="altitude at start, km (default %(default)s)",
     )
     p.add_argument(
-        "--drift-rate-km-per-hour", type=float, default=None, help="ramp rate, km/h (default 0.5)"
+        "--drift-rate-km-per-hour",
+        type=float,
+        default=None,
+        help="ramp rate, km/h (default %(default)s)",
     )
     p.add_argument(
         "--drift-sigma-km-per-sqrt-hour",
         type=float,
         default=None,
-        help="random-walk diffusion, km/sqrt(h) (default 0.5)",
+        help="random-walk diffusion, km/sqrt(h) (default %(default)s)",
     )
     p.add_argument(
         "--drift-restore-hours",
@@ -98,7 +121,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--time-compression",
         type=float,
         default=None,
-        help="drift clock / wall clock, e.g. 60 shows an hour of drift in a minute (default 1)",
+        help="drift clock / wall clock, e.g. 60 shows an hour of drift in a minute "
+        "(default %(default)s)",
     )
     p.add_argument(
         "--background-every-s",
@@ -110,7 +134,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--background-frames",
         type=int,
         default=None,
-        help="frames per background burst (default 20)",
+        help="frames per background burst (default %(default)s)",
     )
     p.add_argument(
         "--truth-log",
@@ -123,7 +147,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--startup-delay-s",
         type=float,
         default=None,
-        help="wait after binding before the first frame, for subscribers to join (default 1)",
+        help="wait after binding before the first frame, for subscribers to join "
+        "(default %(default)s)",
     )
     p.set_defaults(func=_run)
 
